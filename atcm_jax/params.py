@@ -1,0 +1,257 @@
+"""`Params`: every parameter of SPEC.md, with the paper's values (or SPEC's defaults).
+
+Two kinds of field:
+
+* **static** fields change array shapes (number of beams, window radius in cells, K, D, arcs,
+  samples, ring-buffer length, grid shape of generated worlds) or program structure (flags).
+  They are pytree *aux data*: changing one recompiles.
+* **numeric** fields are pytree *leaves*: they are traced under `jit`, so a new value reuses
+  the compiled function, and `jax.vmap` can sweep them
+  (``jax.vmap(lambda lam: scan(w, pose, 0., p.replace(lam=lam)))(lams)``).
+
+Validation runs on construction and on `replace` for concrete values; traced values (inside
+`jit`/`vmap`) are not checked.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+import jax
+import numpy as np
+
+__all__ = ["Params", "STATIC_FIELDS", "NUMERIC_FIELDS"]
+
+
+def _static(default, doc: str):
+    return dataclasses.field(default=default, metadata={"static": True, "doc": doc})
+
+
+def _num(default, doc: str):
+    return dataclasses.field(default=default, metadata={"static": False, "doc": doc})
+
+
+@dataclasses.dataclass(frozen=True)
+class Params:
+    # ------------------------------------------------------------------ static (shapes) ----
+    n_beams: int = _static(361, "laser beams per scan (SPEC §2: 361)")
+    rw: int = _static(8, "rolling-window radius in cells (paper: 8)")
+    range_cells: int | None = _static(
+        None, "sensor range in cells; None means rw (SPEC §2: rho_max = rw*r)")
+    max_clusters: int = _static(32, "K, clusters per scan (SPEC §3)")
+    max_dynamic: int = _static(8, "D, dynamic obstacles per world (SPEC §1)")
+    n_arcs_half: int = _static(10, "m: Morphin evaluates 2m+1 arcs (SPEC §7)")
+    arc_samples: int = _static(16, "S, samples per Morphin arc (SPEC §7)")
+    boundary_samples: int = _static(72, "window-boundary samples for the sub-target (SPEC §8)")
+    history_len: int = _static(16, "ring buffer of past scans; needs T/dt <= history_len")
+    grid_shape: tuple = _static((20, 20), "(H, W) of built-in and generated worlds (paper 20x20)")
+    clearing: bool = _static(True, "beams clear perceived cells they pass through (SPEC §1)")
+    smooth_motion: bool = _static(False, "smooth obstacle velocity over the track (SPEC §5)")
+
+    # ------------------------------------------------------------------ numeric (traced) ----
+    # worlds built by atcm-jax
+    resolution: float = _num(0.5, "r, metres per cell of built-in/generated worlds (paper)")
+    # scanner, SPEC §2
+    fov_start_deg: float = _num(-90.0, "angle of beam 0 relative to the heading (deg)")
+    beam_step_deg: float = _num(0.5, "angular step between beams, also dphi of Eq. 3 (deg)")
+    noise_std: float = _num(0.0, "Gaussian range noise sigma_rho (m)")
+    dropout: float = _num(0.0, "probability that a beam returns NaN")
+    # clustering, SPEC §3
+    lam: float = _num(1.2, "lambda of Eq. 3 (paper)")
+    theta0: float = _num(0.0, "additive term of the breakpoint threshold (m)")
+    min_points: int = _num(1, "clusters with fewer points are dropped")
+    gamma_delta: float = _num(0.5, "gamma_delta of Eq. 10 (paper)")
+    gamma_eta: float = _num(0.5, "gamma_eta of Eq. 10 (paper)")
+    # classification, SPEC §4
+    theta_s1: float = _num(0.30, "theta_sigma1: below it a cluster is new (paper)")
+    theta_s2: float = _num(0.70, "theta_sigma2: above it a cluster is static (paper)")
+    theta_delta: float = _num(0.4, "theta_delta, centre distance in cells (paper)")
+    theta_xi: float = _num(0.5, "theta_xi, coincidence threshold (paper)")
+    T: float = _num(2.0, "comparison interval T (s), a multiple of dt")
+    # robot, SPEC §1
+    robot_radius: float = _num(0.2, "R, robot disc radius (m)")
+    v_max: float = _num(0.5, "maximum speed (m/s)")
+    omega_max: float = _num(math.pi / 2, "maximum yaw rate (rad/s)")
+    dt: float = _num(0.2, "control period (s)")
+    goal_tol: float = _num(0.25, "success radius around the goal (m)")
+    max_steps: int = _num(600, "timeout in control steps")
+    # collision prediction, SPEC §6
+    margin: float = _num(0.1, "safety margin added to R + obstacle radius (m)")
+    horizon: float = _num(5.0, "prediction horizon t_h (s)")
+    head_on_deg: float = _num(30.0, "tolerance for head-on / same-direction (deg)")
+    # Morphin, SPEC §7
+    kappa_max_factor: float = _num(2.0, "kappa_max = factor / (rw*r)")
+    eps1: float = _num(1.0, "epsilon_1 of Eq. 16, weight of P (paper)")
+    eps2: float = _num(1.0, "epsilon_2 of Eq. 16, weight of M (paper)")
+    eps3: float = _num(1.3, "epsilon_3 of Eq. 16, weight of Delta L (paper)")
+    eps4: float = _num(0.6, "epsilon_4 of Eq. 16, weight of W (paper)")
+    tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
+    inf_penalty: float = _num(1.0e3, "finite stand-in for an infinite arc cost (soft variant)")
+
+    def __post_init__(self):
+        _validate(self)
+
+    # -- conveniences -----------------------------------------------------------------------
+    def replace(self, **changes: Any) -> "Params":
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise ValueError(f"Params: unknown field(s) {sorted(unknown)}")
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def scan_cells(self) -> int:
+        """Sensor range in cells (static)."""
+        return self.rw if self.range_cells is None else self.range_cells
+
+    @property
+    def n_arcs(self) -> int:
+        return 2 * self.n_arcs_half + 1
+
+    def to_dict(self) -> dict:
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else _plain(v)
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict, base: "Params | None" = None) -> "Params":
+        if not isinstance(d, dict):
+            raise ValueError("Params: expected a JSON object of Params fields")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"Params: unknown field(s) {unknown}")
+        d = dict(d)
+        if "grid_shape" in d and d["grid_shape"] is not None:
+            d["grid_shape"] = tuple(d["grid_shape"])
+        return (base or cls()).replace(**d)
+
+    @classmethod
+    def load(cls, path) -> "Params":
+        try:
+            with open(path) as fh:
+                d = json.load(fh)
+        except OSError as e:
+            raise ValueError(f"params file {path}: {e.strerror}") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"params file {path}: not valid JSON ({e.msg})") from None
+        if isinstance(d, dict) and isinstance(d.get("params"), dict):
+            d = d["params"]  # tune's output wraps the fields
+        return cls.from_dict(d)
+
+
+STATIC_FIELDS = tuple(f.name for f in dataclasses.fields(Params) if f.metadata["static"])
+NUMERIC_FIELDS = tuple(f.name for f in dataclasses.fields(Params) if not f.metadata["static"])
+
+
+def _plain(v):
+    if isinstance(v, (np.generic,)):
+        return v.item()
+    return v
+
+
+def _flatten(p: Params):
+    return [getattr(p, n) for n in NUMERIC_FIELDS], tuple(getattr(p, n) for n in STATIC_FIELDS)
+
+
+def _unflatten(aux, leaves):
+    # Bypass __init__: leaves may be tracers or placeholders, never validated.
+    obj = object.__new__(Params)
+    for n, v in zip(STATIC_FIELDS, aux):
+        object.__setattr__(obj, n, v)
+    for n, v in zip(NUMERIC_FIELDS, leaves):
+        object.__setattr__(obj, n, v)
+    return obj
+
+
+jax.tree_util.register_pytree_node(Params, _flatten, _unflatten)
+
+
+# ---------------------------------------------------------------------------- validation ----
+def _concrete(v):
+    """A plain number (None for tracers / arrays we cannot inspect)."""
+    if isinstance(v, (bool, int, float, np.integer, np.floating)):
+        return float(v)
+    if isinstance(v, np.ndarray) and v.shape == ():
+        return float(v)
+    if isinstance(v, jax.Array) and not isinstance(v, jax.core.Tracer) and v.shape == ():
+        return float(v)
+    return None
+
+
+def _validate(p: Params) -> None:
+    def err(name, why):
+        raise ValueError(f"Params.{name}: {why} (got {getattr(p, name)!r})")
+
+    for name, lo in (("n_beams", 2), ("rw", 1), ("max_clusters", 1), ("max_dynamic", 1),
+                     ("n_arcs_half", 1), ("arc_samples", 2), ("boundary_samples", 4),
+                     ("history_len", 1)):
+        v = getattr(p, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            err(name, "must be an integer")
+        if v < lo:
+            err(name, f"must be >= {lo}")
+    if p.range_cells is not None:
+        if isinstance(p.range_cells, bool) or not isinstance(p.range_cells, (int, np.integer)) \
+                or p.range_cells < 1:
+            err("range_cells", "must be None or an integer >= 1")
+    gs = p.grid_shape
+    if (not isinstance(gs, tuple) or len(gs) != 2
+            or not all(isinstance(g, (int, np.integer)) and not isinstance(g, bool) and g >= 2
+                       for g in gs)):
+        err("grid_shape", "must be a pair of integers >= 2")
+    for name in ("clearing", "smooth_motion"):
+        if not isinstance(getattr(p, name), (bool, np.bool_)):
+            err(name, "must be a boolean")
+
+    vals = {n: _concrete(getattr(p, n)) for n in NUMERIC_FIELDS}
+    for n in NUMERIC_FIELDS:
+        raw = getattr(p, n)
+        if vals[n] is None and not isinstance(raw, jax.Array):
+            if isinstance(raw, (str, bytes, list, tuple, dict)) or raw is None:
+                err(n, "must be a number")
+        if vals[n] is not None and math.isnan(vals[n]):
+            err(n, "must not be NaN")
+
+    def check(name, ok, why):
+        v = vals[name]
+        if v is not None and not ok(v):
+            err(name, why)
+
+    pos = lambda v: v > 0 and math.isfinite(v)  # noqa: E731
+    nonneg = lambda v: v >= 0 and math.isfinite(v)  # noqa: E731
+    finite = math.isfinite
+    for n in ("resolution", "beam_step_deg", "lam", "T", "robot_radius", "v_max", "omega_max",
+              "dt", "goal_tol", "horizon", "kappa_max_factor", "tau"):
+        check(n, pos, "must be positive and finite")
+    for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",
+              "eps1", "eps2", "eps3", "eps4"):
+        check(n, nonneg, "must be >= 0 and finite")
+    check("fov_start_deg", finite, "must be finite")
+    check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
+    check("theta_s1", lambda v: 0 <= v <= 1, "must be in [0, 1]")
+    check("theta_s2", lambda v: 0 <= v <= 1, "must be in [0, 1]")
+    check("theta_xi", lambda v: 0 <= v <= 1, "must be in [0, 1]")
+    check("head_on_deg", lambda v: 0 <= v < 90, "must be in [0, 90)")
+    check("inf_penalty", pos, "must be positive and finite")
+    check("min_points", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
+    check("max_steps", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
+    s1, s2 = vals["theta_s1"], vals["theta_s2"]
+    if s1 is not None and s2 is not None and not s1 < s2:
+        raise ValueError(f"Params.theta_s1: thresholds out of order, need theta_s1 < theta_s2 "
+                         f"(got theta_s1={s1}, theta_s2={s2})")
+    T, dt = vals["T"], vals["dt"]
+    if T is not None and dt is not None and T > 0 and dt > 0:
+        lag = T / dt
+        if abs(lag - round(lag)) > 1e-6 * max(1.0, lag):
+            raise ValueError(f"Params.T: must be a whole multiple of dt (T={T}, dt={dt})")
+        if not 1 <= round(lag) <= p.history_len:
+            raise ValueError(f"Params.T: T/dt = {round(lag)} must be in 1..history_len "
+                             f"({p.history_len}); raise history_len")
+    fov, step = vals["fov_start_deg"], vals["beam_step_deg"]
+    if fov is not None and step is not None and step * (p.n_beams - 1) > 360 + 1e-9:
+        raise ValueError(f"Params.beam_step_deg: {p.n_beams} beams at {step} deg span more "
+                         "than 360 deg")

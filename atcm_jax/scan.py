@@ -1,0 +1,173 @@
+"""The laser scanner (SPEC §2): exact raycasting into the grid and onto dynamic obstacles.
+
+Geometry convention (shared with the NumPy reference): cells are *closed* squares; a beam's
+range is the smallest ``t >= 0`` at which the ray point lies in an occupied cell, in a cell
+outside the map (the border is a wall), or in a present dynamic obstacle. Grazing an occupied
+corner therefore counts as a hit, and a beam can never slip along the seam between two
+occupied cells.
+
+Grid traversal is exact (no fixed-step march): in cell units ``u = (x - ox)/r + 1/2`` the cell
+boundaries are the integers, and the ray crosses at most ``L + 1`` of them per axis within the
+range ``L = scan_cells``. Every crossing is evaluated at once (fixed shape ``[n_beams, 2(L+1)]``),
+looking up the cell(s) on the far side; the hit is the earliest crossing that meets an occupied
+cell. A crossing exactly at a grid corner must see two cells; a precomputed OR-table of
+vertically (horizontally) adjacent cells makes that one lookup.
+"""
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from .geometry import beam_angles
+from .world import BOX
+
+__all__ = ["Scan", "scan", "scan_batch", "grid_tables", "DIR_EPS"]
+
+#: direction components smaller than this are taken as exactly 0, so that beams meant to run
+#: along a grid axis do (cos(pi/2) is 6e-17, or -4e-8 in float32); the reference does the same.
+DIR_EPS = 1e-6
+
+
+@chex.dataclass(frozen=True)
+class Scan:
+    """One scan. ranges: float32 ``[..., n_beams]`` (+inf: no return within range; NaN:
+    dropped beam). hit: int32 ``[..., n_beams]``: -1 nothing, 0 static cell, k+1 dynamic
+    obstacle k (ground truth, for evaluation only)."""
+
+    ranges: chex.Array
+    hit: chex.Array
+
+
+def grid_tables(occupancy) -> jnp.ndarray:
+    """Lookup tables of a grid padded by one occupied border cell: ``[3, H+2, W+2]`` bool.
+
+    0: the cell; 1: the cell or the one below (row iy-1); 2: the cell or the one to its left.
+    """
+    occ = jnp.pad(jnp.asarray(occupancy, bool), 1, constant_values=True)
+    below = jnp.pad(occ[:-1, :], ((1, 0), (0, 0)), constant_values=True)
+    left = jnp.pad(occ[:, :-1], ((0, 0), (1, 0)), constant_values=True)
+    return jnp.stack([occ, occ | below, occ | left])
+
+
+def _grid_ray_cells(tables, u0, v0, c, s, n_cross):
+    """Distance in cells to the first occupied (closed) cell along each beam, or +inf.
+
+    tables: ``[3, H+2, W+2]``; u0, v0: scalars (cell units); c, s: ``[N]`` direction.
+    """
+    _, hp, wp = tables.shape
+    flat = tables.reshape(-1)
+    plane = hp * wp
+    k = jnp.arange(n_cross, dtype=jnp.float32)
+
+    def lookup(layer, ix, iy):
+        ix = jnp.clip(ix + 1, 0, wp - 1)   # +1: padding; clipped cells are border (occupied)
+        iy = jnp.clip(iy + 1, 0, hp - 1)
+        return flat[layer * plane + iy * wp + ix]
+
+    def crossings(a0, b0, da, db, layer_on_line):
+        # boundaries a = integers crossed moving along axis a from a0 in direction sign(da)
+        pos = da > 0
+        first = jnp.where(pos, jnp.floor(a0) + 1.0, jnp.ceil(a0) - 1.0)
+        bnd = first[..., None] + jnp.where(pos, 1.0, -1.0)[..., None] * k       # [N, n]
+        safe = jnp.where(da == 0, 1.0, da)
+        t = jnp.where((da == 0)[..., None], jnp.inf, (bnd - a0) / safe[..., None])
+        cell_a = jnp.where(pos[..., None], bnd, bnd - 1.0).astype(jnp.int32)  # far side
+        b = b0 + t * db[..., None]
+        fb = jnp.floor(b)
+        on_line = b == fb                  # exactly on a boundary of the other axis: two cells
+        b_idx = jnp.where(jnp.isfinite(fb), fb, 0.0).astype(jnp.int32)
+        layer = jnp.where(on_line, layer_on_line, 0)
+        return t, cell_a, b_idx, layer
+
+    tx, ix, iy, lx = crossings(u0, v0, c, s, 1)
+    ty, jy, jx, ly = crossings(v0, u0, s, c, 2)
+    occ_x = lookup(lx, ix, iy)
+    occ_y = lookup(ly, jx, jy)
+    t_hit = jnp.minimum(jnp.min(jnp.where(occ_x, tx, jnp.inf), -1),
+                        jnp.min(jnp.where(occ_y, ty, jnp.inf), -1))
+    # the start point itself: every closed cell containing it (up to four)
+    cu = (jnp.floor(u0).astype(jnp.int32), (jnp.ceil(u0) - 1).astype(jnp.int32))
+    cv = (jnp.floor(v0).astype(jnp.int32), (jnp.ceil(v0) - 1).astype(jnp.int32))
+    inside = (lookup(0, cu[0], cv[0]) | lookup(0, cu[1], cv[0])
+              | lookup(0, cu[0], cv[1]) | lookup(0, cu[1], cv[1]))
+    return jnp.where(inside, 0.0, t_hit)
+
+
+def _dynamic_ray(world, x, y, c, s, t):
+    """Distance in metres to each present dynamic obstacle along each beam: ``[N, D]``."""
+    centers = world.dyn_centers(t)                       # [D, 2]
+    present = world.dyn_present(t)                       # [D]
+    px = x - centers[:, 0]                               # ray origin relative to centre
+    py = y - centers[:, 1]
+    # disc: |p + t d|^2 = a^2, d unit
+    a = world.dyn_size[:, 0]
+    bq = c[:, None] * px + s[:, None] * py               # [N, D]
+    cq = px * px + py * py - a * a                       # [D]
+    disc = bq * bq - cq
+    t_disc = -bq - jnp.sqrt(jnp.maximum(disc, 0.0))
+    t_disc = jnp.where(cq <= 0, 0.0, jnp.where((disc >= 0) & (t_disc >= 0), t_disc, jnp.inf))
+    # box: slab method on the closed box [-h, h]
+    hx, hy = world.dyn_size[:, 0], world.dyn_size[:, 1]
+
+    def slab(p, d, h):
+        d = d[:, None]
+        safe = jnp.where(d == 0, 1.0, d)
+        t1 = (-h - p) / safe
+        t2 = (h - p) / safe
+        inside = jnp.abs(p) <= h
+        lo = jnp.where(d == 0, jnp.where(inside, -jnp.inf, jnp.inf), jnp.minimum(t1, t2))
+        hi = jnp.where(d == 0, jnp.where(inside, jnp.inf, -jnp.inf), jnp.maximum(t1, t2))
+        return lo, hi
+
+    lo_x, hi_x = slab(px, c, hx)
+    lo_y, hi_y = slab(py, s, hy)
+    lo = jnp.maximum(lo_x, lo_y)
+    hi = jnp.minimum(hi_x, hi_y)
+    t_box = jnp.where((hi >= jnp.maximum(lo, 0.0)), jnp.maximum(lo, 0.0), jnp.inf)
+    t_dyn = jnp.where(world.dyn_kind == BOX, t_box, t_disc)
+    return jnp.where(present, t_dyn, jnp.inf)
+
+
+def scan(world, pose, t, params, key=None) -> Scan:
+    """Scan of one unbatched world from `pose` = (x, y, theta) at time `t` (SPEC §2).
+
+    Pure and jit/vmap-able. With `key`, adds Gaussian range noise (`noise_std`) to returns and
+    drops beams (NaN) with probability `dropout`; hit ids stay the ground truth.
+    """
+    pose = jnp.asarray(pose, jnp.float32)
+    x, y, th = pose[0], pose[1], pose[2]
+    ang = th + beam_angles(params)
+    c, s = jnp.cos(ang), jnp.sin(ang)
+    c = jnp.where(jnp.abs(c) < DIR_EPS, 0.0, c)
+    s = jnp.where(jnp.abs(s) < DIR_EPS, 0.0, s)
+    r = jnp.asarray(world.resolution, jnp.float32)
+    u0 = (x - world.origin[0]) / r + 0.5
+    v0 = (y - world.origin[1]) / r + 0.5
+    L = params.scan_cells
+    t_static = _grid_ray_cells(grid_tables(world.occupancy), u0, v0, c, s, L + 1) * r   # [N]
+    t_dyn = _dynamic_ray(world, x, y, c, s, t)                                     # [N, D]
+    k_dyn = jnp.argmin(t_dyn, axis=-1)
+    t_dmin = jnp.min(t_dyn, axis=-1)
+    static_first = t_static <= t_dmin
+    rng = jnp.where(static_first, t_static, t_dmin)
+    hit = jnp.where(static_first, 0, k_dyn + 1).astype(jnp.int32)
+    within = rng <= L * r
+    ranges = jnp.where(within, rng, jnp.inf).astype(jnp.float32)
+    hit = jnp.where(within, hit, -1)
+    if key is not None:
+        k_noise, k_drop = jax.random.split(key)
+        noise = params.noise_std * jax.random.normal(k_noise, ranges.shape)
+        noisy = jnp.maximum(ranges + noise, 1e-6)
+        ranges = jnp.where(jnp.isfinite(ranges), noisy, ranges)
+        drop = jax.random.uniform(k_drop, ranges.shape) < params.dropout
+        ranges = jnp.where(drop, jnp.nan, ranges)
+    return Scan(ranges=ranges, hit=hit)
+
+
+def scan_batch(worlds, poses, t, params, keys=None) -> Scan:
+    """`scan` over a leading batch axis of worlds, poses ``[B, 3]`` and times ``[B]``."""
+    t = jnp.broadcast_to(jnp.asarray(t, jnp.float32), poses.shape[:1])
+    if keys is None:
+        return jax.vmap(lambda w, p, tt: scan(w, p, tt, params))(worlds, poses, t)
+    return jax.vmap(lambda w, p, tt, k: scan(w, p, tt, params, k))(worlds, poses, t, keys)

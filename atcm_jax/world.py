@@ -1,0 +1,244 @@
+"""`World`: the true environment of one episode (SPEC §0, §1), and its file formats.
+
+The robot never reads a `World` to plan (SPEC §1): the simulator uses it to scan, to detect
+collisions and to score. A batch of worlds is the same pytree with a leading axis on every leaf
+(`World.stack`), so `jax.vmap` runs episodes in lockstep.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["World", "DISC", "BOX"]
+
+DISC, BOX = 0, 1
+_SHAPES = {"disc": DISC, "box": BOX}
+
+
+@chex.dataclass(frozen=True)
+class World:
+    """One world; every leaf may carry leading batch axes ``[...]``.
+
+    occupancy: bool ``[..., H, W]``, ``occupancy[iy, ix]``; outside the map counts as occupied.
+    origin:    float ``[..., 2]``, world position of the centre of cell (0, 0).
+    resolution: float ``[...]``, r (m per cell).
+    start:     float ``[..., 3]``, start pose (x, y, theta).
+    goal:      float ``[..., 2]``.
+    dyn_mask:  bool ``[..., D]``, which of the D dynamic-obstacle slots are used.
+    dyn_kind:  int32 ``[..., D]``, `DISC` (0) or `BOX` (1).
+    dyn_size:  float ``[..., D, 2]``, disc: (radius, radius); box: half-extents (hx, hy).
+    dyn_pos:   float ``[..., D, 2]``, centre at time ``t_on``.
+    dyn_vel:   float ``[..., D, 2]``, constant velocity (m/s).
+    dyn_t_on, dyn_t_off: float ``[..., D]``, the obstacle exists for ``t_on <= t < t_off``.
+    """
+
+    occupancy: chex.Array
+    origin: chex.Array
+    resolution: chex.Array
+    start: chex.Array
+    goal: chex.Array
+    dyn_mask: chex.Array
+    dyn_kind: chex.Array
+    dyn_size: chex.Array
+    dyn_pos: chex.Array
+    dyn_vel: chex.Array
+    dyn_t_on: chex.Array
+    dyn_t_off: chex.Array
+
+    # ------------------------------------------------------------------ dynamics ---------
+    def dyn_centers(self, t):
+        """Centres of the dynamic obstacles at time t: ``[..., D, 2]``."""
+        t = jnp.asarray(t, jnp.float32)
+        dt = t[..., None, None] - self.dyn_t_on[..., None]
+        return self.dyn_pos + self.dyn_vel * dt
+
+    def dyn_present(self, t):
+        """Which obstacles exist at time t: bool ``[..., D]``."""
+        t = jnp.asarray(t, jnp.float32)[..., None]
+        return self.dyn_mask & (self.dyn_t_on <= t) & (t < self.dyn_t_off)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.occupancy.shape[-2:])
+
+    @property
+    def max_dynamic(self) -> int:
+        return int(self.dyn_mask.shape[-1])
+
+    # ------------------------------------------------------------------ construction -----
+    @classmethod
+    def from_grid(cls, occupancy, resolution: float = 0.5, origin=(0.0, 0.0), start=(0.0, 0.0, 0.0),
+                  goal=(0.0, 0.0), dynamic: Sequence[dict] | None = None,
+                  max_dynamic: int = 8) -> "World":
+        """Build and validate a world. `occupancy` is ``[H, W]`` bool (or 0/1), row = y.
+
+        `dynamic`: dicts ``{"shape": "disc", "radius": r, "position": (x, y),
+        "velocity": (vx, vy), "t_on": 0.0, "t_off": inf}`` or ``{"shape": "box",
+        "size": (w, h), ...}``; position is the centre at ``t_on``.
+        Raises ValueError naming the field on bad input.
+        """
+        occ = np.asarray(occupancy)
+        if occ.ndim != 2:
+            raise ValueError(f"World.occupancy: must be a 2-D [H, W] array (got shape {occ.shape})")
+        if occ.shape[0] < 1 or occ.shape[1] < 1:
+            raise ValueError(f"World.occupancy: empty grid (shape {occ.shape})")
+        if occ.dtype != np.bool_:
+            if not (np.issubdtype(occ.dtype, np.number)):
+                raise ValueError(f"World.occupancy: must be bool or 0/1 numbers (dtype {occ.dtype})")
+            if not np.all(np.isfinite(occ)):
+                raise ValueError("World.occupancy: contains NaN or infinite values")
+            if not np.all((occ == 0) | (occ == 1)):
+                raise ValueError("World.occupancy: numeric grids must hold only 0 and 1")
+            occ = occ.astype(bool)
+        r = _finite_scalar(resolution, "World.resolution")
+        if r <= 0:
+            raise ValueError(f"World.resolution: must be > 0 (got {r})")
+        org = _finite_vec(origin, 2, "World.origin")
+        st = _finite_vec(start, 3, "World.start")
+        gl = _finite_vec(goal, 2, "World.goal")
+        for name, xy in (("start", st[:2]), ("goal", gl)):
+            ix, iy = np.floor((xy - org) / r + 0.5).astype(int)
+            if not (0 <= ix < occ.shape[1] and 0 <= iy < occ.shape[0]):
+                raise ValueError(f"World.{name}: ({xy[0]:g}, {xy[1]:g}) is outside the map")
+            if occ[iy, ix]:
+                raise ValueError(f"World.{name}: ({xy[0]:g}, {xy[1]:g}) is inside an obstacle "
+                                 f"(cell ix={ix}, iy={iy})")
+        if isinstance(max_dynamic, bool) or not isinstance(max_dynamic, (int, np.integer)) \
+                or max_dynamic < 1:
+            raise ValueError(f"World.max_dynamic: must be an integer >= 1 (got {max_dynamic!r})")
+        dyn = _dyn_arrays(dynamic or [], max_dynamic)
+        return cls(occupancy=jnp.asarray(occ), origin=jnp.asarray(org, jnp.float32),
+                   resolution=jnp.asarray(r, jnp.float32), start=jnp.asarray(st, jnp.float32),
+                   goal=jnp.asarray(gl, jnp.float32),
+                   **{k: jnp.asarray(v) for k, v in dyn.items()})
+
+    def dynamic_list(self) -> list[dict]:
+        """The used dynamic obstacles as `from_grid` dicts (unbatched worlds)."""
+        out = []
+        for k in range(self.max_dynamic):
+            if not bool(self.dyn_mask[k]):
+                continue
+            d = {"position": [float(v) for v in self.dyn_pos[k]],
+                 "velocity": [float(v) for v in self.dyn_vel[k]],
+                 "t_on": float(self.dyn_t_on[k]), "t_off": float(self.dyn_t_off[k])}
+            if int(self.dyn_kind[k]) == DISC:
+                d.update(shape="disc", radius=float(self.dyn_size[k, 0]))
+            else:
+                d.update(shape="box", size=[2 * float(v) for v in self.dyn_size[k]])
+            out.append(d)
+        return out
+
+    @staticmethod
+    def stack(worlds: Sequence["World"]) -> "World":
+        """Stack same-shaped worlds along a new leading batch axis."""
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *worlds)
+
+    # ------------------------------------------------------------------ files ------------
+    @classmethod
+    def load(cls, path, start=None, goal=None, max_dynamic: int = 8) -> "World":
+        """Read a ROS map_server map (``.yaml`` + ``.pgm``/``.png``) or an ``.npz`` from `save`.
+
+        A map YAML may carry ``start: [x, y, theta]`` and ``goal: [x, y]`` (and, an atcm-jax
+        extension, ``dynamic:`` as a list of `from_grid` dicts); `start`/`goal` override them.
+        """
+        from . import mapio
+        return mapio.load_world(path, start=start, goal=goal, max_dynamic=max_dynamic)
+
+    def save(self, path) -> None:
+        """Write ``.npz`` (everything) or ``.yaml`` + ``.pgm`` (ROS map_server, trinary, with
+        start, goal and dynamic obstacles as extra keys). Written atomically."""
+        from . import mapio
+        mapio.save_world(self, path)
+
+
+# ---------------------------------------------------------------------- helpers ----------
+def _finite_scalar(v, name) -> float:
+    try:
+        f = float(np.asarray(v, dtype=float))
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: must be a number (got {v!r})") from None
+    if not math.isfinite(f):
+        raise ValueError(f"{name}: must be finite (got {f})")
+    return f
+
+
+def _finite_vec(v, n, name) -> np.ndarray:
+    try:
+        a = np.asarray(v, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: must be {n} numbers (got {v!r})") from None
+    if a.shape != (n,):
+        raise ValueError(f"{name}: must be {n} numbers (got {a.size})")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: must be finite (got {a.tolist()})")
+    return a
+
+
+def _dyn_arrays(dynamic, D) -> dict:
+    if len(dynamic) > D:
+        raise ValueError(f"World.dynamic: {len(dynamic)} obstacles exceed max_dynamic={D}")
+    mask = np.zeros(D, bool)
+    kind = np.zeros(D, np.int32)
+    size = np.zeros((D, 2), np.float32)
+    pos = np.zeros((D, 2), np.float32)
+    vel = np.zeros((D, 2), np.float32)
+    t_on = np.zeros(D, np.float32)
+    t_off = np.full(D, np.inf, np.float32)
+    for k, d in enumerate(dynamic):
+        where = f"World.dynamic[{k}]"
+        if not isinstance(d, dict):
+            raise ValueError(f"{where}: must be a dict")
+        allowed = {"shape", "radius", "size", "position", "velocity", "t_on", "t_off"}
+        extra = set(d) - allowed
+        if extra:
+            raise ValueError(f"{where}: unknown key(s) {sorted(extra)}")
+        shape = d.get("shape", "disc")
+        if shape not in _SHAPES:
+            raise ValueError(f"{where}.shape: must be 'disc' or 'box' (got {shape!r})")
+        kind[k] = _SHAPES[shape]
+        if shape == "disc":
+            rad = _finite_scalar(d.get("radius", 0.3), f"{where}.radius")
+            if rad <= 0:
+                raise ValueError(f"{where}.radius: must be > 0 (got {rad})")
+            size[k] = rad
+        else:
+            if "size" not in d:
+                raise ValueError(f"{where}.size: a box needs size (w, h)")
+            wh = _finite_vec(d["size"], 2, f"{where}.size")
+            if np.any(wh <= 0):
+                raise ValueError(f"{where}.size: must be > 0 (got {wh.tolist()})")
+            size[k] = wh / 2
+        if "position" not in d:
+            raise ValueError(f"{where}.position: required")
+        pos[k] = _finite_vec(d["position"], 2, f"{where}.position")
+        vel[k] = _finite_vec(d.get("velocity", (0.0, 0.0)), 2, f"{where}.velocity")
+        t_on[k] = _finite_scalar(d.get("t_on", 0.0), f"{where}.t_on")
+        toff = float(np.asarray(d.get("t_off", np.inf), dtype=float))
+        if math.isnan(toff) or toff <= t_on[k]:
+            raise ValueError(f"{where}.t_off: must be > t_on (got {toff})")
+        t_off[k] = toff
+        mask[k] = True
+    return dict(dyn_mask=mask, dyn_kind=kind, dyn_size=size, dyn_pos=pos, dyn_vel=vel,
+                dyn_t_on=t_on, dyn_t_off=t_off)
+
+
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Write `data` to `path` via a temporary file in the same folder and `os.replace`."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix="." + path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
