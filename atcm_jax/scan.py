@@ -54,38 +54,42 @@ def _grid_ray_cells(tables, u0, v0, c, s, n_cross):
     """Distance in cells to the first occupied (closed) cell along each beam, or +inf.
 
     tables: ``[3, H+2, W+2]``; u0, v0: scalars (cell units); c, s: ``[N]`` direction.
+    The crossings are unrolled into running minima over ``[N]`` arrays: XLA's CPU backend
+    vectorises those but not a reduction over a short minor axis (measured 25x slower).
     """
     _, hp, wp = tables.shape
     flat = tables.reshape(-1)
     plane = hp * wp
-    k = jnp.arange(n_cross, dtype=jnp.float32)
 
-    def lookup(layer, ix, iy):
+    def lookup(layer_off, ix, iy):
         ix = jnp.clip(ix + 1, 0, wp - 1)   # +1: padding; clipped cells are border (occupied)
         iy = jnp.clip(iy + 1, 0, hp - 1)
-        return flat[layer * plane + iy * wp + ix]
+        return flat[layer_off + iy * wp + ix]
 
-    def crossings(a0, b0, da, db, layer_on_line):
-        # boundaries a = integers crossed moving along axis a from a0 in direction sign(da)
+    def first_hit(a0, b0, da, db, along_x):
+        """Earliest crossing of the integer lines of axis a whose far-side cell is occupied."""
         pos = da > 0
         first = jnp.where(pos, jnp.floor(a0) + 1.0, jnp.ceil(a0) - 1.0)
-        bnd = first[..., None] + jnp.where(pos, 1.0, -1.0)[..., None] * k       # [N, n]
-        safe = jnp.where(da == 0, 1.0, da)
-        t = jnp.where((da == 0)[..., None], jnp.inf, (bnd - a0) / safe[..., None])
-        cell_a = jnp.where(pos[..., None], bnd, bnd - 1.0).astype(jnp.int32)  # far side
-        b = b0 + t * db[..., None]
-        fb = jnp.floor(b)
-        on_line = b == fb                  # exactly on a boundary of the other axis: two cells
-        b_idx = jnp.where(jnp.isfinite(fb), fb, 0.0).astype(jnp.int32)
-        layer = jnp.where(on_line, layer_on_line, 0)
-        return t, cell_a, b_idx, layer
+        step = jnp.where(pos, 1.0, -1.0)
+        inv = 1.0 / jnp.where(da == 0, 1.0, da)
+        t0 = (first - a0) * inv                       # parameter of the first crossing
+        dt = step * inv                               # = 1 / |da|
+        cell0 = jnp.where(pos, first, first - 1.0)    # far-side cell index along a
+        b_first = b0 + t0 * db
+        db_step = dt * db
+        layer_off = (1 if along_x else 2) * plane     # OR-table when exactly on a b-line
+        best = jnp.full(da.shape, jnp.inf, jnp.float32)
+        for k in range(n_cross):                      # static, small: unrolled
+            b = b_first + k * db_step
+            fb = jnp.floor(b)
+            ca = (cell0 + k * step).astype(jnp.int32)
+            cb = jnp.where(jnp.isfinite(fb), fb, 0.0).astype(jnp.int32)
+            off = jnp.where(b == fb, layer_off, 0)
+            occ = lookup(off, ca, cb) if along_x else lookup(off, cb, ca)
+            best = jnp.minimum(best, jnp.where(occ, t0 + k * dt, jnp.inf))
+        return jnp.where(da == 0, jnp.inf, best)
 
-    tx, ix, iy, lx = crossings(u0, v0, c, s, 1)
-    ty, jy, jx, ly = crossings(v0, u0, s, c, 2)
-    occ_x = lookup(lx, ix, iy)
-    occ_y = lookup(ly, jx, jy)
-    t_hit = jnp.minimum(jnp.min(jnp.where(occ_x, tx, jnp.inf), -1),
-                        jnp.min(jnp.where(occ_y, ty, jnp.inf), -1))
+    t_hit = jnp.minimum(first_hit(u0, v0, c, s, True), first_hit(v0, u0, s, c, False))
     # the start point itself: every closed cell containing it (up to four)
     cu = (jnp.floor(u0).astype(jnp.int32), (jnp.ceil(u0) - 1).astype(jnp.int32))
     cv = (jnp.floor(v0).astype(jnp.int32), (jnp.ceil(v0) - 1).astype(jnp.int32))
@@ -95,44 +99,53 @@ def _grid_ray_cells(tables, u0, v0, c, s, n_cross):
 
 
 def _dynamic_ray(world, x, y, c, s, t):
-    """Distance in metres to each present dynamic obstacle along each beam: ``[N, D]``."""
+    """Distance (m) along each beam to the nearest present dynamic obstacle, and its slot:
+    ``([N], [N] int32, -1 for none)``. Unrolled over the D slots (see `_grid_ray_cells`)."""
     centers = world.dyn_centers(t)                       # [D, 2]
     present = world.dyn_present(t)                       # [D]
-    px = x - centers[:, 0]                               # ray origin relative to centre
-    py = y - centers[:, 1]
-    # disc: |p + t d|^2 = a^2, d unit
-    a = world.dyn_size[:, 0]
-    bq = c[:, None] * px + s[:, None] * py               # [N, D]
-    cq = px * px + py * py - a * a                       # [D]
-    disc = bq * bq - cq
-    t_disc = -bq - jnp.sqrt(jnp.maximum(disc, 0.0))
-    t_disc = jnp.where(cq <= 0, 0.0, jnp.where((disc >= 0) & (t_disc >= 0), t_disc, jnp.inf))
-    # box: slab method on the closed box [-h, h]
-    hx, hy = world.dyn_size[:, 0], world.dyn_size[:, 1]
+    inv_c = 1.0 / jnp.where(c == 0, 1.0, c)
+    inv_s = 1.0 / jnp.where(s == 0, 1.0, s)
+    best = jnp.full(c.shape, jnp.inf, jnp.float32)
+    best_k = jnp.full(c.shape, -1, jnp.int32)
 
-    def slab(p, d, h):
-        d = d[:, None]
-        safe = jnp.where(d == 0, 1.0, d)
-        t1 = (-h - p) / safe
-        t2 = (h - p) / safe
+    def slab(p, d, inv, h):
+        """Closed slab |p + t d| <= h: parameter interval (lo, hi)."""
+        t1 = (-h - p) * inv
+        t2 = (h - p) * inv
         inside = jnp.abs(p) <= h
         lo = jnp.where(d == 0, jnp.where(inside, -jnp.inf, jnp.inf), jnp.minimum(t1, t2))
         hi = jnp.where(d == 0, jnp.where(inside, jnp.inf, -jnp.inf), jnp.maximum(t1, t2))
         return lo, hi
 
-    lo_x, hi_x = slab(px, c, hx)
-    lo_y, hi_y = slab(py, s, hy)
-    lo = jnp.maximum(lo_x, lo_y)
-    hi = jnp.minimum(hi_x, hi_y)
-    t_box = jnp.where((hi >= jnp.maximum(lo, 0.0)), jnp.maximum(lo, 0.0), jnp.inf)
-    t_dyn = jnp.where(world.dyn_kind == BOX, t_box, t_disc)
-    return jnp.where(present, t_dyn, jnp.inf)
+    for k in range(world.dyn_mask.shape[-1]):
+        px = x - centers[k, 0]                           # ray origin relative to the centre
+        py = y - centers[k, 1]
+        hx, hy = world.dyn_size[k, 0], world.dyn_size[k, 1]
+        # disc, radius hx: |p + t d|^2 = a^2 with d a unit vector
+        bq = c * px + s * py
+        cq = px * px + py * py - hx * hx
+        disc = bq * bq - cq
+        t_disc = -bq - jnp.sqrt(jnp.maximum(disc, 0.0))
+        t_disc = jnp.where(cq <= 0, 0.0, jnp.where((disc >= 0) & (t_disc >= 0), t_disc, jnp.inf))
+        # axis-aligned box with half-extents (hx, hy): slab method
+        lo_x, hi_x = slab(px, c, inv_c, hx)
+        lo_y, hi_y = slab(py, s, inv_s, hy)
+        lo = jnp.maximum(jnp.maximum(lo_x, lo_y), 0.0)
+        t_box = jnp.where(jnp.minimum(hi_x, hi_y) >= lo, lo, jnp.inf)
+        tk = jnp.where(world.dyn_kind[k] == BOX, t_box, t_disc)
+        tk = jnp.where(present[k], tk, jnp.inf)
+        closer = tk < best
+        best = jnp.where(closer, tk, best)
+        best_k = jnp.where(closer, k, best_k)
+    return best, best_k
 
 
+@jax.jit
 def scan(world, pose, t, params, key=None) -> Scan:
     """Scan of one unbatched world from `pose` = (x, y, theta) at time `t` (SPEC §2).
 
-    Pure and jit/vmap-able. With `key`, adds Gaussian range noise (`noise_std`) to returns and
+    Pure, jitted (params is a pytree: static fields recompile, numeric ones do not) and
+    vmap-able. With `key`, adds Gaussian range noise (`noise_std`) to returns and
     drops beams (NaN) with probability `dropout`; hit ids stay the ground truth.
     """
     pose = jnp.asarray(pose, jnp.float32)
@@ -146,9 +159,7 @@ def scan(world, pose, t, params, key=None) -> Scan:
     v0 = (y - world.origin[1]) / r + 0.5
     L = params.scan_cells
     t_static = _grid_ray_cells(grid_tables(world.occupancy), u0, v0, c, s, L + 1) * r   # [N]
-    t_dyn = _dynamic_ray(world, x, y, c, s, t)                                     # [N, D]
-    k_dyn = jnp.argmin(t_dyn, axis=-1)
-    t_dmin = jnp.min(t_dyn, axis=-1)
+    t_dmin, k_dyn = _dynamic_ray(world, x, y, c, s, t)                            # [N]
     static_first = t_static <= t_dmin
     rng = jnp.where(static_first, t_static, t_dmin)
     hit = jnp.where(static_first, 0, k_dyn + 1).astype(jnp.int32)
@@ -165,6 +176,7 @@ def scan(world, pose, t, params, key=None) -> Scan:
     return Scan(ranges=ranges, hit=hit)
 
 
+@jax.jit
 def scan_batch(worlds, poses, t, params, keys=None) -> Scan:
     """`scan` over a leading batch axis of worlds, poses ``[B, 3]`` and times ``[B]``."""
     t = jnp.broadcast_to(jnp.asarray(t, jnp.float32), poses.shape[:1])

@@ -62,8 +62,10 @@ def _ray_disc(px, py, c, s, cx, cy, a):
     return t if t >= 0 else math.inf
 
 
-def scan_ref(world, pose, t, params):
-    """Ranges [n_beams] (float64, +inf for no return) and hit ids [n_beams] (int)."""
+def scan_ref(world, pose, t, params, beams=None):
+    """Ranges [n_beams] (float64, +inf for no return) and hit ids [n_beams] (int).
+
+    `beams`: optional indices of the beams to compute (the others stay +inf / -1)."""
     occ = np.asarray(world.occupancy, bool)
     h, w = occ.shape
     r = float(np.float32(world.resolution))
@@ -100,7 +102,8 @@ def scan_ref(world, pose, t, params):
     alphas = beam_angles_ref(params)
     ranges = np.full(params.n_beams, np.inf)
     hits = np.full(params.n_beams, -1, dtype=np.int64)
-    for i, a in enumerate(alphas):
+    for i in (range(params.n_beams) if beams is None else beams):
+        a = alphas[i]
         c, s = math.cos(th + a), math.sin(th + a)
         c = 0.0 if abs(c) < DIR_EPS else c
         s = 0.0 if abs(s) < DIR_EPS else s
