@@ -1,0 +1,391 @@
+"""Reference of collision prediction, Morphin and the window map (SPEC §1, §6, §7, §8).
+
+Plain loops over obstacles, arcs, samples and cells, straight from SPEC and the rules written
+in `atcm_jax.prediction`, `atcm_jax.morphin` and `atcm_jax.window`. Where an algorithm could be
+chosen it differs on purpose from the JAX one (arc points from the centre of rotation, arc end
+by bisection, clearance against every occupied cell, cell traversals by slab tests on every
+cell), so that agreement is evidence for both. Inputs are read as float32, computed in float64.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+STATIC, NEW, DYNAMIC = 0, 1, 2
+CONTINUE, WAIT, MORPHIN = 0, 1, 2
+_ACTION = (CONTINUE, MORPHIN, CONTINUE, CONTINUE, WAIT, MORPHIN, MORPHIN)
+DIR_EPS = 1e-6
+MARK_NUDGE = 1e-3
+CLEAR_TOL = 1e-3
+
+
+def _f(v):
+    return float(np.float32(v))
+
+
+def _vec(v):
+    return [float(x) for x in np.asarray(v, np.float32).reshape(-1)]
+
+
+def _wrap(a):
+    return math.pi - (math.pi - a) % (2 * math.pi)
+
+
+# ------------------------------------------------------------------------- SPEC §6 --------
+def ttc_ref(p, w, rs, horizon):
+    """Smallest t in [0, horizon] with |p + w t| <= rs (quadratic formula), else inf."""
+    a = w[0] ** 2 + w[1] ** 2
+    b = p[0] * w[0] + p[1] * w[1]
+    c = p[0] ** 2 + p[1] ** 2 - rs * rs
+    if c <= 0:
+        return 0.0
+    if a == 0:
+        return math.inf
+    disc = b * b - a * c
+    if disc < 0:
+        return math.inf
+    t1 = (-b - math.sqrt(disc)) / a
+    return t1 if 0 <= t1 <= horizon else math.inf
+
+
+def predict_ref(pose, sub_target, center, radius, velocity, label, mask, params,
+                speed_eps=1e-3):
+    """Dict of per-obstacle lists and the step decision (see atcm_jax.prediction)."""
+    x, y, th = _vec(pose)
+    gx, gy = _vec(sub_target)
+    v_max, horizon = _f(params.v_max), _f(params.horizon)
+    tol = math.radians(_f(params.head_on_deg))
+    dx, dy = gx - x, gy - y
+    dist = math.hypot(dx, dy)
+    ur = (dx / dist, dy / dist) if dist > 1e-6 else (math.cos(th), math.sin(th))
+    vr = (v_max * ur[0], v_max * ur[1])
+    K = len(mask)
+    out = {k: [] for k in ("safety", "ttc", "t_closest", "d_closest", "threat", "crossing",
+                           "cross_point", "t_robot", "t_obstacle", "scenario", "action",
+                           "urgency")}
+    for k in range(K):
+        cx, cy = _vec(center[k])
+        rs = _f(params.robot_radius) + _f(radius[k]) + _f(params.margin)
+        dyn = int(label[k]) == DYNAMIC
+        vo = _vec(velocity[k]) if dyn else [0.0, 0.0]
+        so = math.hypot(*vo)
+        moving = dyn and so > speed_eps
+        p = (cx - x, cy - y)
+        w = (vo[0] - vr[0], vo[1] - vr[1])
+        ttc = ttc_ref(p, w, rs, horizon)
+        a = w[0] ** 2 + w[1] ** 2
+        b = p[0] * w[0] + p[1] * w[1]
+        tca = min(max(-b / a, 0.0), horizon) if a > 0 else 0.0
+        dca = math.hypot(p[0] + w[0] * tca, p[1] + w[1] * tca)
+        valid = bool(mask[k])
+        threat = valid and ttc <= horizon and b < 0
+        crossing, cp, t_r, t_o = False, (0.0, 0.0), math.inf, math.inf
+        same = in_play = False
+        ov_lo = math.inf
+        if valid and moving:
+            uo = (vo[0] / so, vo[1] / so)
+            det = ur[0] * uo[1] - ur[1] * uo[0]
+            if abs(det) > 1e-6:
+                crossing = True
+                # solve [ur, -uo] [s, q]^T = p by Cramer's rule
+                s = (p[0] * (-uo[1]) - (-uo[0]) * p[1]) / (ur[0] * (-uo[1]) - (-uo[0]) * ur[1])
+                q = (ur[0] * p[1] - ur[1] * p[0]) / (ur[0] * (-uo[1]) - (-uo[0]) * ur[1])
+                cp = (x + s * ur[0], y + s * ur[1])
+                t_r, t_o = s / v_max, q / so
+                lo_r, hi_r = t_r - rs / v_max, t_r + rs / v_max
+                lo_o, hi_o = t_o - rs / so, t_o + rs / so
+                ov_lo, ov_hi = max(lo_r, lo_o), min(hi_r, hi_o)
+                same = ov_lo <= ov_hi and ov_hi >= 0 and ov_lo <= horizon
+                in_play = hi_r >= 0 and lo_r <= horizon and hi_o >= 0 and lo_o <= horizon
+        sc, urg = 0, math.inf
+        if valid:
+            if not moving:
+                if threat:
+                    sc = 1
+            else:
+                dpsi = abs(_wrap(math.atan2(vo[1], vo[0]) - math.atan2(ur[1], ur[0])))
+                if dpsi > math.pi - tol:
+                    sc = 5 if threat else 0
+                elif dpsi < tol:
+                    sc = 6 if (threat and v_max > so) else 0
+                elif same or threat:
+                    sc = 4
+                elif in_play and hi_o < lo_r:
+                    sc = 2
+                elif in_play and lo_o > hi_r:
+                    sc = 3
+        if sc in (1, 5, 6):
+            urg = ttc
+        elif sc == 4:
+            urg = min(ttc, max(ov_lo, 0.0) if same else math.inf)
+        elif sc in (2, 3):
+            urg = max(t_r, 0.0)
+        for key, val in (("safety", rs), ("ttc", ttc if valid else math.inf),
+                         ("t_closest", tca), ("d_closest", dca), ("threat", threat),
+                         ("crossing", crossing), ("cross_point", cp), ("t_robot", t_r),
+                         ("t_obstacle", t_o), ("scenario", sc), ("action", _ACTION[sc]),
+                         ("urgency", urg)):
+            out[key].append(val)
+    best = -1
+    for want in ((1, 4, 5, 6), (2, 3)):
+        for k in range(K):
+            if out["scenario"][k] in want and (best < 0 or out["urgency"][k] < out["urgency"][best]):
+                best = k
+        if best >= 0:
+            break
+    out["robot_velocity"] = vr
+    out["step_index"] = best
+    out["step_scenario"] = out["scenario"][best] if best >= 0 else 0
+    out["step_action"] = out["action"][best] if best >= 0 else CONTINUE
+    out["step_urgency"] = out["urgency"][best] if best >= 0 else math.inf
+    out["step_crossing"] = best >= 0 and out["crossing"][best]
+    return out
+
+
+# ------------------------------------------------------------------------- grid helpers ----
+def _cell_units(xy, origin, r):
+    return (xy[0] - origin[0]) / r + 0.5, (xy[1] - origin[1]) / r + 0.5
+
+
+def _occ(grid, ix, iy):
+    h, w = grid.shape
+    return True if not (0 <= ix < w and 0 <= iy < h) else bool(grid[iy, ix])
+
+
+def near_occupied_ref(point, grid, origin, r, clearance):
+    """Within `clearance` of any occupied closed cell or of the outside of the map."""
+    h, w = grid.shape
+    u, v = _cell_units(point, origin, r)
+    c = clearance / r
+    if u <= c or v <= c or u >= w - c or v >= h - c:       # outside, or that close to it
+        return True
+    for iy in range(h):
+        for ix in range(w):
+            if grid[iy, ix]:
+                ex = max(ix - u, 0.0, u - (ix + 1))
+                ey = max(iy - v, 0.0, v - (iy + 1))
+                if ex * ex + ey * ey <= c * c:
+                    return True
+    return False
+
+
+def _interior_cells(u0, v0, u1, v1, t_lo, t_hi):
+    """Cells whose open interior the segment p(t) = (u0,v0) + t (u1-u0, v1-v0) meets for
+    t in (t_lo, t_hi) with positive length; sorted by entry parameter. Slab test per cell."""
+    du, dv = u1 - u0, v1 - v0
+    lo_u = math.floor(min(u0 + t_lo * du, u0 + t_hi * du)) - 1
+    hi_u = math.floor(max(u0 + t_lo * du, u0 + t_hi * du)) + 1
+    lo_v = math.floor(min(v0 + t_lo * dv, v0 + t_hi * dv)) - 1
+    hi_v = math.floor(max(v0 + t_lo * dv, v0 + t_hi * dv)) + 1
+    cells = []
+    for iy in range(lo_v, hi_v + 1):
+        for ix in range(lo_u, hi_u + 1):
+            lo, hi = t_lo, t_hi
+            for p, d, a in ((u0, du, ix), (v0, dv, iy)):
+                if d == 0:
+                    if not (a < p < a + 1):
+                        lo, hi = 1.0, 0.0
+                else:
+                    t1, t2 = (a - p) / d, (a + 1 - p) / d
+                    lo, hi = max(lo, min(t1, t2)), min(hi, max(t1, t2))
+            if hi > lo:
+                cells.append((lo, ix, iy))
+    cells.sort()
+    return [(ix, iy) for _, ix, iy in cells]
+
+
+def segment_entries_ref(start, end, grid, origin, r):
+    """W of Eq. 16: free -> occupied steps along the cells the segment passes through."""
+    u0, v0 = _cell_units(start, origin, r)
+    u1, v1 = _cell_units(end, origin, r)
+    seq = _interior_cells(u0, v0, u1, v1, 0.0, 1.0)
+    occ = [_occ(grid, ix, iy) for ix, iy in seq]
+    return sum(1 for a, b in zip(occ, occ[1:]) if not a and b)
+
+
+# ------------------------------------------------------------------------- SPEC §7 --------
+def arc_ref(pose, obstacle_center, r, params):
+    """phi0, kappas, s_end, samples [A][S] (x, y), s_i [A][S] via the centre of rotation."""
+    x, y, th = _vec(pose)
+    ox, oy = _vec(obstacle_center)
+    rho = params.rw * r
+    if (ox - x) ** 2 + (oy - y) ** 2 > 1e-12:
+        phi0 = math.atan2(oy - y, ox - x)
+    else:
+        phi0 = th
+    m, S = params.n_arcs_half, params.arc_samples
+    kmax = _f(params.kappa_max_factor) / rho
+    kappas, ends, samples, svals = [], [], [], []
+    for j in range(-m, m + 1):
+        kap = kmax * j / m
+
+        def point(s):
+            if kap == 0:
+                return x + s * math.cos(phi0), y + s * math.sin(phi0)
+            # centre of rotation on the left normal (kappa > 0 turns left)
+            cx, cy = x - math.sin(phi0) / kap, y + math.cos(phi0) / kap
+            a = phi0 + kap * s
+            return cx + math.sin(a) / kap, cy - math.cos(a) / kap
+
+        if kap == 0:
+            s_end = rho
+        elif abs(kap) * rho / 2 > 1:
+            s_end = math.pi / abs(kap)                 # never reaches the circle: half circle
+        else:
+            lo, hi = 0.0, math.pi / abs(kap)           # distance from start grows on [0, pi/k]
+            for _ in range(200):
+                mid = (lo + hi) / 2
+                px, py = point(mid)
+                if math.hypot(px - x, py - y) < rho:
+                    lo = mid
+                else:
+                    hi = mid
+            s_end = (lo + hi) / 2
+        ss = [s_end * (i + 1) / S for i in range(S)]
+        kappas.append(kap)
+        ends.append(s_end)
+        samples.append([point(s) for s in ss])
+        svals.append(ss)
+    return phi0, kappas, ends, samples, svals
+
+
+def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
+                obs_radius, obs_velocity, obs_dynamic, params, max_dynamic=8):
+    """Dict with per-arc lists (kappa, length, turning, dist, entries, cost, heading,
+    arc_blocked, samples) and best, blocked, steer_heading (see atcm_jax.morphin)."""
+    grid = np.asarray(perceived, bool)
+    r = _f(r)
+    org = _vec(origin)
+    x, y, _ = _vec(pose)
+    gx, gy = _vec(sub_target)
+    R, margin, v_max = _f(params.robot_radius), _f(params.margin), _f(params.v_max)
+    eps = [_f(params.eps1), _f(params.eps2), _f(params.eps3), _f(params.eps4)]
+    phi0, kappas, ends, samples, svals = arc_ref(pose, obstacle_center, r, params)
+    # dynamic obstacles, nearest first by the gap |Z - p_R| - R_s
+    dyn = []
+    for k in range(len(obs_dynamic)):
+        if bool(obs_dynamic[k]):
+            cx, cy = _vec(obs_center[k])
+            rs = R + _f(obs_radius[k]) + margin
+            dyn.append((math.hypot(cx - x, cy - y) - rs, cx, cy, _vec(obs_velocity[k]), rs))
+    dyn = sorted(dyn, key=lambda d: d[0])[:max_dynamic]
+    res = {k: [] for k in ("kappa", "length", "turning", "dist", "entries", "cost", "heading",
+                           "arc_blocked", "samples")}
+    for a, kap in enumerate(kappas):
+        pts, ss = samples[a], svals[a]
+        blocked = False
+        for (px, py), s in zip(pts, ss):
+            if near_occupied_ref((px, py), grid, org, r, R + margin):
+                blocked = True
+            t = s / v_max
+            for _, cx, cy, vo, rs in dyn:
+                if math.hypot(px - (cx + vo[0] * t), py - (cy + vo[1] * t)) <= rs:
+                    blocked = True
+        P = ends[a] / r
+        M = abs(kap) * ends[a]
+        dsum = 0.0
+        for px, py in pts:
+            ix = math.floor((px - org[0]) / r + 0.5)
+            iy = math.floor((py - org[1]) / r + 0.5)
+            dsum += math.hypot(org[0] + ix * r - gx, org[1] + iy * r - gy) / r
+        dL = dsum / len(pts)
+        W = segment_entries_ref(pts[-1], (gx, gy), grid, org, r)
+        cost = math.inf if blocked else eps[0] * P + eps[1] * M + eps[2] * dL + eps[3] * W
+        first = pts[0]
+        heading = math.atan2(first[1] - y, first[0] - x)
+        for key, val in (("kappa", kap), ("length", P), ("turning", M), ("dist", dL),
+                         ("entries", W), ("cost", cost), ("heading", heading),
+                         ("arc_blocked", blocked), ("samples", pts)):
+            res[key].append(val)
+    finite = [c for c in res["cost"] if c < math.inf]
+    res["blocked"] = not finite
+    res["best"] = 0 if not finite else res["cost"].index(min(finite))
+    res["steer_heading"] = phi0 if not finite else res["heading"][res["best"]]
+    res["phi0"] = phi0
+    return res
+
+
+# ------------------------------------------------------------------------- SPEC §1, §8 ----
+def update_perceived_ref(perceived, pose, ranges, beam_label, origin, r, params):
+    """New perceived grid: clear (cells whose interior a beam passes before its return), then
+    mark the cells of STATIC / NEW points."""
+    grid = np.array(perceived, bool)
+    h, w = grid.shape
+    x, y, th = _vec(pose)
+    org = _vec(origin)
+    r = _f(r)
+    n_max = params.scan_cells
+    alphas = [math.radians(_f(params.fov_start_deg) + _f(params.beam_step_deg) * i)
+              for i in range(params.n_beams)]
+    rng = _vec(ranges)
+    if params.clearing:
+        cleared = np.zeros_like(grid)
+        for i, a in enumerate(alphas):
+            if math.isnan(rng[i]):
+                continue
+            length = n_max if math.isinf(rng[i]) else min(rng[i] / r, n_max)
+            limit = length - CLEAR_TOL
+            if limit <= 0:
+                continue
+            c, s = math.cos(th + a), math.sin(th + a)
+            c = 0.0 if abs(c) < DIR_EPS else c
+            s = 0.0 if abs(s) < DIR_EPS else s
+            u0, v0 = _cell_units((x, y), org, r)
+            for ix, iy in _interior_cells(u0, v0, u0 + c, v0 + s, 0.0, limit):
+                if 0 <= ix < w and 0 <= iy < h:
+                    cleared[iy, ix] = True
+        grid &= ~cleared
+    for i, a in enumerate(alphas):
+        if math.isfinite(rng[i]) and int(beam_label[i]) in (STATIC, NEW):
+            rho = rng[i] + MARK_NUDGE * r
+            px, py = x + rho * math.cos(th + a), y + rho * math.sin(th + a)
+            ix = math.floor((px - org[0]) / r + 0.5)
+            iy = math.floor((py - org[1]) / r + 0.5)
+            if 0 <= ix < w and 0 <= iy < h:
+                grid[iy, ix] = True
+    return grid
+
+
+def sub_target_ref(center, goal, perceived, origin, r, params):
+    """(sub-target (x, y), on_boundary) of the window at `center` (SPEC §8)."""
+    grid = np.asarray(perceived, bool)
+    cx, cy = _vec(center)
+    gx, gy = _vec(goal)
+    r = _f(r)
+    org = _vec(origin)
+    rho = params.rw * r
+    if math.hypot(gx - cx, gy - cy) <= rho:
+        return (gx, gy), False
+    n = params.boundary_samples
+    phig = math.atan2(gy - cy, gx - cx)
+    pts = [(cx + rho * math.cos(phig + 2 * math.pi * k / n),
+            cy + rho * math.sin(phig + 2 * math.pi * k / n)) for k in range(n)]
+    clear = _f(params.robot_radius) + _f(params.margin)
+    # candidates in order of growing angular offset, counter-clockwise first on a tie
+    order = [0]
+    for off in range(1, n // 2 + 1):
+        order += [off] if off == n - off else [off, n - off]
+    for k in order:
+        if not near_occupied_ref(pts[k], grid, org, r, clear):
+            return pts[k], True
+    return pts[0], True
+
+
+def update_window_ref(center, target, pose, goal, perceived, origin, r, params, force=False):
+    """(center, sub_target, new_window) (SPEC §8, rules of atcm_jax.window.update_window)."""
+    grid = np.asarray(perceived, bool)
+    x, y, _ = _vec(pose)
+    c, t = _vec(center), _vec(target)
+    r32 = _f(r)
+    rho = params.rw * r32
+    reached = math.hypot(x - t[0], y - t[1]) <= _f(params.goal_tol)
+    left = math.hypot(x - c[0], y - c[1]) > rho / 2
+    new = bool(force) or reached or left
+    if new:
+        c = [x, y]
+    blocked = near_occupied_ref(t, grid, _vec(origin), r32,
+                                _f(params.robot_radius) + _f(params.margin))
+    if new or blocked:
+        t, _ = sub_target_ref(c, goal, grid, origin, r, params)
+    return tuple(c), tuple(t), new
