@@ -7,3 +7,9 @@ JAX side sees them) and computed in float64.
 from .scan import scan_ref, beam_angles_ref, beam_to_world_ref, world_to_cell_ref
 
 __all__ = ["scan_ref", "beam_angles_ref", "beam_to_world_ref", "world_to_cell_ref"]
+from .perception import (cluster_scan_ref, coincidence_tau_ref, coincidence_ref,  # noqa: E402
+                         spatial_correlation_ref, classify_ref, robot_motion_ref,
+                         cluster_truth_ref, perception_quality_ref)
+from .decision import (predict_ref, ttc_ref, morphin_ref, arc_ref, near_occupied_ref,  # noqa: E402
+                       segment_entries_ref, update_perceived_ref, sub_target_ref,
+                       update_window_ref)

@@ -1,0 +1,246 @@
+"""Association, classification and motion of the clusters of one scan (SPEC §3–§5).
+
+The current scan's clusters are compared with the scan taken T seconds earlier (the comparison
+scan, ``lag = round(T / dt)`` control steps back), kept in a fixed ring buffer of
+``history_len`` `Snapshot` s (`history_init`, `history_push`, `history_get`).
+
+Shapes are for one scan (``K = max_clusters``); ``vmap`` adds leading axes.
+"""
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from .clustering import Clusters, coincidence, raster_size, uses_bit_raster
+
+__all__ = ["STATIC", "NEW", "DYNAMIC", "NONE", "Perception", "Snapshot", "History", "snapshot",
+           "history_init", "history_push", "history_get", "comparison_lag",
+           "spatial_correlation", "associate", "decide", "classify", "robot_motion"]
+
+#: labels (Fig. 4); NONE marks an unused cluster slot
+STATIC, NEW, DYNAMIC = 0, 1, 2
+NONE = -1
+
+
+@chex.dataclass(frozen=True)
+class Snapshot:
+    """What a later step compares against: the parts of `Clusters` the comparison reads, plus
+    the velocities found at that step (for the optional smoothing, SPEC §5).
+
+    pose ``[3]``, resolution ``[]``, mask ``[K]``, center ``[K, 2]``, bbox ``[K, 4]``,
+    anchor ``[2]``, raster (as in `Clusters`), velocity ``[K, 2]`` (estimate at that step,
+    zero unless dynamic), dynamic bool ``[K]``.
+    """
+
+    pose: chex.Array
+    resolution: chex.Array
+    mask: chex.Array
+    center: chex.Array
+    bbox: chex.Array
+    anchor: chex.Array
+    raster: chex.Array
+    velocity: chex.Array
+    dynamic: chex.Array
+
+
+@chex.dataclass(frozen=True)
+class History:
+    """Ring buffer of the last ``L = history_len`` snapshots.
+
+    snaps: `Snapshot` with a leading ``[L]`` axis on every leaf; filled: bool ``[L]``;
+    head: int32 ``[]``, the slot the next push writes.
+    """
+
+    snaps: Snapshot
+    filled: chex.Array
+    head: chex.Array
+
+
+@chex.dataclass(frozen=True)
+class Perception:
+    """Classification and motion of the K cluster slots of the current scan.
+
+    label:     int32 ``[K]``, STATIC / NEW / DYNAMIC, NONE for unused slots (Fig. 4).
+    assoc:     int32 ``[K]``, slot of the associated comparison cluster (Eq. 12 arg-max), -1.
+    sigma_max: float32 ``[K]``, Eq. 12 (0 without a comparison cluster).
+    delta:     float32 ``[K]``, centre distance to the associated cluster, cells (Eq. 11).
+    xi:        float32 ``[K]``, coincidence (Eq. 9).
+    velocity_raw: float32 ``[K, 2]``, Eqs. 13-14 as a vector: displacement / T for dynamic
+               clusters, 0 otherwise.
+    velocity:  float32 ``[K, 2]``, = velocity_raw, or smoothed along the track
+               (``smooth_motion``).
+    speed:     float32 ``[K]``, |velocity| (Eq. 14); heading: float32 ``[K]``, atan2 (Eq. 15).
+    robot_velocity ``[2]``, robot_speed ``[]``, robot_heading ``[]``: the robot's own motion
+               over the same interval, from its poses (0 without a comparison).
+    """
+
+    label: chex.Array
+    assoc: chex.Array
+    sigma_max: chex.Array
+    delta: chex.Array
+    xi: chex.Array
+    velocity_raw: chex.Array
+    velocity: chex.Array
+    speed: chex.Array
+    heading: chex.Array
+    robot_velocity: chex.Array
+    robot_speed: chex.Array
+    robot_heading: chex.Array
+
+
+# ------------------------------------------------------------------------ ring buffer ----
+def comparison_lag(params):
+    """Steps between the current and the comparison scan: ``round(T / dt)``, int32 ``[]``
+    (traced when T or dt are)."""
+    return jnp.round(jnp.asarray(params.T, jnp.float32)
+                     / jnp.asarray(params.dt, jnp.float32)).astype(jnp.int32)
+
+
+def snapshot(clusters: Clusters, perception: "Perception | None" = None) -> Snapshot:
+    """The `Snapshot` of a step (velocities from `perception`, zero without one)."""
+    if perception is None:
+        vel = jnp.zeros(clusters.center.shape, jnp.float32)
+        dyn = jnp.zeros(clusters.mask.shape, bool)
+    else:
+        vel = perception.velocity
+        dyn = perception.label == DYNAMIC
+    return Snapshot(pose=clusters.pose, resolution=clusters.resolution, mask=clusters.mask,
+                    center=clusters.center, bbox=clusters.bbox, anchor=clusters.anchor,
+                    raster=clusters.raster, velocity=vel, dynamic=dyn)
+
+
+def _empty_snapshot(params) -> Snapshot:
+    K = params.max_clusters
+    R = raster_size(params)
+    raster = jnp.zeros((R,), jnp.uint32) if uses_bit_raster(params) else jnp.zeros((R, R), bool)
+    return Snapshot(pose=jnp.zeros(3, jnp.float32), resolution=jnp.ones((), jnp.float32),
+                    mask=jnp.zeros(K, bool), center=jnp.zeros((K, 2), jnp.float32),
+                    bbox=jnp.zeros((K, 4), jnp.int32), anchor=jnp.zeros(2, jnp.int32),
+                    raster=raster, velocity=jnp.zeros((K, 2), jnp.float32),
+                    dynamic=jnp.zeros(K, bool))
+
+
+def history_init(params) -> History:
+    """An empty ring buffer of ``history_len`` snapshots."""
+    L = params.history_len
+    snaps = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (L,) + x.shape),
+                                   _empty_snapshot(params))
+    return History(snaps=snaps, filled=jnp.zeros(L, bool), head=jnp.zeros((), jnp.int32))
+
+
+def history_push(history: History, clusters: Clusters,
+                 perception: "Perception | None" = None) -> History:
+    """Store this step's snapshot in the oldest slot."""
+    snap = snapshot(clusters, perception)
+    h = history.head
+    L = history.filled.shape[0]
+    snaps = jax.tree_util.tree_map(lambda buf, x: buf.at[h].set(x.astype(buf.dtype)),
+                                   history.snaps, snap)
+    return History(snaps=snaps, filled=history.filled.at[h].set(True),
+                   head=((h + 1) % L).astype(jnp.int32))
+
+
+def history_get(history: History, lag):
+    """The snapshot pushed `lag` pushes ago (lag = 1: the latest) and whether it exists:
+    ``(Snapshot, bool [])``. `lag` may be traced; valid only for ``1 <= lag <= L``."""
+    L = history.filled.shape[0]
+    lag = jnp.asarray(lag, jnp.int32)
+    i = jnp.mod(history.head - lag, L)
+    snap = jax.tree_util.tree_map(lambda buf: buf[i], history.snaps)
+    return snap, history.filled[i] & (lag >= 1) & (lag <= L)
+
+
+# ---------------------------------------------------------------------- correlation ------
+def _area(b):
+    return (b[..., 1] - b[..., 0] + 1) * (b[..., 3] - b[..., 2] + 1)
+
+
+def spatial_correlation(center, bbox, prev_center, prev_bbox, resolution, params):
+    """Eqs. 10-11 for every pair (current k, comparison k2).
+
+    center ``[K, 2]``, bbox ``[K, 4]``, prev_center ``[K2, 2]``, prev_bbox ``[K2, 4]``.
+    Returns ``(sigma, delta)``, both float32 ``[K, K2]``; delta in cells.
+    """
+    d = center[:, None, :] - prev_center[None, :, :]
+    delta = jnp.sqrt(jnp.sum(d * d, -1)) / resolution                      # Eq. 11: delta
+    a, b = bbox[:, None, :], prev_bbox[None, :, :]
+    w = jnp.maximum(jnp.minimum(a[..., 1], b[..., 1]) - jnp.maximum(a[..., 0], b[..., 0]) + 1, 0)
+    h = jnp.maximum(jnp.minimum(a[..., 3], b[..., 3]) - jnp.maximum(a[..., 2], b[..., 2]) + 1, 0)
+    inter = w * h                                                          # |S ∩ S2|, cells
+    union = _area(a) + _area(b) - inter                                    # |S ∪ S2|
+    eta = 1.0 - inter.astype(jnp.float32) / jnp.maximum(union, 1).astype(jnp.float32)  # Eq. 11
+    sigma = params.gamma_delta / (delta + 1.0) + params.gamma_eta / (eta + 1.0)         # Eq. 10
+    return sigma.astype(jnp.float32), delta.astype(jnp.float32)
+
+
+def associate(current, previous, prev_valid, params):
+    """Eq. 12: ``(sigma_max [K], assoc [K] int32 (-1: none), delta [K])`` over the used
+    comparison clusters; sigma_max = 0 and delta = +inf where there is none."""
+    sigma, delta = spatial_correlation(current.center, current.bbox, previous.center,
+                                       previous.bbox, current.resolution, params)
+    pmask = previous.mask & jnp.asarray(prev_valid, bool)
+    s = jnp.where(pmask[None, :], sigma, -jnp.inf)
+    any_prev = jnp.any(pmask)
+    assoc = jnp.argmax(s, axis=1).astype(jnp.int32)                       # Eq. 12 arg-max
+    sig_max = jnp.where(any_prev, jnp.max(s, axis=1), 0.0)                 # Eq. 12
+    d = jnp.take_along_axis(delta, assoc[:, None], axis=1)[:, 0]
+    has = any_prev & current.mask
+    return (jnp.where(current.mask, sig_max, 0.0).astype(jnp.float32),
+            jnp.where(has, assoc, -1).astype(jnp.int32),
+            jnp.where(has, d, jnp.inf).astype(jnp.float32))
+
+
+def decide(sigma_max, delta, xi, assoc, mask, params):
+    """Fig. 4 decision tree, elementwise: int32 labels. Without an associated comparison
+    cluster a cluster is new (sigma_max = 0 < theta_s1 in the paper's tree; explicit here so
+    that theta_s1 = 0 cannot make it dynamic)."""
+    label = jnp.where(sigma_max > params.theta_s2, STATIC,
+                      jnp.where(sigma_max < params.theta_s1, NEW,
+                                jnp.where(delta < params.theta_delta, STATIC,
+                                          jnp.where(xi >= params.theta_xi, STATIC, DYNAMIC))))
+    label = jnp.where(assoc < 0, NEW, label)
+    return jnp.where(mask, label, NONE).astype(jnp.int32)
+
+
+def robot_motion(pose, prev_pose, T):
+    """Eqs. 13-15 for the robot: ``(velocity [2], speed [], heading [])`` from its poses T
+    seconds apart."""
+    d = pose[:2] - prev_pose[:2]                                           # displacement
+    v = d / T
+    return v, jnp.linalg.norm(d) / T, jnp.arctan2(d[1], d[0])              # Eqs. 14-15
+
+
+def classify(current: Clusters, previous, prev_valid, params) -> Perception:
+    """Classify the clusters of `current` against the comparison scan `previous` (a `Snapshot`
+    or a `Clusters`, taken T seconds earlier on the same grid); `prev_valid`: bool, whether
+    there is one. Pure, jit/vmap-able."""
+    prev_valid = jnp.asarray(prev_valid, bool)
+    sigma_max, assoc, delta = associate(current, previous, prev_valid, params)
+    xi = jnp.where(prev_valid, coincidence(current, previous, params), 0.0)   # Eq. 9
+    label = decide(sigma_max, delta, xi, assoc, current.mask, params)
+    dyn = label == DYNAMIC
+
+    T = jnp.asarray(params.T, jnp.float32)
+    a = jnp.clip(assoc, 0, previous.center.shape[0] - 1)
+    disp = current.center - previous.center[a]                              # Eq. 13 (vector)
+    v_raw = jnp.where(dyn[:, None], disp / T, 0.0)                          # Eq. 14
+    if params.smooth_motion:
+        # along the track: average with the comparison cluster's own estimate when it was
+        # dynamic too (an exponential filter with weight 1/2 at interval T)
+        p_vel = getattr(previous, "velocity", jnp.zeros_like(previous.center))
+        p_dyn = getattr(previous, "dynamic", jnp.zeros(previous.center.shape[:1], bool))
+        use = dyn & p_dyn[a]
+        vel = jnp.where(use[:, None], 0.5 * (v_raw + p_vel[a]), v_raw)
+    else:
+        vel = v_raw
+    speed = jnp.linalg.norm(vel, axis=-1)                                   # Eq. 14
+    heading = jnp.where(dyn, jnp.arctan2(vel[:, 1], vel[:, 0]), 0.0)        # Eq. 15, atan2
+    rv, rs, rh = robot_motion(current.pose, previous.pose, T)
+    return Perception(label=label, assoc=assoc, sigma_max=sigma_max,
+                      delta=jnp.where(assoc >= 0, delta, 0.0).astype(jnp.float32), xi=xi,
+                      velocity_raw=v_raw.astype(jnp.float32), velocity=vel.astype(jnp.float32),
+                      speed=speed.astype(jnp.float32), heading=heading.astype(jnp.float32),
+                      robot_velocity=jnp.where(prev_valid, rv, 0.0).astype(jnp.float32),
+                      robot_speed=jnp.where(prev_valid, rs, 0.0).astype(jnp.float32),
+                      robot_heading=jnp.where(prev_valid, rh, 0.0).astype(jnp.float32))

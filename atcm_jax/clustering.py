@@ -1,0 +1,317 @@
+"""Adaptive-threshold clustering of one scan and the cluster descriptors (SPEC §3, Eqs. 3–9).
+
+Everything is fixed-size and masked (``N = n_beams`` points, ``K = max_clusters`` clusters), pure
+and jit/vmap-able; shapes below are for one scan (``vmap`` adds leading axes).
+
+Clustering uses the break-flag / cumulative-sum trick instead of a sequential walk: a beam
+starts a cluster when it is valid and the previous beam is invalid or too far away (Eq. 3), so
+``cumsum(start)`` numbers the clusters in beam order. Clusters smaller than ``min_points`` are
+dropped; of the survivors the ``K`` largest (most points; ties: first in beam order) get
+slots, numbered in beam order; the others are counted in ``overflow`` and their beams get
+cluster id -1 (never merged into a kept cluster). Keeping the largest rather than the first K
+matters: with the paper's lambda an obliquely seen wall breaks into single points, and a
+first-K rule would drop whole obstacles on the left of the scan in favour of those.
+
+Point cells (Eq. 2): a hit point lies exactly on the face of the cell it hit, where
+``floor(x / r + 1/2)`` is decided by rounding noise. We evaluate Eq. 2 at ``rho + CELL_NUDGE * r``
+along the beam, i.e. on the far side of the face: the cell of a point is the cell of what was
+hit (what a grid map must mark), and float32 / float64 computations agree.
+
+The coincidence (Eqs. 8–9) does not compare point pairs (``N x N``). The comparison scan is kept
+as a bit raster of its point cells over the window around the robot's cell at its time (``R``
+rows of ``R`` bits, ``R = 2 (rw + 1) + 1``; every point cell of a scan lies in that square).
+A current point's ``tau`` is the best template overlap ``(3 - |dx|)(3 - |dy|)`` over the
+occupied raster cells at offsets ``|dx|, |dy| <= 2`` that also lie in its cluster's area
+``S_k`` (offsets farther apart overlap nowhere): five row look-ups and bit tests per point.
+"""
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from .geometry import beam_angles, beam_to_world, world_to_cell
+
+__all__ = ["Clusters", "cluster_scan", "coincidence", "coincidence_tau", "raster_size",
+           "uses_bit_raster", "CELL_NUDGE"]
+
+#: Eq. 2 is evaluated this many cells beyond the hit point along the beam (see module doc).
+CELL_NUDGE = 1e-2
+_BIG = 2 ** 30
+
+
+def raster_size(params) -> int:
+    """R = 2 (rw + 1) + 1: side of the square of cells around the robot's cell that holds every
+    point cell of a scan (|ix - ix_R| <= rw + 1 for rho < rw r)."""
+    return 2 * (params.rw + 1) + 1
+
+
+def uses_bit_raster(params) -> bool:
+    """Rows fit one uint32 with two guard bits either side (rw <= 12): fast bit path. Larger
+    windows use a dense bool raster ``[R, R]`` (same results, more look-ups)."""
+    return raster_size(params) + 4 <= 32
+
+
+@chex.dataclass(frozen=True)
+class Clusters:
+    """The clusters of one scan (SPEC §3, Eq. 4/5 without xi and V, which need a comparison).
+
+    Per beam (N):
+      valid:        bool ``[N]``, finite ``rho < rw r`` (SPEC §3).
+      beam_cluster: int32 ``[N]``, slot 0..K-1 of the beam's cluster; -1 invalid, dropped
+                    (``< min_points``) or overflowed beams.
+      point_cell:   int32 ``[N, 2]``, ``(ix, iy)`` of each point (Eq. 2, see module doc);
+                    0 for invalid beams.
+    Per cluster slot (K):
+      mask:     bool ``[K]``, slot used.
+      center:   float32 ``[K, 2]``, Z_k (Eq. 6: polar means, then Eq. 1), world metres.
+      bbox:     int32 ``[K, 4]``, S_k as ``(ix_min, ix_max, iy_min, iy_max)``, inclusive (Eq. 7).
+      n_points: int32 ``[K]``.
+      radius:   float32 ``[K]``, largest distance of a point from Z_k, at least r/2 (SPEC §6).
+    Per scan:
+      pose:       float32 ``[3]``, robot pose when scanned.
+      resolution: float32 ``[]``, r of the grid the cells refer to.
+      overflow:   int32 ``[]``, clusters (after the ``min_points`` filter) beyond K.
+      anchor:     int32 ``[2]``, cell of the robot; raster cell (c, q) is cell
+                  ``anchor - (rw + 1) + (c, q)``.
+      raster:     the scan's point cells (all valid points, clustered or not), bit-packed:
+                  uint32 ``[R]``, bit c of row q (if `uses_bit_raster`), else bool ``[R, R]``
+                  indexed ``[q, c]``.
+    """
+
+    valid: chex.Array
+    beam_cluster: chex.Array
+    point_cell: chex.Array
+    mask: chex.Array
+    center: chex.Array
+    bbox: chex.Array
+    n_points: chex.Array
+    radius: chex.Array
+    pose: chex.Array
+    resolution: chex.Array
+    overflow: chex.Array
+    anchor: chex.Array
+    raster: chex.Array
+
+
+def _breaks(rho, valid, params):
+    """Eq. 3: True where beam i starts a new cluster. ``rho, valid: [N]`` -> bool ``[N]``."""
+    dphi = jnp.deg2rad(jnp.asarray(params.beam_step_deg, jnp.float32))
+    theta = params.lam * rho * jnp.sin(dphi) + params.theta0           # Eq. 3: Theta_i
+    prev = jnp.concatenate([rho[:1], rho[:-1]])
+    # ||p_i - p_{i-1}||^2 by the law of cosines in a cancellation-free form (the Cartesian
+    # difference of two ~4 m vectors loses 5 digits in float32)
+    gap2 = (rho - prev) ** 2 + 4.0 * rho * prev * jnp.sin(dphi / 2) ** 2
+    prev_valid = jnp.concatenate([jnp.zeros((1,), bool), valid[:-1]])
+    far = gap2 > theta * theta                     # ||p_i - p_{i-1}|| > Theta_i (Theta_i >= 0)
+    return valid & (~prev_valid | far)
+
+
+def _largest_k(sizes, K, N):
+    """bool ``[N]``: the K largest positive `sizes` (ties: lowest index), all if fewer.
+
+    The K-th largest size s* comes from a bisection on ``count(sizes >= s)`` (log2 N
+    vectorised passes, no sort); then every run larger than s* and the first ones equal to it.
+    """
+    def count_ge(s):
+        return jnp.sum((sizes >= s).astype(jnp.int32))
+
+    lo, hi = jnp.int32(1), jnp.int32(N + 1)          # count_ge(lo) >= K > count_ge(hi)
+    for _ in range(max(1, (N + 1).bit_length())):
+        mid = (lo + hi) // 2
+        ok = count_ge(mid) >= K
+        lo, hi = jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
+    need = K - count_ge(lo + 1)
+    eq = sizes == lo
+    take = (sizes > lo) | (eq & (jnp.cumsum(eq.astype(jnp.int32)) <= need))
+    return jnp.where(count_ge(1) <= K, sizes > 0, take)
+
+
+def _cells(pose, rho, alpha, origin, resolution):
+    """Eq. 2 of each point, evaluated just beyond it along the beam: int32 ``[N, 2]``."""
+    xy = beam_to_world(pose, rho + CELL_NUDGE * resolution, alpha)
+    return world_to_cell(xy, origin, resolution)
+
+
+def _bit_raster(rel, valid, R):
+    """uint32 ``[R]``: bit c of row q set iff some valid point has relative cell (c, q)."""
+    bits = jnp.where(valid, jnp.left_shift(jnp.uint32(1), rel[:, 0].astype(jnp.uint32)),
+                     jnp.uint32(0))                                    # [N]
+    rows = jnp.arange(R, dtype=jnp.int32)
+    per_row = jnp.where(rel[None, :, 1] == rows[:, None], bits[None, :], jnp.uint32(0))
+    return jax.lax.reduce(per_row, jnp.uint32(0), jax.lax.bitwise_or, (1,))
+
+
+def _dense_raster(rel, valid, R):
+    """bool ``[R, R]`` indexed ``[q, c]``."""
+    q = jnp.where(valid, rel[:, 1], R)   # out of bounds: dropped
+    c = jnp.where(valid, rel[:, 0], R)
+    return jnp.zeros((R, R), bool).at[q, c].set(True, mode="drop")
+
+
+def cluster_scan(ranges, pose, origin, resolution, params) -> Clusters:
+    """Cluster one scan (SPEC §3).
+
+    ranges: float ``[N]`` (+inf / NaN allowed); pose: ``[3]`` robot pose when scanned;
+    origin: ``[2]`` world position of cell (0, 0)'s centre; resolution: r (m per cell).
+    """
+    N, K = params.n_beams, params.max_clusters
+    M = params.rw + 1
+    R = raster_size(params)
+    pose = jnp.asarray(pose, jnp.float32)
+    origin = jnp.asarray(origin, jnp.float32)
+    r = jnp.asarray(resolution, jnp.float32)
+    rho_in = jnp.asarray(ranges, jnp.float32)
+    alpha = beam_angles(params)
+
+    valid = jnp.isfinite(rho_in) & (rho_in < params.rw * r)           # SPEC §3: inside window
+    rho = jnp.where(valid, rho_in, 0.0)                                # keep NaN out of sums
+
+    # -- segments: break flags -> cumsum -> ids -----------------------------------------
+    start = _breaks(rho, valid, params)
+    idx = jnp.arange(N, dtype=jnp.int32)
+    nxt_start = jnp.concatenate([start[1:], jnp.ones((1,), bool)])
+    nxt_valid = jnp.concatenate([valid[1:], jnp.zeros((1,), bool)])
+    end = valid & (nxt_start | ~nxt_valid)
+    first = jax.lax.cummax(jnp.where(start, idx, -1))                 # start of my run
+    last = jax.lax.cummin(jnp.where(end, idx, N), reverse=True)       # end of my run
+    size = last - first + 1
+    cand = start & (size >= params.min_points)                        # runs that count
+    n_runs = jnp.sum(cand.astype(jnp.int32))
+    kept_start = cand & _largest_k(jnp.where(cand, size, 0), K, N)
+    overflow = jnp.maximum(n_runs - K, 0).astype(jnp.int32)
+    keep_run = valid & kept_start[jnp.maximum(first, 0)]
+    rank = jnp.cumsum(kept_start.astype(jnp.int32)) - 1               # slots in beam order
+    cid = jnp.where(keep_run, rank, -1).astype(jnp.int32)
+
+    # -- per-cluster descriptors (one-hot over K slots) ----------------------------------
+    onehot = cid[:, None] == jnp.arange(K, dtype=jnp.int32)[None, :]   # [N, K]
+    n_points = jnp.sum(onehot.astype(jnp.int32), axis=0)
+    mask = n_points > 0
+    cnt = jnp.maximum(n_points, 1).astype(jnp.float32)
+    alpha_bar = jnp.sum(jnp.where(onehot, alpha[:, None], 0.0), axis=0) / cnt   # Eq. 6
+    rho_bar = jnp.sum(jnp.where(onehot, rho[:, None], 0.0), axis=0) / cnt       # Eq. 6
+    center = beam_to_world(pose, rho_bar, alpha_bar)                            # Eq. 6 -> Eq. 1
+    center = jnp.where(mask[:, None], center, 0.0)
+
+    cells = _cells(pose, rho, alpha, origin, r)                                 # Eq. 2
+    cells = jnp.where(valid[:, None], cells, 0)
+
+    def cmin(v):
+        return jnp.min(jnp.where(onehot, v[:, None], _BIG), axis=0)
+
+    def cmax(v):
+        return jnp.max(jnp.where(onehot, v[:, None], -_BIG), axis=0)
+
+    bbox = jnp.stack([cmin(cells[:, 0]), cmax(cells[:, 0]),
+                      cmin(cells[:, 1]), cmax(cells[:, 1])], -1)                # Eq. 7
+    bbox = jnp.where(mask[:, None], bbox, 0).astype(jnp.int32)
+
+    pts = beam_to_world(pose, rho, alpha)                                       # Eq. 1
+    own = center[jnp.clip(cid, 0, K - 1)]
+    dist = jnp.where(cid >= 0, jnp.linalg.norm(pts - own, axis=-1), 0.0)
+    radius = jnp.max(jnp.where(onehot, dist[:, None], 0.0), axis=0)
+    radius = jnp.where(mask, jnp.maximum(radius, r / 2), 0.0)                   # SPEC §6
+
+    # -- raster of this scan's point cells, for later comparisons (Eqs. 8-9) -------------
+    anchor = world_to_cell(pose[:2], origin, r)
+    rel = cells - (anchor - M)[None, :]
+    if uses_bit_raster(params):
+        raster = _bit_raster(rel, valid, R)
+    else:
+        raster = _dense_raster(rel, valid, R)
+
+    return Clusters(valid=valid, beam_cluster=cid, point_cell=cells.astype(jnp.int32),
+                    mask=mask, center=center.astype(jnp.float32), bbox=bbox,
+                    n_points=n_points.astype(jnp.int32), radius=radius.astype(jnp.float32),
+                    pose=pose, resolution=r, overflow=overflow,
+                    anchor=anchor.astype(jnp.int32), raster=raster)
+
+
+# ------------------------------------------------------------------------ coincidence ----
+_OFFSETS = (-2, -1, 0, 1, 2)
+
+
+def _tau_bits(current, comparison, params, rel, lo_rel, hi_rel):
+    """Eq. 8 tau per point from a bit raster. rel: ``[N, 2]`` point cells relative to the
+    current raster frame; lo_rel/hi_rel: ``[N, 2]`` their cluster's S_k bounds, same frame."""
+    R = raster_size(params)
+    # Re-express the comparison raster in the current frame, padded by 2 rows / 2 bits on the
+    # low side so that every look-up below is in range: bit (c + 2) of row (q + 2) is current
+    # cell (c, q), c, q in -2 .. R + 1.
+    s = current.anchor - comparison.anchor                      # current frame -> old frame
+    q_old = jnp.arange(R + 4, dtype=jnp.int32) - 2 + s[1]
+    in_rows = (q_old >= 0) & (q_old < R)
+    rows = jnp.where(in_rows, comparison.raster[jnp.clip(q_old, 0, R - 1)], jnp.uint32(0))
+    a = 2 - s[0]                                                # shift left by a bits
+    au = jnp.abs(a).astype(jnp.uint32)
+    shifted = jnp.where(a >= 0, jnp.left_shift(rows, jnp.minimum(au, 31)),
+                        jnp.right_shift(rows, jnp.minimum(au, 31)))
+    rows = jnp.where(jnp.abs(a) >= 32, jnp.uint32(0), shifted)  # [R + 4]
+
+    x, y = rel[:, 0], rel[:, 1]
+    # columns of S_k around the point: window bit j <-> offset dx = j - 2
+    lo = jnp.clip(lo_rel[:, 0] - x + 2, 0, 5).astype(jnp.uint32)
+    hi = jnp.clip(hi_rel[:, 0] - x + 2, -1, 4) + 1                # one past, 0 .. 5
+    col_mask = (jnp.left_shift(jnp.uint32(1), hi.astype(jnp.uint32)) - 1) \
+        & ~(jnp.left_shift(jnp.uint32(1), lo) - 1)
+    xs = jnp.clip(x, 0, R - 1).astype(jnp.uint32)
+    best = jnp.zeros(x.shape, jnp.int32)
+    for dy in _OFFSETS:
+        row = rows[jnp.clip(y + dy + 2, 0, R + 3)]
+        win = jnp.right_shift(row, xs) & jnp.uint32(31) & col_mask
+        wx = jnp.where((win & 4) != 0, 3,
+                       jnp.where((win & 10) != 0, 2, jnp.where((win & 17) != 0, 1, 0)))
+        row_ok = (y + dy >= lo_rel[:, 1]) & (y + dy <= hi_rel[:, 1])           # row in S_k
+        best = jnp.maximum(best, jnp.where(row_ok, (3 - abs(dy)) * wx, 0))     # Eq. 8 overlap
+    return best
+
+
+def _tau_dense(current, comparison, params, rel, lo_rel, hi_rel):
+    """Same as `_tau_bits` from a dense bool raster ``[R, R]`` (windows with rw > 12)."""
+    R = raster_size(params)
+    s = current.anchor - comparison.anchor
+    best = jnp.zeros(rel.shape[:1], jnp.int32)
+    for dy in _OFFSETS:
+        for dx in _OFFSETS:
+            cx, cy = rel[:, 0] + dx, rel[:, 1] + dy
+            ox, oy = cx + s[0], cy + s[1]                       # in the comparison frame
+            inside = (ox >= 0) & (ox < R) & (oy >= 0) & (oy < R)
+            occ = comparison.raster[jnp.clip(oy, 0, R - 1), jnp.clip(ox, 0, R - 1)] & inside
+            in_s = ((cx >= lo_rel[:, 0]) & (cx <= hi_rel[:, 0])
+                    & (cy >= lo_rel[:, 1]) & (cy <= hi_rel[:, 1]))             # cell in S_k
+            w = (3 - abs(dx)) * (3 - abs(dy))                                   # Eq. 8 overlap
+            best = jnp.maximum(best, jnp.where(occ & in_s, w, 0))
+    return best
+
+
+def coincidence_tau(current: Clusters, comparison, params):
+    """Eq. 8: tau_i in 0..9 for every point of a kept cluster of `current` (0 elsewhere):
+    int32 ``[N]``. `comparison`: the `Clusters` (or `Snapshot`) of the comparison scan, on the
+    same grid (origin, resolution)."""
+    K = params.max_clusters
+    M = params.rw + 1
+    cid = current.beam_cluster
+    frame = current.anchor - M
+    rel = current.point_cell - frame[None, :]
+    bb = current.bbox[jnp.clip(cid, 0, K - 1)]                  # [N, 4] S_k of my cluster
+    lo_rel = jnp.stack([bb[:, 0], bb[:, 2]], -1) - frame[None, :]
+    hi_rel = jnp.stack([bb[:, 1], bb[:, 3]], -1) - frame[None, :]
+    if uses_bit_raster(params):
+        tau = _tau_bits(current, comparison, params, rel, lo_rel, hi_rel)
+    else:
+        tau = _tau_dense(current, comparison, params, rel, lo_rel, hi_rel)
+    return jnp.where(cid >= 0, tau, 0).astype(jnp.int32)
+
+
+def coincidence(current: Clusters, comparison, params):
+    """Eq. 9: xi_k = mean over the cluster's points of zeta_i = tau_i / 9: float32 ``[K]``
+    (0 for empty slots). The sum of tau is an exact integer, so ``xi >= theta_xi`` ties are
+    decided exactly."""
+    K = params.max_clusters
+    tau = coincidence_tau(current, comparison, params)
+    onehot = current.beam_cluster[:, None] == jnp.arange(K, dtype=jnp.int32)[None, :]
+    total = jnp.sum(jnp.where(onehot, tau[:, None], 0), axis=0)
+    n = jnp.maximum(current.n_points, 1)
+    xi = total.astype(jnp.float32) / (9.0 * n.astype(jnp.float32))          # Eq. 9
+    return jnp.where(current.mask, xi, 0.0)

@@ -1,0 +1,315 @@
+"""Reference perception (SPEC §3–§5): clustering, descriptors, coincidence, association,
+classification, motion, and the perception-quality measures, in plain loops over beams,
+clusters and point pairs, straight from the equations. Float64 throughout; integer
+quantities exact (the coincidence is computed with `fractions.Fraction`).
+
+A cluster is described by a dict of plain NumPy arrays with the same names and meanings as
+`atcm_jax.clustering.Clusters` (``valid, beam_cluster, point_cell, mask, center, bbox,
+n_points, radius, pose, resolution, overflow``). The comparison scan is read through its point
+cells (``valid``, ``point_cell``), the obvious O(N^2) way, instead of the JAX raster.
+
+Float32 inputs can sit on a decision boundary that float32 and float64 decide differently (a
+point on a cell face, two beams exactly at the break distance, two equal correlations). The
+functions report such places in ``*_tie`` entries (within `TIE_TOL`), so that tests can tell a
+rounding disagreement from a bug.
+"""
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+
+import numpy as np
+
+from .scan import beam_angles_ref, beam_to_world_ref
+
+__all__ = ["cluster_scan_ref", "coincidence_tau_ref", "coincidence_ref", "spatial_correlation_ref",
+           "classify_ref", "robot_motion_ref", "cluster_truth_ref", "perception_quality_ref",
+           "CELL_NUDGE_REF", "TIE_TOL", "STATIC_REF", "NEW_REF", "DYNAMIC_REF", "NONE_REF"]
+
+CELL_NUDGE_REF = 1e-2     # Eq. 2 evaluated this many cells beyond the hit along the beam
+TIE_TOL = 1e-4            # relative distance to a decision boundary reported as a tie
+CELL_TIE_TOL = 1e-5       # distance (cells) of a point to a cell face reported as a tie
+STATIC_REF, NEW_REF, DYNAMIC_REF, NONE_REF = 0, 1, 2, -1
+
+
+def _f(v):
+    return float(np.float32(v))
+
+
+# ----------------------------------------------------------------------- clustering ------
+def cluster_scan_ref(ranges, pose, origin, resolution, params, max_clusters=None):
+    """Eqs. 3, 6, 7 and the cluster radius, beam by beam. `max_clusters` overrides K."""
+    K = params.max_clusters if max_clusters is None else max_clusters
+    N = params.n_beams
+    r = _f(resolution)
+    ox, oy = (_f(v) for v in np.asarray(origin))
+    pose = [_f(v) for v in np.asarray(pose)]
+    rho = [_f(v) for v in np.asarray(ranges)]
+    alpha = beam_angles_ref(params)
+    dphi = math.radians(_f(params.beam_step_deg))
+    lam, theta0 = _f(params.lam), _f(params.theta0)
+    rw_m = params.rw * r
+
+    valid = [math.isfinite(p) and p < rw_m for p in rho]
+    pts = [beam_to_world_ref(pose, rho[i], alpha[i]) if valid[i] else None for i in range(N)]
+
+    # Eq. 3: walk the beams; a new cluster when the gap exceeds Theta_i, or after an invalid beam
+    runs, cur = [], None
+    break_tie = [False] * N
+    for i in range(N):
+        if not valid[i]:
+            cur = None
+            continue
+        if cur is not None:
+            gap = math.dist(pts[i], pts[i - 1])
+            theta = lam * rho[i] * math.sin(dphi) + theta0
+            if abs(gap - theta) <= TIE_TOL * max(theta, 1e-9):
+                break_tie[i] = True
+            if gap > theta:
+                cur = None
+        if cur is None:
+            cur = [i]
+            runs.append(cur)
+        else:
+            cur.append(i)
+
+    runs = [c for c in runs if len(c) >= int(params.min_points)]
+    n_runs = len(runs)
+    # keep the K largest (ties: first in beam order), then number them in beam order
+    order = sorted(range(n_runs), key=lambda j: (-len(runs[j]), runs[j][0]))
+    kept = sorted((runs[j] for j in order[:K]), key=lambda c: c[0])
+    overflow = max(n_runs - K, 0)
+
+    # Eq. 2 (just beyond the hit along the beam, see atcm_jax.clustering)
+    point_cell = np.zeros((N, 2), np.int64)
+    cell_tie = [False] * N
+    for i in range(N):
+        if not valid[i]:
+            continue
+        x, y = beam_to_world_ref(pose, rho[i] + CELL_NUDGE_REF * r, alpha[i])
+        u, v = (x - ox) / r + 0.5, (y - oy) / r + 0.5
+        point_cell[i] = (math.floor(u), math.floor(v))
+        if min(abs(u - round(u)), abs(v - round(v))) < CELL_TIE_TOL:
+            cell_tie[i] = True
+
+    beam_cluster = np.full(N, -1, np.int64)
+    mask = np.zeros(K, bool)
+    center = np.zeros((K, 2))
+    bbox = np.zeros((K, 4), np.int64)
+    n_points = np.zeros(K, np.int64)
+    radius = np.zeros(K)
+    for k, members in enumerate(kept):
+        mask[k] = True
+        n_points[k] = len(members)
+        for i in members:
+            beam_cluster[i] = k
+        a_bar = sum(alpha[i] for i in members) / len(members)             # Eq. 6
+        r_bar = sum(rho[i] for i in members) / len(members)
+        center[k] = beam_to_world_ref(pose, r_bar, a_bar)                  # Eq. 1
+        xs = [point_cell[i][0] for i in members]
+        ys = [point_cell[i][1] for i in members]
+        bbox[k] = (min(xs), max(xs), min(ys), max(ys))                     # Eq. 7
+        radius[k] = max(max(math.dist(pts[i], center[k]) for i in members), r / 2)
+    return dict(valid=np.array(valid), beam_cluster=beam_cluster, point_cell=point_cell,
+                mask=mask, center=center, bbox=bbox, n_points=n_points, radius=radius,
+                pose=np.array(pose), resolution=r, overflow=overflow,
+                runs=[list(c) for c in kept], n_runs=n_runs,
+                cell_tie=np.array(cell_tie), break_tie=np.array(break_tie))
+
+
+# ----------------------------------------------------------------------- coincidence -----
+def _overlap(c1, c2):
+    """Cells shared by two 3x3 templates centred on cells c1, c2."""
+    return max(0, 3 - abs(c1[0] - c2[0])) * max(0, 3 - abs(c1[1] - c2[1]))
+
+
+def coincidence_tau_ref(cur, comp):
+    """Eq. 8 tau_i for each beam of a kept cluster of `cur` (0 elsewhere), against every valid
+    point of the comparison scan `comp` whose cell lies in S_k(t)."""
+    N = len(cur["beam_cluster"])
+    comp_cells = [tuple(comp["point_cell"][j]) for j in range(len(comp["valid"]))
+                  if comp["valid"][j]]
+    tau = np.zeros(N, np.int64)
+    for i in range(N):
+        k = cur["beam_cluster"][i]
+        if k < 0:
+            continue
+        x0, x1, y0, y1 = cur["bbox"][k]
+        best = 0
+        for c in comp_cells:
+            if x0 <= c[0] <= x1 and y0 <= c[1] <= y1:                     # cell in S_k(t)
+                best = max(best, _overlap(cur["point_cell"][i], c))
+        tau[i] = best
+    return tau
+
+
+def coincidence_ref(cur, comp):
+    """Eq. 9: xi_k = mean zeta_i, zeta_i = tau_i / 9; returns (xi [K] float, exact Fractions)."""
+    tau = coincidence_tau_ref(cur, comp)
+    K = len(cur["mask"])
+    xi = np.zeros(K)
+    exact = [Fraction(0)] * K
+    for k in range(K):
+        if not cur["mask"][k]:
+            continue
+        members = [i for i in range(len(tau)) if cur["beam_cluster"][i] == k]
+        exact[k] = sum(Fraction(int(tau[i]), 9) for i in members) / len(members)
+        xi[k] = float(exact[k])
+    return xi, exact
+
+
+# ---------------------------------------------------------------------- classification ---
+def spatial_correlation_ref(c1, b1, c2, b2, resolution, params):
+    """Eqs. 10-11 for one pair: (sigma, delta in cells)."""
+    delta = math.dist(c1, c2) / resolution
+    w = max(0, min(b1[1], b2[1]) - max(b1[0], b2[0]) + 1)
+    h = max(0, min(b1[3], b2[3]) - max(b1[2], b2[2]) + 1)
+    inter = w * h
+    a1 = (b1[1] - b1[0] + 1) * (b1[3] - b1[2] + 1)
+    a2 = (b2[1] - b2[0] + 1) * (b2[3] - b2[2] + 1)
+    eta = 1.0 - inter / (a1 + a2 - inter)
+    sigma = _f(params.gamma_delta) / (delta + 1) + _f(params.gamma_eta) / (eta + 1)
+    return sigma, delta
+
+
+def robot_motion_ref(pose, prev_pose, T):
+    dx, dy = pose[0] - prev_pose[0], pose[1] - prev_pose[1]
+    return (dx / T, dy / T), math.hypot(dx, dy) / T, math.atan2(dy, dx)
+
+
+def classify_ref(cur, prev, prev_valid, params):
+    """Eq. 12, the Fig. 4 tree and Eqs. 13-15 for each used slot of `cur`.
+
+    `prev` may carry ``velocity`` / ``dynamic`` (for ``smooth_motion``)."""
+    K = len(cur["mask"])
+    T = _f(params.T)
+    s1, s2 = _f(params.theta_s1), _f(params.theta_s2)
+    t_delta, t_xi = _f(params.theta_delta), _f(params.theta_xi)
+    r = _f(cur["resolution"])
+    out = dict(label=np.full(K, NONE_REF, np.int64), assoc=np.full(K, -1, np.int64),
+               sigma_max=np.zeros(K), delta=np.zeros(K), xi=np.zeros(K),
+               velocity_raw=np.zeros((K, 2)), velocity=np.zeros((K, 2)), speed=np.zeros(K),
+               heading=np.zeros(K), tie=np.zeros(K, bool),
+               robot_velocity=np.zeros(2), robot_speed=0.0, robot_heading=0.0)
+    if prev_valid:
+        xi, exact = coincidence_ref(cur, prev)
+    else:
+        xi, exact = np.zeros(K), [Fraction(0)] * K
+    for k in range(K):
+        if not cur["mask"][k]:
+            continue
+        best, best_k, best_delta, second = 0.0, -1, 0.0, -math.inf
+        if prev_valid:
+            for k2 in range(len(prev["mask"])):
+                if not prev["mask"][k2]:
+                    continue
+                s, d = spatial_correlation_ref(cur["center"][k], cur["bbox"][k],
+                                               prev["center"][k2], prev["bbox"][k2], r, params)
+                if best_k < 0 or s > best:                       # Eq. 12, first arg-max
+                    second = best if best_k >= 0 else -math.inf
+                    best, best_k, best_delta = s, k2, d
+                elif s > second:
+                    second = s
+        tie = abs(best - second) < TIE_TOL
+        # Fig. 4
+        if best_k < 0:
+            label = NEW_REF
+        elif best > s2:
+            label = STATIC_REF
+        elif best < s1:
+            label = NEW_REF
+        elif best_delta < t_delta:
+            label = STATIC_REF
+        elif exact[k] >= Fraction(t_xi):
+            label = STATIC_REF
+        else:
+            label = DYNAMIC_REF
+        if best_k >= 0:
+            tie |= (abs(best - s2) < TIE_TOL or abs(best - s1) < TIE_TOL
+                    or abs(best_delta - t_delta) < TIE_TOL)
+        out["label"][k], out["assoc"][k], out["sigma_max"][k] = label, best_k, best
+        out["delta"][k], out["xi"][k], out["tie"][k] = (best_delta if best_k >= 0 else 0.0,
+                                                        xi[k], tie)
+        if label == DYNAMIC_REF:
+            dx = cur["center"][k][0] - prev["center"][best_k][0]               # Eq. 13
+            dy = cur["center"][k][1] - prev["center"][best_k][1]
+            v = np.array([dx / T, dy / T])                                     # Eq. 14
+            out["velocity_raw"][k] = v
+            if params.smooth_motion and "dynamic" in prev and prev["dynamic"][best_k]:
+                v = 0.5 * (v + np.asarray(prev["velocity"][best_k], float))
+            out["velocity"][k] = v
+            out["speed"][k] = math.hypot(v[0], v[1])
+            out["heading"][k] = math.atan2(v[1], v[0])                         # Eq. 15
+    if prev_valid:
+        v, s, h = robot_motion_ref(cur["pose"], prev["pose"], T)
+        out["robot_velocity"], out["robot_speed"], out["robot_heading"] = np.array(v), s, h
+    return out
+
+
+# -------------------------------------------------------------------- quality ------------
+def cluster_truth_ref(beam_cluster, hit, K):
+    """Majority hit id of each slot's beams (ties: smallest id); -1 for unused slots."""
+    truth = np.full(K, -1, np.int64)
+    for k in range(K):
+        counts = {}
+        for i in range(len(beam_cluster)):
+            if beam_cluster[i] == k and hit[i] >= 0:
+                counts[int(hit[i])] = counts.get(int(hit[i]), 0) + 1
+        if counts:
+            truth[k] = min(counts, key=lambda h: (-counts[h], h))
+    return truth
+
+
+def perception_quality_ref(clus, perc, hit, world, t, moving_eps=1e-6):
+    """Label correctness, detection and motion errors (see atcm_jax.perception_quality)."""
+    K = len(clus["mask"])
+    D = int(np.asarray(world.dyn_mask).shape[0])
+    truth = cluster_truth_ref(clus["beam_cluster"], hit, K)
+    vel = np.asarray(world.dyn_vel, float)
+    moving_obs = [bool(world.dyn_mask[d]) and math.hypot(*vel[d]) > moving_eps
+                  for d in range(D)]
+    present = []
+    for d in range(D):
+        present.append(bool(world.dyn_mask[d]) and float(world.dyn_t_on[d]) <= t
+                       < float(world.dyn_t_off[d]))
+    correct = np.zeros(K, bool)
+    moving = np.zeros(K, bool)
+    detected = np.zeros(D, bool)
+    speed_err = np.zeros(K)
+    heading_err = np.zeros(K)
+    motion_mask = np.zeros(K, bool)
+    for k in range(K):
+        if not clus["mask"][k]:
+            continue
+        lab = perc["label"][k]
+        is_moving = truth[k] >= 1 and moving_obs[truth[k] - 1]
+        moving[k] = is_moving
+        correct[k] = (lab == DYNAMIC_REF) if is_moving else lab in (STATIC_REF, NEW_REF)
+        if lab == DYNAMIC_REF and truth[k] >= 1:
+            detected[truth[k] - 1] = True
+        if lab == DYNAMIC_REF and is_moving:
+            v = vel[truth[k] - 1]
+            motion_mask[k] = True
+            speed_err[k] = abs(perc["speed"][k] - math.hypot(v[0], v[1]))
+            dh = perc["heading"][k] - math.atan2(v[1], v[0])
+            heading_err[k] = abs(math.atan2(math.sin(dh), math.cos(dh)))
+    # per obstacle: its largest cluster stands for it
+    main = np.full(D, -1, np.int64)
+    for k in range(K):
+        if clus["mask"][k] and truth[k] >= 1:
+            d = truth[k] - 1
+            if main[d] < 0 or clus["n_points"][k] > clus["n_points"][main[d]]:
+                main[d] = k
+    main_dynamic = np.array([main[d] >= 0 and perc["label"][main[d]] == DYNAMIC_REF
+                             for d in range(D)])
+    main_speed_err = np.array([speed_err[main[d]] if main_dynamic[d] else 0.0
+                               for d in range(D)])
+    main_heading_err = np.array([heading_err[main[d]] if main_dynamic[d] else 0.0
+                                 for d in range(D)])
+    n = int(np.sum(clus["mask"]))
+    return dict(truth=truth, moving=moving, correct=correct, n_clusters=n,
+                n_correct=int(np.sum(correct)), accuracy=(np.sum(correct) / n if n else 0.0),
+                present=np.array(present), moving_obstacle=np.array(moving_obs),
+                detected=detected, speed_error=speed_err, heading_error=heading_err,
+                motion_mask=motion_mask, main=main, main_dynamic=main_dynamic,
+                main_speed_error=main_speed_err, main_heading_error=main_heading_err)

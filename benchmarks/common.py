@@ -1,0 +1,48 @@
+"""Shared benchmark plumbing: machine/version record, timing, atomic JSON output."""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+
+def machine_info() -> dict:
+    import jax
+    import jaxlib
+    import numpy
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": numpy.__version__,
+            "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
+            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+
+
+def time_compiled(fn, *args, repeats: int = 7, min_time: float = 0.0) -> dict:
+    """Median wall time of `fn(*args)` (already compiled), with block_until_ready."""
+    import jax
+    jax.block_until_ready(fn(*args))               # warm-up
+    times = []
+    while len(times) < repeats or sum(times) < min_time:
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "min_s": min(times), "runs": len(times)}
+
+
+def write_json(path, obj) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
