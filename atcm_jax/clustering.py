@@ -110,14 +110,15 @@ def _breaks(rho, valid, params):
 def _largest_k(sizes, K, N):
     """bool ``[N]``: the K largest positive `sizes` (ties: lowest index), all if fewer.
 
-    The K-th largest size s* comes from a bisection on ``count(sizes >= s)`` (log2 N
+    The K-th largest size s* comes from a bisection on ``count(sizes >= s)`` (log2(N / K)
     vectorised passes, no sort); then every run larger than s* and the first ones equal to it.
     """
     def count_ge(s):
         return jnp.sum((sizes >= s).astype(jnp.int32))
 
-    lo, hi = jnp.int32(1), jnp.int32(N + 1)          # count_ge(lo) >= K > count_ge(hi)
-    for _ in range(max(1, (N + 1).bit_length())):
+    # runs are disjoint, so K runs of s points need K s <= N: s* <= N // K
+    lo, hi = jnp.int32(1), jnp.int32(N // K + 1)     # count_ge(lo) >= K > count_ge(hi)
+    for _ in range(max(1, (N // K).bit_length())):
         mid = (lo + hi) // 2
         ok = count_ge(mid) >= K
         lo, hi = jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
@@ -135,11 +136,9 @@ def _cells(pose, rho, alpha, origin, resolution):
 
 def _bit_raster(rel, valid, R):
     """uint32 ``[R]``: bit c of row q set iff some valid point has relative cell (c, q)."""
-    bits = jnp.where(valid, jnp.left_shift(jnp.uint32(1), rel[:, 0].astype(jnp.uint32)),
-                     jnp.uint32(0))                                    # [N]
-    rows = jnp.arange(R, dtype=jnp.int32)
-    per_row = jnp.where(rel[None, :, 1] == rows[:, None], bits[None, :], jnp.uint32(0))
-    return jax.lax.reduce(per_row, jnp.uint32(0), jax.lax.bitwise_or, (1,))
+    grid = _dense_raster(rel, valid, R).astype(jnp.uint32)             # [R, R], one scatter
+    return jnp.sum(jnp.left_shift(grid, jnp.arange(R, dtype=jnp.uint32)[None, :]), axis=1,
+                   dtype=jnp.uint32)
 
 
 def _dense_raster(rel, valid, R):
@@ -167,50 +166,47 @@ def cluster_scan(ranges, pose, origin, resolution, params) -> Clusters:
     valid = jnp.isfinite(rho_in) & (rho_in < params.rw * r)           # SPEC §3: inside window
     rho = jnp.where(valid, rho_in, 0.0)                                # keep NaN out of sums
 
-    # -- segments: break flags -> cumsum -> ids -----------------------------------------
+    # -- runs: break flags -> prefix scans -> slots -------------------------------------
     start = _breaks(rho, valid, params)
     idx = jnp.arange(N, dtype=jnp.int32)
     nxt_start = jnp.concatenate([start[1:], jnp.ones((1,), bool)])
     nxt_valid = jnp.concatenate([valid[1:], jnp.zeros((1,), bool)])
     end = valid & (nxt_start | ~nxt_valid)
-    first = jax.lax.cummax(jnp.where(start, idx, -1))                 # start of my run
-    last = jax.lax.cummin(jnp.where(end, idx, N), reverse=True)       # end of my run
+    scan = jax.lax.associative_scan
+    first = scan(jnp.maximum, jnp.where(start, idx, -1))               # start of my run
+    last = scan(jnp.minimum, jnp.where(end, idx, N), reverse=True)     # end of my run
     size = last - first + 1
-    cand = start & (size >= params.min_points)                        # runs that count
+    cand = start & (size >= params.min_points)                         # runs that count
     n_runs = jnp.sum(cand.astype(jnp.int32))
     kept_start = cand & _largest_k(jnp.where(cand, size, 0), K, N)
     overflow = jnp.maximum(n_runs - K, 0).astype(jnp.int32)
     keep_run = valid & kept_start[jnp.maximum(first, 0)]
-    rank = jnp.cumsum(kept_start.astype(jnp.int32)) - 1               # slots in beam order
+    rank = scan(jnp.add, kept_start.astype(jnp.int32)) - 1             # slots in beam order
     cid = jnp.where(keep_run, rank, -1).astype(jnp.int32)
 
-    # -- per-cluster descriptors (one-hot over K slots) ----------------------------------
-    onehot = cid[:, None] == jnp.arange(K, dtype=jnp.int32)[None, :]   # [N, K]
-    n_points = jnp.sum(onehot.astype(jnp.int32), axis=0)
+    # -- per-cluster descriptors: segment reductions (slot K collects unclustered beams) ----
+    seg = jnp.where(cid >= 0, cid, K)
+
+    def per_slot(op, v):
+        return op(v, seg, num_segments=K + 1)[:K]
+
+    sums = per_slot(jax.ops.segment_sum, jnp.stack([jnp.ones_like(rho), rho, alpha], -1))
+    n_points = jnp.round(sums[:, 0]).astype(jnp.int32)
     mask = n_points > 0
-    cnt = jnp.maximum(n_points, 1).astype(jnp.float32)
-    alpha_bar = jnp.sum(jnp.where(onehot, alpha[:, None], 0.0), axis=0) / cnt   # Eq. 6
-    rho_bar = jnp.sum(jnp.where(onehot, rho[:, None], 0.0), axis=0) / cnt       # Eq. 6
+    cnt = jnp.maximum(sums[:, 0], 1.0)
+    rho_bar, alpha_bar = sums[:, 1] / cnt, sums[:, 2] / cnt                     # Eq. 6
     center = beam_to_world(pose, rho_bar, alpha_bar)                            # Eq. 6 -> Eq. 1
     center = jnp.where(mask[:, None], center, 0.0)
 
     cells = _cells(pose, rho, alpha, origin, r)                                 # Eq. 2
     cells = jnp.where(valid[:, None], cells, 0)
-
-    def cmin(v):
-        return jnp.min(jnp.where(onehot, v[:, None], _BIG), axis=0)
-
-    def cmax(v):
-        return jnp.max(jnp.where(onehot, v[:, None], -_BIG), axis=0)
-
-    bbox = jnp.stack([cmin(cells[:, 0]), cmax(cells[:, 0]),
-                      cmin(cells[:, 1]), cmax(cells[:, 1])], -1)                # Eq. 7
+    ext = per_slot(jax.ops.segment_min, jnp.concatenate([cells, -cells], -1))   # Eq. 7
+    bbox = jnp.stack([ext[:, 0], -ext[:, 2], ext[:, 1], -ext[:, 3]], -1)
     bbox = jnp.where(mask[:, None], bbox, 0).astype(jnp.int32)
 
     pts = beam_to_world(pose, rho, alpha)                                       # Eq. 1
-    own = center[jnp.clip(cid, 0, K - 1)]
-    dist = jnp.where(cid >= 0, jnp.linalg.norm(pts - own, axis=-1), 0.0)
-    radius = jnp.max(jnp.where(onehot, dist[:, None], 0.0), axis=0)
+    dist = jnp.linalg.norm(pts - center[jnp.minimum(seg, K - 1)], axis=-1)
+    radius = per_slot(jax.ops.segment_max, jnp.where(cid >= 0, dist, 0.0))
     radius = jnp.where(mask, jnp.maximum(radius, r / 2), 0.0)                   # SPEC §6
 
     # -- raster of this scan's point cells, for later comparisons (Eqs. 8-9) -------------
