@@ -74,6 +74,69 @@ def cmd_scan_demo(args) -> dict:
             "min_range_m": float(rng[fin].min()) if fin.any() else None}
 
 
+def _parse_floats(text, n, name):
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UsageError(f"--{name}: expected {n} comma-separated numbers (got {text!r})") from None
+    if len(vals) != n:
+        raise UsageError(f"--{name}: expected {n} comma-separated numbers (got {text!r})")
+    return vals
+
+
+def cmd_scenario(args) -> dict:
+    import io
+
+    import jax
+    import numpy as np
+
+    from .maps import SCENARIOS, paper_world
+    from .plot import animate_episode, plot_episode
+    from .scenario import run_episode
+    from .world import World, atomic_write_bytes
+    params = _load_params(args)
+    start = _parse_floats(args.start, 3, "start") if args.start else None
+    goal = _parse_floats(args.goal, 2, "goal") if args.goal else None
+    if args.name in SCENARIOS:
+        world = paper_world(args.name, params)
+        if start is not None or goal is not None:
+            world = World.from_grid(np.asarray(world.occupancy), float(world.resolution),
+                                    np.asarray(world.origin), start or np.asarray(world.start),
+                                    goal or np.asarray(world.goal), world.dynamic_list(),
+                                    max_dynamic=world.max_dynamic)
+        name = args.name
+    else:
+        path = Path(args.name)
+        if not path.exists():
+            raise UsageError(f"scenario: {args.name!r} is neither {', '.join(SCENARIOS)} nor a "
+                             "map file")
+        world = World.load(path, start=start, goal=goal, max_dynamic=params.max_dynamic)
+        name = path.stem
+    if args.steps is not None and args.steps < 1:
+        raise UsageError("--steps: must be >= 1")
+    final, traj, summary = run_episode(world, params, jax.random.PRNGKey(args.seed),
+                                       num_steps=args.steps)
+    summary["scenario"] = name
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fig = plot_episode(world, traj, summary, params, out / f"scenario_{name}.png",
+                       title=f"ATCM, {name}: {summary['outcome']} in {summary['time_s']:.1f} s")
+    files = {"figure": str(fig)}
+    if args.gif or (args.gif is None and name == "mixed"):
+        files["animation"] = str(animate_episode(world, traj, params, out / f"scenario_{name}.gif"))
+    buf = io.BytesIO()
+    n = summary["steps"]
+    np.savez_compressed(buf, **{k: np.asarray(v)[:n] for k, v in traj.items()
+                                if k in ("t", "pose", "sub_target", "window_center", "action",
+                                         "scenario", "threat_truth", "label", "center", "mask",
+                                         "velocity")})
+    atomic_write_bytes(out / f"{name}_trajectory.npz", buf.getvalue())
+    files["trajectory"] = str(out / f"{name}_trajectory.npz")
+    summary["files"] = files
+    atomic_write_bytes(out / f"{name}.json", (json.dumps(summary, indent=1) + "\n").encode())
+    return summary
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="atcm-jax", description="JAX batch simulator of the ATCM obstacle-avoidance system")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
@@ -82,6 +145,17 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="figures", help="output folder (default figures/)")
     _common(d)
     d.set_defaults(func=cmd_scan_demo)
+    sc = sub.add_parser("scenario", help="run a paper experiment (static, dynamic, mixed) or a map file")
+    sc.add_argument("name", help="static, dynamic, mixed, or a .yaml / .npz map file")
+    sc.add_argument("--out", default="figures", help="output folder (default figures/)")
+    sc.add_argument("--start", help="X,Y,THETA: override the start pose")
+    sc.add_argument("--goal", help="X,Y: override the goal")
+    sc.add_argument("--steps", type=int, help="number of control steps (default max_steps)")
+    sc.add_argument("--gif", dest="gif", action="store_true", default=None,
+                    help="also write an animation (default: only for mixed)")
+    sc.add_argument("--no-gif", dest="gif", action="store_false")
+    _common(sc)
+    sc.set_defaults(func=cmd_scenario)
     return p
 
 

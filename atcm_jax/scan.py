@@ -167,12 +167,17 @@ def scan(world, pose, t, params, key=None) -> Scan:
     ranges = jnp.where(within, rng, jnp.inf).astype(jnp.float32)
     hit = jnp.where(within, hit, -1)
     if key is not None:
-        k_noise, k_drop = jax.random.split(key)
-        noise = params.noise_std * jax.random.normal(k_noise, ranges.shape)
-        noisy = jnp.maximum(ranges + noise, 1e-6)
-        ranges = jnp.where(jnp.isfinite(ranges), noisy, ranges)
-        drop = jax.random.uniform(k_drop, ranges.shape) < params.dropout
-        ranges = jnp.where(drop, jnp.nan, ranges)
+        def corrupt(rg):
+            k_noise, k_drop = jax.random.split(key)
+            noise = params.noise_std * jax.random.normal(k_noise, rg.shape)
+            noisy = jnp.maximum(rg + noise, 1e-6)
+            rg = jnp.where(jnp.isfinite(rg), noisy, rg)
+            drop = jax.random.uniform(k_drop, rg.shape) < params.dropout
+            return jnp.where(drop, jnp.nan, rg)
+        # drawing 2 x n_beams random numbers dominates a clean scan: skip it when both are 0
+        # (a real branch as long as the parameters are not batched)
+        noisy = (params.noise_std > 0) | (params.dropout > 0)
+        ranges = jax.lax.cond(noisy, corrupt, lambda rg: rg, ranges)
     return Scan(ranges=ranges, hit=hit)
 
 

@@ -1,0 +1,275 @@
+"""The closed loop (paper Algorithm 1): one ATCM control step, and rollouts with `lax.scan`.
+
+One step, for one robot (``vmap`` adds the batch axis):
+
+    scan -> cluster (§3) -> associate + classify against the scan T s earlier (§4) -> motion
+    (§5) -> window map (§1) -> rolling window + sub-target (§8) -> collision prediction (§6)
+    -> act: continue / wait / Morphin arc (§7) -> unicycle move -> contact test and episode end
+
+The robot plans only on what it perceived (the window map and the clusters); the true `World`
+is read only by the scanner, the contact test and the metrics. A finished episode is frozen
+with ``jnp.where`` (its state stops changing) while the rest of the batch goes on.
+"""
+from __future__ import annotations
+
+import functools
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from . import classification as cls
+from .clustering import cluster_scan
+from .geometry import wrap_angle
+from .morphin import morphin
+from .motion import dynamic_distance, static_distance, steer, unicycle
+from .perception_quality import perception_quality
+from .prediction import BLOCKED, CONTINUE, MORPHIN, WAIT, predict
+from .scan import scan
+from .window import neighbourhood_codes, update_perceived, update_window
+
+__all__ = ["State", "StepRecord", "init_state", "step", "rollout", "rollout_batch",
+           "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "OUTCOME_NAMES"]
+
+RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
+OUTCOME_NAMES = ("running", "success", "collision", "timeout")
+
+
+@chex.dataclass(frozen=True)
+class State:
+    """Simulation state of one episode (leading batch axes under vmap).
+
+    t, step: time (s) and steps done; pose ``[3]``; v, omega: last command;
+    done, outcome (RUNNING / SUCCESS / COLLISION / TIMEOUT), steps_to_end: int32;
+    perceived: bool ``[H, W]``, the window map; window_center, sub_target ``[2]``;
+    n_windows: windows built; history: `classification.History` ring buffer; key: PRNG key.
+    Metrics: path_length (m), min_clear_static / min_clear_dynamic (m, robot disc to obstacle;
+    the static one is capped at the contact test's reach), scenario_counts ``[7]``,
+    action_counts ``[4]``, wait_steps, overflow (clusters beyond K, summed), n_clusters and
+    n_correct (labels against ground truth), detected ``[D]`` (true obstacle ever classified
+    dynamic), first_detect ``[D]`` (step, -1 never), speed_err_sum, heading_err_sum,
+    motion_count (dynamic clusters on moving obstacles); last_action, last_scenario.
+    """
+
+    t: chex.Array
+    step: chex.Array
+    pose: chex.Array
+    v: chex.Array
+    omega: chex.Array
+    done: chex.Array
+    outcome: chex.Array
+    steps_to_end: chex.Array
+    perceived: chex.Array
+    window_center: chex.Array
+    sub_target: chex.Array
+    n_windows: chex.Array
+    history: cls.History
+    key: chex.Array
+    path_length: chex.Array
+    min_clear_static: chex.Array
+    min_clear_dynamic: chex.Array
+    scenario_counts: chex.Array
+    action_counts: chex.Array
+    wait_steps: chex.Array
+    overflow: chex.Array
+    n_clusters: chex.Array
+    n_correct: chex.Array
+    detected: chex.Array
+    first_detect: chex.Array
+    speed_err_sum: chex.Array
+    heading_err_sum: chex.Array
+    motion_count: chex.Array
+    last_action: chex.Array
+    last_scenario: chex.Array
+
+
+@chex.dataclass(frozen=True)
+class StepRecord:
+    """What one step did (the trajectory is this with a leading ``[num_steps]`` axis).
+
+    t; pose ``[3]`` (before the move); new_pose ``[3]``; v, omega; sub_target,
+    window_center ``[2]``; new_window; scenario (0..6), action (CONTINUE/WAIT/MORPHIN/BLOCKED),
+    threat (deciding cluster slot, -1), threat_truth (its ground-truth id: 0 static, k+1
+    dynamic k, -1 none), cross_point ``[2]``; per cluster ``[K]``: mask, label, center ``[K, 2]``,
+    velocity ``[K, 2]``, truth; per true obstacle ``[D]``: det (its main cluster is DYNAMIC),
+    det_speed, det_heading (that cluster's estimates); arc (chosen Morphin arc, -1);
+    done, outcome (after the step); active (the step ran, i.e. the episode was not over).
+    """
+
+    t: chex.Array
+    pose: chex.Array
+    new_pose: chex.Array
+    v: chex.Array
+    omega: chex.Array
+    sub_target: chex.Array
+    window_center: chex.Array
+    new_window: chex.Array
+    scenario: chex.Array
+    action: chex.Array
+    threat: chex.Array
+    threat_truth: chex.Array
+    cross_point: chex.Array
+    mask: chex.Array
+    label: chex.Array
+    center: chex.Array
+    velocity: chex.Array
+    truth: chex.Array
+    det: chex.Array
+    det_speed: chex.Array
+    det_heading: chex.Array
+    arc: chex.Array
+    done: chex.Array
+    outcome: chex.Array
+    active: chex.Array
+
+
+def init_state(world, params, key) -> State:
+    """The state before the first step: robot at the world's start, nothing perceived."""
+    f32, i32 = jnp.float32, jnp.int32
+    D = world.dyn_mask.shape[-1]
+    pose = jnp.asarray(world.start, f32)
+    return State(
+        t=jnp.zeros((), f32), step=jnp.zeros((), i32), pose=pose,
+        v=jnp.zeros((), f32), omega=jnp.zeros((), f32),
+        done=jnp.zeros((), bool), outcome=jnp.asarray(RUNNING, i32),
+        steps_to_end=jnp.zeros((), i32),
+        perceived=jnp.zeros(world.occupancy.shape, bool),
+        window_center=pose[:2], sub_target=pose[:2], n_windows=jnp.zeros((), i32),
+        history=cls.history_init(params), key=key,
+        path_length=jnp.zeros((), f32), min_clear_static=jnp.asarray(jnp.inf, f32),
+        min_clear_dynamic=jnp.asarray(jnp.inf, f32),
+        scenario_counts=jnp.zeros(7, i32), action_counts=jnp.zeros(4, i32),
+        wait_steps=jnp.zeros((), i32), overflow=jnp.zeros((), i32),
+        n_clusters=jnp.zeros((), i32), n_correct=jnp.zeros((), i32),
+        detected=jnp.zeros(D, bool), first_detect=jnp.full(D, -1, i32),
+        speed_err_sum=jnp.zeros((), f32), heading_err_sum=jnp.zeros((), f32),
+        motion_count=jnp.zeros((), i32),
+        last_action=jnp.asarray(CONTINUE, i32), last_scenario=jnp.zeros((), i32))
+
+
+def step(world, state: State, params) -> tuple[State, StepRecord]:
+    """One ATCM control step of one episode (pure; see the module docstring)."""
+    f32, i32 = jnp.float32, jnp.int32
+    origin, r = world.origin, world.resolution
+    pose, t = state.pose, state.t
+    key, k_scan = jax.random.split(state.key)
+
+    # sense (SPEC §2) and perceive (§3-§5)
+    s = scan(world, pose, t, params, key=k_scan)
+    clusters = cluster_scan(s.ranges, pose, origin, r, params)
+    prev, prev_ok = cls.history_get(state.history, cls.comparison_lag(params))
+    perc = cls.classify(clusters, prev, prev_ok, params)
+    history = cls.history_push(state.history, clusters, perc)
+    K = params.max_clusters
+    bc = clusters.beam_cluster
+    # beams of clusters beyond K (overflow) or below min_points are still obstacles that were
+    # seen: they enter the window map as NEW points (only DYNAMIC points stay unmapped)
+    beam_label = jnp.where(bc >= 0, perc.label[jnp.clip(bc, 0, K - 1)],
+                           jnp.where(clusters.valid, cls.NEW, -1))
+
+    # window map (§1) and rolling window (§8): planning uses only what was perceived
+    perceived = update_perceived(state.perceived, pose, s.ranges, beam_label, origin, r, params)
+    codes = neighbourhood_codes(perceived)
+    center, target, new_window = update_window(
+        state.window_center, state.sub_target, pose, world.goal, perceived, origin, r, params,
+        force=state.step == 0, codes=codes)
+
+    # collision prediction (§6) and the action
+    pred = predict(pose, target, clusters.center, clusters.radius, perc.velocity, perc.label,
+                   clusters.mask, params)
+    idx = jnp.clip(pred.step_index, 0, K - 1)
+    dynamic = clusters.mask & (perc.label == cls.DYNAMIC)
+    arcs = morphin(pose, clusters.center[idx], target, perceived, origin, r, clusters.center,
+                   clusters.radius, perc.velocity, dynamic, params, codes=codes,
+                   max_dynamic=params.max_dynamic)
+    action = pred.step_action
+    action = jnp.where((action == MORPHIN) & arcs.blocked, BLOCKED, action).astype(i32)
+    to_target = target - pose[:2]
+    dist_target = jnp.sqrt(jnp.sum(to_target * to_target))
+    heading_target = jnp.arctan2(to_target[1], to_target[0])
+    heading = jnp.where(action == MORPHIN, arcs.steer_heading, heading_target)
+    # without a threat, slow down so as not to overshoot the global goal
+    at_goal = jnp.all(target == world.goal)
+    speed = jnp.where(at_goal, jnp.minimum(params.v_max, dist_target / params.dt), params.v_max)
+    speed = jnp.where((action == WAIT) | (action == BLOCKED), 0.0, speed)
+    heading = jnp.where(dist_target > 1e-6, heading, pose[2])
+    v, omega = steer(pose, heading, speed, params)
+    new_pose = unicycle(pose, v, omega, params.dt)
+
+    # contact during the step (exact swept test) and episode end (§1)
+    t1 = t + params.dt
+    d_static = static_distance(world.occupancy, origin, r, pose[:2], new_pose[:2])
+    d_dyn = jnp.min(dynamic_distance(world, pose[:2], new_pose[:2], t, t1))
+    R = params.robot_radius
+    collided = (d_static <= R) | (d_dyn <= R)
+    reached = jnp.sum((new_pose[:2] - world.goal) ** 2) <= params.goal_tol ** 2
+    timeout = state.step + 1 >= params.max_steps
+    outcome = jnp.where(collided, COLLISION,
+                        jnp.where(reached, SUCCESS, jnp.where(timeout, TIMEOUT, RUNNING)))
+    done = outcome != RUNNING
+
+    # metrics against ground truth (never read by the robot)
+    q = perception_quality(clusters, perc, s.hit, world, t)
+    D = world.dyn_mask.shape[-1]
+    det_now = q.main_dynamic & q.moving_obstacle
+    main = jnp.clip(q.main, 0, K - 1)
+    threat_truth = jnp.where(pred.step_index >= 0, q.truth[idx], -1)
+    step_i = state.step.astype(i32)
+    new = State(
+        t=t1, step=state.step + 1, pose=new_pose, v=v, omega=omega, done=done,
+        outcome=outcome.astype(i32), steps_to_end=jnp.where(done, step_i + 1, 0).astype(i32),
+        perceived=perceived, window_center=center, sub_target=target,
+        n_windows=state.n_windows + new_window.astype(i32), history=history, key=key,
+        path_length=state.path_length + jnp.sqrt(jnp.sum((new_pose[:2] - pose[:2]) ** 2)),
+        min_clear_static=jnp.minimum(state.min_clear_static, d_static - R),
+        min_clear_dynamic=jnp.minimum(state.min_clear_dynamic, d_dyn - R),
+        scenario_counts=state.scenario_counts.at[pred.step_scenario].add(1),
+        action_counts=state.action_counts.at[action].add(1),
+        wait_steps=state.wait_steps + ((action == WAIT) | (action == BLOCKED)).astype(i32),
+        overflow=state.overflow + clusters.overflow,
+        n_clusters=state.n_clusters + q.n_clusters, n_correct=state.n_correct + q.n_correct,
+        detected=state.detected | q.detected,
+        first_detect=jnp.where((state.first_detect < 0) & q.detected, step_i,
+                               state.first_detect),
+        speed_err_sum=state.speed_err_sum + jnp.sum(q.speed_error),
+        heading_err_sum=state.heading_err_sum + jnp.sum(q.heading_error),
+        motion_count=state.motion_count + jnp.sum(q.motion_mask.astype(i32)),
+        last_action=action, last_scenario=pred.step_scenario.astype(i32))
+    active = ~state.done
+    # a finished episode stays exactly as it ended
+    new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, state)
+    rec = StepRecord(
+        t=t, pose=pose, new_pose=new.pose, v=v, omega=omega, sub_target=target,
+        window_center=center, new_window=new_window, scenario=pred.step_scenario.astype(i32),
+        action=action, threat=pred.step_index.astype(i32), threat_truth=threat_truth,
+        cross_point=pred.step_cross_point, mask=clusters.mask, label=perc.label,
+        center=clusters.center, velocity=perc.velocity, truth=q.truth, det=det_now,
+        det_speed=perc.speed[main], det_heading=perc.heading[main],
+        arc=jnp.where(action == MORPHIN, arcs.best, -1).astype(i32),
+        done=new.done, outcome=new.outcome, active=active)
+    del D
+    return new, rec
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
+def rollout(world, params, key, num_steps: int = 400, record: bool = True):
+    """Run one episode for `num_steps` control steps with `lax.scan`.
+
+    Returns ``(final State, trajectory)``: the trajectory is a `StepRecord` with a leading
+    ``[num_steps]`` axis, or None with ``record=False`` (large batches). Steps after the end
+    (success, collision, timeout) leave the state unchanged (``active`` is False).
+    """
+    state = init_state(world, params, key)
+
+    def body(st, _):
+        nst, rec = step(world, st, params)
+        return nst, (rec if record else None)
+
+    final, traj = jax.lax.scan(body, state, None, length=num_steps)
+    return final, traj
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
+def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = False):
+    """`rollout` over a leading batch axis of worlds and keys ``[B, 2]``, in lockstep."""
+    return jax.vmap(lambda w, k: rollout.__wrapped__(w, params, k, num_steps, record))(worlds, keys)
