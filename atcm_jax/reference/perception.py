@@ -127,19 +127,17 @@ def coincidence_tau_ref(cur, comp):
     """Eq. 8 tau_i for each beam of a kept cluster of `cur` (0 elsewhere), against every valid
     point of the comparison scan `comp` whose cell lies in S_k(t)."""
     N = len(cur["beam_cluster"])
-    comp_cells = [tuple(comp["point_cell"][j]) for j in range(len(comp["valid"]))
-                  if comp["valid"][j]]
+    comp_cells = {tuple(int(v) for v in comp["point_cell"][j]) for j in range(len(comp["valid"]))
+                  if comp["valid"][j]}          # a set: several points in one cell count once
     tau = np.zeros(N, np.int64)
-    for i in range(N):
-        k = cur["beam_cluster"][i]
-        if k < 0:
+    for k in range(len(cur["mask"])):
+        if not cur["mask"][k]:
             continue
         x0, x1, y0, y1 = cur["bbox"][k]
-        best = 0
-        for c in comp_cells:
-            if x0 <= c[0] <= x1 and y0 <= c[1] <= y1:                     # cell in S_k(t)
-                best = max(best, _overlap(cur["point_cell"][i], c))
-        tau[i] = best
+        in_s = [c for c in comp_cells if x0 <= c[0] <= x1 and y0 <= c[1] <= y1]  # in S_k(t)
+        for i in range(N):
+            if cur["beam_cluster"][i] == k:
+                tau[i] = max((_overlap(cur["point_cell"][i], c) for c in in_s), default=0)
     return tau
 
 
