@@ -16,10 +16,10 @@ SCENARIOS = ("static", "dynamic", "mixed")
 
 # (ix0, ix1, iy0, iy1) inclusive cell ranges of the static rectangles
 _STATIC_RECTS = (
-    (4, 6, 3, 5),      # S1: in front of the start, forces the first Morphin call
-    (10, 11, 9, 13),   # S2
-    (13, 16, 4, 5),    # S3
-    (5, 7, 12, 14),    # S4
+    (6, 8, 5, 6),      # S1: across the straight line start -> target
+    (11, 12, 12, 15),  # S2: across it again, further on
+    (14, 17, 5, 6),    # S3: off to the right
+    (4, 6, 13, 15),    # S4: off to the left
 )
 
 START = (1.0, 1.0, np.pi / 4)

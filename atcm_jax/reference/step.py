@@ -1,0 +1,112 @@
+"""Reference closed loop: `atcm_jax.step` written as a plain Python loop over the reference
+stages. No noise or dropout (the JAX rollout with noise_std = dropout = 0 is deterministic too).
+
+`step_ref(world, state, params)` takes and returns a dict state; `rollout_ref` runs an episode.
+A state may also be *forced* from a JAX trajectory (pose, window map, window) to compare one
+step at a time, so that a single near-tie cannot make two whole episodes drift apart.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .decision import morphin_ref, predict_ref, update_perceived_ref, update_window_ref
+from .motion import dynamic_distance_ref, static_distance_ref, steer_ref, unicycle_ref
+from .perception import DYNAMIC_REF, NEW_REF, classify_ref, cluster_scan_ref
+from .scan import scan_ref
+
+CONTINUE, WAIT, MORPHIN, BLOCKED = 0, 1, 2, 3
+RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
+
+
+def init_state_ref(world, params) -> dict:
+    start = np.asarray(world.start, np.float32).astype(float)
+    return dict(t=0.0, step=0, pose=start, done=False, outcome=RUNNING,
+                perceived=np.zeros(np.asarray(world.occupancy).shape, bool),
+                window_center=start[:2].copy(), sub_target=start[:2].copy(), history=[])
+
+
+def step_ref(world, state: dict, params, contact_samples: int = 201):
+    """One ATCM step (see atcm_jax.step.step). Returns (new state, record dict)."""
+    if state["done"]:
+        return state, dict(active=False)
+    origin = np.asarray(world.origin, np.float32).astype(float)
+    r = float(np.float32(world.resolution))
+    goal = np.asarray(world.goal, np.float32).astype(float)
+    pose, t = np.asarray(state["pose"], float), float(state["t"])
+    ranges, hits = scan_ref(world, pose, t, params)
+    cur = cluster_scan_ref(ranges, pose, origin, r, params)
+    lag = int(round(float(params.T) / float(params.dt)))
+    hist = state["history"]
+    prev = hist[-lag] if len(hist) >= lag else None
+    perc = classify_ref(cur, prev, prev is not None, params)
+    snap = dict(cur, velocity=perc["velocity"], dynamic=perc["label"] == DYNAMIC_REF)
+    history = (hist + [snap])[-params.history_len:]
+
+    beam_label = np.where(cur["beam_cluster"] >= 0,
+                          perc["label"][np.clip(cur["beam_cluster"], 0, None)],
+                          np.where(cur["valid"], NEW_REF, -1))
+    perceived = update_perceived_ref(state["perceived"], pose, ranges, beam_label, origin, r,
+                                     params)
+    center, target, new_window = update_window_ref(
+        state["window_center"], state["sub_target"], pose, goal, perceived, origin, r, params,
+        force=state["step"] == 0)
+    center, target = np.asarray(center, float), np.asarray(target, float)
+
+    pred = predict_ref(pose, target, cur["center"], cur["radius"], perc["velocity"],
+                       perc["label"], cur["mask"], params)
+    action = pred["step_action"]
+    heading_target = math.atan2(target[1] - pose[1], target[0] - pose[0])
+    heading = heading_target
+    arc = -1
+    if action == MORPHIN:
+        k = pred["step_index"]
+        dyn = cur["mask"] & (perc["label"] == DYNAMIC_REF)
+        m = morphin_ref(pose, cur["center"][k], target, perceived, origin, r, cur["center"],
+                        cur["radius"], perc["velocity"], dyn, params,
+                        max_dynamic=params.max_dynamic)
+        if m["blocked"]:
+            action = BLOCKED
+        else:
+            heading, arc = m["steer_heading"], m["best"]
+    dist_target = math.hypot(target[0] - pose[0], target[1] - pose[1])
+    at_goal = bool(np.all(np.asarray(target, np.float32) == np.asarray(goal, np.float32)))
+    v_max, dt = float(params.v_max), float(params.dt)
+    speed = min(v_max, dist_target / dt) if at_goal else v_max
+    if action in (WAIT, BLOCKED):
+        speed = 0.0
+    if dist_target <= 1e-6:
+        heading = pose[2]
+    v, omega = steer_ref(pose, heading, speed, params)
+    new_pose = unicycle_ref(pose, v, omega, dt)
+
+    R = float(params.robot_radius)
+    d_static = static_distance_ref(world.occupancy, origin, r, pose[:2], new_pose[:2],
+                                   samples=contact_samples)
+    d_dyn = float(np.min(dynamic_distance_ref(world, pose[:2], new_pose[:2], t, t + dt,
+                                              samples=contact_samples)))
+    collided = d_static <= R or d_dyn <= R
+    reached = math.hypot(new_pose[0] - goal[0], new_pose[1] - goal[1]) <= float(params.goal_tol)
+    timeout = state["step"] + 1 >= int(params.max_steps)
+    outcome = COLLISION if collided else SUCCESS if reached else TIMEOUT if timeout else RUNNING
+    new = dict(t=t + dt, step=state["step"] + 1, pose=new_pose, done=outcome != RUNNING,
+               outcome=outcome, perceived=perceived, window_center=center, sub_target=target,
+               history=history)
+    rec = dict(active=True, t=t, pose=pose, new_pose=new_pose, sub_target=target,
+               window_center=center, new_window=bool(new_window),
+               scenario=int(pred["step_scenario"]), action=int(action),
+               threat=int(pred["step_index"]), arc=int(arc), label=perc["label"],
+               mask=cur["mask"], center=cur["center"], perceived=perceived, outcome=outcome,
+               d_static=d_static, d_dyn=d_dyn)
+    return new, rec
+
+
+def rollout_ref(world, params, num_steps: int):
+    """Free-running reference episode: list of step records (inactive ones after the end)."""
+    state = init_state_ref(world, params)
+    recs = []
+    for _ in range(num_steps):
+        state, rec = step_ref(world, state, params)
+        recs.append(rec)
+    return state, recs
