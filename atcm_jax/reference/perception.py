@@ -27,7 +27,7 @@ __all__ = ["cluster_scan_ref", "coincidence_tau_ref", "coincidence_ref", "spatia
            "CELL_NUDGE_REF", "TIE_TOL", "STATIC_REF", "NEW_REF", "DYNAMIC_REF", "NONE_REF"]
 
 CELL_NUDGE_REF = 1e-2     # Eq. 2 evaluated this many cells beyond the hit along the beam
-TIE_TOL = 1e-4            # relative distance to a decision boundary reported as a tie
+TIE_TOL = 1e-5            # (relative) distance to a decision boundary reported as a tie
 CELL_TIE_TOL = 1e-5       # distance (cells) of a point to a cell face reported as a tie
 STATIC_REF, NEW_REF, DYNAMIC_REF, NONE_REF = 0, 1, 2, -1
 
