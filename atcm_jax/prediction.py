@@ -59,7 +59,6 @@ from __future__ import annotations
 import chex
 import jax.numpy as jnp
 
-from .geometry import wrap_angle
 
 __all__ = ["Prediction", "predict", "time_to_collision", "STATIC", "NEW", "DYNAMIC",
            "CONTINUE", "WAIT", "MORPHIN", "BLOCKED", "ACTION_NAMES", "SCENARIO_NAMES",
@@ -214,11 +213,11 @@ def predict(pose, sub_target, center, radius, velocity, label, mask, params, *,
     clears = in_play & ~same_time & (hi_o < lo_r)
     after = in_play & ~same_time & (lo_o > hi_r)
 
-    psi_r = jnp.arctan2(u_r[1], u_r[0])
-    dpsi = jnp.abs(wrap_angle(jnp.arctan2(u_o[:, 1], u_o[:, 0]) - psi_r))
-    tol = jnp.deg2rad(jnp.asarray(params.head_on_deg, f32))
-    head_on = dpsi > jnp.pi - tol
-    same_dir = dpsi < tol
+    # heading bands by cos(dpsi) = u_R . u_o (no atan2: ~20 ns an element on XLA's CPU)
+    cos_tol = jnp.cos(jnp.deg2rad(jnp.asarray(params.head_on_deg, f32)))
+    cos_d = _dot(u_o, u_r[None, :])
+    head_on = cos_d < -cos_tol                          # dpsi > 180 deg - head_on
+    same_dir = cos_d > cos_tol                          # dpsi < head_on
     band_cross = ~head_on & ~same_dir
 
     sc = jnp.zeros_like(label, dtype=jnp.int32)
