@@ -1,28 +1,30 @@
 """Morphin arcs and their evaluation, Eq. 16 (SPEC §7, paper §4).
 
-Arcs. The centre line runs from the robot to the centre of the threatening obstacle, direction
-``phi0`` (the robot's heading if the two coincide). Arc ``j = -m..m`` has curvature
-``kappa_j = kappa_max j / m``, ``kappa_max = kappa_max_factor / (rw r)``, starts at the robot
-tangent to the centre line, and its point at arc length ``s`` is (closed form, ``sinc`` so
-that ``kappa = 0`` is the straight line)::
+Arcs. The centre line runs from the robot to the centre of the threatening obstacle, unit
+direction ``e0`` at angle ``phi0`` (the robot's heading if the two coincide). Arc ``j = -m..m``
+has curvature ``kappa_j = kappa_max j / m``, ``kappa_max = kappa_max_factor / (rw r)``, starts at
+the robot tangent to the centre line, and its point at arc length ``s`` is (closed form,
+``sinc`` so that ``kappa = 0`` is the straight line)::
 
     p(s) = p_R + s sinc(kappa s / 2) (cos(phi0 + kappa s / 2), sin(phi0 + kappa s / 2))
 
-(``|p(s) - p_R| = s sinc(kappa s / 2)``, the chord). The window circle is centred at the
+(``|p(s) - p_R| = s sinc(kappa s / 2)`` is the chord). The window circle is centred at the
 **robot** (SPEC §8: "a circular window of radius rw around the robot"; it is also the circle
-that clustering uses). Why not the rolling-window centre: the robot may be up to ``rw r / 2``
-off it, and then an arc of curvature ``2 / (rw r)`` (a circle of diameter ``rw r``) can lie
-wholly inside the window and never leave it. From the robot, every arc with
-``|kappa| rw r / 2 <= 1`` leaves the circle at ``s_end = (2 / |kappa|) asin(|kappa| rw r / 2)``
-(``rw r`` for ``kappa = 0``); an arc too curved to reach the circle (``kappa_max_factor > 2``)
-ends at its farthest point from the robot, the half circle ``s_end = pi / |kappa|``.
-The ``S`` samples are at ``s_i = s_end (i + 1) / S``, ``i = 0..S-1`` (the robot's own position
-is not a sample: it would block every arc whenever the robot stands close to a wall).
+clustering uses). Why not the rolling-window centre: the robot may be up to ``rw r / 2`` off
+it, and then an arc of curvature ``2 / (rw r)`` (a circle of diameter ``rw r``) can lie wholly
+inside the window and never leave it. From the robot, an arc with ``|kappa| rw r / 2 <= 1``
+leaves the circle at ``s_end = (2 / |kappa|) asin(|kappa| rw r / 2)`` (``rw r`` for
+``kappa = 0``); an arc too curved to reach it (``kappa_max_factor > 2``) ends at its farthest
+point from the robot, the half circle ``s_end = pi / |kappa|``. The ``S`` samples are at
+``s_i = s_end (i + 1) / S``, ``i = 0..S-1`` (the robot's own position is not a sample: it would
+block every arc whenever the robot stands close to a wall). In units of ``rho = rw r`` the
+arcs depend on the parameters only, so they are computed once (`unit_arcs`) and each robot
+only rotates them onto its centre line: no trigonometry per robot.
 
 Eq. 16, in cells (``r`` the resolution):
 
 * ``y_j = +inf`` if a sample is within ``R + margin`` of an occupied cell of the perceived grid
-  (exact point-to-closed-square distance through `window.near_occupied`; outside the map is
+  (exact point-to-closed-square distance, `window.near_occupied`; outside the map is
   occupied), or within ``R_s`` of a dynamic obstacle's predicted position ``Z + v t_i`` at
   ``t_i = s_i / v_max``; only the `max_dynamic` dynamic obstacles nearest the robot (by
   ``|Z - p_R| - R_s``) are checked, all of them when there are no more;
@@ -30,34 +32,38 @@ Eq. 16, in cells (``r`` the resolution):
   (radians), ``dL`` = mean over samples of the distance (cells) from the sample's cell centre
   (Eq. 2) to the sub-target, and ``W`` = number of free -> occupied steps in the sequence of
   cells that the straight segment from the arc's end to the sub-target passes through (exact
-  traversal: for every grid line crossed at ``0 < t < 1`` the cell before and after; at an
-  exact grid corner the diagonal pair; cells outside the map are occupied).
+  traversal, `segment_entries`; cells outside the map are occupied).
 
 Selection: hard arg-min of ``y`` (ties to the lower ``j``, i.e. the right-hand arc), with
 ``blocked`` when every ``y`` is infinite. Steering: ``heading_j`` = direction from the robot to
 the arc's first sample, ``phi0 + kappa_j s_0 / 2``; the controller turns toward it within
 ``omega_max`` and re-plans every step. `morphin_soft` is the differentiable relaxation.
+
+Layout: per-sample arrays are ``[S, A]`` (samples major) and reduced over the major axis; on
+XLA's CPU backend a reduction over a short minor axis is several times slower.
 """
 from __future__ import annotations
 
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .window import near_occupied, neighbourhood_codes
+from .window import near_occupied_xy, neighbourhood_codes, table_dot
 
-__all__ = ["Morphin", "morphin", "morphin_soft", "arc_geometry", "arc_costs_terms",
-           "segment_entries"]
+__all__ = ["Morphin", "morphin", "morphin_soft", "unit_arcs", "arc_samples",
+           "arc_terms", "segment_entries"]
 
 
 @chex.dataclass(frozen=True)
 class Morphin:
     """Evaluation of the ``A = 2m + 1`` arcs (index ``j + m``).
 
-    kappa, length (P, cells), turning (M, rad), dist (dL, cells), entries (W), cost (y, +inf
-    where blocked), heading (rad): ``[A]``; arc_blocked: bool ``[A]``; samples: ``[A, S, 2]``.
+    kappa (1/m), length (P, cells), turning (M, rad), dist (dL, cells), entries (W, int32),
+    cost (y, +inf where blocked), heading (rad): ``[A]``; arc_blocked: bool ``[A]``;
+    samples: ``[S, A, 2]`` world positions.
     best: int32 index of the chosen arc; blocked: bool, every arc infinite;
-    steer_heading, steer_kappa: of the chosen arc (the centre line, kappa 0, when blocked).
+    steer_heading (rad), steer_kappa (1/m): of the chosen arc (centre line, 0 when blocked).
     """
 
     kappa: chex.Array
@@ -86,130 +92,172 @@ def _asin_over_x(x):
     return jnp.where(small, 1.0 + x * x / 6.0, jnp.arcsin(xs) / xs)
 
 
-def arc_geometry(pose, obstacle_center, r, params):
-    """Arcs of SPEC §7. pose ``[3]``, obstacle_center ``[2]``, r resolution.
+def unit_arcs(params):
+    """The arcs in the centre-line frame, lengths in units of ``rho = rw r`` (SPEC §7).
 
-    Returns ``(phi0, kappa [A], s_end [A], samples [A, S, 2], s_i [A, S])``.
+    Returns ``(k [A], s_end [A], a [S, A], b [S, A], s [S, A], off [A])``: ``k = kappa rho``,
+    ``s_end`` and ``s`` (arc lengths of the end and of the samples) over ``rho``, the samples
+    ``(a, b)`` along / left of the centre line over ``rho``, and the heading offset of the
+    first sample ``kappa s_0 / 2`` (rad). Depends on the parameters only.
     """
     f32 = jnp.float32
-    pose = jnp.asarray(pose, f32)
     m, S = params.n_arcs_half, params.arc_samples
-    rho = params.rw * jnp.asarray(r, f32)                       # window radius (m)
-    d = jnp.asarray(obstacle_center, f32) - pose[:2]
-    far = d[0] * d[0] + d[1] * d[1] > 1e-12
-    phi0 = jnp.where(far, jnp.arctan2(jnp.where(far, d[1], 0.0), jnp.where(far, d[0], 1.0)),
-                     pose[2])
-    kappa_max = params.kappa_max_factor / rho
-    kappa = kappa_max * (jnp.arange(-m, m + 1, dtype=f32) / m)  # [A]
-    x = jnp.abs(kappa) * rho / 2
-    s_end = jnp.where(x <= 1.0, rho * _asin_over_x(jnp.minimum(x, 1.0)),
-                      jnp.pi / jnp.maximum(jnp.abs(kappa), 1e-30))
-    s_i = s_end[:, None] * (jnp.arange(1, S + 1, dtype=f32) / S)[None, :]   # [A, S]
-    half = kappa[:, None] * s_i / 2
-    chord = s_i * _sinc(half)
-    ang = phi0 + half
-    samples = pose[:2] + jnp.stack([chord * jnp.cos(ang), chord * jnp.sin(ang)], -1)
-    return phi0, kappa, s_end, samples, s_i
+    k = jnp.asarray(params.kappa_max_factor, f32) * jnp.asarray(np.arange(-m, m + 1) / m, f32)
+    x = jnp.abs(k) / 2
+    s_end = jnp.where(x <= 1.0, _asin_over_x(jnp.minimum(x, 1.0)),
+                      jnp.pi / jnp.maximum(jnp.abs(k), 1e-30))
+    frac = jnp.asarray(np.arange(1, S + 1) / S, f32)[:, None]
+    s = frac * s_end[None, :]                                   # [S, A]
+    half = k[None, :] * s / 2
+    chord = s * _sinc(half)
+    return k, s_end, chord * jnp.cos(half), chord * jnp.sin(half), s, k * s[0] / 2
 
 
-def segment_entries(start, end, grid, origin, r):
-    """W of Eq. 16: free -> occupied steps along the segment ``start -> end``.
+def _arc_frame(pose, obstacle_center):
+    """Unit centre-line direction ``(ex, ey)`` and its angle phi0 (heading if degenerate)."""
+    d = jnp.asarray(obstacle_center, jnp.float32) - pose[:2]
+    n2 = d[0] * d[0] + d[1] * d[1]
+    far = n2 > 1e-12
+    inv = jax.lax.rsqrt(jnp.where(far, n2, 1.0))
+    ex = jnp.where(far, d[0] * inv, jnp.cos(pose[2]))
+    ey = jnp.where(far, d[1] * inv, jnp.sin(pose[2]))
+    return ex, ey, jnp.arctan2(ey, ex)
 
-    start, end: ``[..., 2]`` world; grid: bool ``[H, W]``. Returns int32 ``[...]``.
-    Every grid line ``u = a`` (``a = 0..W``) and ``v = b`` (``b = 0..H``) is tested once (a
-    step into an occupied cell needs a free cell before it, so lines outside the map never
-    count); at a crossing ``0 < t < 1`` the cells just before and after are looked up. At an
-    exact corner (both lines at the same ``t``) the ``v`` crossing is skipped and the ``u``
-    crossing compares the diagonal pair.
+
+def _arcs(pose, obstacle_center, r, params):
+    """Everything of the arcs for one robot through one `table_dot` (see there why).
+
+    Returns ``phi0, sx [S, A], sy [S, A], t [S, A] (s_i / v_max), P [A] (cells),
+    M [A] (rad), offset [A] (rad), kappa [A] (1/m)``.
+    """
+    pose = jnp.asarray(pose, jnp.float32)
+    r = jnp.asarray(r, jnp.float32)
+    S, A = params.arc_samples, 2 * params.n_arcs_half + 1
+    k, s_end, a, b, s, off = unit_arcs(params)
+    z_sa, z_a = jnp.zeros((S * A,)), jnp.zeros((A,))
+    a, b, s = a.reshape(-1), b.reshape(-1), s.reshape(-1)
+    table = jnp.stack([                                          # rows x columns (blocks)
+        jnp.concatenate([a, z_sa, z_sa, z_a, z_a, z_a, z_a]),
+        jnp.concatenate([-b, z_sa, z_sa, z_a, z_a, z_a, z_a]),
+        jnp.concatenate([z_sa, a, z_sa, z_a, z_a, z_a, z_a]),
+        jnp.concatenate([z_sa, b, z_sa, z_a, z_a, z_a, z_a]),
+        jnp.concatenate([z_sa, z_sa, s, z_a, z_a, z_a, z_a]),
+        jnp.concatenate([z_sa, z_sa, z_sa, s_end, z_a, z_a, z_a]),
+        jnp.concatenate([z_sa, z_sa, z_sa, z_a, jnp.abs(k) * s_end, off, z_a]),
+        jnp.concatenate([z_sa, z_sa, z_sa, z_a, z_a, z_a, k])])
+    ex, ey, phi0 = _arc_frame(pose, obstacle_center)
+    rho = params.rw * r
+    vec = jnp.stack([rho * ex, rho * ey, rho * ey, rho * ex, rho / params.v_max, rho / r,
+                     jnp.ones_like(rho), 1.0 / rho])
+    out = table_dot(vec, table)
+    n = S * A
+    sx = pose[0] + out[:n].reshape(S, A)
+    sy = pose[1] + out[n:2 * n].reshape(S, A)
+    t = out[2 * n:3 * n].reshape(S, A)
+    length, turning, offset, kappa = (out[3 * n + i * A:3 * n + (i + 1) * A] for i in range(4))
+    return phi0, sx, sy, t, length, turning, offset, kappa
+
+
+def arc_samples(pose, obstacle_center, r, params):
+    """Samples of every arc in the world: ``(phi0, sx [S, A], sy [S, A])``."""
+    phi0, sx, sy = _arcs(pose, obstacle_center, r, params)[:3]
+    return phi0, sx, sy
+
+
+def segment_entries(x0, y0, end, grid, origin, r, *, max_lines: int | None = None):
+    """W of Eq. 16: free -> occupied steps along the segments ``(x0, y0) -> end``.
+
+    x0, y0: ``[...]`` world starts; end ``[2]`` the common end; grid bool ``[H, W]``. Returns
+    int32 ``[...]``. At every crossing ``0 < t < 1`` of a grid line the cells just before and
+    after it are compared (one look-up of a pair table); each pair of consecutive cells of the
+    traversal is one crossing, so this counts the steps of the cell sequence. Lines outside
+    the map never count (a step into an occupied cell needs a free cell before it). Only the
+    `max_lines` lines per axis from the segment's lower end are tested (default: all
+    ``W + 1`` / ``H + 1``); at an exact grid corner (measure zero) the cells on the
+    non-negative side of both lines are used.
     """
     f32 = jnp.float32
-    g = jnp.pad(jnp.asarray(grid, bool), 1, constant_values=True)
+    g = jnp.pad(jnp.asarray(grid, bool), 1, constant_values=True)       # [H+2, W+2]
     hp, wp = g.shape
-    flat = g.reshape(-1)
+
+    def entry_table(lo, hi):
+        # bit 0: free -> occupied moving up the index (lo -> hi), bit 1: moving down
+        return ((~lo & hi).astype(jnp.int32) | ((lo & ~hi).astype(jnp.int32) << 1)).reshape(-1)
+
+    tab_u = entry_table(g[:, :-1], g[:, 1:])             # [H+2, W+1]: u-line a, row
+    tab_v = entry_table(g[:-1, :], g[1:, :])             # [H+1, W+2]: v-line b, column
     org = jnp.asarray(origin, f32)
-    u0 = (start[..., 0] - org[0]) / r + 0.5
-    v0 = (start[..., 1] - org[1]) / r + 0.5
-    du = (end[..., 0] - org[0]) / r + 0.5 - u0
-    dv = (end[..., 1] - org[1]) / r + 0.5 - v0
-
-    def occ(ix, iy):
-        ix = jnp.clip(ix + 1, 0, wp - 1)
-        iy = jnp.clip(iy + 1, 0, hp - 1)
-        return flat[iy * wp + ix]
-
-    def before_after(b, db):
-        """Cell index along the other axis just before / after, b at the crossing."""
-        fb = jnp.floor(b)
-        on = b == fb
-        before = jnp.where(on & (db > 0), fb - 1, fb)
-        after = jnp.where(on & (db < 0), fb - 1, fb)
-        return before.astype(jnp.int32), after.astype(jnp.int32)
-
+    u0 = (x0 - org[0]) / r + 0.5
+    v0 = (y0 - org[1]) / r + 0.5
+    du = (end[0] - org[0]) / r + 0.5 - u0
+    dv = (end[1] - org[1]) / r + 0.5 - v0
     count = jnp.zeros(u0.shape, jnp.int32)
-    for along_u, n_lines in ((True, wp - 1), (False, hp - 1)):
+    for along_u in (True, False):
         a0, da, b0, db = (u0, du, v0, dv) if along_u else (v0, dv, u0, du)
+        n_all = (wp - 1) if along_u else (hp - 1)                  # lines 0..W (or 0..H)
+        n = n_all if max_lines is None else min(max_lines, n_all)
+        if n < n_all:                                              # a window of the lines
+            first = jnp.clip(jnp.floor(jnp.minimum(a0, a0 + da)) + 1, 0, n_all - n)
+        else:
+            first = 0.0
         inv = 1.0 / jnp.where(da == 0, 1.0, da)
-        for a in range(n_lines):                   # lines 0..W (or 0..H)
-            t = (a - a0) * inv
+        shift = jnp.where(da > 0, 0, 1)
+        b_max = (hp if along_u else wp) - 1
+        for k in range(n):
+            line = first + k
+            t = (line - a0) * inv
             ok = (da != 0) & (t > 0) & (t < 1)
-            b = b0 + t * db
-            bb, ba = before_after(b, db)
-            if not along_u:
-                ok = ok & (b != jnp.floor(b))      # corner: counted by the u crossing
-            ia_b = jnp.where(da > 0, a - 1, a)
-            ia_a = jnp.where(da > 0, a, a - 1)
-            if along_u:
-                step = ~occ(ia_b, bb) & occ(ia_a, ba)
-            else:
-                step = ~occ(bb, ia_b) & occ(ba, ia_a)
-            count = count + (ok & step).astype(jnp.int32)
+            ib = jnp.clip(jnp.floor(b0 + t * db).astype(jnp.int32) + 1, 0, b_max)
+            il = jnp.asarray(line).astype(jnp.int32)
+            e = tab_u[ib * (wp - 1) + il] if along_u else tab_v[il * wp + ib]
+            count = count + (ok & (((e >> shift) & 1) == 1)).astype(jnp.int32)
     return count
 
 
-def arc_costs_terms(pose, obstacle_center, sub_target, perceived, origin, r,
-                    obs_center, obs_radius, obs_velocity, obs_dynamic, params, *,
-                    codes=None, reach: int = 1, max_dynamic: int = 8):
-    """Terms of Eq. 16 for every arc: ``(geometry, P, M, dL, W, arc_blocked)``.
+def arc_terms(pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
+              obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
+              max_dynamic: int = 4):
+    """Terms of Eq. 16 for every arc (see `morphin` for the arguments).
 
-    See `morphin` for the arguments; geometry is `arc_geometry`'s tuple.
+    Returns ``(phi0, sx [S, A], sy [S, A], P [A], M [A], dL [A], W [A], blocked [A],
+    offset [A], kappa [A])``.
     """
     f32 = jnp.float32
     r = jnp.asarray(r, f32)
     origin = jnp.asarray(origin, f32)
     pose = jnp.asarray(pose, f32)
-    sub_target = jnp.asarray(sub_target, f32)
-    phi0, kappa, s_end, samples, s_i = arc_geometry(pose, obstacle_center, r, params)
+    goal = jnp.asarray(sub_target, f32)
+    phi0, sx, sy, t_i, length, turning, offset, kappa = _arcs(pose, obstacle_center, r,
+                                                              params)
     if codes is None:
         codes = neighbourhood_codes(perceived, reach)
 
-    length = s_end / r                                               # P (cells)
-    turning = jnp.abs(kappa) * s_end                                 # M (rad)
-    cells = jnp.floor((samples - origin) / r + 0.5)                  # Eq. 2
-    dc = origin + cells * r - sub_target
-    dist = jnp.mean(jnp.sqrt(jnp.sum(dc * dc, -1)), -1) / r          # dL (cells)
-    entries = segment_entries(samples[:, -1], sub_target, perceived, origin, r)   # W
+    # dL: sample cells (Eq. 2) to the sub-target, in cells
+    dcx = jnp.floor((sx - origin[0]) / r + 0.5) + (origin[0] - goal[0]) / r
+    dcy = jnp.floor((sy - origin[1]) / r + 0.5) + (origin[1] - goal[1]) / r
+    dist = jnp.mean(jnp.sqrt(dcx * dcx + dcy * dcy), 0)
+    # W: the rolling window keeps the sub-target within 1.5 rho of the robot
+    entries = segment_entries(sx[-1], sy[-1], goal, perceived, origin, r,
+                              max_lines=int(np.ceil(2.5 * params.rw)) + 3)
 
     # Eq. 16 infinities: perceived cells within R + margin ...
-    hit = near_occupied(samples, codes, origin, r, params.robot_radius + params.margin, reach)
-    blocked = jnp.any(hit, -1)
-    # ... or a dynamic obstacle within R_s at the time the robot gets there at v_max
+    hit = near_occupied_xy(sx, sy, codes, origin, r, params.robot_radius + params.margin,
+                           reach)
+    # ... or a dynamic obstacle within R_s when the robot gets there at v_max
     oc = jnp.asarray(obs_center, f32)
-    K = oc.shape[0]
+    ov = jnp.asarray(obs_velocity, f32)
     safety = params.robot_radius + jnp.asarray(obs_radius, f32) + params.margin
     dyn = jnp.asarray(obs_dynamic, bool)
-    if K > max_dynamic:
+    if oc.shape[0] > max_dynamic:
         gap = jnp.sqrt(jnp.sum((oc - pose[:2]) ** 2, -1)) - safety
         _, sel = jax.lax.top_k(jnp.where(dyn, -gap, -jnp.inf), max_dynamic)
-        dyn_sel = dyn[sel]
-        oc, ov, safety = oc[sel], jnp.asarray(obs_velocity, f32)[sel], safety[sel]
-    else:
-        dyn_sel, ov = dyn, jnp.asarray(obs_velocity, f32)
-    t_i = s_i / params.v_max                                         # [A, S]
-    for k in range(oc.shape[0]):
-        q = samples - (oc[k] + ov[k] * t_i[..., None])
-        near = jnp.sum(q * q, -1) <= safety[k] ** 2
-        blocked = blocked | (dyn_sel[k] & jnp.any(near, -1))
-    return (phi0, kappa, s_end, samples, s_i), length, turning, dist, entries, blocked
+        oc, ov, safety, dyn = oc[sel], ov[sel], safety[sel], dyn[sel]
+    for j in range(oc.shape[0]):
+        qx = sx - (oc[j, 0] + ov[j, 0] * t_i)
+        qy = sy - (oc[j, 1] + ov[j, 1] * t_i)
+        hit = hit | (dyn[j] & (qx * qx + qy * qy <= safety[j] * safety[j]))
+    blocked = jnp.any(hit, 0)
+    return phi0, sx, sy, length, turning, dist, entries, blocked, offset, kappa
 
 
 def _weighted(params, length, turning, dist, entries):
@@ -219,51 +267,49 @@ def _weighted(params, length, turning, dist, entries):
 
 def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
             obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
-            max_dynamic: int = 8) -> Morphin:
+            max_dynamic: int = 4) -> Morphin:
     """Hard Morphin (SPEC §7, Eq. 16) for one robot.
 
     pose ``[3]``; obstacle_center ``[2]``: the threatening obstacle (centre line);
     sub_target ``[2]``; perceived bool ``[H, W]`` (the window map: the only grid the robot
     plans on); origin ``[2]``, r: the grid's; obs_center ``[K, 2]``, obs_radius ``[K]``,
-    obs_velocity ``[K, 2]``: all obstacles of this step; obs_dynamic bool ``[K]``: which are
+    obs_velocity ``[K, 2]``: the obstacles of this step; obs_dynamic bool ``[K]``: which are
     tracked dynamic obstacles (label DYNAMIC and mask). codes: optional precomputed
     `window.neighbourhood_codes(perceived, reach)`; reach: see `window`; max_dynamic: how many
-    dynamic obstacles (nearest first) are checked against the arcs.
+    dynamic obstacles (nearest first) are checked against the arcs (each costs as much as
+    the grid check).
     """
-    geo, length, turning, dist, entries, arc_blocked = arc_costs_terms(
+    phi0, sx, sy, length, turning, dist, entries, arc_blocked, offset, kappa = arc_terms(
         pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
         obs_velocity, obs_dynamic, params, codes=codes, reach=reach, max_dynamic=max_dynamic)
-    phi0, kappa, s_end, samples, s_i = geo
     cost = jnp.where(arc_blocked, jnp.inf, _weighted(params, length, turning, dist, entries))
-    heading = phi0 + kappa * s_i[:, 0] / 2                    # direction to the first sample
+    heading = phi0 + offset                                   # direction to the first sample
     best = jnp.argmin(cost).astype(jnp.int32)
     blocked = jnp.all(arc_blocked)
     return Morphin(kappa=kappa, length=length, turning=turning, dist=dist, entries=entries,
-                   cost=cost, heading=heading, arc_blocked=arc_blocked, samples=samples,
-                   best=best, blocked=blocked,
+                   cost=cost, heading=heading, arc_blocked=arc_blocked,
+                   samples=jnp.stack([sx, sy], -1), best=best, blocked=blocked,
                    steer_heading=jnp.where(blocked, phi0, heading[best]),
                    steer_kappa=jnp.where(blocked, 0.0, kappa[best]))
 
 
 def morphin_soft(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
                  obs_radius, obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
-                 max_dynamic: int = 8):
+                 max_dynamic: int = 4):
     """Differentiable Morphin (SPEC §7): soft-min over arcs at temperature ``params.tau``.
 
     Same arguments as `morphin`. Blocked arcs cost ``params.inf_penalty`` instead of +inf;
     ``weights = softmax(-y / tau)``. Returns ``(weights [A], heading, kappa, soft_cost)``:
-    the weighted heading (as an offset from the centre line, so no angle wraps), the weighted
-    curvature and ``-tau logsumexp(-y / tau)``. Differentiable in eps1..eps4 and tau (the
-    geometry terms do not depend on them); as ``tau -> 0`` it tends to the hard arg-min.
+    the weighted heading (weighted offsets from the centre line, so no angle wraps), the
+    weighted curvature and ``-tau logsumexp(-y / tau)``. Differentiable in eps1..eps4 and tau
+    (the geometric terms do not depend on them); as ``tau -> 0`` it tends to the hard arg-min.
     """
-    geo, length, turning, dist, entries, arc_blocked = arc_costs_terms(
+    phi0, sx, sy, length, turning, dist, entries, arc_blocked, offset, kappa = arc_terms(
         pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
         obs_velocity, obs_dynamic, params, codes=codes, reach=reach, max_dynamic=max_dynamic)
-    phi0, kappa, s_end, samples, s_i = geo
     y = jnp.where(arc_blocked, params.inf_penalty,
                   _weighted(params, length, turning, dist, entries))
     z = -y / params.tau
     weights = jax.nn.softmax(z)
-    offset = kappa * s_i[:, 0] / 2
-    heading = phi0 + jnp.sum(weights * offset)
-    return weights, heading, jnp.sum(weights * kappa), -params.tau * jax.nn.logsumexp(z)
+    return (weights, phi0 + jnp.sum(weights * offset), jnp.sum(weights * kappa),
+            -params.tau * jax.nn.logsumexp(z))

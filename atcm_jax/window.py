@@ -12,19 +12,28 @@ point-to-closed-square distance to each set bit. This is exact whenever the clea
 most `reach` cells (default 1: ``R + margin <= r``; the defaults give 0.3 m vs 0.5 m); with a
 larger clearance, cells farther away than `reach` are not seen.
 
-**Perceived map update** (`update_perceived`): cells that beams pass through are cleared first
-(if ``params.clearing``), then the cells of this scan's STATIC / NEW points are marked, so a
-cell hit by one beam and crossed by another stays occupied. Details in its docstring.
+**Perceived map update** (`update_perceived`): cells that beams cross are cleared first (if
+``params.clearing``; per cell, by the beam aimed at its centre), then the cells of this scan's
+STATIC / NEW points are marked, so a cell hit by one beam and crossed by another stays
+occupied. Details in its docstring.
+
+Speed notes (XLA's CPU backend, measured): atan2 costs ~20 ns an element and sin / cos ~5 ns,
+so they are replaced by a polynomial (`fast_atan2`) or by rotations of constant tables
+(`table_dot`); a float remainder (`jnp.mod`) and integer division do not vectorise; a
+scatter costs ~10 ns an index.
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .geometry import beam_angles, beam_to_world, world_to_cell
+from .geometry import beam_angles, world_to_cell
 from .prediction import NEW, STATIC
 from .scan import DIR_EPS
 
-__all__ = ["neighbourhood_codes", "near_occupied", "update_perceived", "sub_target",
+__all__ = ["neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2", "beam_directions",
+           "table_dot", "update_perceived", "sub_target",
            "update_window", "MARK_NUDGE", "CLEAR_TOL"]
 
 #: a beam's point is taken this many cells beyond its range before Eq. 2, so that a point on
@@ -72,10 +81,16 @@ def near_occupied(points, codes, origin, r, clearance, reach: int = 1):
     points: ``[..., 2]`` world; codes: from `neighbourhood_codes(grid, reach)`; origin ``[2]``;
     r: resolution. Exact for ``clearance <= reach * r`` (module doc). Returns bool ``[...]``.
     """
+    points = jnp.asarray(points)
+    return near_occupied_xy(points[..., 0], points[..., 1], codes, origin, r, clearance, reach)
+
+
+def near_occupied_xy(x, y, codes, origin, r, clearance, reach: int = 1):
+    """`near_occupied` with the coordinates as two arrays ``x, y: [...]``."""
     _max_reach_check(reach)
     hp, wp = codes.shape
-    u = (points[..., 0] - origin[0]) / r + 0.5
-    v = (points[..., 1] - origin[1]) / r + 0.5
+    u = (x - origin[0]) / r + 0.5
+    v = (y - origin[1]) / r + 0.5
     fu, fv = jnp.floor(u), jnp.floor(v)
     ix = jnp.clip(fu.astype(jnp.int32) + 1, 0, wp - 1)
     iy = jnp.clip(fv.astype(jnp.int32) + 1, 0, hp - 1)
@@ -83,15 +98,111 @@ def near_occupied(points, codes, origin, r, clearance, reach: int = 1):
     au, av = u - fu, v - fv                                # position inside the cell, [0, 1)
     c2 = (clearance / r) ** 2
     n = 2 * reach + 1
-    hit = jnp.zeros(u.shape, bool)
+    hit = (code >> (reach * n + reach)) & 1 == 1          # own cell: distance 0
     for dy in range(-reach, reach + 1):
-        ey = jnp.maximum(jnp.maximum(dy - av, 0.0), av - (dy + 1))   # to the closed square
+        # distance along y to the closed square at row offset dy (0 for dy = 0)
+        ey = av - (dy + 1) if dy < 0 else (dy - av if dy > 0 else None)
         for dx in range(-reach, reach + 1):
-            ex = jnp.maximum(jnp.maximum(dx - au, 0.0), au - (dx + 1))
+            if dx == 0 and dy == 0:
+                continue
+            ex = au - (dx + 1) if dx < 0 else (dx - au if dx > 0 else None)
+            d2 = (ex * ex if ex is not None else 0.0) + (ey * ey if ey is not None else 0.0)
             bit = (dy + reach) * n + (dx + reach)
-            occ = ((code >> bit) & 1) == 1
-            hit = hit | (occ & (ex * ex + ey * ey <= c2))
+            hit = hit | ((((code >> bit) & 1) == 1) & (d2 <= c2))
     return hit
+
+
+def _wrap_once(a):
+    """An angle in (-2 pi, 2 pi) wrapped to (-pi, pi] by one select (no float remainder)."""
+    a = jnp.where(a > jnp.pi, a - 2 * jnp.pi, a)
+    return jnp.where(a <= -jnp.pi, a + 2 * jnp.pi, a)
+
+
+def fast_atan2(y, x):
+    """atan2 from a minimax polynomial (error < 1e-5 rad), elementwise; 0 at (0, 0).
+
+    XLA's CPU atan2 costs about 20 ns an element (sin / cos about 5 ns); this is plain
+    arithmetic and vectorises. Used only to choose beams, never for a decision by itself.
+    """
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    mx = jnp.maximum(ax, ay)
+    a = jnp.minimum(ax, ay) / jnp.where(mx > 0, mx, 1.0)
+    s = a * a
+    t = ((((0.0208351 * s - 0.085133) * s + 0.180141) * s - 0.3302995) * s + 0.999866) * a
+    t = jnp.where(ay > ax, jnp.pi / 2 - t, t)
+    t = jnp.where(x < 0, jnp.pi - t, t)
+    return jnp.where(y < 0, -t, t)
+
+
+def table_dot(vec, table):
+    """``vec @ table`` at full float32 precision: ``[n] x [n, M] -> [M]``.
+
+    How per-robot values meet tables that depend on the parameters only: XLA's CPU fusion
+    would otherwise copy a table's sin / cos / asin into every robot's element of the
+    batched consumer (measured 3-5x slower); a dot operand is computed once.
+    """
+    return jnp.dot(vec, table, precision=jax.lax.Precision.HIGHEST)
+
+
+def beam_directions(pose, params):
+    """Unit directions of the beams in the world: ``(c [N], s [N])``.
+
+    The angle sum is a rotation of the constant ``(cos alpha_i, sin alpha_i)`` by the
+    heading (two trig calls per pose instead of 2N, through `table_dot`); components under
+    `DIR_EPS` are snapped to 0 as the scanner does, so that axis-aligned beams stay on axis.
+    """
+    n = params.n_beams
+    alpha = beam_angles(params)
+    ca, sa = jnp.cos(alpha), jnp.sin(alpha)
+    table = jnp.stack([jnp.concatenate([ca, sa]), jnp.concatenate([-sa, ca])])   # [2, 2N]
+    cs = table_dot(jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])]), table)
+    c, s = cs[:n], cs[n:]
+    c = jnp.where(jnp.abs(c) < DIR_EPS, 0.0, c)
+    s = jnp.where(jnp.abs(s) < DIR_EPS, 0.0, s)
+    return c, s
+
+
+def _cleared_square(pose, ranges, origin, r, params, clear_tol):
+    """Cells cleared by this scan on the ``(2L + 1)^2`` square around the robot's cell
+    (L = scan_cells): ``(bool [2L+1, 2L+1], ic, jc)``, entry ``[L + dy, L + dx]`` is cell
+    ``(ic + dx, jc + dy)``.
+
+    Rule (an approximation of "every cell a beam passes through", chosen for speed: a
+    scatter of every crossing of every beam costs ~100x more on the CPU). A cell is cleared
+    when the beam aimed closest to its centre ``m`` (distance ``|m|``, angular offset
+    ``delta`` from that beam) passes within half a cell of the centre,
+    ``|m| |delta| < 1/2``, and its free length ``l`` (range less `clear_tol`, in cells)
+    exceeds ``|m|``. The beam then runs through the disc of radius 1/2 about the centre,
+    inside the cell, before its return: a cleared cell was always crossed (sound). Cells
+    whose centre is hidden, or beyond the range, keep their marks; the robot's own cell is
+    cleared by any beam with ``l > 0``.
+    """
+    f32 = jnp.float32
+    L = params.scan_cells
+    n = params.n_beams
+    step = jnp.deg2rad(jnp.asarray(params.beam_step_deg, f32))
+    half = step * (n - 1) / 2
+    length = jnp.minimum(jnp.where(jnp.isinf(ranges), L, ranges / r), L) - clear_tol
+    ok = ~jnp.isnan(ranges) & (length > 0)              # NaN beams clear nothing
+    free = jnp.where(ok, length, -1.0)
+
+    mid = pose[2] + jnp.deg2rad(jnp.asarray(params.fov_start_deg, f32)) + half
+    cm, sm = jnp.cos(mid), jnp.sin(mid)                 # scan centre direction
+    u0 = (pose[0] - origin[0]) / r + 0.5
+    v0 = (pose[1] - origin[1]) / r + 0.5
+    ic, jc = jnp.floor(u0).astype(jnp.int32), jnp.floor(v0).astype(jnp.int32)
+    off = jnp.arange(-L, L + 1, dtype=f32) + 0.5
+    mx = ((ic.astype(f32) + off) - u0)[None, :]         # cell centres relative to the robot
+    my = ((jc.astype(f32) + off) - v0)[:, None]         # [2L+1, 2L+1] as [row, col]
+    dist = jnp.sqrt(mx * mx + my * my)
+    fi = (fast_atan2(my * cm - mx * sm, mx * cm + my * sm) + half) / step   # beam index
+    i = jnp.round(fi)
+    delta = jnp.abs(i - fi) * step + 2e-5               # + the polynomial atan2's error
+    idx = jnp.clip(i.astype(jnp.int32), 0, n - 1)
+    aimed = (i >= 0) & (i <= n - 1) & (dist * delta < 0.5)
+    hit = aimed & (free[idx] > dist)
+    own = (mx > -0.5) & (mx <= 0.5) & (my > -0.5) & (my <= 0.5)
+    return jnp.where(own, jnp.any(ok), hit), ic, jc
 
 
 def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
@@ -102,12 +213,13 @@ def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
     beam_label int ``[N]`` (STATIC / NEW / DYNAMIC of the beam's cluster, -1 none);
     origin ``[2]``, r: the grid's. Returns the new bool ``[H, W]``.
 
-    * clearing (``params.clearing``): every non-NaN beam clears the cells its ray enters
-      strictly before its return (more than `clear_tol` cells before it), the cell it starts in
-      included; a beam with no return clears up to the sensor range ``scan_cells * r`` (longer
-      noisy returns are clipped to it). Exact traversal: the start cell plus, at every crossing
-      of a grid line, the cell on the far side (at an exact grid corner one of the cells that
-      only touch the ray there, which is free under the closed-cell convention anyway).
+    * clearing (``params.clearing``, a documented approximation of "cells that beams pass
+      through strictly before their return"): a cell is cleared when the beam aimed closest
+      to its centre passes within half a cell of that centre and reaches beyond it before
+      its return (less `clear_tol` cells, so that float32 rounding never clears the hit
+      cell); a beam with no return counts up to the sensor range ``scan_cells * r``, a NaN
+      beam clears nothing. Sound (only crossed cells are cleared); a cell whose centre is
+      hidden keeps its mark. See `_cleared_square`. A robot outside the map clears nothing.
     * marking: cell (Eq. 2) of the point of every finite beam labelled STATIC or NEW, taken
       `mark_nudge` cells beyond the range (`MARK_NUDGE`); points outside the map mark nothing.
       DYNAMIC points are not marked. All other cells keep their value.
@@ -120,57 +232,27 @@ def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
     r = jnp.asarray(r, f32)
     ranges = jnp.asarray(ranges, f32)
     label = jnp.asarray(beam_label)
-    alpha = beam_angles(params)
-    flat = grid.reshape(-1)
-    dump = h * w                                   # scatter slot for "no cell"
-
-    def flat_index(ix, iy, ok):
-        ok = ok & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-        return jnp.where(ok, iy * w + ix, dump)
 
     if params.clearing:
-        ang = pose[2] + alpha
-        c, s = jnp.cos(ang), jnp.sin(ang)
-        c = jnp.where(jnp.abs(c) < DIR_EPS, 0.0, c)     # as the scanner: axis beams stay on axis
-        s = jnp.where(jnp.abs(s) < DIR_EPS, 0.0, s)
-        u0 = (pose[0] - origin[0]) / r + 0.5
-        v0 = (pose[1] - origin[1]) / r + 0.5
-        n_max = params.scan_cells
-        length = jnp.where(jnp.isnan(ranges), -1.0,
-                           jnp.minimum(jnp.where(jnp.isinf(ranges), n_max, ranges / r), n_max))
-        limit = length - clear_tol                       # cells entered before this are free
-        idx = [jnp.broadcast_to(flat_index(jnp.floor(u0).astype(jnp.int32),
-                                           jnp.floor(v0).astype(jnp.int32), True),
-                                ranges.shape)]
-        idx[0] = jnp.where(limit > 0, idx[0], dump)
-
-        def crossings(a0, b0, da, db, a_is_x):
-            pos = da > 0
-            first = jnp.where(pos, jnp.floor(a0) + 1.0, jnp.ceil(a0) - 1.0)
-            step = jnp.where(pos, 1.0, -1.0)
-            inv = 1.0 / jnp.where(da == 0, 1.0, da)
-            out = []
-            for k in range(n_max + 1):                   # at most n_max + 1 lines per axis
-                bnd = first + step * k
-                t = (bnd - a0) * inv
-                ok = (da != 0) & (t < limit)
-                ia = jnp.where(pos, bnd, bnd - 1.0).astype(jnp.int32)   # far side
-                ib = jnp.floor(b0 + t * db).astype(jnp.int32)
-                ix, iy = (ia, ib) if a_is_x else (ib, ia)
-                out.append(flat_index(ix, iy, ok))
-            return out
-
-        idx += crossings(u0, v0, c, s, True) + crossings(v0, u0, s, c, False)
-        cleared = jnp.zeros(h * w + 1, bool).at[jnp.concatenate(idx)].set(True)[:h * w]
-        flat = flat & ~cleared
+        L = params.scan_cells
+        sq, ic, jc = _cleared_square(pose, ranges, origin, r, params, clear_tol)
+        inside = (ic >= 0) & (ic < w) & (jc >= 0) & (jc < h)
+        padded = jnp.pad(grid, L)
+        i0, j0 = jnp.clip(ic, 0, w - 1), jnp.clip(jc, 0, h - 1)
+        local = jax.lax.dynamic_slice(padded, (j0, i0), (2 * L + 1, 2 * L + 1))
+        local = local & ~(sq & inside)
+        grid = jax.lax.dynamic_update_slice(padded, local, (j0, i0))[L:L + h, L:L + w]
 
     # marking (SPEC §1): points of STATIC / NEW clusters, Eq. 1 then Eq. 2
     mark = jnp.isfinite(ranges) & ((label == STATIC) | (label == NEW))
-    pts = beam_to_world(pose, ranges + mark_nudge * r, alpha)
-    cell = world_to_cell(jnp.where(mark[:, None], pts, 0.0), origin, r)
-    midx = flat_index(cell[:, 0], cell[:, 1], mark)
+    c, s = beam_directions(pose, params)
+    rho = jnp.where(mark, ranges + mark_nudge * r, 0.0)
+    pts = jnp.stack([pose[0] + rho * c, pose[1] + rho * s], -1)           # Eq. 1
+    cell = world_to_cell(pts, origin, r)                                   # Eq. 2
+    ok = mark & (cell[:, 0] >= 0) & (cell[:, 0] < w) & (cell[:, 1] >= 0) & (cell[:, 1] < h)
+    midx = jnp.where(ok, cell[:, 1] * w + cell[:, 0], h * w)
     marked = jnp.zeros(h * w + 1, bool).at[midx].set(True)[:h * w]
-    return (flat | marked).reshape(h, w)
+    return grid | marked.reshape(h, w)
 
 
 def sub_target(center, goal, codes, origin, r, params, *, reach: int = 1):
@@ -196,8 +278,11 @@ def sub_target(center, goal, codes, origin, r, params, *, reach: int = 1):
     inside = dist <= rho
     n = params.boundary_samples
     k = jnp.arange(n)
-    phi = jnp.arctan2(d[1], d[0]) + (2 * jnp.pi / n) * k.astype(f32)
-    pts = center + rho * jnp.stack([jnp.cos(phi), jnp.sin(phi)], -1)            # [n_b, 2]
+    ck = np.cos(2 * np.pi * np.arange(n) / n).astype(np.float32)     # static table
+    sk = np.sin(2 * np.pi * np.arange(n) / n).astype(np.float32)
+    ux = jnp.where(dist > 0, d[0] / jnp.where(dist > 0, dist, 1.0), 1.0)   # toward the goal
+    uy = jnp.where(dist > 0, d[1] / jnp.where(dist > 0, dist, 1.0), 0.0)
+    pts = center + rho * jnp.stack([ux * ck - uy * sk, uy * ck + ux * sk], -1)   # [n_b, 2]
     free = ~near_occupied(pts, codes, origin, r, params.robot_radius + params.margin, reach)
     rank = 2 * jnp.minimum(k, n - k) + (k > n // 2)     # 0, 1 (ccw), 2 (cw), 3 (ccw), ...
     best = jnp.argmin(jnp.where(free, rank, 2 * n + 2))

@@ -307,44 +307,114 @@ def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_cen
 
 
 # ------------------------------------------------------------------------- SPEC §1, §8 ----
-def update_perceived_ref(perceived, pose, ranges, beam_label, origin, r, params):
-    """New perceived grid: clear (cells whose interior a beam passes before its return), then
-    mark the cells of STATIC / NEW points."""
+def crossed_cells_ref(shape, pose, ranges, origin, r, params, grow=0.0):
+    """Every cell whose open interior (grown by `grow` cells; negative shrinks) some beam's
+    free segment ``[0, l + grow)`` meets with a positive length (``l``: range less CLEAR_TOL,
+    up to the sensor range; NaN beams none): the exact set that clearing approximates.
+    Slab test of every beam on every cell. bool ``shape``."""
+    h, w = shape
+    ranges = _vec(ranges)
+    r = _f(r)
+    x, y, th = _vec(pose)
+    u0, v0 = _cell_units((x, y), _vec(origin), r)
+    n_max = params.scan_cells
+    cleared = np.zeros((h, w), bool)
+    for i in range(params.n_beams):
+        if math.isnan(ranges[i]):
+            continue
+        a = th + math.radians(_f(params.fov_start_deg) + _f(params.beam_step_deg) * i)
+        length = (n_max if math.isinf(ranges[i]) else min(ranges[i] / r, n_max)) - CLEAR_TOL
+        if length <= 0:
+            continue
+        c, s = math.cos(a), math.sin(a)
+        c = 0.0 if abs(c) < DIR_EPS else c
+        s = 0.0 if abs(s) < DIR_EPS else s
+        u1, v1 = u0 + (length + grow) * c, v0 + (length + grow) * s
+        for iy in range(max(0, math.floor(min(v0, v1)) - 1), min(h, math.floor(max(v0, v1)) + 2)):
+            for ix in range(max(0, math.floor(min(u0, u1)) - 1),
+                            min(w, math.floor(max(u0, u1)) + 2)):
+                lo, hi = 0.0, length + grow
+                for p, d, e in ((u0, c, ix), (v0, s, iy)):
+                    e0, e1 = e - grow, e + 1 + grow
+                    if d == 0:
+                        if not (e0 < p < e1):
+                            lo, hi = 1.0, 0.0
+                    else:
+                        t1, t2 = (e0 - p) / d, (e1 - p) / d
+                        lo, hi = max(lo, min(t1, t2)), min(hi, max(t1, t2))
+                if hi > lo:
+                    cleared[iy, ix] = True
+    return cleared
+
+
+def update_perceived_ref(perceived, pose, ranges, beam_label, origin, r, params, slack=None):
+    """New perceived grid (atcm_jax.window.update_perceived): clear by the centre-beam rule,
+    then mark the cells of STATIC / NEW points.
+
+    With `slack`, returns ``(sure, maybe)``: the grids when only the unambiguous clears are
+    applied and when the ambiguous ones are too; a correct implementation lies between
+    (``maybe <= result <= sure`` as occupancy)."""
     grid = np.array(perceived, bool)
     h, w = grid.shape
     x, y, th = _vec(pose)
     org = _vec(origin)
     r = _f(r)
-    n_max = params.scan_cells
-    alphas = [math.radians(_f(params.fov_start_deg) + _f(params.beam_step_deg) * i)
-              for i in range(params.n_beams)]
     rng = _vec(ranges)
-    if params.clearing:
-        cleared = np.zeros_like(grid)
-        for i, a in enumerate(alphas):
-            if math.isnan(rng[i]):
-                continue
-            length = n_max if math.isinf(rng[i]) else min(rng[i] / r, n_max)
-            limit = length - CLEAR_TOL
-            if limit <= 0:
-                continue
-            c, s = math.cos(th + a), math.sin(th + a)
-            c = 0.0 if abs(c) < DIR_EPS else c
-            s = 0.0 if abs(s) < DIR_EPS else s
-            u0, v0 = _cell_units((x, y), org, r)
-            for ix, iy in _interior_cells(u0, v0, u0 + c, v0 + s, 0.0, limit):
+    n, L = params.n_beams, params.scan_cells
+    step = math.radians(_f(params.beam_step_deg))
+    start = math.radians(_f(params.fov_start_deg))
+
+    def marked(g):
+        g = g.copy()
+        for i in range(n):
+            if math.isfinite(rng[i]) and int(beam_label[i]) in (STATIC, NEW):
+                a = th + start + step * i
+                rho = rng[i] + MARK_NUDGE * r
+                ix = math.floor((x + rho * math.cos(a) - org[0]) / r + 0.5)
+                iy = math.floor((y + rho * math.sin(a) - org[1]) / r + 0.5)
                 if 0 <= ix < w and 0 <= iy < h:
-                    cleared[iy, ix] = True
-        grid &= ~cleared
-    for i, a in enumerate(alphas):
-        if math.isfinite(rng[i]) and int(beam_label[i]) in (STATIC, NEW):
-            rho = rng[i] + MARK_NUDGE * r
-            px, py = x + rho * math.cos(th + a), y + rho * math.sin(th + a)
-            ix = math.floor((px - org[0]) / r + 0.5)
-            iy = math.floor((py - org[1]) / r + 0.5)
-            if 0 <= ix < w and 0 <= iy < h:
-                grid[iy, ix] = True
-    return grid
+                    g[iy, ix] = True
+        return g
+
+    if not params.clearing:
+        out = marked(grid)
+        return out if slack is None else (out, out)
+    eps = 0.0 if slack is None else slack
+    free = []
+    for i in range(n):
+        if math.isnan(rng[i]):
+            free.append(-1.0)
+            continue
+        length = (L if math.isinf(rng[i]) else min(rng[i] / r, L)) - CLEAR_TOL
+        free.append(length if length > 0 else -1.0)
+    u0, v0 = _cell_units((x, y), org, r)
+    ic, jc = math.floor(u0), math.floor(v0)
+    sure_c = np.zeros_like(grid)
+    maybe_c = np.zeros_like(grid)
+    mid = th + start + step * (n - 1) / 2
+    for iy in range(h):
+        for ix in range(w):
+            if ix == ic and iy == jc:                    # the robot's own cell
+                sure_c[iy, ix] = maybe_c[iy, ix] = any(f > 0 for f in free)
+                continue
+            mx, my = ix + 0.5 - u0, iy + 0.5 - v0
+            dist = math.hypot(mx, my)
+            fi = (_wrap(math.atan2(my, mx) - mid) + step * (n - 1) / 2) / step
+            results = set()
+            for cand in {round(fi - eps), round(fi), round(fi + eps)}:
+                if not 0 <= cand <= n - 1:
+                    results.add(False)
+                    continue
+                delta = abs(cand - fi) * step
+                for d_off in (-eps, 0.0, eps):
+                    aimed = dist * (delta + 2e-5) + d_off < 0.5
+                    for l_off in (-eps, 0.0, eps):
+                        results.add(aimed and free[cand] + l_off > dist)
+            sure_c[iy, ix] = all(results)
+            maybe_c[iy, ix] = any(results)
+    sure = marked(grid & ~sure_c)
+    maybe = marked(grid & ~maybe_c)
+    return sure if slack is None else (sure, maybe)
 
 
 def sub_target_ref(center, goal, perceived, origin, r, params):
