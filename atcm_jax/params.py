@@ -87,6 +87,8 @@ class Params:
     eps2: float = _num(1.0, "epsilon_2 of Eq. 16, weight of M (paper)")
     eps3: float = _num(1.3, "epsilon_3 of Eq. 16, weight of Delta L (paper)")
     eps4: float = _num(0.6, "epsilon_4 of Eq. 16, weight of W (paper)")
+    arc_check_frac: float = _num(1.0, "fraction of each arc, from the robot, that must be free "
+                                 "(SPEC §7: the whole arc to the window boundary)")
     tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
     inf_penalty: float = _num(1.0e3, "finite stand-in for an infinite arc cost (soft variant)")
 
@@ -232,6 +234,7 @@ def _validate(p: Params) -> None:
         check(n, nonneg, "must be >= 0 and finite")
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
+    check("arc_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")
     check("theta_s1", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     check("theta_s2", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     check("theta_xi", lambda v: 0 <= v <= 1, "must be in [0, 1]")
