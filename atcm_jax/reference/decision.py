@@ -153,20 +153,21 @@ def _occ(grid, ix, iy):
     return True if not (0 <= ix < w and 0 <= iy < h) else bool(grid[iy, ix])
 
 
-def near_occupied_ref(point, grid, origin, r, clearance):
-    """Within `clearance` of any occupied closed cell or of the outside of the map."""
+def near_occupied_ref(point, grid, origin, r, clearance, occupied=None):
+    """Within `clearance` of any occupied closed cell or of the outside of the map.
+    `occupied`: optional precomputed list of the occupied (ix, iy)."""
     h, w = grid.shape
     u, v = _cell_units(point, origin, r)
     c = clearance / r
     if u <= c or v <= c or u >= w - c or v >= h - c:       # outside, or that close to it
         return True
-    for iy in range(h):
-        for ix in range(w):
-            if grid[iy, ix]:
-                ex = max(ix - u, 0.0, u - (ix + 1))
-                ey = max(iy - v, 0.0, v - (iy + 1))
-                if ex * ex + ey * ey <= c * c:
-                    return True
+    if occupied is None:
+        occupied = [(ix, iy) for iy in range(h) for ix in range(w) if grid[iy, ix]]
+    for ix, iy in occupied:
+        ex = max(ix - u, 0.0, u - (ix + 1))
+        ey = max(iy - v, 0.0, v - (iy + 1))
+        if ex * ex + ey * ey <= c * c:
+            return True
     return False
 
 
@@ -272,11 +273,13 @@ def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_cen
     dyn = sorted(dyn, key=lambda d: d[0])[:max_dynamic]
     res = {k: [] for k in ("kappa", "length", "turning", "dist", "entries", "cost", "heading",
                            "arc_blocked", "samples")}
+    occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
+                if grid[iy, ix]]
     for a, kap in enumerate(kappas):
         pts, ss = samples[a], svals[a]
         blocked = False
         for (px, py), s in zip(pts, ss):
-            if near_occupied_ref((px, py), grid, org, r, R + margin):
+            if near_occupied_ref((px, py), grid, org, r, R + margin, occupied):
                 blocked = True
             t = s / v_max
             for _, cx, cy, vo, rs in dyn:
