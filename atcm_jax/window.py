@@ -20,7 +20,8 @@ occupied. Details in its docstring.
 Speed notes (XLA's CPU backend, measured): atan2 costs ~20 ns an element and sin / cos ~5 ns,
 so they are replaced by a polynomial (`fast_atan2`) or by rotations of constant tables
 (`table_dot`); a float remainder (`jnp.mod`) and integer division do not vectorise; a
-scatter costs ~10 ns an index.
+scatter costs ~10 ns an index (hence clearing per cell, and one scatter of N points for the
+marks).
 """
 from __future__ import annotations
 
@@ -32,9 +33,9 @@ from .geometry import beam_angles, world_to_cell
 from .prediction import NEW, STATIC
 from .scan import DIR_EPS
 
-__all__ = ["neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2", "beam_directions",
-           "table_dot", "update_perceived", "sub_target",
-           "update_window", "MARK_NUDGE", "CLEAR_TOL"]
+__all__ = ["neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2",
+           "beam_directions", "table_dot", "update_perceived", "sub_target", "update_window",
+           "MARK_NUDGE", "CLEAR_TOL"]
 
 #: a beam's point is taken this many cells beyond its range before Eq. 2, so that a point on
 #: the face of the cell it hit falls in that cell (the scanner returns the exact entry point
@@ -110,12 +111,6 @@ def near_occupied_xy(x, y, codes, origin, r, clearance, reach: int = 1):
             bit = (dy + reach) * n + (dx + reach)
             hit = hit | ((((code >> bit) & 1) == 1) & (d2 <= c2))
     return hit
-
-
-def _wrap_once(a):
-    """An angle in (-2 pi, 2 pi) wrapped to (-pi, pi] by one select (no float remainder)."""
-    a = jnp.where(a > jnp.pi, a - 2 * jnp.pi, a)
-    return jnp.where(a <= -jnp.pi, a + 2 * jnp.pi, a)
 
 
 def fast_atan2(y, x):

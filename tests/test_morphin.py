@@ -377,6 +377,26 @@ def test_segment_entries_match_reference():
     assert checked > 250 and got.max() >= 3
 
 
+def test_segment_entries_line_window_on_a_larger_map():
+    # only max_lines lines from the segment's lower end are tested: exact for segments that
+    # span fewer lines (the rolling window guarantees it for the arcs)
+    rng = np.random.default_rng(6)
+    grid = rng.random((40, 50)) < 0.3
+    n = 200
+    x0, y0 = rng.uniform(0, 24, (2, n)).astype(np.float32)
+    ang = rng.uniform(-np.pi, np.pi, n)
+    ln = rng.uniform(0, 10, n)
+    ends = np.stack([x0 + ln * np.cos(ang), y0 + ln * np.sin(ang)], -1).astype(np.float32)
+    f = jax.jit(jax.vmap(lambda a, b, e, m: segment_entries(a, b, e, grid, jnp.zeros(2), 0.5,
+                                                            max_lines=m),
+                         in_axes=(0, 0, 0, None)), static_argnums=3)
+    full = np.asarray(f(x0, y0, ends, None))
+    np.testing.assert_array_equal(np.asarray(f(x0, y0, ends, 23)), full)
+    assert full.max() >= 3
+    short = np.asarray(f(x0, y0, ends, 4))      # too few lines: entries are missed
+    assert np.all(short <= full) and np.any(short < full)
+
+
 def test_no_retrace_across_parameter_values():
     case = _random_cases(np.random.default_rng(9), 1)
 

@@ -32,6 +32,11 @@ def _near(points, grid, origin, r, clearance):
 
 
 @jax.jit
+def _near2(points, grid, origin, r, clearance):
+    return near_occupied(points, neighbourhood_codes(grid, 2), origin, r, clearance, 2)
+
+
+@jax.jit
 def _window(center, target, pose, goal, grid, origin, r, force, params):
     return update_window(center, target, pose, goal, grid, origin, r, params, force=force)
 
@@ -50,14 +55,15 @@ def test_fast_atan2():
 
 
 # ------------------------------------------------------------------ clearance test --------
-@pytest.mark.parametrize("clearance", [0.3, 0.5, 0.12])
-def test_near_occupied_matches_reference(clearance):
+@pytest.mark.parametrize("clearance,reach", [(0.3, 1), (0.5, 1), (0.12, 1), (0.8, 2)])
+def test_near_occupied_matches_reference(clearance, reach):
     rng = np.random.default_rng(1)
-    grid = rng.random((12, 15)) < 0.2
+    grid = rng.random((12, 15)) < (0.2 if reach == 1 else 0.04)
     origin = np.array([-0.7, 1.9], np.float32)
     r = 0.5
     pts = (origin + rng.uniform(-1.0, [8.0, 6.5], (3000, 2))).astype(np.float32)
-    got = np.asarray(_near(pts, grid, origin, np.float32(r), np.float32(clearance)))
+    near = _near if reach == 1 else _near2        # exact up to `reach` cells of clearance
+    got = np.asarray(near(pts, grid, origin, np.float32(r), np.float32(clearance)))
     occ = [(ix, iy) for iy in range(12) for ix in range(15) if grid[iy, ix]]
     n = 0
     for p, g in zip(pts, got):

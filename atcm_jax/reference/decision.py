@@ -130,7 +130,8 @@ def predict_ref(pose, sub_target, center, radius, velocity, label, mask, params,
     best = -1
     for want in ((1, 4, 5, 6), (2, 3)):
         for k in range(K):
-            if out["scenario"][k] in want and (best < 0 or out["urgency"][k] < out["urgency"][best]):
+            urg = out["urgency"]
+            if out["scenario"][k] in want and (best < 0 or urg[k] < urg[best]):
                 best = k
         if best >= 0:
             break
