@@ -19,7 +19,8 @@ point from the robot, the half circle ``s_end = pi / |kappa|``. The ``S`` sample
 ``s_i = s_end (i + 1) / S``, ``i = 0..S-1`` (the robot's own position is not a sample: it would
 block every arc whenever the robot stands close to a wall). In units of ``rho = rw r`` the
 arcs depend on the parameters only, so they are computed once (`unit_arcs`) and each robot
-only rotates them onto its centre line: no trigonometry per robot.
+only rotates them onto its centre line (through one `window.table_dot`, so that XLA does not
+recompute the table's trigonometry for every robot).
 
 Eq. 16, in cells (``r`` the resolution):
 
@@ -32,12 +33,16 @@ Eq. 16, in cells (``r`` the resolution):
   (radians), ``dL`` = mean over samples of the distance (cells) from the sample's cell centre
   (Eq. 2) to the sub-target, and ``W`` = number of free -> occupied steps in the sequence of
   cells that the straight segment from the arc's end to the sub-target passes through (exact
-  traversal, `segment_entries`; cells outside the map are occupied).
+  traversal, `segment_entries`; cells outside the map are occupied; only the
+  ``ceil(2.5 rw) + 3`` grid lines per axis from the segment's lower end are tested, which
+  covers every segment the rolling window allows: sub-target within ``1.5 rw r`` of the
+  robot, arc end within ``rw r``).
 
 Selection: hard arg-min of ``y`` (ties to the lower ``j``, i.e. the right-hand arc), with
 ``blocked`` when every ``y`` is infinite. Steering: ``heading_j`` = direction from the robot to
-the arc's first sample, ``phi0 + kappa_j s_0 / 2``; the controller turns toward it within
-``omega_max`` and re-plans every step. `morphin_soft` is the differentiable relaxation.
+the arc's first sample, ``phi0 + kappa_j s_0 / 2`` (in ``(-pi, pi]``); the controller turns
+toward it within ``omega_max`` and re-plans every step. `morphin_soft` is the differentiable
+relaxation.
 
 Layout: per-sample arrays are ``[S, A]`` (samples major) and reduced over the major axis; on
 XLA's CPU backend a reduction over a short minor axis is several times slower.
@@ -79,6 +84,12 @@ class Morphin:
     blocked: chex.Array
     steer_heading: chex.Array
     steer_kappa: chex.Array
+
+
+def _wrap(a):
+    """phi0 + an offset of at most pi / 2 wrapped to (-pi, pi] (a select, no remainder)."""
+    a = jnp.where(a > jnp.pi, a - 2 * jnp.pi, a)
+    return jnp.where(a <= -jnp.pi, a + 2 * jnp.pi, a)
 
 
 def _sinc(x):
@@ -283,7 +294,7 @@ def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
         pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
         obs_velocity, obs_dynamic, params, codes=codes, reach=reach, max_dynamic=max_dynamic)
     cost = jnp.where(arc_blocked, jnp.inf, _weighted(params, length, turning, dist, entries))
-    heading = phi0 + offset                                   # direction to the first sample
+    heading = _wrap(phi0 + offset)                            # direction to the first sample
     best = jnp.argmin(cost).astype(jnp.int32)
     blocked = jnp.all(arc_blocked)
     return Morphin(kappa=kappa, length=length, turning=turning, dist=dist, entries=entries,
@@ -311,5 +322,5 @@ def morphin_soft(pose, obstacle_center, sub_target, perceived, origin, r, obs_ce
                   _weighted(params, length, turning, dist, entries))
     z = -y / params.tau
     weights = jax.nn.softmax(z)
-    return (weights, phi0 + jnp.sum(weights * offset), jnp.sum(weights * kappa),
+    return (weights, _wrap(phi0 + jnp.sum(weights * offset)), jnp.sum(weights * kappa),
             -params.tau * jax.nn.logsumexp(z))
