@@ -128,9 +128,17 @@ def _largest_k(sizes, K, N):
     return jnp.where(count_ge(1) <= K, sizes > 0, take)
 
 
-def _cells(pose, rho, alpha, origin, resolution):
+def _directions(pose, alpha):
+    """World unit vectors of the beams, ``[N, 2]``: (cos, sin)(theta_R + alpha_i) by rotating
+    the fixed (cos, sin)(alpha_i) (computed once, not per scan under vmap) by theta_R."""
+    ca, sa = jnp.cos(alpha), jnp.sin(alpha)
+    ct, st = jnp.cos(pose[2]), jnp.sin(pose[2])
+    return jnp.stack([ct * ca - st * sa, st * ca + ct * sa], -1)
+
+
+def _cells(pose, rho, dirs, origin, resolution):
     """Eq. 2 of each point, evaluated just beyond it along the beam: int32 ``[N, 2]``."""
-    xy = beam_to_world(pose, rho + CELL_NUDGE * resolution, alpha)
+    xy = pose[None, :2] + (rho + CELL_NUDGE * resolution)[:, None] * dirs     # Eq. 1
     return world_to_cell(xy, origin, resolution)
 
 
@@ -198,13 +206,14 @@ def cluster_scan(ranges, pose, origin, resolution, params) -> Clusters:
     center = beam_to_world(pose, rho_bar, alpha_bar)                            # Eq. 6 -> Eq. 1
     center = jnp.where(mask[:, None], center, 0.0)
 
-    cells = _cells(pose, rho, alpha, origin, r)                                 # Eq. 2
+    dirs = _directions(pose, alpha)
+    cells = _cells(pose, rho, dirs, origin, r)                                  # Eq. 2
     cells = jnp.where(valid[:, None], cells, 0)
     ext = per_slot(jax.ops.segment_min, jnp.concatenate([cells, -cells], -1))   # Eq. 7
     bbox = jnp.stack([ext[:, 0], -ext[:, 2], ext[:, 1], -ext[:, 3]], -1)
     bbox = jnp.where(mask[:, None], bbox, 0).astype(jnp.int32)
 
-    pts = beam_to_world(pose, rho, alpha)                                       # Eq. 1
+    pts = pose[None, :2] + rho[:, None] * dirs                                  # Eq. 1
     dist = jnp.linalg.norm(pts - center[jnp.minimum(seg, K - 1)], axis=-1)
     radius = per_slot(jax.ops.segment_max, jnp.where(cid >= 0, dist, 0.0))
     radius = jnp.where(mask, jnp.maximum(radius, r / 2), 0.0)                   # SPEC §6
@@ -228,13 +237,35 @@ def cluster_scan(ranges, pose, origin, resolution, params) -> Clusters:
 _OFFSETS = (-2, -1, 0, 1, 2)
 
 
+def _weight_masks():
+    """Bit 5 (dy + 2) + (dx + 2) of a 25-bit neighbourhood code is offset (dx, dy); grouped by
+    the template overlap (3 - |dx|)(3 - |dy|) (Eq. 8), largest first."""
+    masks = {}
+    for dy in _OFFSETS:
+        for dx in _OFFSETS:
+            w = (3 - abs(dx)) * (3 - abs(dy))
+            masks[w] = masks.get(w, 0) | 1 << (5 * (dy + 2) + dx + 2)
+    return tuple(sorted(masks.items(), reverse=True))
+
+
+_WEIGHT_MASKS = _weight_masks()
+_REPLICATE5 = sum(1 << (5 * j) for j in range(5))         # copies a 5-bit row mask 5 times
+
+
+def _span_mask(lo, hi, width):
+    """uint32 with bits [width lo, width (hi + 1)) set; lo, hi clipped to 0 .. 4."""
+    lo = jnp.clip(lo, 0, 5).astype(jnp.uint32) * width
+    hi = (jnp.clip(hi, -1, 4) + 1).astype(jnp.uint32) * width
+    one = jnp.uint32(1)
+    return (jnp.left_shift(one, hi) - one) & ~(jnp.left_shift(one, lo) - one)
+
+
 def _tau_bits(current, comparison, params, rel, lo_rel, hi_rel):
     """Eq. 8 tau per point from a bit raster. rel: ``[N, 2]`` point cells relative to the
     current raster frame; lo_rel/hi_rel: ``[N, 2]`` their cluster's S_k bounds, same frame."""
     R = raster_size(params)
     # Re-express the comparison raster in the current frame, padded by 2 rows / 2 bits on the
-    # low side so that every look-up below is in range: bit (c + 2) of row (q + 2) is current
-    # cell (c, q), c, q in -2 .. R + 1.
+    # low side: bit (c + 2) of row (q + 2) is current cell (c, q), c, q in -2 .. R + 1.
     s = current.anchor - comparison.anchor                      # current frame -> old frame
     q_old = jnp.arange(R + 4, dtype=jnp.int32) - 2 + s[1]
     in_rows = (q_old >= 0) & (q_old < R)
@@ -244,23 +275,23 @@ def _tau_bits(current, comparison, params, rel, lo_rel, hi_rel):
     shifted = jnp.where(a >= 0, jnp.left_shift(rows, jnp.minimum(au, 31)),
                         jnp.right_shift(rows, jnp.minimum(au, 31)))
     rows = jnp.where(jnp.abs(a) >= 32, jnp.uint32(0), shifted)  # [R + 4]
-
+    # the 5 x 5 neighbourhood of every current cell (c, q) as a 25-bit code: [R, R], built from
+    # whole rows (no per-point look-ups), then one look-up per point
+    cols = jnp.arange(R, dtype=jnp.uint32)
+    code = jnp.zeros((R, R), jnp.uint32)
+    for j in range(5):                                          # row offset dy = j - 2
+        win = jnp.right_shift(rows[j:j + R, None], cols[None, :]) & jnp.uint32(31)
+        code = code | jnp.left_shift(win, jnp.uint32(5 * j))
     x, y = rel[:, 0], rel[:, 1]
-    # columns of S_k around the point: window bit j <-> offset dx = j - 2
-    lo = jnp.clip(lo_rel[:, 0] - x + 2, 0, 5).astype(jnp.uint32)
-    hi = jnp.clip(hi_rel[:, 0] - x + 2, -1, 4) + 1                # one past, 0 .. 5
-    col_mask = (jnp.left_shift(jnp.uint32(1), hi.astype(jnp.uint32)) - 1) \
-        & ~(jnp.left_shift(jnp.uint32(1), lo) - 1)
-    xs = jnp.clip(x, 0, R - 1).astype(jnp.uint32)
-    best = jnp.zeros(x.shape, jnp.int32)
-    for dy in _OFFSETS:
-        row = rows[jnp.clip(y + dy + 2, 0, R + 3)]
-        win = jnp.right_shift(row, xs) & jnp.uint32(31) & col_mask
-        wx = jnp.where((win & 4) != 0, 3,
-                       jnp.where((win & 10) != 0, 2, jnp.where((win & 17) != 0, 1, 0)))
-        row_ok = (y + dy >= lo_rel[:, 1]) & (y + dy <= hi_rel[:, 1])           # row in S_k
-        best = jnp.maximum(best, jnp.where(row_ok, (3 - abs(dy)) * wx, 0))     # Eq. 8 overlap
-    return best
+    nb = code.reshape(-1)[jnp.clip(y, 0, R - 1) * R + jnp.clip(x, 0, R - 1)]
+    # keep only the neighbours inside S_k (Eq. 8: comparison points whose cell is in S_k(t))
+    in_s = (_span_mask(lo_rel[:, 0] - x + 2, hi_rel[:, 0] - x + 2, 1) * jnp.uint32(_REPLICATE5)
+            & _span_mask(lo_rel[:, 1] - y + 2, hi_rel[:, 1] - y + 2, 5))
+    nb = nb & in_s
+    tau = jnp.zeros(x.shape, jnp.int32)
+    for w, m in reversed(_WEIGHT_MASKS):                        # largest overlap wins
+        tau = jnp.where((nb & jnp.uint32(m)) != 0, w, tau)
+    return tau
 
 
 def _tau_dense(current, comparison, params, rel, lo_rel, hi_rel):
@@ -293,6 +324,8 @@ def coincidence_tau(current: Clusters, comparison, params):
     bb = current.bbox[jnp.clip(cid, 0, K - 1)]                  # [N, 4] S_k of my cluster
     lo_rel = jnp.stack([bb[:, 0], bb[:, 2]], -1) - frame[None, :]
     hi_rel = jnp.stack([bb[:, 1], bb[:, 3]], -1) - frame[None, :]
+    # materialise: fused into their several consumers, the gathers would be recomputed
+    rel, lo_rel, hi_rel = jax.lax.optimization_barrier((rel, lo_rel, hi_rel))
     if uses_bit_raster(params):
         tau = _tau_bits(current, comparison, params, rel, lo_rel, hi_rel)
     else:
@@ -306,8 +339,8 @@ def coincidence(current: Clusters, comparison, params):
     decided exactly."""
     K = params.max_clusters
     tau = coincidence_tau(current, comparison, params)
-    onehot = current.beam_cluster[:, None] == jnp.arange(K, dtype=jnp.int32)[None, :]
-    total = jnp.sum(jnp.where(onehot, tau[:, None], 0), axis=0)
+    seg = jnp.where(current.beam_cluster >= 0, current.beam_cluster, K)
+    total = jax.ops.segment_sum(tau, seg, num_segments=K + 1)[:K]
     n = jnp.maximum(current.n_points, 1)
     xi = total.astype(jnp.float32) / (9.0 * n.astype(jnp.float32))          # Eq. 9
     return jnp.where(current.mask, xi, 0.0)
