@@ -227,7 +227,7 @@ def segment_entries(x0, y0, end, grid, origin, r, *, max_lines: int | None = Non
 
 def arc_terms(pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
               obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
-              max_dynamic: int = 4):
+              max_dynamic: int | None = None):
     """Terms of Eq. 16 for every arc (see `morphin` for the arguments).
 
     Returns ``(phi0, sx [S, A], sy [S, A], P [A], M [A], dL [A], W [A], blocked [A],
@@ -259,6 +259,8 @@ def arc_terms(pose, obstacle_center, sub_target, perceived, origin, r, obs_cente
     ov = jnp.asarray(obs_velocity, f32)
     safety = params.robot_radius + jnp.asarray(obs_radius, f32) + params.margin
     dyn = jnp.asarray(obs_dynamic, bool)
+    if max_dynamic is None:
+        max_dynamic = params.max_dynamic
     if oc.shape[0] > max_dynamic:
         gap = jnp.sqrt(jnp.sum((oc - pose[:2]) ** 2, -1)) - safety
         _, sel = jax.lax.top_k(jnp.where(dyn, -gap, -jnp.inf), max_dynamic)
@@ -278,7 +280,7 @@ def _weighted(params, length, turning, dist, entries):
 
 def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
             obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
-            max_dynamic: int = 4) -> Morphin:
+            max_dynamic: int | None = None) -> Morphin:
     """Hard Morphin (SPEC §7, Eq. 16) for one robot.
 
     pose ``[3]``; obstacle_center ``[2]``: the threatening obstacle (centre line);
@@ -287,8 +289,8 @@ def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
     obs_velocity ``[K, 2]``: the obstacles of this step; obs_dynamic bool ``[K]``: which are
     tracked dynamic obstacles (label DYNAMIC and mask). codes: optional precomputed
     `window.neighbourhood_codes(perceived, reach)`; reach: see `window`; max_dynamic: how many
-    dynamic obstacles (nearest first) are checked against the arcs (each costs as much as
-    the grid check).
+    dynamic obstacles (nearest first) are checked against the arcs (default
+    ``params.max_dynamic``, the number of moving obstacles a world may have).
     """
     phi0, sx, sy, length, turning, dist, entries, arc_blocked, offset, kappa = arc_terms(
         pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
@@ -306,7 +308,7 @@ def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
 
 def morphin_soft(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
                  obs_radius, obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
-                 max_dynamic: int = 4):
+                 max_dynamic: int | None = None):
     """Differentiable Morphin (SPEC §7): soft-min over arcs at temperature ``params.tau``.
 
     Same arguments as `morphin`. Blocked arcs cost ``params.inf_penalty`` instead of +inf;

@@ -266,7 +266,7 @@ def _random_cases(rng, n, shape=(30, 30)):
         oc.append(c)
         orad.append(rng.uniform(0.25, 0.5, K))
         ovel.append(rng.uniform(-0.8, 0.8, (K, 2)))
-        odyn.append(rng.random(K) < 0.4)
+        odyn.append(rng.random(K) < 0.6)
     f = np.float32
     return (np.array(poses, f), np.array(obst, f), np.array(targets, f), np.array(grids),
             origin, f(R_CELL), np.array(oc, f), np.array(orad, f), np.array(ovel, f),
@@ -318,16 +318,16 @@ def _arc_margins(out_i, case, params):
 def test_morphin_matches_reference_on_random_cases(seed):
     rng = np.random.default_rng(seed)
     n = 16
-    params = P if seed == 0 else P.replace(eps1=0.7, eps3=2.0, eps4=1.5, margin=0.05,
-                                           kappa_max_factor=1.5, v_max=0.8)
+    # max_dynamic = 4 < K: only the 4 nearest dynamic obstacles are checked
+    params = P.replace(max_dynamic=4) if seed == 0 else P.replace(
+        eps1=0.7, eps3=2.0, eps4=1.5, margin=0.05, kappa_max_factor=1.5, v_max=0.8)
     case = _random_cases(rng, n)
     out = jax.tree_util.tree_map(np.asarray, _morphin_batch(*case, params))
     n_finite = n_blocked_arcs = n_best = 0
     for i in range(n):
         ci = tuple(c if j in (4, 5) else c[i] for j, c in enumerate(case))
         pose, obst, target, grid, origin, r, oc, orad, ovel, odyn = ci
-        ref = morphin_ref(pose, obst, target, grid, origin, r, oc, orad, ovel, odyn, params,
-                          max_dynamic=4)
+        ref = morphin_ref(pose, obst, target, grid, origin, r, oc, orad, ovel, odyn, params)
         oi = jax.tree_util.tree_map(lambda a: a[i], out)
         np.testing.assert_allclose(oi.samples.transpose(1, 0, 2), np.array(ref["samples"]),
                                    atol=2e-5)

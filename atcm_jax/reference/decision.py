@@ -253,7 +253,7 @@ def arc_ref(pose, obstacle_center, r, params):
 
 
 def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
-                obs_radius, obs_velocity, obs_dynamic, params, max_dynamic=8):
+                obs_radius, obs_velocity, obs_dynamic, params, max_dynamic=None):
     """Dict with per-arc lists (kappa, length, turning, dist, entries, cost, heading,
     arc_blocked, samples) and best, blocked, steer_heading (see atcm_jax.morphin)."""
     grid = np.asarray(perceived, bool)
@@ -271,7 +271,8 @@ def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_cen
             cx, cy = _vec(obs_center[k])
             rs = R + _f(obs_radius[k]) + margin
             dyn.append((math.hypot(cx - x, cy - y) - rs, cx, cy, _vec(obs_velocity[k]), rs))
-    dyn = sorted(dyn, key=lambda d: d[0])[:max_dynamic]
+    dyn = sorted(dyn, key=lambda d: d[0])[:params.max_dynamic if max_dynamic is None
+                                          else max_dynamic]
     res = {k: [] for k in ("kappa", "length", "turning", "dist", "entries", "cost", "heading",
                            "arc_blocked", "samples")}
     occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
