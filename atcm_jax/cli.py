@@ -156,6 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--no-gif", dest="gif", action="store_false")
     _common(sc)
     sc.set_defaults(func=cmd_scenario)
+    from .evaluate import add_parsers as _add_evaluate   # evaluate, merge (issue 5)
+    _add_evaluate(sub, _common)
     return p
 
 

@@ -1,0 +1,469 @@
+"""Random worlds for large-scale evaluation, in JAX (pure, keyed, `vmap`-able), and world sets
+from files.
+
+A random world (`random_world`) is built on the ``params.grid_shape`` grid at
+``params.resolution``, with its map origin at (0, 0):
+
+* **static obstacles**: up to `max_rects` axis-aligned rectangles (1..`max_rect` cells a
+  side) at random places, added one by one until the occupied fraction of the map reaches the
+  world's target density (drawn uniformly from `density` = (lo, hi), or a fixed number); the
+  record keeps the density actually reached (it overshoots by at most one rectangle).
+* **the robot's free space**: the map inflated by the robot (`inflate`): a cell is blocked when
+  its centre lies closer than ``clearance`` (default ``R + margin``) to an occupied cell or to
+  the outside of the map (the border is a wall).
+* **start and goal**: cell centres free in the inflated map, at least `min_sep` apart (default
+  half the map diagonal); the start heading points at the goal plus a uniform error of at most
+  `heading_noise`. With ``goal_reachable=True`` (default) the goal is drawn among the cells the
+  start can reach, so that few episodes are wasted; with False, among all free cells (then
+  infeasible worlds are common on dense maps).
+* **dynamic obstacles**: ``n`` of the ``D = params.max_dynamic`` slots (``n`` uniform in
+  `n_dynamic` = (lo, hi), inclusive), discs or boxes (probability `box_prob`) of radius or
+  half-extents uniform in `size`, speed uniform in `speed`, heading uniform over the circle.
+  Each crosses the robot's nominal path: a crossing point ``P`` is drawn at a fraction
+  uniform in (0.2, 0.8) of the straight segment start -> goal; the robot would be there at
+  ``t_R = |P - start| / v_max``; the obstacle is at ``P`` at ``t_R + dt`` (``dt`` uniform in
+  ``(-jitter, jitter)`` s, so that it may pass before, with or after the robot: scenarios 2, 3,
+  4, 5 and 6), and it starts `lead` metres upstream on its heading (earlier if that would need
+  ``t_on < 0``: then it starts at ``t = 0`` nearer to ``P``). An obstacle that would start on the
+  robot's nominal position is dropped (its slot stays empty).
+* **feasibility** (`grid_distance`): the shortest 8-connected grid path from the start cell to
+  the goal cell through free cells of the inflated map, with unit cost for straight moves and
+  sqrt(2) for diagonal ones, a diagonal move allowed only when both cells beside it are free (no
+  corner cutting). A world is *feasible* when that path exists and start and goal are at least
+  `min_sep` apart; ``shortest_m`` is its length in metres (cell centre to cell centre; the
+  8-connected metric overestimates the Euclidean length by at most 8 %, so a robot's path may
+  be a little shorter than it). Dynamic obstacles do not enter feasibility.
+
+Everything is a function of the key alone: ``random_world(key, params)`` gives the same world
+whatever the batch it is computed in.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .world import BOX, DISC, World, atomic_write_bytes
+
+__all__ = ["inflate", "grid_distance", "world_info", "random_world", "random_worlds",
+           "episode_keys", "load_worlds", "save_worlds", "world_source_id", "WORLD_FIELDS",
+           "DEFAULTS"]
+
+WORLD_FIELDS = ("occupancy", "origin", "resolution", "start", "goal", "dyn_mask", "dyn_kind",
+                "dyn_size", "dyn_pos", "dyn_vel", "dyn_t_on", "dyn_t_off")
+_BATCH_FORMAT = "atcm-jax-worlds-1"
+
+#: the generator's defaults (`random_world` keyword arguments)
+DEFAULTS = dict(density=(0.05, 0.20), speed=(0.2, 0.8), n_dynamic=(0, 4), size=(0.15, 0.40),
+                box_prob=0.5, lead=(1.5, 4.0), jitter=1.5, max_rects=24, max_rect=4,
+                min_sep=None, heading_noise=math.pi / 4, goal_reachable=True, clearance=None,
+                start_tries=4)
+
+_SQRT2 = math.sqrt(2.0)
+
+
+# ----------------------------------------------------------------------------- grid ------
+def _shift(a, dy: int, dx: int, fill):
+    """``out[y, x] = a[y + dy, x + dx]``, `fill` outside. Static offsets (pad + slice)."""
+    h, w = a.shape[-2:]
+    k = max(abs(dy), abs(dx))
+    if k == 0:
+        return a
+    pad = [(0, 0)] * (a.ndim - 2) + [(k, k), (k, k)]
+    p = jnp.pad(a, pad, constant_values=fill)
+    return p[..., k + dy:k + dy + h, k + dx:k + dx + w]
+
+
+def inflate(occupancy, resolution, clearance, max_cells: int = 3):
+    """Cells blocked for the robot: True where the cell centre is closer than `clearance`
+    (metres, may be traced) to an occupied cell (a closed square of side `resolution`) or to the
+    outside of the map. Only offsets up to `max_cells` cells are examined (static), which is
+    exact while ``clearance <= (max_cells + 0.5) * resolution``."""
+    occ = jnp.asarray(occupancy, bool)
+    h, w = occ.shape[-2:]
+    k = max_cells
+    pad = [(0, 0)] * (occ.ndim - 2) + [(k, k), (k, k)]
+    p = jnp.pad(occ, pad, constant_values=True)
+    blocked = occ
+    for dy in range(-k, k + 1):
+        for dx in range(-k, k + 1):
+            if dx == 0 and dy == 0:
+                continue
+            ex, ey = max(abs(dx) - 0.5, 0.0), max(abs(dy) - 0.5, 0.0)
+            d = resolution * math.sqrt(ex * ex + ey * ey)
+            blocked = blocked | (p[..., k + dy:k + dy + h, k + dx:k + dx + w] & (d < clearance))
+    return blocked
+
+
+def grid_distance(free, start_cell, diagonal: bool = True, max_iters: int | None = None):
+    """Shortest grid distance (in cells) from `start_cell` (ix, iy) to every cell through
+    `free` cells ``[H, W]``: 8-connected with sqrt(2) diagonal steps and no corner cutting
+    (4-connected with ``diagonal=False``); +inf where unreachable (and everywhere if the start
+    cell is not free). A Bellman-Ford relaxation by 8 shifted minima per sweep, in a
+    `lax.while_loop` that stops when a sweep changes nothing (at most `max_iters`, default
+    H*W sweeps: enough for any grid)."""
+    free = jnp.asarray(free, bool)
+    h, w = free.shape
+    ix, iy = start_cell[0], start_cell[1]
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    yy = jnp.arange(h)[:, None]
+    xx = jnp.arange(w)[None, :]
+    d0 = jnp.where((yy == iy) & (xx == ix) & free & inside, 0.0, jnp.inf).astype(jnp.float32)
+    straight = [(0, 1), (0, -1), (1, 0), (-1, 0)]
+    diag = [(1, 1), (1, -1), (-1, 1), (-1, -1)] if diagonal else []
+    # a diagonal move from the neighbour at (dy, dx) needs both cells beside it free
+    dmask = {(dy, dx): _shift(free, dy, 0, False) & _shift(free, 0, dx, False)
+             for dy, dx in diag}
+    max_iters = h * w if max_iters is None else max_iters
+
+    def sweep(d):
+        p = jnp.pad(d, 1, constant_values=jnp.inf)
+        nb = lambda dy, dx: p[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]  # noqa: E731
+        best = d
+        for dy, dx in straight:
+            best = jnp.minimum(best, nb(dy, dx) + 1.0)
+        for dy, dx in diag:
+            best = jnp.minimum(best, jnp.where(dmask[(dy, dx)], nb(dy, dx) + _SQRT2, jnp.inf))
+        return jnp.where(free, best, jnp.inf)
+
+    def cond(c):
+        _, changed, i = c
+        return changed & (i < max_iters)
+
+    def body(c):
+        d, _, i = c
+        nd = sweep(d)
+        return nd, jnp.any(nd != d), i + 1
+
+    d, _, _ = jax.lax.while_loop(cond, body, (d0, jnp.asarray(True), jnp.asarray(0)))
+    return d
+
+
+def _cell(xy, origin, r):
+    return jnp.floor((xy - origin) / r + 0.5).astype(jnp.int32)
+
+
+def _at(grid, cell, fill):
+    h, w = grid.shape
+    ok = (cell[0] >= 0) & (cell[0] < w) & (cell[1] >= 0) & (cell[1] < h)
+    v = grid[jnp.clip(cell[1], 0, h - 1), jnp.clip(cell[0], 0, w - 1)]
+    return jnp.where(ok, v, fill)
+
+
+def _default_min_sep(shape, r):
+    h, w = shape
+    return 0.5 * r * math.sqrt((w - 1) ** 2 + (h - 1) ** 2)
+
+
+def world_info(world: World, params, clearance=None, min_sep=None, diagonal: bool = True,
+               max_cells: int = 3) -> dict:
+    """Per-world facts for the records of one (unbatched; `vmap` for batches) world:
+    ``feasible`` (bool), ``shortest_m`` (shortest grid path start cell -> goal cell in the
+    inflated map, inf if none), ``density`` (occupied fraction of the map), ``n_dynamic`` and
+    ``mean_speed`` (of the used dynamic obstacles; NaN without any), ``start_goal_m``.
+    `min_sep` defaults to half the map diagonal: set 0 to ignore the separation."""
+    r = world.resolution
+    clearance = params.robot_radius + params.margin if clearance is None else clearance
+    blocked = inflate(world.occupancy, r, clearance, max_cells)
+    free = ~blocked
+    sc = _cell(world.start[:2], world.origin, r)
+    gc = _cell(world.goal, world.origin, r)
+    dist = grid_distance(free, sc, diagonal)
+    dg = _at(dist, gc, jnp.inf)
+    sep = jnp.sqrt(jnp.sum((world.goal - world.start[:2]) ** 2))
+    if min_sep is None:
+        h, w = world.occupancy.shape
+        min_sep = 0.5 * r * math.sqrt((w - 1) ** 2 + (h - 1) ** 2)
+    return _facts(world, dg * r, sep, min_sep)
+
+
+def _facts(world, shortest_m, sep, min_sep):
+    speed = jnp.sqrt(jnp.sum(world.dyn_vel ** 2, -1))
+    n = jnp.sum(world.dyn_mask.astype(jnp.int32))
+    mean_speed = jnp.where(n > 0, jnp.sum(jnp.where(world.dyn_mask, speed, 0.0))
+                           / jnp.maximum(n, 1), jnp.nan)
+    return dict(feasible=jnp.isfinite(shortest_m) & (sep >= min_sep),
+                shortest_m=shortest_m.astype(jnp.float32),
+                density=jnp.mean(world.occupancy.astype(jnp.float32)),
+                n_dynamic=n, mean_speed=mean_speed.astype(jnp.float32),
+                start_goal_m=sep.astype(jnp.float32))
+
+
+# ----------------------------------------------------------------------------- random ----
+def _range(v):
+    if isinstance(v, (tuple, list)):
+        if len(v) != 2:
+            raise ValueError(f"worldgen: expected a number or a (lo, hi) pair (got {v!r})")
+        return float(v[0]), float(v[1])
+    return float(v), float(v)
+
+
+def check_kwargs(params, **kw) -> dict:
+    """Validate generator keyword arguments (concrete values) and fill in the defaults."""
+    unknown = sorted(set(kw) - set(DEFAULTS))
+    if unknown:
+        raise ValueError(f"worldgen: unknown option(s) {unknown}")
+    out = dict(DEFAULTS, **kw)
+    lo, hi = _range(out["density"])
+    if not 0 <= lo <= hi < 1:
+        raise ValueError(f"worldgen.density: need 0 <= lo <= hi < 1 (got {out['density']!r})")
+    lo, hi = _range(out["speed"])
+    if not 0 < lo <= hi or not math.isfinite(hi):
+        raise ValueError(f"worldgen.speed: need 0 < lo <= hi (got {out['speed']!r})")
+    lo, hi = _range(out["n_dynamic"])
+    if not (lo == int(lo) and hi == int(hi) and 0 <= lo <= hi):
+        raise ValueError(f"worldgen.n_dynamic: need integers 0 <= lo <= hi "
+                         f"(got {out['n_dynamic']!r})")
+    if hi > params.max_dynamic:
+        raise ValueError(f"worldgen.n_dynamic: {int(hi)} exceeds Params.max_dynamic="
+                         f"{params.max_dynamic}")
+    lo, hi = _range(out["size"])
+    if not 0 < lo <= hi:
+        raise ValueError(f"worldgen.size: need 0 < lo <= hi (got {out['size']!r})")
+    lo, hi = _range(out["lead"])
+    if not 0 <= lo <= hi:
+        raise ValueError(f"worldgen.lead: need 0 <= lo <= hi (got {out['lead']!r})")
+    if not 0 <= float(out["box_prob"]) <= 1:
+        raise ValueError("worldgen.box_prob: must be in [0, 1]")
+    if float(out["jitter"]) < 0:
+        raise ValueError("worldgen.jitter: must be >= 0")
+    for k in ("max_rects", "max_rect", "start_tries"):
+        if int(out[k]) != out[k] or out[k] < 1:
+            raise ValueError(f"worldgen.{k}: must be an integer >= 1")
+    return out
+
+
+def _uniform(key, rng, shape=()):
+    lo, hi = _range(rng)
+    return jax.random.uniform(key, shape, jnp.float32, lo, hi)
+
+
+def _pick(key, cand):
+    """A uniformly random True cell of `cand` [H, W] (flat index), and whether there was one."""
+    g = jax.random.gumbel(key, cand.shape, jnp.float32)
+    flat = jnp.where(cand, g, -jnp.inf).reshape(-1)
+    return jnp.argmax(flat), jnp.any(cand)
+
+
+def random_world(key, params, **kw):
+    """One random world (see the module docstring) and its facts: ``(World, info)``, info as
+    `world_info` plus ``cross_point`` ``[D, 2]`` and ``cross_time`` ``[D]`` (where and when
+    each dynamic obstacle meets the nominal path). Pure and `vmap`-able over `key`; the
+    keyword arguments (`DEFAULTS`) are concrete Python values."""
+    o = check_kwargs(params, **kw)
+    H, W = params.grid_shape
+    D = params.max_dynamic
+    r = jnp.asarray(params.resolution, jnp.float32)
+    origin = jnp.zeros(2, jnp.float32)
+    k_den, k_rect, k_start, k_goal, k_head, k_ndyn, k_dyn = jax.random.split(key, 7)
+
+    # static rectangles until the target density is reached
+    target = _uniform(k_den, o["density"])
+    M, S = int(o["max_rects"]), int(o["max_rect"])
+    kr = jax.random.split(k_rect, 4)
+    x0 = jax.random.randint(kr[0], (M,), 0, W)
+    y0 = jax.random.randint(kr[1], (M,), 0, H)
+    rw = jax.random.randint(kr[2], (M,), 1, S + 1)
+    rh = jax.random.randint(kr[3], (M,), 1, S + 1)
+    yy = jnp.arange(H)[:, None]
+    xx = jnp.arange(W)[None, :]
+    occ = jnp.zeros((H, W), bool)
+    chosen = occ
+    done = target <= 0.0
+    for m in range(M):                      # unrolled: M is small and static
+        occ = occ | ((xx >= x0[m]) & (xx < x0[m] + rw[m]) & (yy >= y0[m]) & (yy < y0[m] + rh[m]))
+        chosen = jnp.where(done, chosen, occ)
+        done = done | (jnp.mean(occ.astype(jnp.float32)) >= target)
+
+    # start and goal in the robot's free space
+    clearance = (params.robot_radius + params.margin) if o["clearance"] is None else o["clearance"]
+    free = ~inflate(chosen, r, clearance)
+    cx = origin[0] + xx.astype(jnp.float32) * r
+    cy = origin[1] + yy.astype(jnp.float32) * r
+    min_sep = _default_min_sep((H, W), params.resolution) if o["min_sep"] is None else o["min_sep"]
+    # up to `start_tries` start cells: keep the first from which a far enough goal exists
+    def try_start(kt):
+        s_flat, any_free = _pick(kt, free)
+        sc = jnp.stack([s_flat % W, s_flat // W]).astype(jnp.int32)
+        start_xy = origin + sc.astype(jnp.float32) * r
+        dist = grid_distance(free, sc)
+        sep = jnp.sqrt((cx - start_xy[0]) ** 2 + (cy - start_xy[1]) ** 2)
+        pool = (jnp.isfinite(dist) if o["goal_reachable"] else free)
+        return jnp.any(pool & (sep >= min_sep)), any_free, sc, start_xy, dist, sep, pool
+
+    tries = jax.vmap(try_start)(jax.random.split(k_start, int(o["start_tries"])))
+    first = jnp.argmax(tries[0])           # the first try that works (0 if none does)
+    _, any_free, sc, start_xy, dist, sep, pool = jax.tree_util.tree_map(lambda a: a[first], tries)
+    g_flat, any_far = _pick(k_goal, pool & (sep >= min_sep))
+    far_flat = jnp.argmax(jnp.where(pool, sep, -1.0).reshape(-1))   # fallback: farthest
+    g_flat = jnp.where(any_far, g_flat, far_flat)
+    gc = jnp.stack([g_flat % W, g_flat // W]).astype(jnp.int32)
+    goal = origin + gc.astype(jnp.float32) * r
+    path = goal - start_xy
+    seg = jnp.sqrt(jnp.sum(path ** 2))
+    path_angle = jnp.arctan2(path[1], path[0])
+    noise = float(o["heading_noise"])
+    theta = path_angle + jax.random.uniform(k_head, (), jnp.float32, -noise, noise)
+    theta = jnp.arctan2(jnp.sin(theta), jnp.cos(theta))
+    start = jnp.concatenate([start_xy, theta[None]])
+
+    # dynamic obstacles crossing the nominal path
+    n_lo, n_hi = (int(v) for v in _range(o["n_dynamic"]))
+    n_dyn = jax.random.randint(k_ndyn, (), n_lo, n_hi + 1)
+    kd = jax.random.split(k_dyn, 8)
+    frac = jax.random.uniform(kd[0], (D,), jnp.float32, 0.2, 0.8)
+    P = start_xy[None, :] + frac[:, None] * path[None, :]
+    t_robot = frac * seg / params.v_max
+    jit_ = float(o["jitter"])
+    t_cross = jnp.maximum(t_robot + jax.random.uniform(kd[1], (D,), jnp.float32, -jit_, jit_), 0.0)
+    heading = jax.random.uniform(kd[2], (D,), jnp.float32, -math.pi, math.pi)
+    speed = _uniform(kd[3], o["speed"], (D,))
+    u = jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
+    lead = _uniform(kd[4], o["lead"], (D,))
+    t_on = jnp.maximum(t_cross - lead / speed, 0.0)
+    vel = u * speed[:, None]
+    pos0 = P - vel * (t_cross - t_on)[:, None]
+    is_box = jax.random.uniform(kd[5], (D,)) < float(o["box_prob"])
+    sz = _uniform(kd[6], o["size"], (D, 2))
+    size = jnp.where(is_box[:, None], sz, sz[:, :1])
+    extent = jnp.where(is_box, jnp.sqrt(jnp.sum(size ** 2, -1)), size[:, 0])
+    robot_then = start_xy[None, :] + jnp.minimum(params.v_max * t_on, seg)[:, None] \
+        * (path / jnp.maximum(seg, 1e-6))[None, :]
+    gap = jnp.sqrt(jnp.sum((pos0 - robot_then) ** 2, -1))
+    mask = (jnp.arange(D) < n_dyn) & (gap >= params.robot_radius + extent + 0.5)
+
+    world = World(occupancy=chosen, origin=origin, resolution=r, start=start.astype(jnp.float32),
+                  goal=goal.astype(jnp.float32), dyn_mask=mask,
+                  dyn_kind=jnp.where(is_box, BOX, DISC).astype(jnp.int32),
+                  dyn_size=size.astype(jnp.float32),
+                  dyn_pos=jnp.where(mask[:, None], pos0, 0.0).astype(jnp.float32),
+                  dyn_vel=jnp.where(mask[:, None], vel, 0.0).astype(jnp.float32),
+                  dyn_t_on=jnp.where(mask, t_on, 0.0).astype(jnp.float32),
+                  dyn_t_off=jnp.full((D,), jnp.inf, jnp.float32))
+    dg = jnp.where(any_free, _at(dist, gc, jnp.inf), jnp.inf)
+    sep_g = jnp.sqrt(jnp.sum(path ** 2))
+    info = _facts(world, dg * r, sep_g, min_sep)
+    info["cross_point"] = P.astype(jnp.float32)
+    info["cross_time"] = t_cross.astype(jnp.float32)
+    return world, info
+
+
+def random_worlds(key, n: int, params, **kw):
+    """`n` random worlds (a batch with a leading axis) from `key`: world i uses
+    ``jax.random.fold_in(key, i)``. Returns ``(World, info)`` batched."""
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+    return jax.vmap(lambda k: random_world(k, params, **kw))(keys)
+
+
+def episode_keys(seed, index):
+    """(world key, rollout key) of episode `index` of a run with `seed`: a function of
+    (seed, index) alone, so an episode is the same in any batch, chunk, device or process."""
+    k = jax.random.fold_in(jax.random.PRNGKey(seed), index)
+    kw, kr = jax.random.split(k)
+    return kw, kr
+
+
+# ----------------------------------------------------------------------------- files -----
+def load_worlds(path, params=None) -> World:
+    """A world set from files, as one batch with a leading axis: a directory of ROS maps
+    (``*.yaml``/``*.yml``, sorted by name, each with ``start`` and ``goal``), an ``.npz`` batch
+    written by `save_worlds`, or a single world file (``.yaml`` or ``.npz`` of `World.save`).
+    All worlds must have the same grid shape and number of dynamic slots."""
+    path = Path(path)
+    D = 8 if params is None else params.max_dynamic
+    if not path.exists():
+        raise ValueError(f"worlds {path}: does not exist")
+    if path.is_dir():
+        files = sorted([*path.glob("*.yaml"), *path.glob("*.yml")])
+        if not files:
+            raise ValueError(f"worlds {path}: no .yaml maps in this directory")
+        worlds = [World.load(f, max_dynamic=D) for f in files]
+        shapes = {w.shape for w in worlds}
+        if len(shapes) > 1:
+            raise ValueError(f"worlds {path}: maps of different grid shapes {sorted(shapes)} "
+                             "cannot run in one batch")
+        return World.stack(worlds)
+    if path.suffix.lower() == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                fmt = str(z["format"]) if "format" in z else ""
+                missing = [k for k in WORLD_FIELDS if k not in z]
+                data = {k: z[k] for k in WORLD_FIELDS if k in z}
+        except Exception as e:  # zip / format errors
+            raise ValueError(f"worlds {path}: unreadable .npz ({e.__class__.__name__})") from None
+        if missing:
+            raise ValueError(f"worlds {path}: not an atcm-jax world set (missing {missing[0]})")
+        if fmt != _BATCH_FORMAT or data["occupancy"].ndim == 2:
+            return World.stack([World.load(path, max_dynamic=D)])
+        return _checked_batch(data, path)
+    if path.suffix.lower() in (".yaml", ".yml"):
+        return World.stack([World.load(path, max_dynamic=D)])
+    raise ValueError(f"worlds {path}: use a directory of .yaml maps or an .npz")
+
+
+def _checked_batch(d, path) -> World:
+    occ = d["occupancy"]
+    if occ.ndim != 3 or occ.shape[0] < 1:
+        raise ValueError(f"worlds {path}: occupancy must be [N, H, W]")
+    n = occ.shape[0]
+    D = d["dyn_mask"].shape[-1] if d["dyn_mask"].ndim == 2 else -1
+    want = {"origin": (n, 2), "resolution": (n,), "start": (n, 3), "goal": (n, 2),
+            "dyn_mask": (n, D), "dyn_kind": (n, D), "dyn_size": (n, D, 2), "dyn_pos": (n, D, 2),
+            "dyn_vel": (n, D, 2), "dyn_t_on": (n, D), "dyn_t_off": (n, D)}
+    for k, shp in want.items():
+        if tuple(d[k].shape) != shp:
+            raise ValueError(f"worlds {path}: {k} has shape {tuple(d[k].shape)}, expected {shp}")
+    for k in ("origin", "resolution", "start", "goal", "dyn_size", "dyn_pos", "dyn_vel",
+              "dyn_t_on"):
+        if not np.all(np.isfinite(d[k])):
+            raise ValueError(f"worlds {path}: {k} has non-finite values")
+    if np.any(d["resolution"] <= 0):
+        raise ValueError(f"worlds {path}: resolution must be > 0")
+    dtypes = {"occupancy": bool, "dyn_mask": bool, "dyn_kind": np.int32}
+    return World(**{k: jnp.asarray(d[k].astype(dtypes.get(k, np.float32))) for k in WORLD_FIELDS})
+
+
+def save_worlds(path, worlds: World) -> None:
+    """Write a world batch (leading axis) to an ``.npz`` that `load_worlds` reads. Atomic."""
+    path = Path(path)
+    if path.suffix.lower() != ".npz":
+        raise ValueError(f"save_worlds {path}: use an .npz file name")
+    if np.asarray(worlds.occupancy).ndim != 3:
+        raise ValueError("save_worlds: a batch of worlds (leading axis) is required")
+    buf = io.BytesIO()
+    np.savez_compressed(buf, format=np.asarray(_BATCH_FORMAT),
+                        **{k: np.asarray(getattr(worlds, k)) for k in WORLD_FIELDS})
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def world_source_id(path) -> str:
+    """Identity of a world set on disk: its resolved path and a SHA-256 of the files' bytes
+    (a resumed run must read the same worlds)."""
+    path = Path(path).resolve()
+    h = hashlib.sha256()
+    if path.is_dir():
+        files = sorted([*path.glob("*.yaml"), *path.glob("*.yml")])
+        extra = []
+        for f in files:
+            try:
+                import yaml
+                meta = yaml.safe_load(f.read_text())
+                if isinstance(meta, dict) and isinstance(meta.get("image"), str):
+                    extra.append(f.parent / meta["image"])
+            except Exception:
+                pass
+        files = files + sorted(set(extra))
+    else:
+        files = [path]
+    for f in files:
+        h.update(f.name.encode() + b"\0")
+        try:
+            h.update(f.read_bytes())
+        except OSError:
+            pass
+    return f"{path}#sha256={h.hexdigest()[:16]}"
