@@ -319,8 +319,10 @@ def test_morphin_matches_reference_on_random_cases(seed):
     rng = np.random.default_rng(seed)
     n = 16
     # max_dynamic = 4 < K: only the 4 nearest dynamic obstacles are checked
-    params = P.replace(max_dynamic=4) if seed == 0 else P.replace(
-        eps1=0.7, eps3=2.0, eps4=1.5, margin=0.05, kappa_max_factor=1.5, v_max=0.8)
+    params = P.replace(max_dynamic=4)
+    if seed == 1:                           # numeric fields only: the same compiled function
+        params = params.replace(eps1=0.7, eps3=2.0, eps4=1.5, margin=0.05,
+                                kappa_max_factor=1.5, v_max=0.8)
     case = _random_cases(rng, n)
     out = jax.tree_util.tree_map(np.asarray, _morphin_batch(*case, params))
     n_finite = n_blocked_arcs = n_best = 0
