@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .clustering import CELL_NUDGE
 from .geometry import beam_angles, world_to_cell
 from .prediction import NEW, STATIC
 from .scan import DIR_EPS
@@ -40,8 +41,8 @@ __all__ = ["neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_ata
 #: a beam's point is taken this many cells beyond its range before Eq. 2, so that a point on
 #: the face of the cell it hit falls in that cell (the scanner returns the exact entry point
 #: into a closed cell; Eq. 2 on the face itself would pick the cell in front half the time).
-#: Same value as clustering's CELL_NUDGE, so the marked cell is the cluster's point cell.
-MARK_NUDGE = 1e-3
+#: Clustering's CELL_NUDGE, so that the marked cell is the cluster's point cell.
+MARK_NUDGE = CELL_NUDGE
 #: a beam clears only cells it enters more than this many cells before its return (float32
 #: rounding of the range must not clear the hit cell itself).
 CLEAR_TOL = 1e-3

@@ -12,8 +12,8 @@ from atcm_jax.prediction import DYNAMIC, NEW, STATIC
 from atcm_jax.reference.decision import (crossed_cells_ref, near_occupied_ref,
                                          sub_target_ref, update_perceived_ref,
                                          update_window_ref)
-from atcm_jax.window import (fast_atan2, near_occupied, neighbourhood_codes, sub_target,
-                             update_perceived, update_window)
+from atcm_jax.window import (MARK_NUDGE, fast_atan2, near_occupied, neighbourhood_codes,
+                             sub_target, update_perceived, update_window)
 
 from worldgen import random_world
 
@@ -120,7 +120,7 @@ def test_update_perceived_matches_reference():
         # marks: every STATIC / NEW point's cell (Eq. 2, just beyond the hit) is occupied
         ok = np.isfinite(ranges) & np.isin(label, [STATIC, NEW])
         a = pose[2] + np.deg2rad(-90 + 0.5 * np.arange(361))
-        rho = ranges + 1e-3 * r
+        rho = ranges + MARK_NUDGE * r
         cells = np.floor((pose[:2, None] + rho * np.stack([np.cos(a), np.sin(a)])) / r + 0.5)
         for ix, iy in cells[:, ok].T.astype(int):
             if 0 <= ix < occ.shape[1] and 0 <= iy < occ.shape[0]:

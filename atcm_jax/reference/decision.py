@@ -12,11 +12,12 @@ import math
 
 import numpy as np
 
+from .perception import CELL_NUDGE_REF as MARK_NUDGE
+
 STATIC, NEW, DYNAMIC = 0, 1, 2
 CONTINUE, WAIT, MORPHIN = 0, 1, 2
 _ACTION = (CONTINUE, MORPHIN, CONTINUE, CONTINUE, WAIT, MORPHIN, MORPHIN)
 DIR_EPS = 1e-6
-MARK_NUDGE = 1e-3
 CLEAR_TOL = 1e-3
 
 
