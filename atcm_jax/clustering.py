@@ -3,9 +3,11 @@
 Everything is fixed-size and masked (``N = n_beams`` points, ``K = max_clusters`` clusters), pure
 and jit/vmap-able; shapes below are for one scan (``vmap`` adds leading axes).
 
-Clustering uses the break-flag / cumulative-sum trick instead of a sequential walk: a beam
-starts a cluster when it is valid and the previous beam is invalid or too far away (Eq. 3), so
-``cumsum(start)`` numbers the clusters in beam order. Clusters smaller than ``min_points`` are
+Clustering uses break flags and prefix scans instead of a sequential walk: a beam starts a
+cluster when it is valid and the previous beam is invalid or too far away (Eq. 3); prefix
+max / min scans give each beam the first and last beam of its run, a prefix sum numbers the
+kept runs, and segment reductions over the K slots give the descriptors (O(N) work, no N x K
+one-hot, which XLA:CPU runs several times slower). Clusters smaller than ``min_points`` are
 dropped; of the survivors the ``K`` largest (most points; ties: first in beam order) get
 slots, numbered in beam order; the others are counted in ``overflow`` and their beams get
 cluster id -1 (never merged into a kept cluster). Keeping the largest rather than the first K
@@ -22,7 +24,9 @@ as a bit raster of its point cells over the window around the robot's cell at it
 rows of ``R`` bits, ``R = 2 (rw + 1) + 1``; every point cell of a scan lies in that square).
 A current point's ``tau`` is the best template overlap ``(3 - |dx|)(3 - |dy|)`` over the
 occupied raster cells at offsets ``|dx|, |dy| <= 2`` that also lie in its cluster's area
-``S_k`` (offsets farther apart overlap nowhere): five row look-ups and bit tests per point.
+``S_k`` (offsets farther apart overlap nowhere): the 5 x 5 neighbourhood of every window cell
+is packed into a 25-bit code once per scan, then one look-up, a mask for S_k and six bit tests
+per point give tau exactly.
 """
 from __future__ import annotations
 
@@ -37,7 +41,6 @@ __all__ = ["Clusters", "cluster_scan", "coincidence", "coincidence_tau", "raster
 
 #: Eq. 2 is evaluated this many cells beyond the hit point along the beam (see module doc).
 CELL_NUDGE = 1e-2
-_BIG = 2 ** 30
 
 
 def raster_size(params) -> int:

@@ -10,7 +10,7 @@ relative speed error of the main cluster where it is dynamic. Speed 0 is a stati
 its row is the false-positive rate. Conditions: robot standing still or driving at v_max
 towards its heading; clustering with the default theta0 = 0 and with theta0 = 0.1 m.
 
-    python benchmarks/classification_rate.py [--samples 384] [--out benchmarks/results/classification_rate.json]
+    python benchmarks/classification_rate.py [--samples 384] [--out FILE.json]
 """
 from __future__ import annotations
 
@@ -147,8 +147,9 @@ def markdown(results) -> str:
     for theta0 in (0.0, 0.1):
         for robot_speed in (0.0, 0.5):
             rows = [r for r in results if r["theta0"] == theta0 and r["robot_speed"] == robot_speed]
-            lines.append(f"\n**theta0 = {theta0} m, robot {'still' if robot_speed == 0 else f'at {robot_speed} m/s'}**"
-                         " — % of samples classified dynamic, main cluster (any cluster)\n")
+            robot = "still" if robot_speed == 0 else f"at {robot_speed} m/s"
+            lines.append(f"\n**theta0 = {theta0} m, robot {robot}** — % of samples classified "
+                         "dynamic, main cluster (any cluster)\n")
             lines.append("| speed m/s | " + " | ".join(f"T = {T} s" for T in TS) + " |")
             lines.append("|---|" + "---|" * len(TS))
             for speed in SPEEDS:

@@ -94,20 +94,21 @@ def _clusters(centers, bboxes, points=(), comp_cells=(), pose=(2.0, 2.0, 0.0)):
 
 
 def test_decide_every_branch():
-    s = jnp.array([0.9, 0.2, 0.5, 0.5, 0.5, 0.5, 0.5, 0.9])
-    d = jnp.array([0.0, 0.0, 0.3, 1.0, 1.0, 1.0, 1.0, 0.0])
-    xi = jnp.array([0.0, 0.0, 0.0, 0.5, 0.7, 0.49, 0.0, 0.0])
-    assoc = jnp.array([0, 0, 0, 0, 0, 0, 0, 0])
-    mask = jnp.array([True] * 7 + [False])
-    got = np.asarray(decide(s, d, xi, assoc, mask, P))
+    s = np.array([0.9, 0.2, 0.5, 0.5, 0.5, 0.5, 0.5, 0.9], np.float32)
+    d = np.array([0.0, 0.0, 0.3, 1.0, 1.0, 1.0, 1.0, 0.0], np.float32)
+    xi = np.array([0.0, 0.0, 0.0, 0.5, 0.7, 0.49, 0.0, 0.0], np.float32)
+    assoc = np.zeros(8, np.int32)
+    mask = np.array([True] * 7 + [False])
+    dec = jax.jit(decide)
+    got = np.asarray(dec(s, d, xi, assoc, mask, P))
     #        sigma>s2 sigma<s1 delta<td  xi>=txi  xi>=txi  else     else    unused slot
     np.testing.assert_array_equal(got, [STATIC, NEW, STATIC, STATIC, STATIC, DYNAMIC, DYNAMIC,
                                         NONE])
     # without an associated cluster: new, even where theta_s1 = 0 would not say so
-    none = np.asarray(decide(jnp.zeros(2), jnp.full(2, jnp.inf), jnp.zeros(2),
-                             jnp.array([-1, -1]), jnp.array([True, True]),
-                             P.replace(theta_s1=0.0)))
-    np.testing.assert_array_equal(none, [NEW, NEW])
+    none = np.asarray(dec(np.zeros(8, np.float32), np.full(8, np.inf, np.float32),
+                          np.zeros(8, np.float32), np.full(8, -1, np.int32), np.ones(8, bool),
+                          P.replace(theta_s1=0.0)))
+    np.testing.assert_array_equal(none, [NEW] * 8)
 
 
 def test_classify_tree_through_spatial_correlation():
@@ -233,8 +234,9 @@ def test_static_world_static_robot_never_dynamic():
     "SPEC §4 as written: a static surface that enters the window (or comes out from behind "
     "an obstacle) as the robot moves has no comparison points in S_k(t), so xi = 0, while "
     "sigma_max sits in [theta_s1, theta_s2] (a neighbouring cluster < 9 cells away) and "
-    "delta >= theta_delta: Fig. 4 says dynamic. Measured: ~29 % of the clusters of this run, "
-    "> 99 % of them with every point outside what the comparison scan could observe."))
+    "delta >= theta_delta: Fig. 4 says dynamic. Measured: 26 % of the clusters of this run, "
+    "99.6 % of those with no point the comparison scan could observe (outside its window or "
+    "field of view: 93 %, or occluded)."))
 def test_static_world_moving_robot_never_dynamic():
     """The robot drives along the free corridor at v_max for 200 steps (T = 2 s)."""
     worlds, poses = _corridor_worlds(6)

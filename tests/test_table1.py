@@ -4,8 +4,8 @@ Each obstacle (a disc of radius 0.3 m at the paper's speed and heading) crosses 
 robot that faces it, approaching from 3.5 m to 3.5 m minus its 3 s of travel (>= 1.1 m) or
 receding the other way, with a 0.6 m lateral offset so that the line of sight turns by up to
 ~30 deg, in the middle of an empty 24 x 8 m map (walls at its border); the robot stands still
-or drives at 0.1 m/s along its heading. The obstacle's estimate in a frame is that of its largest cluster when
-that cluster is classified dynamic (Eqs. 13-15 over T = 2 s).
+or drives at 0.1 m/s along its heading. The obstacle's estimate in a frame is that of its
+largest cluster when that cluster is classified dynamic (Eqs. 13-15 over T = 2 s).
 
 Clustering uses theta0 = 0.1 m (SPEC §3 allows the additive term; the default is 0). With
 theta0 = 0 and lambda = 1.2 a disc breaks into one cluster facing the robot plus single-point
