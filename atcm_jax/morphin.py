@@ -28,7 +28,8 @@ Eq. 16, in cells (``r`` the resolution):
   (exact point-to-closed-square distance, `window.near_occupied`; outside the map is
   occupied), or within ``R_s`` of a dynamic obstacle's predicted position ``Z + v t_i`` at
   ``t_i = s_i / v_max``; only the `max_dynamic` dynamic obstacles nearest the robot (by
-  ``|Z - p_R| - R_s``) are checked, all of them when there are no more;
+  ``|Z - p_R| - R_s``) are checked, all of them when there are no more; only the samples with
+  ``s_i <= arc_check_frac s_end`` are tested (default 1: the whole arc, as SPEC);
 * else ``y_j = eps1 P + eps2 M + eps3 dL + eps4 W`` with ``P = s_end / r``, ``M = |kappa| s_end``
   (radians), ``dL`` = mean over samples of the distance (cells) from the sample's cell centre
   (Eq. 2) to the sub-target, and ``W`` = number of free -> occupied steps in the sequence of
@@ -269,7 +270,10 @@ def arc_terms(pose, obstacle_center, sub_target, perceived, origin, r, obs_cente
         qx = sx - (oc[j, 0] + ov[j, 0] * t_i)
         qy = sy - (oc[j, 1] + ov[j, 1] * t_i)
         hit = hit | (dyn[j] & (qx * qx + qy * qy <= safety[j] * safety[j]))
-    blocked = jnp.any(hit, 0)
+    # only the first arc_check_frac of each arc (from the robot) must be free (default: all)
+    frac = jnp.asarray(np.arange(1, params.arc_samples + 1) / params.arc_samples, f32)
+    checked = frac <= params.arc_check_frac + 1e-6
+    blocked = jnp.any(hit & checked[:, None], 0)
     return phi0, sx, sy, length, turning, dist, entries, blocked, offset, kappa
 
 

@@ -151,6 +151,18 @@ def test_wall_on_the_right_leaves_only_sharp_left_arcs():
     assert not out.arc_blocked[-1]
 
 
+def test_arc_check_fraction():
+    grid = _free_grid()
+    grid[8:12, 16] = True                     # a wall 2.75 m ahead: beyond half the 4 m arc
+    m = P.n_arcs_half
+    out = _run((5.0, 5.0, 0.0), (7.0, 5.0), (9.0, 5.0), grid)
+    assert out.arc_blocked[m]
+    half = _run((5.0, 5.0, 0.0), (7.0, 5.0), (9.0, 5.0), grid,
+                params=P.replace(arc_check_frac=0.5))
+    assert not half.arc_blocked[m]
+    assert half.entries[m] == out.entries[m] and half.length[m] == out.length[m]
+
+
 def test_outside_the_map_is_occupied():
     grid = _free_grid()
     out = _run((2.5, 5.0, math.pi), (1.5, 5.0), (5.0, 5.0), grid)   # facing the west border
@@ -322,7 +334,7 @@ def test_morphin_matches_reference_on_random_cases(seed):
     params = P.replace(max_dynamic=4)
     if seed == 1:                           # numeric fields only: the same compiled function
         params = params.replace(eps1=0.7, eps3=2.0, eps4=1.5, margin=0.05,
-                                kappa_max_factor=1.5, v_max=0.8)
+                                kappa_max_factor=1.5, v_max=0.8, arc_check_frac=0.6)
     case = _random_cases(rng, n)
     out = jax.tree_util.tree_map(np.asarray, _morphin_batch(*case, params))
     n_finite = n_blocked_arcs = n_best = 0

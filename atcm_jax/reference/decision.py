@@ -281,7 +281,9 @@ def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_cen
     for a, kap in enumerate(kappas):
         pts, ss = samples[a], svals[a]
         blocked = False
-        for (px, py), s in zip(pts, ss):
+        for i, ((px, py), s) in enumerate(zip(pts, ss)):
+            if (i + 1) / len(pts) > _f(params.arc_check_frac) + 1e-6:
+                break                          # only the first arc_check_frac is checked
             if near_occupied_ref((px, py), grid, org, r, R + margin, occupied):
                 blocked = True
             t = s / v_max
