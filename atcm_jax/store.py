@@ -364,6 +364,14 @@ def store_paths(path) -> list[Path]:
     return [p]
 
 
+def _merge_write(dst, chunk, src) -> None:
+    try:
+        dst.write(chunk)
+    except ValueError as e:
+        msg = str(e).split(": ", 1)[-1]
+        raise ValueError(f"merge: {src}: {msg} in an earlier input") from None
+
+
 def merge(out, inputs: Sequence) -> Path:
     """Combine the stores `inputs` (files or directories, see `store_paths`) of one run into a
     new store `out` (a file, or a directory: ``out/results.sqlite``), atomically. Refuses
@@ -402,14 +410,14 @@ def merge(out, inputs: Sequence) -> Path:
                        process_count=1, created=min(r.get("created") or "" for r in runs))
             dst = Store.create(tmp, run)
             try:
-                for s in stores:
+                for f, s in zip(uniq, stores):
                     chunk = []
                     for rec in s.records():
                         chunk.append(rec)
                         if len(chunk) >= 4096:
-                            dst.write(chunk)
+                            _merge_write(dst, chunk, f)
                             chunk = []
-                    dst.write(chunk)
+                    _merge_write(dst, chunk, f)
                 dst.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
                 dst.conn.execute("PRAGMA journal_mode = DELETE")
             finally:
