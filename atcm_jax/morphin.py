@@ -70,6 +70,9 @@ class Morphin:
     samples: ``[S, A, 2]`` world positions.
     best: int32 index of the chosen arc; blocked: bool, every arc infinite;
     steer_heading (rad), steer_kappa (1/m): of the chosen arc (centre line, 0 when blocked).
+    free: int32 ``[A]``, leading free samples of each arc (S: all); turn_sign: +1 / -1, the
+    side (sign of kappa, left when 0) of the arc that stays free longest, where a blocked robot
+    turns in place.
     """
 
     kappa: chex.Array
@@ -85,6 +88,8 @@ class Morphin:
     blocked: chex.Array
     steer_heading: chex.Array
     steer_kappa: chex.Array
+    free: chex.Array
+    turn_sign: chex.Array
 
 
 def _wrap(a):
@@ -125,8 +130,11 @@ def unit_arcs(params):
     return k, s_end, chord * jnp.cos(half), chord * jnp.sin(half), s, k * s[0] / 2
 
 
-def _arc_frame(pose, obstacle_center):
-    """Unit centre-line direction ``(ex, ey)`` and its angle phi0 (heading if degenerate)."""
+def _arc_frame(pose, obstacle_center, axis: str = "obstacle"):
+    """Unit fan-axis direction ``(ex, ey)`` and its angle phi0: the centre line to the obstacle
+    (heading if degenerate), or with ``axis='heading'`` the robot's heading."""
+    if axis == "heading":
+        return jnp.cos(pose[2]), jnp.sin(pose[2]), pose[2]
     d = jnp.asarray(obstacle_center, jnp.float32) - pose[:2]
     n2 = d[0] * d[0] + d[1] * d[1]
     far = n2 > 1e-12
@@ -157,7 +165,7 @@ def _arcs(pose, obstacle_center, r, params):
         jnp.concatenate([z_sa, z_sa, z_sa, s_end, z_a, z_a, z_a]),
         jnp.concatenate([z_sa, z_sa, z_sa, z_a, jnp.abs(k) * s_end, off, z_a]),
         jnp.concatenate([z_sa, z_sa, z_sa, z_a, z_a, z_a, k])])
-    ex, ey, phi0 = _arc_frame(pose, obstacle_center)
+    ex, ey, phi0 = _arc_frame(pose, obstacle_center, params.arc_axis)
     rho = params.rw * r
     vec = jnp.stack([rho * ex, rho * ey, rho * ey, rho * ex, rho / params.v_max, rho / r,
                      jnp.ones_like(rho), 1.0 / rho])
@@ -228,8 +236,10 @@ def segment_entries(x0, y0, end, grid, origin, r, *, max_lines: int | None = Non
 
 def arc_terms(pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
               obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
-              max_dynamic: int | None = None):
-    """Terms of Eq. 16 for every arc (see `morphin` for the arguments).
+              max_dynamic: int | None = None, check_dist=None):
+    """Terms of Eq. 16 for every arc (see `morphin` for the arguments; `check_dist` (m): only
+    samples at arc length <= check_dist can block, e.g. the distance to a goal the robot stops
+    at).
 
     Returns ``(phi0, sx [S, A], sy [S, A], P [A], M [A], dL [A], W [A], blocked [A],
     offset [A], kappa [A])``.
@@ -272,9 +282,13 @@ def arc_terms(pose, obstacle_center, sub_target, perceived, origin, r, obs_cente
         hit = hit | (dyn[j] & (qx * qx + qy * qy <= safety[j] * safety[j]))
     # only the first arc_check_frac of each arc (from the robot) must be free (default: all)
     frac = jnp.asarray(np.arange(1, params.arc_samples + 1) / params.arc_samples, f32)
-    checked = frac <= params.arc_check_frac + 1e-6
-    blocked = jnp.any(hit & checked[:, None], 0)
-    return phi0, sx, sy, length, turning, dist, entries, blocked, offset, kappa
+    checked = (frac <= params.arc_check_frac + 1e-6)[:, None]
+    if check_dist is not None:
+        checked = checked & (t_i * params.v_max <= check_dist)
+    blocked = jnp.any(hit & checked, 0)
+    # leading free samples of each arc: where to turn when every arc is blocked
+    free = jnp.argmax(jnp.concatenate([hit, jnp.ones_like(hit[:1])], 0), 0).astype(jnp.int32)
+    return phi0, sx, sy, length, turning, dist, entries, blocked, offset, kappa, free
 
 
 def _weighted(params, length, turning, dist, entries):
@@ -284,7 +298,7 @@ def _weighted(params, length, turning, dist, entries):
 
 def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
             obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
-            max_dynamic: int | None = None) -> Morphin:
+            max_dynamic: int | None = None, check_dist=None) -> Morphin:
     """Hard Morphin (SPEC §7, Eq. 16) for one robot.
 
     pose ``[3]``; obstacle_center ``[2]``: the threatening obstacle (centre line);
@@ -296,9 +310,10 @@ def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
     dynamic obstacles (nearest first) are checked against the arcs (default
     ``params.max_dynamic``, the number of moving obstacles a world may have).
     """
-    phi0, sx, sy, length, turning, dist, entries, arc_blocked, offset, kappa = arc_terms(
+    phi0, sx, sy, length, turning, dist, entries, arc_blocked, offset, kappa, free = arc_terms(
         pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
-        obs_velocity, obs_dynamic, params, codes=codes, reach=reach, max_dynamic=max_dynamic)
+        obs_velocity, obs_dynamic, params, codes=codes, reach=reach, max_dynamic=max_dynamic,
+        check_dist=check_dist)
     cost = jnp.where(arc_blocked, jnp.inf, _weighted(params, length, turning, dist, entries))
     heading = _wrap(phi0 + offset)                            # direction to the first sample
     best = jnp.argmin(cost).astype(jnp.int32)
@@ -307,12 +322,13 @@ def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
                    cost=cost, heading=heading, arc_blocked=arc_blocked,
                    samples=jnp.stack([sx, sy], -1), best=best, blocked=blocked,
                    steer_heading=jnp.where(blocked, phi0, heading[best]),
-                   steer_kappa=jnp.where(blocked, 0.0, kappa[best]))
+                   steer_kappa=jnp.where(blocked, 0.0, kappa[best]), free=free,
+                   turn_sign=jnp.where(kappa[jnp.argmax(free)] < 0, -1.0, 1.0))
 
 
 def morphin_soft(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
                  obs_radius, obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
-                 max_dynamic: int | None = None):
+                 max_dynamic: int | None = None, check_dist=None):
     """Differentiable Morphin (SPEC §7): soft-min over arcs at temperature ``params.tau``.
 
     Same arguments as `morphin`. Blocked arcs cost ``params.inf_penalty`` instead of +inf;
@@ -321,9 +337,10 @@ def morphin_soft(pose, obstacle_center, sub_target, perceived, origin, r, obs_ce
     weighted curvature and ``-tau logsumexp(-y / tau)``. Differentiable in eps1..eps4 and tau
     (the geometric terms do not depend on them); as ``tau -> 0`` it tends to the hard arg-min.
     """
-    phi0, sx, sy, length, turning, dist, entries, arc_blocked, offset, kappa = arc_terms(
+    phi0, sx, sy, length, turning, dist, entries, arc_blocked, offset, kappa, _ = arc_terms(
         pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
-        obs_velocity, obs_dynamic, params, codes=codes, reach=reach, max_dynamic=max_dynamic)
+        obs_velocity, obs_dynamic, params, codes=codes, reach=reach, max_dynamic=max_dynamic,
+        check_dist=check_dist)
     y = jnp.where(arc_blocked, params.inf_penalty,
                   _weighted(params, length, turning, dist, entries))
     z = -y / params.tau

@@ -49,6 +49,9 @@ class Params:
     grid_shape: tuple = _static((20, 20), "(H, W) of built-in and generated worlds (paper 20x20)")
     clearing: bool = _static(True, "beams clear perceived cells they pass through (SPEC §1)")
     smooth_motion: bool = _static(False, "smooth obstacle velocity over the track (SPEC §5)")
+    arc_axis: str = _static("heading", "Morphin fan axis: 'heading' (the robot's heading, which "
+                            "is the centre line when the robot faces the obstacle, as the paper "
+                            "assumes) or 'obstacle' (SPEC §7's literal centre line)")
 
     # ------------------------------------------------------------------ numeric (traced) ----
     # worlds built by atcm-jax
@@ -205,6 +208,8 @@ def _validate(p: Params) -> None:
             or not all(isinstance(g, (int, np.integer)) and not isinstance(g, bool) and g >= 2
                        for g in gs)):
         err("grid_shape", "must be a pair of integers >= 2")
+    if p.arc_axis not in ("heading", "obstacle"):
+        err("arc_axis", "must be 'heading' or 'obstacle'")
     for name in ("clearing", "smooth_motion"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")

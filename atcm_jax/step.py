@@ -174,25 +174,41 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         state.window_center, state.sub_target, pose, world.goal, perceived, origin, r, params,
         force=state.step == 0, codes=codes)
 
-    # collision prediction (§6) and the action
+    # collision prediction (§6) and the action. The robot stops at the global goal, so when
+    # the goal is its sub-target nothing it would meet only beyond the goal is a threat.
+    to_target = target - pose[:2]
+    dist_target = jnp.sqrt(jnp.sum(to_target * to_target))
+    at_goal = jnp.all(target == world.goal)
+    horizon = jnp.where(at_goal, jnp.minimum(params.horizon, dist_target / params.v_max
+                                             + params.dt), params.horizon)
     pred = predict(pose, target, clusters.center, clusters.radius, perc.velocity, perc.label,
-                   clusters.mask, params)
+                   clusters.mask, params.replace(horizon=horizon))
     idx = jnp.clip(pred.step_index, 0, K - 1)
     dynamic = clusters.mask & (perc.label == cls.DYNAMIC)
     arcs = morphin(pose, clusters.center[idx], target, perceived, origin, r, clusters.center,
                    clusters.radius, perc.velocity, dynamic, params, codes=codes,
-                   max_dynamic=params.max_dynamic)
+                   max_dynamic=params.max_dynamic,
+                   check_dist=jnp.where(at_goal, dist_target, jnp.inf))
     action = pred.step_action
     action = jnp.where((action == MORPHIN) & arcs.blocked, BLOCKED, action).astype(i32)
-    to_target = target - pose[:2]
-    dist_target = jnp.sqrt(jnp.sum(to_target * to_target))
     heading_target = jnp.arctan2(to_target[1], to_target[0])
-    heading = jnp.where(action == MORPHIN, arcs.steer_heading, heading_target)
+    if params.arc_axis == "heading":
+        # follow the chosen arc: its curvature from the current heading over this step
+        arc_heading = pose[2] + arcs.steer_kappa * params.v_max * params.dt
+    else:
+        arc_heading = arcs.steer_heading
+    heading = jnp.where(action == MORPHIN, arc_heading, heading_target)
+    # blocked (every arc infinite): stay put, turning in place toward the side whose arc stays
+    # free longest, so that the next fan of arcs differs (waiting alone never ends a static block)
+    # (keep turning the same way while the block lasts, or the fan would swing back and forth)
+    sign = jnp.where((state.last_action == BLOCKED) & (state.omega != 0),
+                     jnp.sign(state.omega), arcs.turn_sign)
+    heading = jnp.where(action == BLOCKED, pose[2] + sign * params.omega_max * params.dt,
+                        heading)
     # without a threat, slow down so as not to overshoot the global goal
-    at_goal = jnp.all(target == world.goal)
     speed = jnp.where(at_goal, jnp.minimum(params.v_max, dist_target / params.dt), params.v_max)
     speed = jnp.where((action == WAIT) | (action == BLOCKED), 0.0, speed)
-    heading = jnp.where(dist_target > 1e-6, heading, pose[2])
+    heading = jnp.where((dist_target > 1e-6) | (action != CONTINUE), heading, pose[2])
     v, omega = steer(pose, heading, speed, params)
     new_pose = unicycle(pose, v, omega, params.dt)
 

@@ -11,7 +11,9 @@ from atcm_jax import Params
 from atcm_jax.morphin import arc_samples, morphin, morphin_soft, segment_entries, unit_arcs
 from atcm_jax.reference.decision import morphin_ref, segment_entries_ref
 
-P = Params()
+# SPEC §7's literal geometry: the fan about the centre line to the obstacle
+P = Params(arc_axis="obstacle")
+PH = Params()                      # the default: the fan about the robot's heading
 K = 6
 R_CELL = 0.5
 A, S = P.n_arcs, P.arc_samples
@@ -422,3 +424,27 @@ def test_no_retrace_across_parameter_values():
     f(case, P)
     f(case, P.replace(eps1=2.0, tau=0.3, kappa_max_factor=1.0, margin=0.2, v_max=0.3))
     f(case, P.replace(robot_radius=0.25, horizon=2.0))
+
+
+def test_heading_axis_fans_about_the_robot_heading_and_reports_free_prefixes():
+    """arc_axis='heading' (the default): the same arcs, rotated onto the robot's heading; a wall
+    ahead blocks the straight arcs first, so the arc that stays free longest is a curved one."""
+    pose = (2.0, 2.0, 0.3)
+    obst = (4.0, 5.0)                       # off the heading: ignored by the heading fan
+    phi0, sx, sy = arc_samples(jnp.asarray(pose, jnp.float32), jnp.asarray(obst, jnp.float32),
+                               0.5, PH)
+    assert float(phi0) == pytest.approx(0.3, abs=1e-6)
+    m = PH.n_arcs_half
+    np.testing.assert_allclose(np.arctan2(np.asarray(sy[:, m]) - 2.0, np.asarray(sx[:, m]) - 2.0),
+                               0.3, atol=1e-5)
+    grid = np.zeros((20, 20), bool)
+    grid[2:7, 7] = True                     # a wall 1.5 m ahead of the robot at (1, 2) facing +x
+    res = morphin(jnp.asarray([1.0, 2.0, 0.0]), jnp.asarray([3.5, 2.0]), jnp.asarray([8.0, 2.0]),
+                  jnp.asarray(grid), jnp.zeros(2), 0.5, jnp.zeros((4, 2)), jnp.zeros(4),
+                  jnp.zeros((4, 2)), jnp.zeros(4, bool), PH)
+    free = np.asarray(res.free)
+    assert free[m] < free.max()             # the straight arc meets the wall first
+    ref = morphin_ref((1.0, 2.0, 0.0), (3.5, 2.0), (8.0, 2.0), grid, (0.0, 0.0), 0.5,
+                      np.zeros((4, 2)), np.zeros(4), np.zeros((4, 2)), np.zeros(4, bool), PH)
+    assert free.tolist() == ref["free"] and float(res.turn_sign) == ref["turn_sign"]
+    assert float(res.turn_sign) == (-1.0 if np.asarray(res.kappa)[np.argmax(free)] < 0 else 1.0)

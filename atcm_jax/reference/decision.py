@@ -213,7 +213,9 @@ def arc_ref(pose, obstacle_center, r, params):
     x, y, th = _vec(pose)
     ox, oy = _vec(obstacle_center)
     rho = params.rw * r
-    if (ox - x) ** 2 + (oy - y) ** 2 > 1e-12:
+    if params.arc_axis == "heading":
+        phi0 = th                              # the fan about the robot's heading
+    elif (ox - x) ** 2 + (oy - y) ** 2 > 1e-12:
         phi0 = math.atan2(oy - y, ox - x)
     else:
         phi0 = th
@@ -254,7 +256,8 @@ def arc_ref(pose, obstacle_center, r, params):
 
 
 def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
-                obs_radius, obs_velocity, obs_dynamic, params, max_dynamic=None):
+                obs_radius, obs_velocity, obs_dynamic, params, max_dynamic=None,
+                check_dist=None):
     """Dict with per-arc lists (kappa, length, turning, dist, entries, cost, heading,
     arc_blocked, samples) and best, blocked, steer_heading (see atcm_jax.morphin)."""
     grid = np.asarray(perceived, bool)
@@ -278,18 +281,24 @@ def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_cen
                            "arc_blocked", "samples")}
     occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
                 if grid[iy, ix]]
+    res["free"] = []
     for a, kap in enumerate(kappas):
         pts, ss = samples[a], svals[a]
         blocked = False
+        free = None                            # leading free samples, over the whole arc
         for i, ((px, py), s) in enumerate(zip(pts, ss)):
-            if (i + 1) / len(pts) > _f(params.arc_check_frac) + 1e-6:
-                break                          # only the first arc_check_frac is checked
-            if near_occupied_ref((px, py), grid, org, r, R + margin, occupied):
-                blocked = True
+            hit = near_occupied_ref((px, py), grid, org, r, R + margin, occupied)
             t = s / v_max
             for _, cx, cy, vo, rs in dyn:
                 if math.hypot(px - (cx + vo[0] * t), py - (cy + vo[1] * t)) <= rs:
-                    blocked = True
+                    hit = True
+            if hit and free is None:
+                free = i
+            # only the first arc_check_frac of the arc is checked for Eq. 16's infinity
+            if hit and (i + 1) / len(pts) <= _f(params.arc_check_frac) + 1e-6 and \
+                    (check_dist is None or s <= check_dist):
+                blocked = True
+        res["free"].append(len(pts) if free is None else free)
         P = ends[a] / r
         M = abs(kap) * ends[a]
         dsum = 0.0
@@ -310,6 +319,9 @@ def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_cen
     res["blocked"] = not finite
     res["best"] = 0 if not finite else res["cost"].index(min(finite))
     res["steer_heading"] = phi0 if not finite else res["heading"][res["best"]]
+    res["steer_kappa"] = 0.0 if not finite else res["kappa"][res["best"]]
+    longest = res["free"].index(max(res["free"]))
+    res["turn_sign"] = -1.0 if res["kappa"][longest] < 0 else 1.0
     res["phi0"] = phi0
     return res
 

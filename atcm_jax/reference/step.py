@@ -54,8 +54,13 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
         force=state["step"] == 0)
     center, target = np.asarray(center, float), np.asarray(target, float)
 
+    dist_target = math.hypot(target[0] - pose[0], target[1] - pose[1])
+    at_goal = bool(np.all(np.asarray(target, np.float32) == np.asarray(goal, np.float32)))
+    v_max, dt = float(params.v_max), float(params.dt)
+    horizon = min(float(params.horizon), dist_target / v_max + dt) if at_goal else None
+    pp = params if horizon is None else params.replace(horizon=horizon)
     pred = predict_ref(pose, target, cur["center"], cur["radius"], perc["velocity"],
-                       perc["label"], cur["mask"], params)
+                       perc["label"], cur["mask"], pp)
     action = pred["step_action"]
     heading_target = math.atan2(target[1] - pose[1], target[0] - pose[0])
     heading = heading_target
@@ -65,18 +70,24 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
         dyn = cur["mask"] & (perc["label"] == DYNAMIC_REF)
         m = morphin_ref(pose, cur["center"][k], target, perceived, origin, r, cur["center"],
                         cur["radius"], perc["velocity"], dyn, params,
-                        max_dynamic=params.max_dynamic)
+                        max_dynamic=params.max_dynamic,
+                        check_dist=dist_target if at_goal else None)
         if m["blocked"]:
             action = BLOCKED
+            sign = m["turn_sign"]
+            if state.get("last_action") == BLOCKED and state.get("omega", 0.0) != 0.0:
+                sign = math.copysign(1.0, state["omega"])    # keep turning the same way
+            heading = pose[2] + sign * float(params.omega_max) * float(params.dt)
         else:
-            heading, arc = m["steer_heading"], m["best"]
-    dist_target = math.hypot(target[0] - pose[0], target[1] - pose[1])
-    at_goal = bool(np.all(np.asarray(target, np.float32) == np.asarray(goal, np.float32)))
-    v_max, dt = float(params.v_max), float(params.dt)
+            arc = m["best"]
+            if params.arc_axis == "heading":      # follow the arc's curvature this step
+                heading = pose[2] + m["steer_kappa"] * float(params.v_max) * float(params.dt)
+            else:
+                heading = m["steer_heading"]
     speed = min(v_max, dist_target / dt) if at_goal else v_max
     if action in (WAIT, BLOCKED):
         speed = 0.0
-    if dist_target <= 1e-6:
+    if dist_target <= 1e-6 and action == CONTINUE:
         heading = pose[2]
     v, omega = steer_ref(pose, heading, speed, params)
     new_pose = unicycle_ref(pose, v, omega, dt)
@@ -91,6 +102,7 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     timeout = state["step"] + 1 >= int(params.max_steps)
     outcome = COLLISION if collided else SUCCESS if reached else TIMEOUT if timeout else RUNNING
     new = dict(t=t + dt, step=state["step"] + 1, pose=new_pose, done=outcome != RUNNING,
+               last_action=action, omega=omega,
                outcome=outcome, perceived=perceived, window_center=center, sub_target=target,
                history=history)
     rec = dict(active=True, t=t, pose=pose, new_pose=new_pose, sub_target=target,

@@ -1,0 +1,304 @@
+"""Throughput measurements (`atcm-jax bench`): raycasting, the full ATCM step at several batch
+sizes, compile times (cold and through the persistent cache), peak memory, the NumPy
+reference on the same worlds, and each stage's share of the step.
+
+Rules: compile time is measured apart from throughput (``lower().compile()``); every timed
+call ends in ``block_until_ready``; rates are medians over repeated runs; the machine and the
+versions are recorded with the numbers. Compile-time and memory figures come from fresh
+subprocesses, so that one measurement cannot warm another.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["run_bench", "machine_info", "timed", "bench_worlds"]
+
+DEFAULT_BATCHES = (1, 64, 1024, 4096, 16384)
+
+
+def machine_info() -> dict:
+    import jaxlib
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = None
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": np.__version__,
+            "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
+            "load_avg_1min": load, "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+
+
+def timed(fn, *args, repeats: int = 5, min_time: float = 0.0) -> dict:
+    """Median wall time of the compiled `fn(*args)`, after one warm-up call."""
+    jax.block_until_ready(fn(*args))
+    times = []
+    while len(times) < repeats or sum(times) < min_time:
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "min_s": min(times), "runs": len(times)}
+
+
+def bench_worlds(params, batch: int, unique: int = 256, seed: int = 0):
+    """`batch` default random worlds (`unique` distinct ones, tiled) and rollout keys."""
+    from .worldgen import random_worlds
+    u = min(unique, batch)
+    worlds, _ = random_worlds(jax.random.PRNGKey(seed), u, params)
+    idx = jnp.arange(batch) % u
+    worlds = jax.tree_util.tree_map(lambda x: x[idx], worlds)
+    keys = jax.random.split(jax.random.PRNGKey(seed + 1), batch)
+    return worlds, keys
+
+
+def _warm_states(worlds, keys, params, steps: int = 12):
+    """States a few steps into their episodes (history filled, window map non-empty)."""
+    from .step import init_state, step
+    st = jax.vmap(lambda w, k: init_state(w, params, k))(worlds, keys)
+    f = jax.jit(jax.vmap(lambda w, s: step(w, s, params)[0]))
+    for _ in range(steps):
+        st = f(worlds, st)
+    return st
+
+
+def bench_raycast(params, batch: int = 4096, repeats: int = 7) -> dict:
+    from .scan import scan_batch
+    worlds, _ = bench_worlds(params, batch)
+    poses = worlds.start
+    f = jax.jit(lambda w, p: scan_batch(w, p, 0.5, params).ranges)
+    t0 = time.perf_counter()
+    c = f.lower(worlds, poses).compile()
+    comp = time.perf_counter() - t0
+    tm = timed(c, worlds, poses, repeats=repeats, min_time=1.0)
+    return {"batch": batch, "compile_s": comp, **tm,
+            "beams_per_s": batch * params.n_beams / tm["median_s"]}
+
+
+def bench_step(params, batch: int, steps: int, repeats: int = 5) -> dict:
+    """Robot-steps/s of the jitted lockstep rollout (``record=False``) over `steps` steps."""
+    from .step import rollout_batch
+    worlds, keys = bench_worlds(params, batch)
+    f = jax.jit(lambda w, k: rollout_batch(w, params, k, num_steps=steps, record=False)[0].pose)
+    t0 = time.perf_counter()
+    c = f.lower(worlds, keys).compile()
+    comp = time.perf_counter() - t0
+    tm = timed(c, worlds, keys, repeats=repeats)
+    return {"batch": batch, "steps": steps, "compile_s": comp, **tm,
+            "robot_steps_per_s": batch * steps / tm["median_s"],
+            "ms_per_lockstep_step": tm["median_s"] / steps * 1e3}
+
+
+def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
+    """Median time of each stage of the step, vmapped over `batch` robots mid-episode."""
+    from . import classification as cls
+    from .clustering import cluster_scan
+    from .morphin import morphin
+    from .motion import dynamic_distance, static_distance, steer, unicycle
+    from .perception_quality import perception_quality
+    from .prediction import predict
+    from .scan import scan
+    from .step import step
+    from .window import neighbourhood_codes, update_perceived, update_window
+    worlds, keys = bench_worlds(params, batch)
+    st = _warm_states(worlds, keys, params)
+    K = params.max_clusters
+    out = {}
+
+    def run(name, fn, *args):
+        c = jax.jit(jax.vmap(fn)).lower(*args).compile()
+        res = c(*args)
+        out[name] = timed(c, *args, repeats=repeats)["median_s"]
+        return res
+
+    s = run("scan", lambda w, x: scan(w, x.pose, x.t, params, key=x.key), worlds, st)
+    cl = run("clustering", lambda w, x, rg: cluster_scan(rg, x.pose, w.origin, w.resolution,
+                                                          params), worlds, st, s.ranges)
+
+    def classify(x, c):
+        prev, ok = cls.history_get(x.history, cls.comparison_lag(params))
+        return cls.classify(c, prev, ok, params), cls.history_push(x.history, c)
+    pc, _ = run("classification", classify, st, cl)
+
+    def window(w, x, rg, c, p):
+        bl = jnp.where(c.beam_cluster >= 0, p.label[jnp.clip(c.beam_cluster, 0, K - 1)], -1)
+        pm = update_perceived(x.perceived, x.pose, rg, bl, w.origin, w.resolution, params)
+        codes = neighbourhood_codes(pm)
+        ce, tg, _ = update_window(x.window_center, x.sub_target, x.pose, w.goal, pm, w.origin,
+                                  w.resolution, params, codes=codes)
+        return pm, codes, tg
+    pm, codes, tg = run("window", window, worlds, st, s.ranges, cl, pc)
+    run("prediction", lambda x, c, p, t: predict(x.pose, t, c.center, c.radius, p.velocity,
+                                                  p.label, c.mask, params), st, cl, pc, tg)
+    run("morphin", lambda w, x, c, p, m, co, t: morphin(
+        x.pose, c.center[0], t, m, w.origin, w.resolution, c.center, c.radius, p.velocity,
+        c.mask & (p.label == cls.DYNAMIC), params, codes=co, max_dynamic=params.max_dynamic),
+        worlds, st, cl, pc, pm, codes, tg)
+
+    def motion(w, x):
+        v, om = steer(x.pose, x.pose[2] + 0.1, params.v_max, params)
+        nxt = unicycle(x.pose, v, om, params.dt)
+        return (static_distance(w.occupancy, w.origin, w.resolution, x.pose[:2], nxt[:2]),
+                dynamic_distance(w, x.pose[:2], nxt[:2], x.t, x.t + params.dt))
+    run("motion", motion, worlds, st)
+    run("metrics", lambda w, x, c, p, sc: perception_quality(c, p, sc.hit, w, x.t),
+        worlds, st, cl, pc, s)
+    run("full_step", lambda w, x: step(w, x, params)[0], worlds, st)
+    stages = {k: v for k, v in out.items() if k != "full_step"}
+    total = sum(stages.values())
+    return {"batch": batch, "seconds": out,
+            "share": {k: v / total for k, v in stages.items()}, "sum_of_stages_s": total}
+
+
+def bench_reference(params, n_worlds: int = 3, steps: int = 15) -> dict:
+    """Steps/s of the NumPy reference closed loop on the same kind of worlds."""
+    from .reference.step import init_state_ref, step_ref
+    worlds, _ = bench_worlds(params, n_worlds)
+    times = []
+    for i in range(n_worlds):
+        w = jax.tree_util.tree_map(lambda x: np.asarray(x[i]), worlds)
+        st = init_state_ref(w, params)
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            st, _rec = step_ref(w, st, params)
+            times.append(time.perf_counter() - t0)
+            if st["done"]:
+                break
+    return {"steps": len(times), "median_step_s": statistics.median(times),
+            "steps_per_s": 1.0 / statistics.median(times)}
+
+
+_CHILD = r"""
+import json, os, resource, sys, time
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+import jax
+cache = sys.argv[1]
+if cache:
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+from atcm_jax import Params
+from atcm_jax.bench import bench_worlds
+from atcm_jax.step import rollout_batch, step, init_state
+p = Params()
+B, N = int(sys.argv[2]), int(sys.argv[3])
+w, k = bench_worlds(p, B)
+st = jax.vmap(lambda ww, kk: init_state(ww, p, kk))(w, k)
+t0 = time.perf_counter()
+fs = jax.jit(jax.vmap(lambda ww, s: step(ww, s, p)[0])).lower(w, st).compile()
+t_step = time.perf_counter() - t0
+f = jax.jit(lambda ww, kk: rollout_batch(ww, p, kk, num_steps=N, record=False)[0].outcome)
+t0 = time.perf_counter()
+c = f.lower(w, k).compile()
+t_roll = time.perf_counter() - t0
+run = -1.0
+if len(sys.argv) > 4:
+    t0 = time.perf_counter(); jax.block_until_ready(c(w, k)); run = time.perf_counter() - t0
+rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+print(json.dumps({"step_compile_s": t_step, "rollout_compile_s": t_roll, "run_s": run,
+                  "peak_rss_mb": rss}))
+"""
+
+
+def _child(cache: str, batch: int, steps: int, run: bool = False) -> dict:
+    args = [sys.executable, "-c", _CHILD, cache, str(batch), str(steps)] + (["run"] if run else [])
+    out = subprocess.run(args, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_compile_and_memory(batch: int = 4096, steps: int = 400) -> dict:
+    """Cold compile (empty persistent cache), warm compile (same cache, new process), and the
+    peak resident memory of a `batch`-robot, `steps`-step rollout without recording."""
+    with tempfile.TemporaryDirectory() as cache:
+        cold = _child(cache, batch, steps)
+        warm = _child(cache, batch, steps, run=True)
+    return {"batch": batch, "steps": steps,
+            "step_cold_s": cold["step_compile_s"], "rollout_cold_s": cold["rollout_compile_s"],
+            "step_warm_s": warm["step_compile_s"], "rollout_warm_s": warm["rollout_compile_s"],
+            "rollout_run_s": warm["run_s"], "peak_rss_mb": warm["peak_rss_mb"]}
+
+
+def run_bench(batches=DEFAULT_BATCHES, params=None, quick: bool = False, progress=print) -> dict:
+    from .params import Params
+    params = params or Params()
+    res = {"benchmark": "atcm-jax bench", "machine": machine_info(), "params": params.to_dict()}
+    progress("raycast ...")
+    ray = bench_raycast(params, batch=4096 if not quick else 256)
+    res["raycast"] = ray
+    res["raycast_mbeams_per_s"] = ray["beams_per_s"] / 1e6
+    rows = {}
+    for b in batches:
+        steps = max(4, min(40, int(200_000 // max(b, 1) // 50))) if not quick else 4
+        progress(f"step, batch {b} ({steps} steps a run) ...")
+        rows[str(b)] = bench_step(params, b, steps, repeats=3 if b >= 4096 else 5)
+    res["step"] = rows
+    res["step_robot_steps_per_s"] = {k: v["robot_steps_per_s"] for k, v in rows.items()}
+    progress("reference ...")
+    ref = bench_reference(params, n_worlds=2 if quick else 3, steps=5 if quick else 15)
+    res["reference"] = ref
+    res["numpy_reference_steps_per_s"] = ref["steps_per_s"]
+    big = str(max(batches))
+    at = "4096" if "4096" in rows else big
+    res["speedup_vs_reference"] = rows[at]["robot_steps_per_s"] / ref["steps_per_s"]
+    res["speedup_batch"] = int(at)
+    progress("stages ...")
+    res["stages"] = stage_times(params, batch=256 if quick else 4096)
+    progress("compile and memory (fresh processes) ...")
+    cm = bench_compile_and_memory(batch=64 if quick else 4096, steps=40 if quick else 400)
+    res["compile"] = cm
+    res["compile_s"] = {"step_cold": cm["step_cold_s"], "rollout_400_cold": cm["rollout_cold_s"],
+                        "step_warm": cm["step_warm_s"], "rollout_400_warm": cm["rollout_warm_s"]}
+    res["peak_rss_mb"] = cm["peak_rss_mb"]
+    return res
+
+
+def markdown(res: dict) -> str:
+    """The RESULTS.md table of a `run_bench` result."""
+    m = res["machine"]
+    lines = ["# atcm-jax benchmark results", "",
+             f"Machine: {m['cpu']}, {m['cores']} cores, {m['backend']}; JAX {m['jax']}, "
+             f"jaxlib {m['jaxlib']}, NumPy {m['numpy']}, Python {m['python']}; "
+             f"{m['date']}; 1-min load average at start {m['load_avg_1min']}.", "",
+             "Regenerate with `python benchmarks/run_all.py` (writes this file and "
+             "`benchmarks/results/bench.json`).", "",
+             "| measure | value |", "|---|---:|",
+             f"| raycast, batch {res['raycast']['batch']} | "
+             f"{res['raycast_mbeams_per_s']:.1f} M beams/s |"]
+    for b, row in res["step"].items():
+        lines.append(f"| full step, batch {b} | {row['robot_steps_per_s']:,.0f} robot-steps/s "
+                     f"({row['ms_per_lockstep_step']:.2f} ms per lockstep step) |")
+    lines += [f"| NumPy reference | {res['numpy_reference_steps_per_s']:.2f} steps/s |",
+              f"| speed-up at batch {res['speedup_batch']} | "
+              f"{res['speedup_vs_reference']:,.0f}x |"]
+    c = res["compile_s"]
+    lines += [f"| compile, step (cold / warm cache) | {c['step_cold']:.1f} s / "
+              f"{c['step_warm']:.2f} s |",
+              f"| compile, {res['compile']['steps']}-step rollout at batch "
+              f"{res['compile']['batch']} (cold / warm cache) | {c['rollout_400_cold']:.1f} s / "
+              f"{c['rollout_400_warm']:.2f} s |",
+              f"| peak resident memory, {res['compile']['batch']}-robot "
+              f"{res['compile']['steps']}-step rollout, no recording | "
+              f"{res['peak_rss_mb']:.0f} MB |", "",
+              f"Stage shares of the step (each stage timed alone, vmapped over "
+              f"{res['stages']['batch']} robots):", "", "| stage | ms | share |", "|---|---:|---:|"]
+    for k, v in res["stages"]["seconds"].items():
+        share = res["stages"]["share"].get(k)
+        lines.append(f"| {k} | {v * 1e3:.1f} | {'' if share is None else f'{share:.0%}'} |")
+    return "\n".join(lines) + "\n"

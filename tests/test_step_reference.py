@@ -1,0 +1,75 @@
+"""The JAX closed loop against the reference closed loop, over whole episodes.
+
+Both sides run their own perception memory (ring buffer, window map, rolling window). Each
+reference step starts from the pose the JAX episode had at that step ("teacher forcing"), so a
+single float32/float64 near-tie cannot make the rest of two episodes drift apart; free-running
+agreement is checked too, up to the first step where the decisions differ.
+"""
+import jax
+import numpy as np
+import pytest
+
+from atcm_jax import Params
+from atcm_jax.reference.step import init_state_ref, rollout_ref, step_ref
+from atcm_jax.step import rollout
+
+from worldgen import random_world
+
+# fewer beams, a smaller map: the same geometry at a quarter of the reference's cost
+P = Params(n_beams=91, beam_step_deg=2.0, max_steps=60, grid_shape=(12, 12))
+STEPS = 45
+
+
+def _cases():
+    rng = np.random.default_rng(42)
+    out = []
+    while len(out) < 4:
+        w = random_world(rng, shape=(12, 12), density=0.08, n_dyn=int(rng.integers(0, 3)))
+        if np.hypot(*(np.asarray(w.goal) - np.asarray(w.start[:2]))) > 2.5:
+            out.append(w)
+    return out
+
+
+CASES = _cases()
+
+
+@pytest.fixture(scope="module")
+def jax_runs():
+    runs = []
+    for w in CASES:
+        final, traj = rollout(w, P, jax.random.PRNGKey(0), num_steps=STEPS)
+        runs.append(jax.device_get(traj))
+    return runs
+
+
+def test_teacher_forced_steps_agree(jax_runs):
+    n_steps = n_same = 0
+    for w, traj in zip(CASES, jax_runs):
+        st = init_state_ref(w, P)
+        n = int(np.sum(traj.active))
+        for i in range(n):
+            st["pose"] = np.asarray(traj.pose[i], float)
+            st["t"] = float(traj.t[i])
+            st, rec = step_ref(w, st, P)
+            n_steps += 1
+            same = (rec["action"] == int(traj.action[i])
+                    and rec["scenario"] == int(traj.scenario[i]))
+            if same:
+                n_same += 1
+                np.testing.assert_allclose(rec["sub_target"], traj.sub_target[i], atol=1e-4)
+                np.testing.assert_allclose(rec["new_pose"][:2], traj.new_pose[i][:2], atol=1e-4)
+                np.testing.assert_array_equal(rec["label"], traj.label[i])
+    assert n_steps >= 100
+    assert n_same == n_steps, f"{n_steps - n_same} of {n_steps} steps decided differently"
+
+
+def test_free_running_episodes_agree(jax_runs):
+    for w, traj in zip(CASES, jax_runs):
+        _, recs = rollout_ref(w, P, STEPS)
+        for i, rec in enumerate(recs):
+            if not rec["active"]:
+                assert not traj.active[i]
+                continue
+            assert traj.active[i]
+            assert (rec["action"], rec["scenario"]) == (int(traj.action[i]), int(traj.scenario[i]))
+            np.testing.assert_allclose(rec["new_pose"][:2], traj.new_pose[i][:2], atol=1e-4)
