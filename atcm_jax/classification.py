@@ -12,7 +12,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from .clustering import Clusters, coincidence, raster_size, uses_bit_raster
+from .clustering import Clusters, coincidence_observed, raster_size, uses_bit_raster
 
 __all__ = ["STATIC", "NEW", "DYNAMIC", "NONE", "Perception", "Snapshot", "History", "snapshot",
            "history_init", "history_push", "history_get", "comparison_lag",
@@ -191,14 +191,18 @@ def associate(current, previous, prev_valid, params):
             jnp.where(has, d, jnp.inf).astype(jnp.float32))
 
 
-def decide(sigma_max, delta, xi, assoc, mask, params):
+def decide(sigma_max, delta, xi, assoc, mask, params, evidence=None):
     """Fig. 4 decision tree, elementwise: int32 labels. Without an associated comparison
     cluster a cluster is new (sigma_max = 0 < theta_s1 in the paper's tree; explicit here so
-    that theta_s1 = 0 cannot make it dynamic)."""
+    that theta_s1 = 0 cannot make it dynamic). `evidence` (bool, optional): whether the
+    comparison scan could have seen any of the cluster's points; at the xi leaf a cluster
+    without evidence is NEW (it may be structure that has just come into view)."""
+    xi_leaf = jnp.where(xi >= params.theta_xi, STATIC, DYNAMIC)
+    if evidence is not None:
+        xi_leaf = jnp.where(evidence, xi_leaf, NEW)
     label = jnp.where(sigma_max > params.theta_s2, STATIC,
                       jnp.where(sigma_max < params.theta_s1, NEW,
-                                jnp.where(delta < params.theta_delta, STATIC,
-                                          jnp.where(xi >= params.theta_xi, STATIC, DYNAMIC))))
+                                jnp.where(delta < params.theta_delta, STATIC, xi_leaf)))
     label = jnp.where(assoc < 0, NEW, label)
     return jnp.where(mask, label, NONE).astype(jnp.int32)
 
@@ -217,8 +221,9 @@ def classify(current: Clusters, previous, prev_valid, params) -> Perception:
     there is one. Pure, jit/vmap-able."""
     prev_valid = jnp.asarray(prev_valid, bool)
     sigma_max, assoc, delta = associate(current, previous, prev_valid, params)
-    xi = jnp.where(prev_valid, coincidence(current, previous, params), 0.0)   # Eq. 9
-    label = decide(sigma_max, delta, xi, assoc, current.mask, params)
+    xi, n_obs = coincidence_observed(current, previous, params)              # Eq. 9
+    xi = jnp.where(prev_valid, xi, 0.0)
+    label = decide(sigma_max, delta, xi, assoc, current.mask, params, evidence=n_obs > 0)
     dyn = label == DYNAMIC
 
     T = jnp.asarray(params.T, jnp.float32)

@@ -36,7 +36,8 @@ import jax.numpy as jnp
 
 from .geometry import beam_angles, beam_to_world, world_to_cell
 
-__all__ = ["Clusters", "cluster_scan", "coincidence", "coincidence_tau", "raster_size",
+__all__ = ["Clusters", "cluster_scan", "coincidence", "coincidence_observed", "observable",
+           "coincidence_tau", "raster_size",
            "uses_bit_raster", "CELL_NUDGE"]
 
 #: Eq. 2 is evaluated this many cells beyond the hit point along the beam (see module doc).
@@ -63,6 +64,7 @@ class Clusters:
       valid:        bool ``[N]``, finite ``rho < rw r`` (SPEC §3).
       beam_cluster: int32 ``[N]``, slot 0..K-1 of the beam's cluster; -1 invalid, dropped
                     (``< min_points``) or overflowed beams.
+      points:       float32 ``[N, 2]``, world position of each point (Eq. 1; 0 if invalid).
       point_cell:   int32 ``[N, 2]``, ``(ix, iy)`` of each point (Eq. 2, see module doc);
                     0 for invalid beams.
     Per cluster slot (K):
@@ -84,6 +86,7 @@ class Clusters:
 
     valid: chex.Array
     beam_cluster: chex.Array
+    points: chex.Array
     point_cell: chex.Array
     mask: chex.Array
     center: chex.Array
@@ -229,7 +232,9 @@ def cluster_scan(ranges, pose, origin, resolution, params) -> Clusters:
     else:
         raster = _dense_raster(rel, valid, R)
 
-    return Clusters(valid=valid, beam_cluster=cid, point_cell=cells.astype(jnp.int32),
+    return Clusters(valid=valid, beam_cluster=cid,
+                    points=jnp.where(valid[:, None], pts, 0.0).astype(jnp.float32),
+                    point_cell=cells.astype(jnp.int32),
                     mask=mask, center=center.astype(jnp.float32), bbox=bbox,
                     n_points=n_points.astype(jnp.int32), radius=radius.astype(jnp.float32),
                     pose=pose, resolution=r, overflow=overflow,
@@ -347,3 +352,36 @@ def coincidence(current: Clusters, comparison, params):
     n = jnp.maximum(current.n_points, 1)
     xi = total.astype(jnp.float32) / (9.0 * n.astype(jnp.float32))          # Eq. 9
     return jnp.where(current.mask, xi, 0.0)
+
+
+def observable(current: Clusters, comparison, params):
+    """Which points of `current` the comparison scan could have seen at all: bool ``[N]``:
+    within its window (``rw r`` of its pose) and inside its field of view (the beams' angular
+    span about its heading). Occlusion is not modelled."""
+    q = comparison.pose
+    d = current.points - q[None, :2]
+    r = current.resolution
+    near = jnp.sum(d * d, -1) < (params.rw * r) ** 2
+    a0 = q[2] + jnp.deg2rad(params.fov_start_deg)
+    width = jnp.deg2rad(params.beam_step_deg * (params.n_beams - 1))
+    a1 = a0 + width
+    c0 = jnp.cos(a0) * d[:, 1] - jnp.sin(a0) * d[:, 0] >= 0     # counter-clockwise of a0
+    c1 = d[:, 0] * jnp.sin(a1) - d[:, 1] * jnp.cos(a1) >= 0     # clockwise of a1
+    in_fov = jnp.where(width <= jnp.pi, c0 & c1, c0 | c1)
+    return current.valid & near & in_fov
+
+
+def coincidence_observed(current: Clusters, comparison, params):
+    """Eq. 9 over the points the comparison scan could have seen (`observable`): returns
+    ``(xi [K], n_observed [K] int32)``. A point outside the comparison scan's window or field of
+    view carries no evidence either way, so it does not vote (gap filled here: without it, every
+    cluster of newly seen static structure has xi = 0 and falls to the 'dynamic' leaf)."""
+    K = params.max_clusters
+    tau = coincidence_tau(current, comparison, params)
+    obs = observable(current, comparison, params) & (current.beam_cluster >= 0)
+    seg = jnp.where(obs, current.beam_cluster, K)
+    both = jax.ops.segment_sum(jnp.stack([tau, jnp.ones_like(tau)], -1), seg,
+                               num_segments=K + 1)[:K]
+    total, n_obs = both[:, 0], both[:, 1]
+    xi = total.astype(jnp.float32) / (9.0 * jnp.maximum(n_obs, 1).astype(jnp.float32))
+    return jnp.where(current.mask, xi, 0.0), jnp.where(current.mask, n_obs, 0).astype(jnp.int32)

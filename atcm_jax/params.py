@@ -63,7 +63,8 @@ class Params:
     dropout: float = _num(0.0, "probability that a beam returns NaN")
     # clustering, SPEC §3
     lam: float = _num(1.2, "lambda of Eq. 3 (paper)")
-    theta0: float = _num(0.0, "additive term of the breakpoint threshold (m)")
+    theta0: float = _num(0.1, "additive term of the breakpoint threshold (m); SPEC's 0 splits "
+                         "discs and oblique walls into single points (benchmarks/RESULTS.md)")
     min_points: int = _num(1, "clusters with fewer points are dropped")
     gamma_delta: float = _num(0.5, "gamma_delta of Eq. 10 (paper)")
     gamma_eta: float = _num(0.5, "gamma_eta of Eq. 10 (paper)")

@@ -54,7 +54,7 @@ def test_classify_matches_reference(pairs):
             np.testing.assert_allclose(pi.heading[dyn], ref["heading"][dyn], atol=1e-5)
             labels += np.bincount(ref["label"][ref["label"] >= 0], minlength=3)
     assert ties <= 0.01 * total
-    assert labels[STATIC] > 100 and labels[DYNAMIC] > 20, labels
+    assert labels[STATIC] > 100 and labels[DYNAMIC] > 10 and labels[NEW] > 5, labels
 
 
 # ------------------------------------------------------------------ hand-built ------------
@@ -86,7 +86,9 @@ def _clusters(centers, bboxes, points=(), comp_cells=(), pose=(2.0, 2.0, 0.0)):
     bbox[:n] = bboxes
     n_points = np.bincount(bc[bc >= 0], minlength=K).astype(np.int32)
     anchor = np.floor(np.asarray(pose[:2]) / 0.5 + 0.5).astype(np.int32)
-    return Clusters(valid=valid, beam_cluster=bc, point_cell=pc, mask=mask, center=center,
+    return Clusters(valid=valid, beam_cluster=bc, point_cell=pc,
+                    points=(np.asarray(pc, np.float32) * 0.5).astype(np.float32),
+                    mask=mask, center=center,
                     bbox=bbox, n_points=n_points, radius=np.where(mask, 0.25, 0.0)
                     .astype(np.float32), pose=np.asarray(pose, np.float32),
                     resolution=np.float32(0.5), overflow=np.int32(0), anchor=anchor,
@@ -118,7 +120,8 @@ def test_classify_tree_through_spatial_correlation():
                      (5.0 + 0.15, 5.0),          # delta 0.3, S 1x1 in a 3x3... see below
                      (1.0 + 1.6, 1.0),           # 3.2 cells from prev 1, disjoint: dynamic
                      (10.0, 6.0)],               # > 9 cells from both, disjoint: new
-                    [(9, 11, 9, 11), (10, 10, 10, 10), (5, 5, 2, 2), (20, 20, 12, 12)])
+                    [(9, 11, 9, 11), (10, 10, 10, 10), (5, 5, 2, 2), (20, 20, 12, 12)],
+                    points=[(2, (5, 2))])    # slot 2's point: in the comparison scan's view
     per = _classify(cur, prev, True, P)
     sig = [spatial_correlation_ref(cur.center[k], cur.bbox[k], prev.center[j], prev.bbox[j],
                                    0.5, P) for k in range(4) for j in range(2)]
@@ -148,7 +151,8 @@ def test_coincidence_branch_and_heading_180():
     cur = _clusters([(5.5, 2.5)], [(10, 13, 5, 5)], points=cur_pts)
 
     def run(comp_cells, theta_xi=0.5):
-        prev = snapshot(_clusters([(6.0, 2.5)], [(14, 15, 5, 5)], comp_cells=comp_cells))
+        prev = snapshot(_clusters([(6.0, 2.5)], [(14, 15, 5, 5)], comp_cells=comp_cells,
+                                  pose=(4.0, 2.5, 0.0)))   # both points in its view
         return _classify(cur, prev, True, P.replace(theta_xi=theta_xi))
 
     # delta = 1 cell, disjoint areas: sigma = 0.25 + 0.25 = 0.5
@@ -166,7 +170,7 @@ def test_coincidence_branch_and_heading_180():
 
 
 def test_smoothing_and_robot_motion():
-    cur = _clusters([(2.6, 1.0)], [(5, 5, 2, 2)], pose=(3.0, 2.0, 0.0))
+    cur = _clusters([(2.6, 1.0)], [(5, 5, 2, 2)], points=[(0, (5, 2))], pose=(3.0, 2.0, 0.0))
     prev = snapshot(_clusters([(1.0, 1.0)], [(2, 2, 2, 2)], pose=(2.0, 2.0, 0.1)))
     per = _classify(cur, prev, True, P)
     np.testing.assert_allclose(per.robot_velocity, [0.5, 0.0], atol=1e-6)
@@ -243,3 +247,17 @@ def test_static_world_moving_robot_never_dynamic():
     vel = np.tile(np.array([P.v_max, 0.0, 0.0], np.float32), (B, 1))
     _, c, per, _ = perceive_run(worlds, poses, vel, 200, P)
     assert not np.any((per.label == DYNAMIC) & c.mask)
+
+
+def test_no_evidence_at_the_xi_leaf_is_new():
+    """A middle-band cluster whose points the comparison scan could not have seen (behind it,
+    or beyond its window) is NEW, not DYNAMIC; one in its view with xi = 0 is DYNAMIC."""
+    prev = snapshot(_clusters([(1.0, 1.0)], [(2, 2, 2, 2)], pose=(2.0, 2.0, 0.0)))
+
+    def label_with_point(cell):
+        cur = _clusters([(1.0 + 1.6, 1.0)], [(5, 5, 2, 2)], points=[(0, cell)])
+        return int(_classify(cur, prev, True, P).label[0])
+
+    assert label_with_point((5, 2)) == DYNAMIC     # (2.5, 1.0): ahead of the comparison pose
+    assert label_with_point((1, 2)) == NEW         # (0.5, 1.0): behind it
+    assert label_with_point((13, 4)) == NEW        # (6.5, 2.0): 4.5 m away, beyond rw r

@@ -14,7 +14,8 @@ from atcm_jax.reference import cluster_scan_ref, coincidence_tau_ref
 
 from perception_cases import B, as_ref, random_pairs, take, to_numpy
 
-P = Params()
+# theta0 = 0 (SPEC's bare Eq. 3) fragments walls and discs, which exercises the K limit
+P = Params(theta0=0.0)
 INT_FIELDS = ("valid", "beam_cluster", "point_cell", "mask", "bbox", "n_points", "overflow")
 FLOAT_FIELDS = ("center", "radius")
 

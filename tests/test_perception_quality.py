@@ -19,7 +19,7 @@ N = P.n_beams
 
 @pytest.fixture(scope="module")
 def pairs():
-    return random_pairs(2, P)
+    return random_pairs(2, P, n_batches=6)
 
 
 def test_quality_matches_reference(pairs):
@@ -73,6 +73,7 @@ def test_hand_built_truth_labels_detection_and_errors():
             bc[10 * k + j], hit[10 * k + j] = k, h
     n_points = np.bincount(bc[bc >= 0], minlength=K).astype(np.int32)
     clusters = Clusters(valid=bc >= 0, beam_cluster=bc, point_cell=np.zeros((N, 2), np.int32),
+                        points=np.zeros((N, 2), np.float32),
                         mask=n_points > 0, center=np.zeros((K, 2), np.float32),
                         bbox=np.zeros((K, 4), np.int32), n_points=n_points,
                         radius=np.zeros(K, np.float32), pose=np.zeros(3, np.float32),

@@ -20,7 +20,7 @@ from atcm_jax.classification import DYNAMIC
 
 from perception_cases import B, D, GRID, perceive_run
 
-P = Params(theta0=0.1)
+P = Params()                  # theta0 = 0.1 m is the default (see benchmarks/RESULTS.md)
 TABLE1 = [(0.450, 80.83), (0.760, 62.47), (0.510, 91.05), (0.805, 180.09)]  # m/s, deg
 STEPS = 16                                  # 0 .. 3 s: comparisons from t = T = 2 s on
 

@@ -110,7 +110,9 @@ def cluster_scan_ref(ranges, pose, origin, resolution, params, max_clusters=None
         ys = [point_cell[i][1] for i in members]
         bbox[k] = (min(xs), max(xs), min(ys), max(ys))                     # Eq. 7
         radius[k] = max(max(math.dist(pts[i], center[k]) for i in members), r / 2)
+    points = np.array([p if p is not None else (0.0, 0.0) for p in pts], float)
     return dict(valid=np.array(valid), beam_cluster=beam_cluster, point_cell=point_cell,
+                points=points,
                 mask=mask, center=center, bbox=bbox, n_points=n_points, radius=radius,
                 pose=np.array(pose), resolution=r, overflow=overflow,
                 runs=[list(c) for c in kept], n_runs=n_runs,
@@ -139,6 +141,41 @@ def coincidence_tau_ref(cur, comp):
             if cur["beam_cluster"][i] == k:
                 tau[i] = max((_overlap(cur["point_cell"][i], c) for c in in_s), default=0)
     return tau
+
+
+def observable_ref(cur, comp, params):
+    """Points of `cur` inside the comparison scan's window and field of view (no occlusion)."""
+    qx, qy, qth = (float(v) for v in comp["pose"])
+    r = float(cur["resolution"])
+    lo = math.radians(_f(params.fov_start_deg))
+    width = math.radians(_f(params.beam_step_deg) * (params.n_beams - 1))
+    out = np.zeros(len(cur["valid"]), bool)
+    for i in range(len(out)):
+        if not cur["valid"][i]:
+            continue
+        dx, dy = cur["points"][i][0] - qx, cur["points"][i][1] - qy
+        if math.hypot(dx, dy) >= params.rw * r:
+            continue
+        rel = (math.atan2(dy, dx) - qth - lo) % (2 * math.pi)     # angle past beam 0
+        out[i] = rel <= width + 1e-12 or width >= 2 * math.pi
+    return out
+
+
+def coincidence_observed_ref(cur, comp, params):
+    """Eq. 9 over the observable points only: (xi [K], exact Fractions, n_observed [K])."""
+    tau = coincidence_tau_ref(cur, comp)
+    obs = observable_ref(cur, comp, params)
+    K = len(cur["mask"])
+    xi, exact, n_obs = np.zeros(K), [Fraction(0)] * K, np.zeros(K, np.int64)
+    for k in range(K):
+        if not cur["mask"][k]:
+            continue
+        members = [i for i in range(len(tau)) if cur["beam_cluster"][i] == k and obs[i]]
+        n_obs[k] = len(members)
+        if members:
+            exact[k] = sum(Fraction(int(tau[i]), 9) for i in members) / len(members)
+            xi[k] = float(exact[k])
+    return xi, exact, n_obs
 
 
 def coincidence_ref(cur, comp):
@@ -190,9 +227,9 @@ def classify_ref(cur, prev, prev_valid, params):
                heading=np.zeros(K), tie=np.zeros(K, bool),
                robot_velocity=np.zeros(2), robot_speed=0.0, robot_heading=0.0)
     if prev_valid:
-        xi, exact = coincidence_ref(cur, prev)
+        xi, exact, n_obs = coincidence_observed_ref(cur, prev, params)
     else:
-        xi, exact = np.zeros(K), [Fraction(0)] * K
+        xi, exact, n_obs = np.zeros(K), [Fraction(0)] * K, np.zeros(K, np.int64)
     for k in range(K):
         if not cur["mask"][k]:
             continue
@@ -218,6 +255,8 @@ def classify_ref(cur, prev, prev_valid, params):
             label = NEW_REF
         elif best_delta < t_delta:
             label = STATIC_REF
+        elif n_obs[k] == 0:
+            label = NEW_REF          # the comparison scan could not have seen it: no evidence
         elif exact[k] >= Fraction(t_xi):
             label = STATIC_REF
         else:
