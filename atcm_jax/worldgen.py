@@ -13,7 +13,8 @@ A random world (`random_world`) is built on the ``params.grid_shape`` grid at
   the outside of the map (the border is a wall).
 * **start and goal**: cell centres free in the inflated map, at least `min_sep` apart (default
   half the map diagonal); the start heading points at the goal plus a uniform error of at most
-  `heading_noise`. With ``goal_reachable=True`` (default) the goal is drawn among the cells the
+  `heading_noise`. Up to `start_tries` start cells are drawn (vmapped); the first from which a
+  far enough goal exists is kept. With ``goal_reachable=True`` (default) the goal is drawn among the cells the
   start can reach, so that few episodes are wasted; with False, among all free cells (then
   infeasible worlds are common on dense maps).
 * **dynamic obstacles**: ``n`` of the ``D = params.max_dynamic`` slots (``n`` uniform in
