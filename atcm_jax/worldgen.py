@@ -233,6 +233,14 @@ def check_kwargs(params, **kw) -> dict:
         raise ValueError("worldgen.box_prob: must be in [0, 1]")
     if float(out["jitter"]) < 0:
         raise ValueError("worldgen.jitter: must be >= 0")
+    if out["min_sep"] is not None and not float(out["min_sep"]) >= 0:
+        raise ValueError("worldgen.min_sep: must be None or >= 0")
+    if out["clearance"] is not None and not float(out["clearance"]) > 0:
+        raise ValueError("worldgen.clearance: must be None or > 0")
+    if not 0 <= float(out["heading_noise"]) <= math.pi:
+        raise ValueError("worldgen.heading_noise: must be in [0, pi]")
+    if not isinstance(out["goal_reachable"], bool):
+        raise ValueError("worldgen.goal_reachable: must be True or False")
     for k in ("max_rects", "max_rect", "start_tries"):
         if int(out[k]) != out[k] or out[k] < 1:
             raise ValueError(f"worldgen.{k}: must be an integer >= 1")
