@@ -10,7 +10,8 @@ from .motion import collision_patch_ok
 from .prediction import ACTION_NAMES
 from .step import OUTCOME_NAMES, rollout
 
-__all__ = ["run_episode", "summarize", "events_of", "detections_of", "obstacle_name"]
+__all__ = ["run_episode", "summarize", "events_of", "threats_of", "detections_of",
+           "obstacle_name"]
 
 
 def obstacle_name(truth: int):
@@ -60,6 +61,21 @@ def events_of(traj, params) -> list[dict]:
     return out
 
 
+def threats_of(traj) -> list[dict]:
+    """One entry each time the deciding (scenario, obstacle) pair changes: the threats the
+    robot reacted to, including those it met with 'continue' (scenarios 2 and 3)."""
+    out = []
+    last = None
+    for i in range(_active_steps(traj)):
+        key = (int(traj.scenario[i]), int(traj.threat_truth[i]))
+        if key != last and key[0] != 0:
+            out.append({"step": i, "t": round(float(traj.t[i]), 4), "scenario": key[0],
+                        "action": ACTION_NAMES[int(traj.action[i])],
+                        "obstacle": obstacle_name(key[1])})
+        last = key
+    return out
+
+
 def detections_of(traj, world) -> list[dict]:
     """For each moving ground-truth obstacle classified dynamic at some step: the first step,
     and the median speed / circular-mean heading of its estimates over the steps it was."""
@@ -103,5 +119,6 @@ def summarize(final, traj, params, world, name: str = "") -> dict:
         "cluster_overflow": int(final.overflow),
         "label_accuracy": round(int(final.n_correct) / max(int(final.n_clusters), 1), 4),
         "events": events_of(traj, params),
+        "threats": threats_of(traj),
         "detections": detections_of(traj, world),
     }

@@ -26,7 +26,7 @@ from .motion import dynamic_distance, static_distance, steer, unicycle
 from .perception_quality import perception_quality
 from .prediction import BLOCKED, CONTINUE, MORPHIN, WAIT, predict
 from .scan import scan
-from .window import neighbourhood_codes, update_perceived, update_window
+from .window import near_occupied, neighbourhood_codes, update_perceived, update_window
 
 __all__ = ["State", "StepRecord", "init_state", "step", "rollout", "rollout_batch",
            "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "OUTCOME_NAMES"]
@@ -210,6 +210,14 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     speed = jnp.where((action == WAIT) | (action == BLOCKED), 0.0, speed)
     heading = jnp.where((dist_target > 1e-6) | (action != CONTINUE), heading, pose[2])
     v, omega = steer(pose, heading, speed, params)
+    # safety layer on the window map: never translate into the robot's own clearance of a cell
+    # it has perceived (walls beside or behind it are out of the scanner's view, so prediction,
+    # which reads only this scan's clusters, cannot see them)
+    guard = params.robot_radius + 0.5 * params.margin
+    cand = unicycle(pose, v, omega, params.dt)
+    unsafe = near_occupied(cand[:2], codes, origin, r, guard) & \
+        ~near_occupied(pose[:2], codes, origin, r, guard)
+    v = jnp.where(unsafe, 0.0, v)
     new_pose = unicycle(pose, v, omega, params.dt)
 
     # contact during the step (exact swept test) and episode end (§1)

@@ -11,7 +11,8 @@ import math
 
 import numpy as np
 
-from .decision import morphin_ref, predict_ref, update_perceived_ref, update_window_ref
+from .decision import (morphin_ref, near_occupied_ref, predict_ref, update_perceived_ref,
+                       update_window_ref)
 from .motion import dynamic_distance_ref, static_distance_ref, steer_ref, unicycle_ref
 from .perception import DYNAMIC_REF, NEW_REF, classify_ref, cluster_scan_ref
 from .scan import scan_ref
@@ -90,6 +91,11 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     if dist_target <= 1e-6 and action == CONTINUE:
         heading = pose[2]
     v, omega = steer_ref(pose, heading, speed, params)
+    guard = float(np.float32(params.robot_radius)) + 0.5 * float(np.float32(params.margin))
+    cand = unicycle_ref(pose, v, omega, dt)
+    if near_occupied_ref(cand[:2], perceived, origin, r, guard) and \
+            not near_occupied_ref(pose[:2], perceived, origin, r, guard):
+        v = 0.0                    # safety layer: no translation into a perceived cell's reach
     new_pose = unicycle_ref(pose, v, omega, dt)
 
     R = float(params.robot_radius)
