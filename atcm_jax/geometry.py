@@ -1,9 +1,15 @@
 """Frames and the two conversions every stage uses (SPEC §0, §2)."""
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
-__all__ = ["beam_angles", "beam_to_world", "world_to_cell", "cell_center", "wrap_angle"]
+__all__ = ["beam_angles", "beam_to_world", "world_to_cell", "cell_center", "wrap_angle",
+           "beam_directions", "table_dot", "DIR_EPS"]
+
+#: direction components smaller than this are taken as exactly 0, so that beams meant to run
+#: along a grid axis do (cos(pi/2) is 6e-17, or -4e-8 in float32); the reference does the same.
+DIR_EPS = 1e-6
 
 
 def beam_angles(params) -> jnp.ndarray:
@@ -38,3 +44,31 @@ def cell_center(ixy, origin, resolution):
 def wrap_angle(a):
     """Angle wrapped to (-pi, pi]."""
     return jnp.pi - jnp.mod(jnp.pi - a, 2 * jnp.pi)
+
+
+def table_dot(vec, table):
+    """``vec @ table`` at full float32 precision: ``[n] x [n, M] -> [M]``.
+
+    How per-robot values meet tables that depend on the parameters only: XLA's CPU fusion
+    would otherwise copy a table's sin / cos / asin into every robot's element of the
+    batched consumer (measured 3-5x slower); a dot operand is computed once.
+    """
+    return jnp.dot(vec, table, precision=jax.lax.Precision.HIGHEST)
+
+
+def beam_directions(pose, params):
+    """Unit directions of the beams in the world: ``(c [N], s [N])``.
+
+    The angle sum is a rotation of the constant ``(cos alpha_i, sin alpha_i)`` by the
+    heading (two trig calls per pose instead of 2N, through `table_dot`); components under
+    `DIR_EPS` are snapped to 0 as the scanner does, so that axis-aligned beams stay on axis.
+    """
+    n = params.n_beams
+    alpha = beam_angles(params)
+    ca, sa = jnp.cos(alpha), jnp.sin(alpha)
+    table = jnp.stack([jnp.concatenate([ca, sa]), jnp.concatenate([-sa, ca])])   # [2, 2N]
+    cs = table_dot(jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])]), table)
+    c, s = cs[:n], cs[n:]
+    c = jnp.where(jnp.abs(c) < DIR_EPS, 0.0, c)
+    s = jnp.where(jnp.abs(s) < DIR_EPS, 0.0, s)
+    return c, s

@@ -19,14 +19,11 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from .geometry import beam_angles
+from .geometry import DIR_EPS, beam_directions
 from .world import BOX
 
 __all__ = ["Scan", "scan", "scan_batch", "grid_tables", "DIR_EPS"]
 
-#: direction components smaller than this are taken as exactly 0, so that beams meant to run
-#: along a grid axis do (cos(pi/2) is 6e-17, or -4e-8 in float32); the reference does the same.
-DIR_EPS = 1e-6
 
 
 @chex.dataclass(frozen=True)
@@ -150,10 +147,7 @@ def scan(world, pose, t, params, key=None) -> Scan:
     """
     pose = jnp.asarray(pose, jnp.float32)
     x, y, th = pose[0], pose[1], pose[2]
-    ang = th + beam_angles(params)
-    c, s = jnp.cos(ang), jnp.sin(ang)
-    c = jnp.where(jnp.abs(c) < DIR_EPS, 0.0, c)
-    s = jnp.where(jnp.abs(s) < DIR_EPS, 0.0, s)
+    c, s = beam_directions(pose, params)        # rotation of constant beam directions
     r = jnp.asarray(world.resolution, jnp.float32)
     u0 = (x - world.origin[0]) / r + 0.5
     v0 = (y - world.origin[1]) / r + 0.5

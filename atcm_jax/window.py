@@ -32,7 +32,7 @@ import numpy as np
 from .clustering import CELL_NUDGE
 from .geometry import beam_angles, world_to_cell
 from .prediction import NEW, STATIC
-from .scan import DIR_EPS
+from .geometry import DIR_EPS, beam_directions, table_dot  # noqa: F401 (re-exported)
 
 __all__ = ["neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2",
            "beam_directions", "table_dot", "update_perceived", "sub_target", "update_window",
@@ -128,34 +128,6 @@ def fast_atan2(y, x):
     t = jnp.where(ay > ax, jnp.pi / 2 - t, t)
     t = jnp.where(x < 0, jnp.pi - t, t)
     return jnp.where(y < 0, -t, t)
-
-
-def table_dot(vec, table):
-    """``vec @ table`` at full float32 precision: ``[n] x [n, M] -> [M]``.
-
-    How per-robot values meet tables that depend on the parameters only: XLA's CPU fusion
-    would otherwise copy a table's sin / cos / asin into every robot's element of the
-    batched consumer (measured 3-5x slower); a dot operand is computed once.
-    """
-    return jnp.dot(vec, table, precision=jax.lax.Precision.HIGHEST)
-
-
-def beam_directions(pose, params):
-    """Unit directions of the beams in the world: ``(c [N], s [N])``.
-
-    The angle sum is a rotation of the constant ``(cos alpha_i, sin alpha_i)`` by the
-    heading (two trig calls per pose instead of 2N, through `table_dot`); components under
-    `DIR_EPS` are snapped to 0 as the scanner does, so that axis-aligned beams stay on axis.
-    """
-    n = params.n_beams
-    alpha = beam_angles(params)
-    ca, sa = jnp.cos(alpha), jnp.sin(alpha)
-    table = jnp.stack([jnp.concatenate([ca, sa]), jnp.concatenate([-sa, ca])])   # [2, 2N]
-    cs = table_dot(jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])]), table)
-    c, s = cs[:n], cs[n:]
-    c = jnp.where(jnp.abs(c) < DIR_EPS, 0.0, c)
-    s = jnp.where(jnp.abs(s) < DIR_EPS, 0.0, s)
-    return c, s
 
 
 def _cleared_square(pose, ranges, origin, r, params, clear_tol):
