@@ -158,6 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
     sc.set_defaults(func=cmd_scenario)
     from .evaluate import add_parsers as _add_evaluate   # evaluate, merge (issue 5)
     _add_evaluate(sub, _common)
+    from .tune import add_parser as _add_tune            # tune (issue 6)
+    _add_tune(sub, _common)
+    from .bench import add_parser as _add_bench          # bench (issue 7)
+    _add_bench(sub, _common)
     return p
 
 
