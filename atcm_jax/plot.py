@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .world import _umask
+
 __all__ = ["save_figure", "draw_world", "plot_scan"]
 
 
@@ -25,6 +27,7 @@ def save_figure(fig, path) -> Path:
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=120, bbox_inches="tight")
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -267,6 +270,7 @@ def animate_episode(world, traj, params, path, every: int = 2, fps: int = 12):
     os.close(fd)
     try:
         anim.save(tmp, writer=PillowWriter(fps=fps), dpi=70)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -230,6 +230,93 @@ def _dyn_arrays(dynamic, D) -> dict:
                 dyn_t_on=t_on, dyn_t_off=t_off)
 
 
+_FLOAT_FIELDS = ("origin", "resolution", "start", "goal", "dyn_size", "dyn_pos", "dyn_vel",
+                 "dyn_t_on", "dyn_t_off")
+
+
+def check_arrays(d: dict, where: str, batched: bool = False,
+                 places: tuple = ("start", "goal")) -> dict:
+    """Validate the raw arrays of a world read from a file (``batched``: a world set with a
+    leading axis ``[N]``) by the rules of `from_grid`, and return them as NumPy arrays of the
+    `World` dtypes. Raises ValueError starting with `where` (and ``world i`` in a set) and
+    naming the field: bad shapes or dtypes, NaN / non-0/1 occupancy, non-finite numbers, a
+    resolution <= 0, used obstacle slots with a kind other than disc/box, a size <= 0 or
+    ``t_off <= t_on``, a start or goal (those in `places`) outside the map or in an occupied
+    cell."""
+    lead = 1 if batched else 0
+    a = {k: np.asarray(v) for k, v in d.items()}
+    occ = a["occupancy"]
+    if occ.ndim != 2 + lead or 0 in occ.shape:
+        raise ValueError(f"{where}: occupancy must be {'[N, H, W]' if batched else '[H, W]'} "
+                         f"(got shape {occ.shape})")
+    n = occ.shape[:lead]
+    mask = a["dyn_mask"]
+    if mask.ndim != 1 + lead or mask.shape[:lead] != n:
+        raise ValueError(f"{where}: dyn_mask has shape {mask.shape}, expected "
+                         f"{n + ('D',)}")
+    D = mask.shape[-1]
+    want = {"origin": n + (2,), "resolution": n, "start": n + (3,), "goal": n + (2,),
+            "dyn_kind": n + (D,), "dyn_size": n + (D, 2), "dyn_pos": n + (D, 2),
+            "dyn_vel": n + (D, 2), "dyn_t_on": n + (D,), "dyn_t_off": n + (D,)}
+    for k, shp in want.items():
+        if a[k].shape != shp:
+            raise ValueError(f"{where}: {k} has shape {a[k].shape}, expected {shp}")
+
+    def first(bad, field, why):              # bad: bool [*n, ...] -> error for world i
+        bad = np.asarray(bad).reshape(n + (-1,)).any(-1)
+        if bad.any():
+            i = int(np.argmax(bad.reshape(-1)))
+            at = f"{where}: world {i}" if batched else where
+            raise ValueError(f"{at}: {field}: {why(i) if callable(why) else why}")
+
+    def number(k, integer=False):
+        x = a[k]
+        ok = np.issubdtype(x.dtype, np.bool_) or np.issubdtype(x.dtype, np.integer) \
+            or (not integer and np.issubdtype(x.dtype, np.floating))
+        if not ok:
+            raise ValueError(f"{where}: World.{k}: must be {'integers' if integer else 'numbers'} "
+                             f"(dtype {x.dtype})")
+        return x.astype(np.int64 if integer else np.float64)
+
+    if occ.dtype != np.bool_:
+        o = number("occupancy")
+        first(~np.isfinite(o), "World.occupancy", "contains NaN or infinite values")
+        first((o != 0) & (o != 1), "World.occupancy", "numeric grids must hold only 0 and 1")
+        occ = o.astype(bool)
+    if mask.dtype != np.bool_:
+        m = number("dyn_mask")
+        first((m != 0) & (m != 1), "World.dyn_mask", "must hold only 0 and 1 (or bool)")
+        mask = m.astype(bool)
+    f = {k: number(k) for k in _FLOAT_FIELDS}
+    kind = number("dyn_kind")
+    for k in _FLOAT_FIELDS[:-1]:
+        first(~np.isfinite(f[k]), f"World.{k}", "must be finite")
+    first(np.isnan(f["dyn_t_off"]), "World.dyn_t_off", "must not be NaN")
+    first(f["resolution"] <= 0, "World.resolution", "must be > 0")
+    used = mask
+    first(used & (kind != DISC) & (kind != BOX), "World.dyn_kind", "must be 0 (disc) or 1 (box)")
+    first(used[..., None] & (f["dyn_size"] <= 0), "World.dyn_size", "must be > 0")
+    first(used & (f["dyn_t_off"] <= f["dyn_t_on"]), "World.dyn_t_off", "must be > t_on")
+    h, w = occ.shape[-2:]
+    r = f["resolution"][..., None]
+    for name in places:
+        xy = f[name][..., :2]
+        ix, iy = np.floor((xy - f["origin"]) / r + 0.5).astype(np.int64).T.reshape(2, *n)
+        out = (ix < 0) | (ix >= w) | (iy < 0) | (iy >= h)
+        first(out, f"World.{name}", lambda i: f"{_xy(xy, i)} is outside the map")
+        cell = occ[(*np.indices(n), np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1))] \
+            if batched else occ[np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)]
+        first(cell, f"World.{name}", lambda i: f"{_xy(xy, i)} is inside an obstacle")
+    out = {k: v.astype(np.float32) for k, v in f.items()}
+    out.update(occupancy=occ, dyn_mask=mask, dyn_kind=kind.astype(np.int32))
+    return out
+
+
+def _xy(xy, i):
+    p = xy.reshape(-1, 2)[i]
+    return f"({p[0]:g}, {p[1]:g})"
+
+
 def atomic_write_bytes(path, data: bytes) -> None:
     """Write `data` to `path` via a temporary file in the same folder and `os.replace`."""
     path = Path(path)
@@ -237,8 +324,15 @@ def atomic_write_bytes(path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
+        os.chmod(tmp, 0o666 & ~_umask())         # mkstemp makes 0600; give a normal file's mode
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
