@@ -14,9 +14,9 @@ A random world (`random_world`) is built on the ``params.grid_shape`` grid at
 * **start and goal**: cell centres free in the inflated map, at least `min_sep` apart (default
   half the map diagonal); the start heading points at the goal plus a uniform error of at most
   `heading_noise`. Up to `start_tries` start cells are drawn (vmapped); the first from which a
-  far enough goal exists is kept. With ``goal_reachable=True`` (default) the goal is drawn among the cells the
-  start can reach, so that few episodes are wasted; with False, among all free cells (then
-  infeasible worlds are common on dense maps).
+  far enough goal exists is kept. With ``goal_reachable=True`` (default) the goal is drawn
+  among the cells the start can reach (see feasibility), so that few episodes are wasted; with
+  False, among all free cells (then infeasible worlds are common on dense maps).
 * **dynamic obstacles**: ``n`` of the ``D = params.max_dynamic`` slots (``n`` uniform in
   `n_dynamic` = (lo, hi), inclusive), discs or boxes (probability `box_prob`) of radius or
   half-extents uniform in `size`, speed uniform in `speed`, heading uniform over the circle.
@@ -27,13 +27,18 @@ A random world (`random_world`) is built on the ``params.grid_shape`` grid at
   4, 5 and 6), and it starts `lead` metres upstream on its heading (earlier if that would need
   ``t_on < 0``: then it starts at ``t = 0`` nearer to ``P``). An obstacle that would start on the
   robot's nominal position is dropped (its slot stays empty).
-* **feasibility** (`grid_distance`): the shortest 8-connected grid path from the start cell to
-  the goal cell through free cells of the inflated map, with unit cost for straight moves and
-  sqrt(2) for diagonal ones, a diagonal move allowed only when both cells beside it are free (no
-  corner cutting). A world is *feasible* when that path exists and start and goal are at least
-  `min_sep` apart; ``shortest_m`` is its length in metres (cell centre to cell centre; the
-  8-connected metric overestimates the Euclidean length by at most 8 %, so a robot's path may
-  be a little shorter than it). Dynamic obstacles do not enter feasibility.
+* **feasibility** (`inflate` + `grid_distance`): robot-centre positions on a grid `sub`
+  (default 2) times finer than the cells (cell centres, edge midpoints and corners) are free
+  when they are at least ``clearance`` from every occupied cell and from the outside of the
+  map; the shortest 8-connected path on that grid (straight steps cost 1/sub cell, diagonal
+  ones sqrt(2)/sub, a diagonal step only when both positions beside it are free: no corner
+  cutting) from the start cell's centre to the goal cell's centre. The finer grid matters: at
+  r = 0.5 m and a clearance of 0.3 m, no cell centre of a two-cell (1 m) gap is 0.3 m from both
+  sides, but its middle line (a cell edge) is. A world is *feasible* when that path exists
+  and start and goal are at least `min_sep` apart; ``shortest_m`` is its length in metres (the
+  8-connected metric overestimates Euclidean lengths by up to 8 %, and the robot stops within
+  ``goal_tol`` of the goal, so a path ratio a little under 1 is possible). Dynamic obstacles
+  do not enter feasibility.
 
 Everything is a function of the key alone: ``random_world(key, params)`` gives the same world
 whatever the batch it is computed in.
@@ -49,7 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .world import BOX, DISC, World, atomic_write_bytes
+from .world import BOX, DISC, World, atomic_write_bytes, check_arrays
 
 __all__ = ["inflate", "grid_distance", "world_info", "random_world", "random_worlds",
            "episode_keys", "load_worlds", "save_worlds", "world_source_id", "WORLD_FIELDS",
@@ -63,7 +68,7 @@ _BATCH_FORMAT = "atcm-jax-worlds-1"
 DEFAULTS = dict(density=(0.05, 0.20), speed=(0.2, 0.8), n_dynamic=(0, 4), size=(0.15, 0.40),
                 box_prob=0.5, lead=(1.5, 4.0), jitter=1.5, max_rects=24, max_rect=4,
                 min_sep=None, heading_noise=math.pi / 4, goal_reachable=True, clearance=None,
-                start_tries=4)
+                start_tries=4, sub=2)
 
 _SQRT2 = math.sqrt(2.0)
 
@@ -80,25 +85,41 @@ def _shift(a, dy: int, dx: int, fill):
     return p[..., k + dy:k + dy + h, k + dx:k + dx + w]
 
 
-def inflate(occupancy, resolution, clearance, max_cells: int = 3):
-    """Cells blocked for the robot: True where the cell centre is closer than `clearance`
-    (metres, may be traced) to an occupied cell (a closed square of side `resolution`) or to the
-    outside of the map. Only offsets up to `max_cells` cells are examined (static), which is
-    exact while ``clearance <= (max_cells + 0.5) * resolution``."""
+def inflate(occupancy, resolution, clearance, max_cells: int = 3, sub: int = 1):
+    """Robot-centre positions blocked for the robot: True where the position is closer than
+    `clearance` (metres, may be traced) to an occupied cell (a closed square of side
+    `resolution`) or to the outside of the map.
+
+    The positions form a grid `sub` times finer than the cells, ``[sub*(H-1)+1, sub*(W-1)+1]``,
+    position ``(a, b)`` at cell coordinates ``(a/sub, b/sub)``: ``sub=1`` is the cell centres,
+    ``sub=2`` adds the midpoints of cell edges and the cell corners (so that a gap two cells
+    wide, whose middle line runs along a cell edge, is seen as open). Offsets up to `max_cells`
+    cells are examined (static): exact while ``clearance <= (max_cells + 0.5) * resolution``."""
     occ = jnp.asarray(occupancy, bool)
     h, w = occ.shape[-2:]
     k = max_cells
-    pad = [(0, 0)] * (occ.ndim - 2) + [(k, k), (k, k)]
+    K = k + (1 if sub > 1 else 0)
+    pad = [(0, 0)] * (occ.ndim - 2) + [(K, K), (K, K)]
     p = jnp.pad(occ, pad, constant_values=True)
-    blocked = occ
-    for dy in range(-k, k + 1):
-        for dx in range(-k, k + 1):
-            if dx == 0 and dy == 0:
-                continue
-            ex, ey = max(abs(dx) - 0.5, 0.0), max(abs(dy) - 0.5, 0.0)
-            d = resolution * math.sqrt(ex * ex + ey * ey)
-            blocked = blocked | (p[..., k + dy:k + dy + h, k + dx:k + dx + w] & (d < clearance))
-    return blocked
+    rows = []
+    for pb in range(sub):
+        row = []
+        for pa in range(sub):
+            blocked = jnp.zeros(occ.shape, bool)
+            for dy in range(-k, k + 1 + (1 if pb else 0)):
+                for dx in range(-k, k + 1 + (1 if pa else 0)):
+                    ex = max(abs(pa / sub - dx) - 0.5, 0.0)
+                    ey = max(abs(pb / sub - dy) - 0.5, 0.0)
+                    d = resolution * math.sqrt(ex * ex + ey * ey)
+                    blocked = blocked | (p[..., K + dy:K + dy + h, K + dx:K + dx + w]
+                                         & (d < clearance))
+            row.append(blocked)
+        rows.append(jnp.stack(row, -1))                 # [..., H, W, pa]
+    full = jnp.stack(rows, -4)                          # [..., pb, H, W, pa]
+    lead = full.shape[:-4]
+    full = jnp.moveaxis(full, -4, -3)                   # [..., H, pb, W, pa]
+    full = full.reshape(lead + (h * sub, w * sub))
+    return full[..., :sub * (h - 1) + 1, :sub * (w - 1) + 1]
 
 
 def grid_distance(free, start_cell, diagonal: bool = True, max_iters: int | None = None):
@@ -162,20 +183,21 @@ def _default_min_sep(shape, r):
 
 
 def world_info(world: World, params, clearance=None, min_sep=None, diagonal: bool = True,
-               max_cells: int = 3) -> dict:
+               max_cells: int = 3, sub: int = 2) -> dict:
     """Per-world facts for the records of one (unbatched; `vmap` for batches) world:
     ``feasible`` (bool), ``shortest_m`` (shortest grid path start cell -> goal cell in the
     inflated map, inf if none), ``density`` (occupied fraction of the map), ``n_dynamic`` and
     ``mean_speed`` (of the used dynamic obstacles; NaN without any), ``start_goal_m``.
-    `min_sep` defaults to half the map diagonal: set 0 to ignore the separation."""
+    `min_sep` defaults to half the map diagonal: set 0 to ignore the separation. The path
+    runs on the `inflate` grid `sub` times finer than the cells, from the start cell's centre
+    to the goal cell's centre."""
     r = world.resolution
     clearance = params.robot_radius + params.margin if clearance is None else clearance
-    blocked = inflate(world.occupancy, r, clearance, max_cells)
-    free = ~blocked
+    free = ~inflate(world.occupancy, r, clearance, max_cells, sub)
     sc = _cell(world.start[:2], world.origin, r)
     gc = _cell(world.goal, world.origin, r)
-    dist = grid_distance(free, sc, diagonal)
-    dg = _at(dist, gc, jnp.inf)
+    dist = grid_distance(free, sc * sub, diagonal)
+    dg = _at(dist, gc * sub, jnp.inf) / sub
     sep = jnp.sqrt(jnp.sum((world.goal - world.start[:2]) ** 2))
     if min_sep is None:
         h, w = world.occupancy.shape
@@ -241,7 +263,7 @@ def check_kwargs(params, **kw) -> dict:
         raise ValueError("worldgen.heading_noise: must be in [0, pi]")
     if not isinstance(out["goal_reachable"], bool):
         raise ValueError("worldgen.goal_reachable: must be True or False")
-    for k in ("max_rects", "max_rect", "start_tries"):
+    for k in ("max_rects", "max_rect", "start_tries", "sub"):
         if int(out[k]) != out[k] or out[k] < 1:
             raise ValueError(f"worldgen.{k}: must be an integer >= 1")
     return out
@@ -291,7 +313,9 @@ def random_world(key, params, **kw):
 
     # start and goal in the robot's free space
     clearance = (params.robot_radius + params.margin) if o["clearance"] is None else o["clearance"]
-    free = ~inflate(chosen, r, clearance)
+    sub = int(o["sub"])
+    fine = ~inflate(chosen, r, clearance, sub=sub)      # robot-centre positions, sub x finer
+    free = fine[::sub, ::sub]                           # ... at the cell centres
     cx = origin[0] + xx.astype(jnp.float32) * r
     cy = origin[1] + yy.astype(jnp.float32) * r
     min_sep = _default_min_sep((H, W), params.resolution) if o["min_sep"] is None else o["min_sep"]
@@ -300,7 +324,7 @@ def random_world(key, params, **kw):
         s_flat, any_free = _pick(kt, free)
         sc = jnp.stack([s_flat % W, s_flat // W]).astype(jnp.int32)
         start_xy = origin + sc.astype(jnp.float32) * r
-        dist = grid_distance(free, sc)
+        dist = grid_distance(fine, sc * sub)[::sub, ::sub] / sub
         sep = jnp.sqrt((cx - start_xy[0]) ** 2 + (cy - start_xy[1]) ** 2)
         pool = (jnp.isfinite(dist) if o["goal_reachable"] else free)
         return jnp.any(pool & (sep >= min_sep)), any_free, sc, start_xy, dist, sep, pool
@@ -416,25 +440,11 @@ def load_worlds(path, params=None) -> World:
 
 
 def _checked_batch(d, path) -> World:
-    occ = d["occupancy"]
-    if occ.ndim != 3 or occ.shape[0] < 1:
-        raise ValueError(f"worlds {path}: occupancy must be [N, H, W]")
-    n = occ.shape[0]
-    D = d["dyn_mask"].shape[-1] if d["dyn_mask"].ndim == 2 else -1
-    want = {"origin": (n, 2), "resolution": (n,), "start": (n, 3), "goal": (n, 2),
-            "dyn_mask": (n, D), "dyn_kind": (n, D), "dyn_size": (n, D, 2), "dyn_pos": (n, D, 2),
-            "dyn_vel": (n, D, 2), "dyn_t_on": (n, D), "dyn_t_off": (n, D)}
-    for k, shp in want.items():
-        if tuple(d[k].shape) != shp:
-            raise ValueError(f"worlds {path}: {k} has shape {tuple(d[k].shape)}, expected {shp}")
-    for k in ("origin", "resolution", "start", "goal", "dyn_size", "dyn_pos", "dyn_vel",
-              "dyn_t_on"):
-        if not np.all(np.isfinite(d[k])):
-            raise ValueError(f"worlds {path}: {k} has non-finite values")
-    if np.any(d["resolution"] <= 0):
-        raise ValueError(f"worlds {path}: resolution must be > 0")
-    dtypes = {"occupancy": bool, "dyn_mask": bool, "dyn_kind": np.int32}
-    return World(**{k: jnp.asarray(d[k].astype(dtypes.get(k, np.float32))) for k in WORLD_FIELDS})
+    # every world of the set by the rules of World.from_grid (shapes, dtypes, NaN, 0/1
+    # occupancy, start/goal in free cells of the map, obstacle kinds, sizes, t_off): a set
+    # used to be taken as is, NaN cells and start poses inside walls included
+    d = check_arrays(d, f"worlds {path}", batched=True)
+    return World(**{k: jnp.asarray(d[k]) for k in WORLD_FIELDS})
 
 
 def save_worlds(path, worlds: World) -> None:

@@ -20,21 +20,23 @@ N = 48
 
 
 # ------------------------------------------------------------------------ NumPy oracle -----
-def np_inflate(occ, r, clearance):
+def np_inflate(occ, r, clearance, sub=1):
+    """Blocked robot-centre positions on the grid `sub` times finer than the cells."""
     h, w = occ.shape
-    out = occ.copy()
+    H, W = sub * (h - 1) + 1, sub * (w - 1) + 1
+    out = np.zeros((H, W), bool)
     k = int(math.ceil(clearance / r)) + 1
-    for iy in range(h):
-        for ix in range(w):
-            for dy in range(-k, k + 1):
-                for dx in range(-k, k + 1):
-                    jy, jx = iy + dy, ix + dx
+    for b in range(H):
+        for a in range(W):
+            x, y = a / sub, b / sub                     # cell units
+            for jy in range(int(y) - k, int(y) + k + 2):
+                for jx in range(int(x) - k, int(x) + k + 2):
                     occupied = not (0 <= jy < h and 0 <= jx < w) or occ[jy, jx]
                     if not occupied:
                         continue
-                    ex, ey = max(abs(dx) - 0.5, 0), max(abs(dy) - 0.5, 0)
+                    ex, ey = max(abs(x - jx) - 0.5, 0), max(abs(y - jy) - 0.5, 0)
                     if r * math.hypot(ex, ey) < clearance:
-                        out[iy, ix] = True
+                        out[b, a] = True
     return out
 
 
@@ -87,7 +89,8 @@ def test_start_goal_free_separated_and_feasible(generated):
     for i in range(N):
         w = one(worlds, i)
         occ = w.occupancy
-        blocked = np_inflate(occ, P.resolution, clearance)
+        fine = np_inflate(occ, P.resolution, clearance, sub=2)
+        blocked = fine[::2, ::2]
         s = np.floor(w.start[:2] / P.resolution + 0.5).astype(int)
         g = np.floor(w.goal / P.resolution + 0.5).astype(int)
         np.testing.assert_allclose(w.start[:2], s * P.resolution, atol=1e-6)  # cell centres
@@ -95,7 +98,7 @@ def test_start_goal_free_separated_and_feasible(generated):
         World.from_grid(occ, 0.5, (0, 0), w.start, w.goal)       # valid for the public API
         sep = float(np.hypot(*(w.goal - w.start[:2])))
         assert abs(sep - info["start_goal_m"][i]) < 1e-5
-        d = np_dijkstra(~blocked, tuple(s))[g[1], g[0]]
+        d = np_dijkstra(~fine, tuple(2 * s))[2 * g[1], 2 * g[0]] / 2
         assert bool(info["feasible"][i]) == (np.isfinite(d) and sep >= min_sep - 1e-6), i
         if info["feasible"][i]:
             assert not blocked[g[1], g[0]]
@@ -182,6 +185,10 @@ def _grids():
     slit[:, 9] = True
     slit[10, 9] = False                        # a one-cell gap: too narrow when inflated
     grids.append(slit)
+    two = np.zeros((20, 20), bool)
+    two[:, 9] = True
+    two[9:11, 9] = False                       # two cells (1 m): the robot fits
+    grids.append(two)
     gap = np.zeros((20, 20), bool)
     gap[:, 9] = True
     gap[9:12, 9] = False                       # three cells: passable
@@ -193,25 +200,29 @@ def _grids():
     return grids
 
 
-def test_grid_distance_and_feasibility_vs_numpy_dijkstra():
+@pytest.mark.parametrize("sub", [1, 2])
+def test_grid_distance_and_feasibility_vs_numpy_dijkstra(sub):
     grids = _grids()
     r, clearance = 0.5, 0.3
-    starts = np.array([[2, 2 + (i % 10)] for i in range(len(grids))], np.int32)
-    f = jax.jit(jax.vmap(lambda o, s: wg.grid_distance(~wg.inflate(o, r, clearance), s)))
-    got = np.asarray(f(jnp.asarray(np.stack(grids)), jnp.asarray(starts)))
+    starts = np.array([[2, 2 + (i % 10)] for i in range(len(grids))], np.int32) * sub
+    inf = jax.jit(jax.vmap(lambda o: wg.inflate(o, r, clearance, sub=sub)))
+    dist = jax.jit(jax.vmap(wg.grid_distance))
+    blocked_all = np.asarray(inf(jnp.asarray(np.stack(grids))))
+    got = np.asarray(dist(jnp.asarray(~blocked_all), jnp.asarray(starts)))
     n_inf = 0
-    for g, s, d in zip(grids, starts, got):
-        blocked = np_inflate(g, r, clearance)
-        np.testing.assert_array_equal(np.asarray(wg.inflate(g, r, clearance)), blocked)
+    for g, s, b, d in zip(grids, starts, blocked_all, got):
+        blocked = np_inflate(g, r, clearance, sub)
+        np.testing.assert_array_equal(b, blocked)
         want = np_dijkstra(~blocked, tuple(s))
         np.testing.assert_array_equal(np.isfinite(d), np.isfinite(want))
         fin = np.isfinite(want)
         np.testing.assert_allclose(d[fin], want[fin], atol=1e-4)
         n_inf += int(np.any(~fin & ~blocked))
-    assert n_inf >= 5                          # some grids have unreachable free cells
-    # the known cases: wall and slit cut the map in two, the 3-cell gap does not
-    for k, cut in ((-4, True), (-3, True), (-2, False), (-1, True)):
-        assert np.isinf(got[k][10, 15]) == cut, k
+    assert n_inf >= 5                          # some grids have unreachable free positions
+    # the known cases: the wall, the 1-cell slit and the corner-touching diagonal cut the map
+    # in two; the 3-cell gap does not; the 2-cell (1 m) gap is open only on the finer grid
+    for k, cut in ((-5, True), (-4, True), (-3, sub == 1), (-2, False), (-1, True)):
+        assert np.isinf(got[k][10 * sub, 15 * sub]) == cut, k
 
 
 def test_world_info_infeasible_worlds():
