@@ -587,7 +587,9 @@ def write_plots(store, out_dir, bins: int = 6) -> list[str]:
                           for v in store.column("mean_obstacle_speed", f, n)], float)
         outc = np.asarray(store.column("outcome", f, n), object)
         ttg = np.asarray([v for v in store.column("time_to_goal_s", f, n) if v is not None], float)
-        clr = np.asarray([v for v in store.column("min_clear_m", f, n) if v is not None], float)
+        clr_all = store.column("min_clear_m", f, n)
+        clr = {o: np.asarray([v for v, oc in zip(clr_all, outc) if v is not None and oc == o],
+                             float) for o in ("success", "collision", "timeout")}
     finally:
         if own:
             store.close()
@@ -626,19 +628,29 @@ def write_plots(store, out_dir, bins: int = 6) -> list[str]:
         ax.set_ylim(-0.02, 1.02)
         ax.set_xlabel(label)
         ax.set_ylabel("rate (feasible episodes), 95 % Wilson")
-        ax.legend(loc="center right", fontsize=8)
+        ax.legend(loc="best", fontsize=8)
         ax.grid(alpha=0.3)
         save(fig, name)
-    for data, label, name in ((ttg, "time to goal (s), successes", "time_to_goal_hist.png"),
-                              (clr, "minimum clearance (m)", "clearance_hist.png")):
-        fig, ax = plt.subplots(figsize=(6, 4))
-        if len(data):
-            ax.hist(data, bins=30, color="tab:blue", alpha=0.8)
-        ax.set_xlabel(label)
-        ax.set_ylabel("episodes")
-        ax.set_title(f"n = {len(data)}")
-        ax.grid(alpha=0.3)
-        save(fig, name)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    if len(ttg):
+        ax.hist(ttg, bins=30, color="tab:green", alpha=0.8)
+    ax.set_xlabel("time to goal (s), successful feasible episodes")
+    ax.set_ylabel("episodes")
+    ax.set_title(f"n = {len(ttg)}")
+    ax.grid(alpha=0.3)
+    save(fig, "time_to_goal_hist.png")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    data = [clr[o] for o in colours]
+    if sum(len(d) for d in data):
+        ax.hist(data, bins=30, stacked=True, color=list(colours.values()), alpha=0.85,
+                label=list(colours))
+        ax.legend(fontsize=8)
+    ax.set_xlabel("minimum clearance robot disc - obstacles (m; < 0: penetration at contact)")
+    ax.set_ylabel("episodes")
+    ax.set_title(f"n = {sum(len(d) for d in data)} feasible episodes (static part capped "
+                 "at the contact test's reach)")
+    ax.grid(alpha=0.3)
+    save(fig, "clearance_hist.png")
     return paths
 
 
