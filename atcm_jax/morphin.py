@@ -57,8 +57,8 @@ import numpy as np
 
 from .window import near_occupied_xy, neighbourhood_codes, table_dot
 
-__all__ = ["Morphin", "morphin", "morphin_soft", "unit_arcs", "arc_samples",
-           "arc_terms", "segment_entries"]
+__all__ = ["Morphin", "morphin", "morphin_soft", "soft_select", "hard_select", "unit_arcs",
+           "arc_samples", "arc_terms", "segment_entries"]
 
 
 @chex.dataclass(frozen=True)
@@ -341,9 +341,27 @@ def morphin_soft(pose, obstacle_center, sub_target, perceived, origin, r, obs_ce
         pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
         obs_velocity, obs_dynamic, params, codes=codes, reach=reach, max_dynamic=max_dynamic,
         check_dist=check_dist)
+    return soft_select(params, phi0, length, turning, dist, entries, arc_blocked, offset, kappa)
+
+
+def soft_select(params, phi0, length, turning, dist, entries, arc_blocked, offset, kappa):
+    """The soft-min of `morphin_soft` on precomputed `arc_terms` (so that a caller can hold
+    the geometry fixed and differentiate only this). Returns ``(weights [A], heading, kappa,
+    soft_cost)``."""
     y = jnp.where(arc_blocked, params.inf_penalty,
                   _weighted(params, length, turning, dist, entries))
     z = -y / params.tau
     weights = jax.nn.softmax(z)
     return (weights, _wrap(phi0 + jnp.sum(weights * offset)), jnp.sum(weights * kappa),
             -params.tau * jax.nn.logsumexp(z))
+
+
+def hard_select(params, phi0, length, turning, dist, entries, arc_blocked, offset, kappa):
+    """The arg-min of `morphin` on precomputed `arc_terms`: ``(best, blocked, steer_heading,
+    steer_kappa)``, equal to the fields of the same names of `morphin`."""
+    cost = jnp.where(arc_blocked, jnp.inf, _weighted(params, length, turning, dist, entries))
+    heading = _wrap(phi0 + offset)
+    best = jnp.argmin(cost).astype(jnp.int32)
+    blocked = jnp.all(arc_blocked)
+    return (best, blocked, jnp.where(blocked, phi0, heading[best]),
+            jnp.where(blocked, 0.0, kappa[best]))

@@ -46,12 +46,20 @@ def segment_point_distance(a, b, p):
     L2 = jnp.sum(ab * ab, -1)
     s = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.where(L2 > 0, L2, 1.0), 0.0, 1.0)
     d = a + s[..., None] * ab - p
-    return jnp.sqrt(jnp.sum(d * d, -1))
+    return _norm(d)
+
+
+def _norm(d):
+    """|d| over the last axis, with a finite gradient (0) at d = 0 (a plain sqrt's is NaN
+    there, e.g. for the robot's own free cell in `static_distance`); the value is unchanged."""
+    n2 = jnp.sum(d * d, -1)
+    pos = n2 > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)
 
 
 def _point_box_distance(p, lo, hi):
     d = jnp.maximum(jnp.maximum(lo - p, p - hi), 0.0)
-    return jnp.sqrt(jnp.sum(d * d, -1))
+    return _norm(d)
 
 
 def segment_box_distance(a, b, lo, hi):
