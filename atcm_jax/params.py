@@ -131,8 +131,8 @@ class Params:
         if unknown:
             raise ValueError(f"Params: unknown field(s) {unknown}")
         d = dict(d)
-        if "grid_shape" in d and d["grid_shape"] is not None:
-            d["grid_shape"] = tuple(d["grid_shape"])
+        if isinstance(d.get("grid_shape"), list):   # JSON has no tuples; anything else is
+            d["grid_shape"] = tuple(d["grid_shape"])  # left to validation (tuple(5) raised)
         return (base or cls()).replace(**d)
 
     @classmethod
@@ -144,9 +144,40 @@ class Params:
             raise ValueError(f"params file {path}: {e.strerror}") from None
         except json.JSONDecodeError as e:
             raise ValueError(f"params file {path}: not valid JSON ({e.msg})") from None
+        except UnicodeDecodeError:
+            raise ValueError(f"params file {path}: not valid JSON (not UTF-8 text)") from None
+        if isinstance(d, dict) and "tuned_weights" in d:
+            _check_tuned_weights(d, path)  # `atcm-jax tune` output
         if isinstance(d, dict) and isinstance(d.get("params"), dict):
             d = d["params"]  # tune's output wraps the fields
         return cls.from_dict(d)
+
+
+TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
+
+
+def _check_tuned_weights(d: dict, path) -> None:
+    """A tuned-weights file (``{"params": {...}, "tuned_weights": {"eps1": .., ...}, ...}``, as
+    `atcm-jax tune` writes) must carry all four Eq. 16 weights, finite and > 0, and agree with
+    the eps fields of its "params" (which are the ones used)."""
+    tw = d["tuned_weights"]
+    where = f"params file {path}: tuned_weights"
+    if not isinstance(tw, dict):
+        raise ValueError(f"{where}: must be an object of {', '.join(TUNED_WEIGHTS)}")
+    missing = [k for k in TUNED_WEIGHTS if k not in tw]
+    if missing:
+        raise ValueError(f"{where}: missing {', '.join(missing)}")
+    inner = d.get("params") if isinstance(d.get("params"), dict) else {}
+    for k in TUNED_WEIGHTS:
+        v = tw[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"{where}.{k}: must be a number (got {v!r})")
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{where}.{k}: must be finite and > 0 (got {v!r})")
+        p = inner.get(k)
+        if isinstance(p, (int, float)) and not isinstance(p, bool) \
+                and not math.isclose(p, v, rel_tol=1e-9, abs_tol=0.0):
+            raise ValueError(f"{where}.{k}: {v!r} disagrees with params.{k} = {p!r}")
 
 
 STATIC_FIELDS = tuple(f.name for f in dataclasses.fields(Params) if f.metadata["static"])
