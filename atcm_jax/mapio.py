@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .world import World, atomic_write_bytes
+from .world import World, atomic_write_bytes, check_arrays
 
 __all__ = ["load_world", "save_world", "read_ros_map"]
 
@@ -41,8 +41,8 @@ def load_world(path, start=None, goal=None, max_dynamic: int = 8) -> World:
         dyn = meta.get("dynamic")
         if dyn is not None and not isinstance(dyn, list):
             raise ValueError(f"map file {path}: 'dynamic' must be a list of obstacles")
-        return World.from_grid(occ, resolution=res, origin=origin, start=st, goal=gl,
-                               dynamic=dyn, max_dynamic=max_dynamic)
+        return _from_grid(path, occ, resolution=res, origin=origin, start=st, goal=gl,
+                          dynamic=dyn, max_dynamic=max_dynamic)
     raise ValueError(f"map file {path}: unsupported type {suffix!r} (use .yaml or .npz)")
 
 
@@ -164,15 +164,15 @@ def _load_npz(path, start, goal) -> World:
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in _NPZ_KEYS if k not in z]
-            if missing:
-                raise ValueError(f"map file {path}: not an atcm-jax world (missing {missing[0]})")
-            d = {k: z[k] for k in _NPZ_KEYS}
-    except ValueError:
-        raise
-    except Exception as e:  # zip / pickle errors
+            d = {k: z[k] for k in _NPZ_KEYS if k in z}
+    except Exception as e:  # not a zip, pickled objects (numpy raises a ValueError), ...
         raise ValueError(f"map file {path}: unreadable .npz ({e.__class__.__name__})") from None
-    if d["occupancy"].ndim != 2:
-        raise ValueError(f"map file {path}: occupancy must be [H, W]")
+    if missing:
+        raise ValueError(f"map file {path}: not an atcm-jax world (missing {missing[0]})")
+    # shapes, dtypes and values first: a wrong shape used to escape as a TypeError, and an
+    # obstacle kind other than disc/box was silently taken as a box
+    d = check_arrays(d, f"map file {path}", places=tuple(
+        k for k, v in (("start", start), ("goal", goal)) if v is None))   # others: from_grid
     dyn = []
     for k in np.nonzero(d["dyn_mask"])[0]:
         item = {"position": d["dyn_pos"][k].tolist(), "velocity": d["dyn_vel"][k].tolist(),
@@ -182,7 +182,15 @@ def _load_npz(path, start, goal) -> World:
         else:
             item.update(shape="box", size=(2 * d["dyn_size"][k]).tolist())
         dyn.append(item)
-    return World.from_grid(d["occupancy"], resolution=float(d["resolution"]),
-                           origin=d["origin"], start=d["start"] if start is None else start,
-                           goal=d["goal"] if goal is None else goal, dynamic=dyn,
-                           max_dynamic=int(d["dyn_mask"].shape[0]))
+    return _from_grid(path, d["occupancy"], resolution=float(d["resolution"]),
+                      origin=d["origin"], start=d["start"] if start is None else start,
+                      goal=d["goal"] if goal is None else goal, dynamic=dyn,
+                      max_dynamic=int(d["dyn_mask"].shape[0]))
+
+
+def _from_grid(path, occ, **kw) -> World:
+    """`World.from_grid`, its refusals prefixed with the file they come from."""
+    try:
+        return World.from_grid(occ, **kw)
+    except ValueError as e:
+        raise ValueError(f"map file {path}: {e}") from None
