@@ -536,7 +536,7 @@ class _Bar:
 
 
 def tune(n_episodes: int = 64, iters: int = 20, params=None, seed: int = 0, out=None,
-         lr: float = 0.05, batch: int = 8, tau=(1.0, 0.1), steps: int | None = None,
+         lr: float = 0.1, batch: int = 16, tau=(0.3, 0.03), steps: int | None = None,
          heldout: int = 64, heldout_batch: int = 64, progress=None,
          objective: Objective = Objective(), clip: float = 1.0, init_weights=None,
          figure: bool = True) -> dict:
@@ -645,8 +645,7 @@ def tune(n_episodes: int = 64, iters: int = 20, params=None, seed: int = 0, out=
 def plot_curve(result: dict, path, extra=None):
     """Learning curve: relaxed training loss per iteration (and tau), optionally `extra`
     ``{label: (iterations, values)}`` series (e.g. the hard objective)."""
-    from .plot import _plt, save_figure
-    plt = _plt()
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4))
     it = np.arange(1, len(result["train_loss"]) + 1)
     ax.plot(it, result["train_loss"], "o-", ms=3, label="relaxed objective (training batch)")
@@ -661,6 +660,27 @@ def plot_curve(result: dict, path, extra=None):
     ax.legend(loc="upper right", fontsize=8)
     ax.set_title("Tuning the Morphin weights (Adam on the relaxed rollout)")
     return save_figure(fig, path)
+
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def save_figure(fig, path) -> Path:
+    """Write a matplotlib figure as PNG atomically (temporary file and rename)."""
+    import io
+
+    from .world import atomic_write_bytes
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
+    _pyplot().close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
 
 
 # -------------------------------------------------------------------------------- CLI ------
@@ -708,12 +728,13 @@ def add_parser(sub, common) -> None:
                                     "on a differentiable relaxation")
     t.add_argument("--episodes", type=int, default=64, help="training worlds (default 64)")
     t.add_argument("--iters", type=int, default=20, help="Adam iterations (default 20)")
-    t.add_argument("--batch", type=int, default=8, help="worlds per iteration (default 8)")
+    t.add_argument("--batch", type=int, default=16, help="worlds per iteration (default 16)")
     t.add_argument("--steps", type=int, default=None,
                    help="control steps per rollout (default max_steps)")
-    t.add_argument("--lr", type=float, default=0.05, help="Adam learning rate (default 0.05)")
-    t.add_argument("--tau", default="1.0,0.1",
-                   help="soft-min temperature T or T0,T1 annealed geometrically (default 1.0,0.1)")
+    t.add_argument("--lr", type=float, default=0.1, help="Adam learning rate (default 0.1)")
+    t.add_argument("--tau", default="0.3,0.03",
+                   help="soft-min temperature T, or T0,T1 annealed geometrically over the "
+                        "iterations (default 0.3,0.03)")
     t.add_argument("--heldout", type=int, default=64,
                    help="held-out episodes for before/after rates (default 64; 0 skips)")
     t.add_argument("--out", default="runs/tune",
