@@ -11,6 +11,7 @@ splits surfaces seen at more than ~34 deg); its largest cluster stands for it in
 from __future__ import annotations
 
 import chex
+import jax
 import jax.numpy as jnp
 
 from .classification import DYNAMIC, NEW, STATIC
@@ -56,9 +57,10 @@ class Quality:
 def cluster_truth(beam_cluster, hit, K: int, D: int):
     """Majority hit id per slot: int32 ``[K]``. beam_cluster, hit: int ``[N]``."""
     ids = jnp.arange(D + 1, dtype=jnp.int32)
-    slot = beam_cluster[:, None] == jnp.arange(K, dtype=jnp.int32)[None, :]        # [N, K]
-    is_id = hit[:, None] == ids[None, :]                                           # [N, D+1]
-    counts = jnp.einsum("nk,nd->kd", slot.astype(jnp.int32), is_id.astype(jnp.int32))
+    is_id = (hit[:, None] == ids[None, :]).astype(jnp.int32)                       # [N, D+1]
+    # a segment sum over the beams (N (D+1) adds) instead of an [N, K] x [N, D+1] product
+    seg = jnp.where(beam_cluster >= 0, beam_cluster, K)
+    counts = jax.ops.segment_sum(is_id, seg, num_segments=K + 1)[:K]               # [K, D+1]
     best = jnp.argmax(counts, axis=1).astype(jnp.int32)                            # first max
     return jnp.where(jnp.sum(counts, axis=1) > 0, best, -1)
 
