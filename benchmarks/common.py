@@ -10,22 +10,8 @@ from pathlib import Path
 
 
 def machine_info() -> dict:
-    import jax
-    import jaxlib
-    import numpy
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "jax": jax.__version__, "jaxlib": jaxlib.__version__, "numpy": numpy.__version__,
-            "backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()],
-            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+    from atcm_jax.bench import machine_info as info
+    return info()
 
 
 def time_compiled(fn, *args, repeats: int = 7, min_time: float = 0.0) -> dict:
