@@ -219,6 +219,10 @@ def _concrete(v):
     return None
 
 
+_F32_MAX = float(np.finfo(np.float32).max)
+_I32_MAX = 2 ** 31 - 1
+
+
 def _validate(p: Params) -> None:
     def err(name, why):
         raise ValueError(f"Params.{name}: {why} (got {getattr(p, name)!r})")
@@ -254,6 +258,11 @@ def _validate(p: Params) -> None:
                 err(n, "must be a number")
         if vals[n] is not None and math.isnan(vals[n]):
             err(n, "must not be NaN")
+        # the step runs in float32 / int32: a value finite here but beyond float32 would turn
+        # into inf there (e.g. inf_penalty = 1e39), a Python int beyond int32 made jit raise
+        # an OverflowError (max_steps = 10**12)
+        if vals[n] is not None and math.isfinite(vals[n]) and abs(vals[n]) > _F32_MAX:
+            err(n, "must be within the float32 range (|value| <= 3.4e38)")
 
     def check(name, ok, why):
         v = vals[name]
@@ -279,6 +288,8 @@ def _validate(p: Params) -> None:
     check("inf_penalty", pos, "must be positive and finite")
     check("min_points", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
     check("max_steps", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
+    for n in ("min_points", "max_steps"):
+        check(n, lambda v: v <= _I32_MAX, f"must be <= {_I32_MAX} (int32)")
     s1, s2 = vals["theta_s1"], vals["theta_s2"]
     if s1 is not None and s2 is not None and not s1 < s2:
         raise ValueError(f"Params.theta_s1: thresholds out of order, need theta_s1 < theta_s2 "

@@ -182,6 +182,7 @@ def files(tmp_path_factory):
     params_file("p_static", {"n_beams": "361"})
     params_file("p_grid", {"grid_shape": 5})
     params_file("p_T", {"T": 0.3})
+    params_file("p_int32", {"max_steps": 10 ** 12})      # jit used to raise OverflowError
     f["p_binary"] = d / "p_binary.json"
     f["p_binary"].write_bytes(b"\xff\xfe\x00binary")
     tuned = dict(Params().to_dict())
@@ -262,6 +263,7 @@ def test_good_files_still_load(files):
     ("p_static", "Params.n_beams: must be an integer"),
     ("p_grid", "Params.grid_shape: must be a pair of integers"),
     ("p_T", "Params.T: must be a whole multiple of dt"),
+    ("p_int32", r"Params.max_steps: must be <= 2147483647 \(int32\)"),
     ("tuned_missing", "tuned_weights: missing eps2, eps4"),
     ("tuned_negative", r"tuned_weights.eps2: must be finite and > 0 \(got -0.5\)"),
     ("tuned_zero", r"tuned_weights.eps4: must be finite and > 0 \(got 0.0\)"),
@@ -289,6 +291,7 @@ def test_missing_params_file_is_refused(tmp_path):
     ("max_steps", 2.5), ("fov_start_deg", float("inf")), ("beam_step_deg", 2.0),
     ("theta_xi", 1.5), ("eps1", float("nan")), ("inf_penalty", float("inf")),
     ("history_len", 0), ("max_dynamic", True), ("range_cells", 0), ("smooth_motion", "yes"),
+    ("max_steps", 10 ** 12), ("min_points", 2 ** 31), ("inf_penalty", 1e39), ("horizon", 1e300),
 ])
 def test_params_out_of_range_are_refused(field, value):
     with pytest.raises(ValueError, match=f"Params.{field}"):
@@ -364,6 +367,8 @@ def _cli_cases(f, stores):
                                    "World.start: (3.5, 2.5) is inside an obstacle"),
         "scenario-goal-outside": (sc + ["static", "--goal", "100,1"], "outside the map"),
         "scenario-params-range": (sc + ["static", "--params", f["p_negative"]], "Params.lam"),
+        "scenario-params-int32": (sc + ["static", "--params", f["p_int32"], "--out", "out"],
+                                  "Params.max_steps: must be <= 2147483647"),
         "scenario-tuned-missing": (sc + ["static", "--params", f["tuned_missing"],
                                          "--out", "out"], "tuned_weights: missing eps2, eps4"),
         "scenario-tuned-negative": (sc + ["static", "--params", f["tuned_negative"]],
@@ -423,10 +428,10 @@ def cli(files, stores, tmp_path_factory):
 CLI_NAMES = [
     "scenario-npz-nan", "scenario-npz-shape", "scenario-npz-res-shape", "scenario-npz-vel-inf",
     "scenario-yaml-start", "scenario-yaml-vel-nan", "scenario-start-in-wall",
-    "scenario-goal-outside", "scenario-params-range", "scenario-tuned-missing",
-    "scenario-tuned-negative", "scenario-seed", "evaluate-set-nan", "evaluate-set-start",
-    "evaluate-tuned-negative", "evaluate-corrupt-store", "evaluate-foreign-store",
-    "merge-corrupt", "merge-foreign", "tune-tuned-missing",
+    "scenario-goal-outside", "scenario-params-range", "scenario-params-int32",
+    "scenario-tuned-missing", "scenario-tuned-negative", "scenario-seed", "evaluate-set-nan",
+    "evaluate-set-start", "evaluate-tuned-negative", "evaluate-corrupt-store",
+    "evaluate-foreign-store", "merge-corrupt", "merge-foreign", "tune-tuned-missing",
 ]
 
 
