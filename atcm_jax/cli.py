@@ -165,12 +165,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check_out_folder(out: Path, what: str) -> None:
+    """An output folder must be a folder or creatable as one: a file in its place used to
+    surface, after the run, as a FileExistsError traceback (exit 1)."""
+    for q in (out, *out.parents):
+        if q.exists():
+            if not q.is_dir():
+                raise UsageError(f"{what}: {q} exists and is not a folder")
+            return
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
             raise UsageError("a command is required (try --help)")
+        if getattr(args, "out", None):       # a folder (merge: a folder or a .sqlite file)
+            out, what = Path(args.out), "--out"
+            if args.command == "merge":
+                what = "merge: OUT"
+                out = out.parent if out.suffix.lower() in (".sqlite", ".db") else out
+            _check_out_folder(out, what)
         _enable_compilation_cache()
         result = args.func(args)
     except UsageError as e:

@@ -390,6 +390,14 @@ def _cli_cases(f, stores):
                           stores["foreign"]),
         "tune-tuned-missing": (["tune", "--params", f["tuned_missing"], "--out", "out"],
                                "tuned_weights: missing"),
+        # an output folder that is a file used to end in a FileExistsError traceback
+        "scenario-out-is-file": (sc + ["static", "--steps", "2", "--out", "out"],
+                                 "--out: out exists and is not a folder", "touch:out"),
+        "evaluate-out-under-file": (ev + ["--out", "out/sub"], "--out: out exists and is not",
+                                    "touch:out"),
+        "merge-out-under-file": (["merge", "out/merged.sqlite", "foreign"],
+                                 "merge: OUT: out exists and is not a folder", "touch:out",
+                                 stores["foreign"]),
     }
     return cases
 
@@ -416,8 +424,11 @@ def cli(files, stores, tmp_path_factory):
     for name, (argv, expected, *setup) in cases.items():
         cwd = root / name
         cwd.mkdir()
-        for src in setup:                                  # a store folder the run reads
-            shutil.copytree(src.parent, cwd / src.parent.name)
+        for src in setup:      # "touch:NAME": a plain file; a path: the store folder it is in
+            if isinstance(src, str):
+                (cwd / src.split(":", 1)[1]).write_text("a file, not a folder\n")
+            else:
+                shutil.copytree(src.parent, cwd / src.parent.name)
         jobs[name] = (argv, expected, cwd, _snapshot(cwd))
     with ThreadPoolExecutor(max_workers=4) as ex:
         futures = {n: ex.submit(_run, argv, cwd) for n, (argv, _, cwd, _) in jobs.items()}
@@ -432,6 +443,7 @@ CLI_NAMES = [
     "scenario-tuned-missing", "scenario-tuned-negative", "scenario-seed", "evaluate-set-nan",
     "evaluate-set-start", "evaluate-tuned-negative", "evaluate-corrupt-store",
     "evaluate-foreign-store", "merge-corrupt", "merge-foreign", "tune-tuned-missing",
+    "scenario-out-is-file", "evaluate-out-under-file", "merge-out-under-file",
 ]
 
 
