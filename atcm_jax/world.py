@@ -167,6 +167,8 @@ def _finite_scalar(v, name) -> float:
         raise ValueError(f"{name}: must be a number (got {v!r})") from None
     if not math.isfinite(f):
         raise ValueError(f"{name}: must be finite (got {f})")
+    if abs(f) > _F32_MAX:       # finite here, inf in the float32 World (e.g. a position 1e39)
+        raise ValueError(f"{name}: must be finite in float32 (got {f})")
     return f
 
 
@@ -179,7 +181,12 @@ def _finite_vec(v, n, name) -> np.ndarray:
         raise ValueError(f"{name}: must be {n} numbers (got {a.size})")
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name}: must be finite (got {a.tolist()})")
+    if np.any(np.abs(a) > _F32_MAX):
+        raise ValueError(f"{name}: must be finite in float32 (got {a.tolist()})")
     return a
+
+
+_F32_MAX = float(np.finfo(np.float32).max)
 
 
 def _dyn_arrays(dynamic, D) -> dict:
@@ -289,8 +296,8 @@ def check_arrays(d: dict, where: str, batched: bool = False,
         mask = m.astype(bool)
     f = {k: number(k) for k in _FLOAT_FIELDS}
     kind = number("dyn_kind")
-    for k in _FLOAT_FIELDS[:-1]:
-        first(~np.isfinite(f[k]), f"World.{k}", "must be finite")
+    for k in _FLOAT_FIELDS[:-1]:             # finite, also once stored as float32
+        first(~(np.abs(f[k]) <= _F32_MAX), f"World.{k}", "must be finite")
     first(np.isnan(f["dyn_t_off"]), "World.dyn_t_off", "must not be NaN")
     first(f["resolution"] <= 0, "World.resolution", "must be > 0")
     used = mask

@@ -71,6 +71,8 @@ def test_start_goal_and_geometry_are_checked(kw, match):
     (dict(velocity=(0.0, np.inf)), r"World.dynamic\[0\].velocity: must be finite"),
     (dict(velocity=(-np.inf, 0.0)), r"World.dynamic\[0\].velocity: must be finite"),
     (dict(velocity="fast"), r"World.dynamic\[0\].velocity: must be 2 numbers"),
+    (dict(velocity=(1e39, 0.0)), r"World.dynamic\[0\].velocity: must be finite in float32"),
+    (dict(position=(0.0, -1e39)), r"World.dynamic\[0\].position: must be finite in float32"),
     (dict(position=(np.nan, 1.0)), r"World.dynamic\[0\].position: must be finite"),
     (dict(radius=0.0), r"World.dynamic\[0\].radius: must be > 0"),
     (dict(radius=np.nan), r"World.dynamic\[0\].radius: must be finite"),
@@ -80,8 +82,9 @@ def test_start_goal_and_geometry_are_checked(kw, match):
     (dict(shape="triangle"), r"World.dynamic\[0\].shape: must be 'disc' or 'box'"),
     (dict(shape="box", size=(0.5, -1.0)), r"World.dynamic\[0\].size: must be > 0"),
     (dict(speed=1.0), r"World.dynamic\[0\]: unknown key"),
-], ids=["vel-nan", "vel-inf", "vel-neg-inf", "vel-str", "pos-nan", "radius-0", "radius-nan",
-        "t_on-inf", "t_off-early", "t_off-nan", "shape", "box-size", "unknown-key"])
+], ids=["vel-nan", "vel-inf", "vel-neg-inf", "vel-str", "vel-f32", "pos-f32", "pos-nan",
+        "radius-0", "radius-nan", "t_on-inf", "t_off-early", "t_off-nan", "shape", "box-size",
+        "unknown-key"])
 def test_dynamic_obstacles_with_bad_values_are_refused(change, match):
     with pytest.raises(ValueError, match=match):
         grid(dynamic=[dict(DISC, **change)])
@@ -159,6 +162,9 @@ def files(tmp_path_factory):
     v = s["dyn_vel"].copy()
     v[1, 0] = (0.0, np.nan)
     world_set("set_vel_nan", dyn_vel=v)
+    v = s["dyn_vel"].astype(np.float64)
+    v[0, 0] = (1e39, 0.0)                        # finite, but inf once stored as float32
+    world_set("set_vel_f32", dyn_vel=v)
     t_off = s["dyn_t_off"].copy()
     t_off[1, 0] = np.nan
     world_set("set_t_off_nan", dyn_t_off=t_off)
@@ -233,6 +239,7 @@ def test_bad_world_files_are_refused(files, name, match):
     ("set_goal_outside", "world 0: World.goal: .* is outside the map"),
     ("set_vel_nan", "world 1: World.dyn_vel: must be finite"),
     ("set_t_off_nan", "world 1: World.dyn_t_off: must not be NaN"),
+    ("set_vel_f32", "world 0: World.dyn_vel: must be finite"),
     ("set_size", "world 0: World.dyn_size: must be > 0"),
     ("set_shape", r"start has shape \(2, 2\), expected \(2, 3\)"),
 ])
