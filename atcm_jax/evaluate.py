@@ -492,7 +492,7 @@ def summarize(store, n_episodes: int | None = None) -> dict:
     path) over episodes ``< n_episodes`` (default: the run's)."""
     own = not isinstance(store, Store)
     if own:
-        store = Store.open(store, readonly=True)
+        store = Store.open(store)
     try:
         n = int(store.run_info()["n_episodes"]) if n_episodes is None else int(n_episodes)
         c = store.conn
@@ -578,7 +578,7 @@ def write_plots(store, out_dir, bins: int = 6) -> list[str]:
     from .world import atomic_write_bytes
     own = not isinstance(store, Store)
     if own:
-        store = Store.open(store, readonly=True)
+        store = Store.open(store)
     try:
         n = int(store.run_info()["n_episodes"])
         f = "feasible = 1"
