@@ -210,25 +210,32 @@ c = f.lower(w, k).compile()
 t_roll = time.perf_counter() - t0
 run = -1.0
 if len(sys.argv) > 4:
-    t0 = time.perf_counter(); jax.block_until_ready(c(w, k)); run = time.perf_counter() - t0
+    # memory does not grow with the number of steps without recording (the state is carried,
+    # nothing is stacked), so a short run of the same batch measures the peak
+    g = jax.jit(lambda ww, kk: rollout_batch(ww, p, kk, num_steps=int(sys.argv[4]),
+                                             record=False)[0].outcome)
+    cg = g.lower(w, k).compile()
+    t0 = time.perf_counter(); jax.block_until_ready(cg(w, k)); run = time.perf_counter() - t0
 rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 print(json.dumps({"step_compile_s": t_step, "rollout_compile_s": t_roll, "run_s": run,
                   "peak_rss_mb": rss}))
 """
 
 
-def _child(cache: str, batch: int, steps: int, run: bool = False) -> dict:
-    args = [sys.executable, "-c", _CHILD, cache, str(batch), str(steps)] + (["run"] if run else [])
+def _child(cache: str, batch: int, steps: int, run_steps: int = 0) -> dict:
+    args = [sys.executable, "-c", _CHILD, cache, str(batch), str(steps)] + \
+        ([str(run_steps)] if run_steps else [])
     out = subprocess.run(args, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def bench_compile_and_memory(batch: int = 4096, steps: int = 400) -> dict:
-    """Cold compile (empty persistent cache), warm compile (same cache, new process), and the
-    peak resident memory of a `batch`-robot, `steps`-step rollout without recording."""
+    """Cold compile (empty persistent cache), warm compile (same cache, new process) of the
+    step and of a `steps`-step rollout, and the peak resident memory of a `batch`-robot rollout
+    without recording (run for 20 steps: without recording nothing grows with the steps)."""
     with tempfile.TemporaryDirectory() as cache:
         cold = _child(cache, batch, steps)
-        warm = _child(cache, batch, steps, run=True)
+        warm = _child(cache, batch, steps, run_steps=20)
     return {"batch": batch, "steps": steps,
             "step_cold_s": cold["step_compile_s"], "rollout_cold_s": cold["rollout_compile_s"],
             "step_warm_s": warm["step_compile_s"], "rollout_warm_s": warm["rollout_compile_s"],
