@@ -11,6 +11,7 @@ Which float leaves may be +inf (everything else must be finite, and nothing may 
 """
 from __future__ import annotations
 
+import os
 import threading
 
 import chex
@@ -33,9 +34,11 @@ N_WORLDS = 64          # worlds per example (perception tests)
 N_EP = 16              # episodes per batched rollout
 STEPS = 150            # control steps per episode (as the debug-nans test: one compile)
 
-FAST = settings(max_examples=6, deadline=None, derandomize=False,
+#: ATCM_PROPERTY_SCALE=10 runs ten times as many examples (a longer, nightly-style search)
+SCALE = max(1, int(os.environ.get("ATCM_PROPERTY_SCALE", "1")))
+FAST = settings(max_examples=6 * SCALE, deadline=None, derandomize=False,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-SLOW = settings(FAST, max_examples=3)
+SLOW = settings(FAST, max_examples=3 * SCALE)
 
 
 def _np(tree):
@@ -347,6 +350,10 @@ _CLASSIFY_FIELDS = ("lam", "theta0", "min_points", "gamma_delta", "gamma_eta", "
 @FAST
 @given(T.scenes(N_WORLDS, P), T.seeds, T.params_sets(P, vary=_CLASSIFY_FIELDS))
 def test_static_world_labels_stay_static_or_new_for_a_robot_at_rest(scene, seed, params):
+    """Clean scans (classification parameters drawn). With beams dropped or range noise the
+    paper's test can call a static cluster dynamic now and then (a cell hit by one beam that
+    was dropped in the comparison scan has xi = 0): measured 0.05 % of the cluster labels at
+    dropout 0.2 and 0.16 % at noise 0.01 m, robot at rest, 64 x 3 worlds."""
     world = scene.world.replace(dyn_mask=jnp.zeros_like(scene.world.dyn_mask))  # static world
     keys = jax.random.split(jax.random.PRNGKey(seed), N_WORLDS)
     n = P.history_len + 4
