@@ -300,8 +300,8 @@ def markdown(res: dict) -> str:
               f"| compile, {res['compile']['steps']}-step rollout at batch "
               f"{res['compile']['batch']} (cold / warm cache) | {c['rollout_400_cold']:.1f} s / "
               f"{c['rollout_400_warm']:.2f} s |",
-              f"| peak resident memory, {res['compile']['batch']}-robot "
-              f"{res['compile']['steps']}-step rollout, no recording | "
+              f"| peak resident memory, {res['compile']['batch']}-robot rollout without "
+              f"recording (compile of the {res['compile']['steps']}-step rollout included) | "
               f"{res['peak_rss_mb']:.0f} MB |", "",
               f"Stage shares of the step (each stage timed alone, vmapped over "
               f"{res['stages']['batch']} robots):", "", "| stage | ms | share |", "|---|---:|---:|"]
