@@ -759,3 +759,12 @@ def add_parsers(sub, common) -> None:
     common(m)
     m.set_defaults(func=cmd_merge)
 
+
+
+# ``atcm_jax.evaluate(...)`` calls `evaluate` (the package attribute is this module)
+class _CallableModule(type(sys)):
+    def __call__(self, *args, **kwargs):
+        return evaluate(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
