@@ -663,24 +663,14 @@ def plot_curve(result: dict, path, extra=None):
 
 
 def _pyplot():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
+    from .plot import _plt
+    return _plt()
 
 
 def save_figure(fig, path) -> Path:
-    """Write a matplotlib figure as PNG atomically (temporary file and rename)."""
-    import io
-
-    from .world import atomic_write_bytes
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    _pyplot().close(fig)
-    atomic_write_bytes(path, buf.getvalue())
-    return path
+    """Write a matplotlib figure atomically (`atcm_jax.plot.save_figure`)."""
+    from .plot import save_figure as _save
+    return _save(fig, path)
 
 
 # -------------------------------------------------------------------------------- CLI ------

@@ -16,14 +16,8 @@ def machine_info() -> dict:
 
 def time_compiled(fn, *args, repeats: int = 7, min_time: float = 0.0) -> dict:
     """Median wall time of `fn(*args)` (already compiled), with block_until_ready."""
-    import jax
-    jax.block_until_ready(fn(*args))               # warm-up
-    times = []
-    while len(times) < repeats or sum(times) < min_time:
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "min_s": min(times), "runs": len(times)}
+    from atcm_jax.bench import timed
+    return timed(fn, *args, repeats=repeats, min_time=min_time)
 
 
 def write_json(path, obj) -> None:
