@@ -762,9 +762,6 @@ def add_parsers(sub, common) -> None:
 
 
 # ``atcm_jax.evaluate(...)`` calls `evaluate` (the package attribute is this module)
-class _CallableModule(type(sys)):
-    def __call__(self, *args, **kwargs):
-        return evaluate(*args, **kwargs)
+from ._callable import make_callable  # noqa: E402
 
-
-sys.modules[__name__].__class__ = _CallableModule
+make_callable(__name__, "evaluate")

@@ -149,7 +149,7 @@ def init_state(world, params, key) -> State:
 
 def step(world, state: State, params) -> tuple[State, StepRecord]:
     """One ATCM control step of one episode (pure; see the module docstring)."""
-    f32, i32 = jnp.float32, jnp.int32
+    i32 = jnp.int32
     origin, r = world.origin, world.resolution
     pose, t = state.pose, state.t
     key, k_scan = jax.random.split(state.key)
@@ -234,7 +234,6 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
 
     # metrics against ground truth (never read by the robot)
     q = perception_quality(clusters, perc, s.hit, world, t)
-    D = world.dyn_mask.shape[-1]
     det_now = q.main_dynamic & q.moving_obstacle
     main = jnp.clip(q.main, 0, K - 1)
     threat_truth = jnp.where(pred.step_index >= 0, q.truth[idx], -1)
@@ -271,7 +270,6 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         det_speed=perc.speed[main], det_heading=perc.heading[main],
         arc=jnp.where(action == MORPHIN, arcs.best, -1).astype(i32),
         done=new.done, outcome=new.outcome, active=active)
-    del D
     return new, rec
 
 

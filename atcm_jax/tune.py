@@ -734,9 +734,6 @@ def add_parser(sub, common) -> None:
 
 
 # ``atcm_jax.tune(...)`` calls `tune` (the package attribute is this module)
-class _CallableModule(type(sys)):
-    def __call__(self, *args, **kwargs):
-        return tune(*args, **kwargs)
+from ._callable import make_callable  # noqa: E402
 
-
-sys.modules[__name__].__class__ = _CallableModule
+make_callable(__name__, "tune")
