@@ -12,11 +12,12 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from .clustering import Clusters, coincidence_observed, raster_size, uses_bit_raster
+from .clustering import Clusters, coincidence_observed, in_view, raster_size, uses_bit_raster
 
 __all__ = ["STATIC", "NEW", "DYNAMIC", "NONE", "Perception", "Snapshot", "History", "snapshot",
            "history_init", "history_push", "history_get", "comparison_lag",
-           "spatial_correlation", "associate", "decide", "classify", "robot_motion"]
+           "spatial_correlation", "associate", "decide", "classify", "robot_motion",
+           "middle_lag", "track_supported"]
 
 #: labels (Fig. 4); NONE marks an unused cluster slot
 STATIC, NEW, DYNAMIC = 0, 1, 2
@@ -95,6 +96,12 @@ def comparison_lag(params):
     (traced when T or dt are)."""
     return jnp.round(jnp.asarray(params.T, jnp.float32)
                      / jnp.asarray(params.dt, jnp.float32)).astype(jnp.int32)
+
+
+def middle_lag(params):
+    """Steps back to the scan half-way through the comparison interval, ``lag // 2`` (0 when
+    the lag is 1: no scan in between, no track check)."""
+    return comparison_lag(params) // 2
 
 
 def snapshot(clusters: Clusters, perception: "Perception | None" = None) -> Snapshot:
@@ -238,19 +245,48 @@ def robot_motion(pose, prev_pose, T):
     return v, jnp.linalg.norm(d) / T, jnp.arctan2(d[1], d[0])              # Eqs. 14-15
 
 
-def classify(current: Clusters, previous, prev_valid, params) -> Perception:
+def track_supported(center, prev_center, middle, middle_valid, params):
+    """The constant-velocity check of an association (gap filled here, ``motion_gate``).
+
+    A cluster at `center` ``[K, 2]`` associated with `prev_center` ``[K, 2]`` (T earlier)
+    moved, if it is one obstacle, through the midpoint at T/2. The association is supported
+    unless the scan taken then (`middle`, a `Snapshot` / `Clusters`) could see the midpoint
+    (within its window and field of view) and has no cluster centre within ``motion_gate``
+    of it. Returns bool ``[K]`` (all True without a middle scan or with ``motion_gate = 0``).
+
+    Why: Eq. 12 associates every cluster with its best comparison cluster, however poor; an
+    obstacle that has just come into view (from behind a wall, or out of range) is paired with
+    whatever was nearest T earlier, often another obstacle 1-2 m away, and its 'motion' is the
+    distance between two different objects."""
+    mid = 0.5 * (center + prev_center)                                      # [K, 2]
+    dx = middle.center[:, None, 0] - mid[None, :, 0]                        # [K3, K]
+    dy = middle.center[:, None, 1] - mid[None, :, 1]
+    gate = jnp.asarray(params.motion_gate, jnp.float32)
+    near = jnp.any(middle.mask[:, None] & (dx * dx + dy * dy <= gate * gate), axis=0)
+    seen = in_view(mid, middle.pose, middle.resolution, params)
+    check = jnp.asarray(middle_valid, bool) & (gate > 0)
+    return ~check | ~seen | near
+
+
+def classify(current: Clusters, previous, prev_valid, params, middle=None,
+             middle_valid=False) -> Perception:
     """Classify the clusters of `current` against the comparison scan `previous` (a `Snapshot`
     or a `Clusters`, taken T seconds earlier on the same grid); `prev_valid`: bool, whether
-    there is one. Pure, jit/vmap-able."""
+    there is one. `middle` (optional, with `middle_valid`): the scan taken T/2 earlier; a
+    dynamic cluster whose track it contradicts (`track_supported`) is NEW. Pure,
+    jit/vmap-able."""
     prev_valid = jnp.asarray(prev_valid, bool)
     sigma_max, assoc, delta = associate(current, previous, prev_valid, params)
     xi, n_obs = coincidence_observed(current, previous, params)              # Eq. 9
     xi = jnp.where(prev_valid, xi, 0.0)
     label = decide(sigma_max, delta, xi, assoc, current.mask, params, evidence=n_obs > 0)
+    a = jnp.clip(assoc, 0, previous.center.shape[0] - 1)
+    if middle is not None:
+        ok = track_supported(current.center, previous.center[a], middle, middle_valid, params)
+        label = jnp.where((label == DYNAMIC) & ~ok, NEW, label)
     dyn = label == DYNAMIC
 
     T = jnp.asarray(params.T, jnp.float32)
-    a = jnp.clip(assoc, 0, previous.center.shape[0] - 1)
     disp = current.center - previous.center[a]                              # Eq. 13 (vector)
     v_raw = jnp.where(dyn[:, None], disp / T, 0.0)                          # Eq. 14
     if params.smooth_motion:

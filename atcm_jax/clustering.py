@@ -37,6 +37,7 @@ import jax.numpy as jnp
 from .geometry import beam_angles, beam_directions, beam_to_world, world_to_cell
 
 __all__ = ["Clusters", "cluster_scan", "coincidence", "coincidence_observed", "observable",
+           "in_view",
            "coincidence_tau", "raster_size",
            "uses_bit_raster", "CELL_NUDGE"]
 
@@ -352,21 +353,24 @@ def coincidence(current: Clusters, comparison, params):
     return jnp.where(current.mask, xi, 0.0)
 
 
-def observable(current: Clusters, comparison, params):
-    """Which points of `current` the comparison scan could have seen at all: bool ``[N]``:
-    within its window (``rw r`` of its pose) and inside its field of view (the beams' angular
-    span about its heading). Occlusion is not modelled."""
-    q = comparison.pose
-    d = current.points - q[None, :2]
-    r = current.resolution
-    near = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] < (params.rw * r) ** 2   # no minor-axis sum
-    a0 = q[2] + jnp.deg2rad(params.fov_start_deg)
+def in_view(points, pose, resolution, params):
+    """bool ``[...]``: `points` ``[..., 2]`` lie within ``rw r`` of `pose` and inside the
+    field of view (the beams' angular span about its heading). Occlusion is not modelled."""
+    d0, d1 = points[..., 0] - pose[0], points[..., 1] - pose[1]
+    near = d0 * d0 + d1 * d1 < (params.rw * resolution) ** 2       # no minor-axis sum
+    a0 = pose[2] + jnp.deg2rad(params.fov_start_deg)
     width = jnp.deg2rad(params.beam_step_deg * (params.n_beams - 1))
     a1 = a0 + width
-    c0 = jnp.cos(a0) * d[:, 1] - jnp.sin(a0) * d[:, 0] >= 0     # counter-clockwise of a0
-    c1 = d[:, 0] * jnp.sin(a1) - d[:, 1] * jnp.cos(a1) >= 0     # clockwise of a1
+    c0 = jnp.cos(a0) * d1 - jnp.sin(a0) * d0 >= 0                  # counter-clockwise of a0
+    c1 = d0 * jnp.sin(a1) - d1 * jnp.cos(a1) >= 0                  # clockwise of a1
     in_fov = jnp.where(width <= jnp.pi, c0 & c1, c0 | c1)
-    return current.valid & near & in_fov
+    return near & in_fov
+
+
+def observable(current: Clusters, comparison, params):
+    """Which points of `current` the comparison scan could have seen at all: bool ``[N]``:
+    within its window (``rw r`` of its pose) and inside its field of view (`in_view`)."""
+    return current.valid & in_view(current.points, comparison.pose, current.resolution, params)
 
 
 def coincidence_observed(current: Clusters, comparison, params):

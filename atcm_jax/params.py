@@ -74,6 +74,9 @@ class Params:
     theta_delta: float = _num(0.4, "theta_delta, centre distance in cells (paper)")
     theta_xi: float = _num(0.5, "theta_xi, coincidence threshold (paper)")
     T: float = _num(2.0, "comparison interval T (s), a multiple of dt")
+    motion_gate: float = _num(0.5, "track check (m): a dynamic cluster is NEW unless the scan "
+                              "T/2 earlier, where it could see the midpoint of the estimated "
+                              "motion, has a cluster centre this close to it; 0: off")
     # robot, SPEC §1
     robot_radius: float = _num(0.2, "R, robot disc radius (m)")
     v_max: float = _num(0.5, "maximum speed (m/s)")
@@ -276,7 +279,7 @@ def _validate(p: Params) -> None:
               "dt", "goal_tol", "horizon", "kappa_max_factor", "tau"):
         check(n, pos, "must be positive and finite")
     for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",
-              "eps1", "eps2", "eps3", "eps4"):
+              "motion_gate", "eps1", "eps2", "eps3", "eps4"):
         check(n, nonneg, "must be >= 0 and finite")
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")

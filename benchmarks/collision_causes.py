@@ -4,9 +4,12 @@ Rolls --episodes default random worlds (`atcm_jax.worldgen`) out with the hard p
 for every collision, records whether it was with a dynamic obstacle or a static cell
 (which clearance reached 0) and the action of the step that ended the episode.
 
-    python benchmarks/collision_causes.py [--episodes 1024] [--steps 400]
+    python benchmarks/collision_causes.py [--episodes 1024] [--steps 400] [--motion-gate M]
 
-writes ``benchmarks/results/collision_causes.json``.
+Also reports the perception quality over the same episodes: label accuracy, and the mean
+speed / heading error of the clusters labelled dynamic on moving obstacles (with how many
+there were). Writes ``benchmarks/results/collision_causes.json`` (``..._gate<M>.json`` with a
+non-default ``--motion-gate``).
 """
 from __future__ import annotations
 
@@ -34,8 +37,10 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--motion-gate", type=float, default=None,
+                    help="Params.motion_gate (m; 0: the track check off)")
     a = ap.parse_args(argv)
-    p = Params()
+    p = Params() if a.motion_gate is None else Params(motion_gate=a.motion_gate)
     worlds, info = random_worlds(jax.random.PRNGKey(a.seed), a.episodes, p)
     keys = jax.random.split(jax.random.PRNGKey(a.seed + 1), a.episodes)
     final, _ = rollout_batch(worlds, p, keys, num_steps=a.steps, record=False)
@@ -55,8 +60,19 @@ def main(argv=None):
            "collisions_dynamic": int(dyn.sum()), "collisions_static": int(col.sum() - dyn.sum()),
            "collisions_by_kind_and_last_action": {f"{k[0]} / {k[1]}": v
                                                   for k, v in by_action.most_common()}}
+    f = jax.tree_util.tree_map(lambda x: np.asarray(x)[feasible], final)
+    n_motion = int(f.motion_count.sum())
+    res["perception"] = {
+        "motion_gate_m": float(p.motion_gate),
+        "label_accuracy": round(float(f.n_correct.sum() / max(f.n_clusters.sum(), 1)), 4),
+        "dynamic_clusters_on_moving_obstacles": n_motion,
+        "mean_speed_error_mps": round(float(f.speed_err_sum.sum() / max(n_motion, 1)), 4),
+        "mean_heading_error_deg": round(float(np.degrees(f.heading_err_sum.sum()
+                                                         / max(n_motion, 1))), 2)}
     res["machine"] = machine_info()
-    write_json(Path(__file__).resolve().parent / "results" / "collision_causes.json", res)
+    name = ("collision_causes.json" if a.motion_gate is None
+            else f"collision_causes_gate{a.motion_gate:g}.json")
+    write_json(Path(__file__).resolve().parent / "results" / name, res)
     print(json.dumps(res, indent=1))
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from atcm_jax import Params, World, scan
 from atcm_jax.classification import (classify, comparison_lag, history_get, history_init,
-                                     history_push)
+                                     history_push, middle_lag)
 from atcm_jax.clustering import cluster_scan
 from atcm_jax.perception_quality import perception_quality
 
@@ -56,7 +56,8 @@ def _one(world, pose, t, hist, key, params):
     s = scan(world, pose, t, params, key)
     c = cluster_scan(s.ranges, pose, world.origin, world.resolution, params)
     prev, ok = history_get(hist, comparison_lag(params))
-    per = classify(c, prev, ok, params)
+    mid, mid_ok = history_get(hist, middle_lag(params))
+    per = classify(c, prev, ok, params, middle=mid, middle_valid=mid_ok)
     q = perception_quality(c, per, s.hit, world, t)
     return history_push(hist, c, per), (s, c, per, q)
 

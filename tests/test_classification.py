@@ -57,6 +57,33 @@ def test_classify_matches_reference(pairs):
     assert labels[STATIC] > 100 and labels[DYNAMIC] > 10 and labels[NEW] > 5, labels
 
 
+def test_track_check_matches_reference_on_random_worlds():
+    """At the default lag (T / dt = 10) the pipeline's labels, with the track check against
+    the scan T/2 earlier, equal the reference's on random worlds with moving robots."""
+    from perception_cases import random_world
+    rng = np.random.default_rng(7)
+    lag = int(round(P.T / P.dt))
+    checked = rejected = 0
+    for _ in range(2):
+        wl = [random_world(rng) for _ in range(B)]
+        pose0 = np.stack([np.asarray(w.start) for w in wl]).astype(np.float32)
+        sp = rng.uniform(0.0, 0.5, B)
+        vel = np.stack([sp * np.cos(pose0[:, 2]), sp * np.sin(pose0[:, 2]),
+                        rng.uniform(-0.2, 0.2, B)], -1).astype(np.float32)
+        run = perceive_run(World.stack(wl), pose0, vel, lag + 1, P)
+        cl, per = run[1], run[2]
+        for i in range(B):
+            at = lambda s: as_ref(take(take(cl, s), i))                     # noqa: E731
+            ref = classify_ref(at(lag), at(0), True, P, mid=at(lag // 2))
+            bare = classify_ref(at(lag), at(0), True, P)
+            pi = take(take(per, lag), i)
+            ok = ~ref["tie"] & ~bare["tie"]
+            np.testing.assert_array_equal(pi.label[ok], ref["label"][ok])
+            checked += int(np.sum(ok & (bare["label"] == DYNAMIC)))
+            rejected += int(np.sum(ok & (bare["label"] == DYNAMIC) & (ref["label"] == NEW)))
+    assert checked > 20 and 0 < rejected < checked, (checked, rejected)
+
+
 # ------------------------------------------------------------------ hand-built ------------
 def _raster(cells, anchor):
     """Bit raster (Clusters.raster) holding `cells` (absolute), for a scan anchored at
@@ -184,6 +211,38 @@ def test_smoothing_and_robot_motion():
     np.testing.assert_allclose(sm.velocity[0], [0.7, 0.1], atol=1e-6)
     assert sm.speed[0] == pytest.approx(np.hypot(0.7, 0.1))
     np.testing.assert_allclose(_classify(cur, prev, True, P).velocity[0], [0.8, 0.0], atol=1e-6)
+
+
+def test_track_check_rejects_a_pairing_the_middle_scan_contradicts():
+    """A cluster paired (Eq. 12) with a comparison cluster 1.6 m away is dynamic by Fig. 4; the
+    scan T/2 earlier decides whether that is one obstacle's track (gap filled: motion_gate).
+    Cross-checked against the reference on the same cases."""
+    from atcm_jax.reference import classify_ref
+    cur = _clusters([(2.6, 1.0)], [(5, 5, 2, 2)], points=[(0, (5, 2))], pose=(3.0, 2.0, 0.0))
+    prev_c = _clusters([(1.0, 1.0)], [(2, 2, 2, 2)], pose=(2.0, 2.0, 0.1))
+    prev = snapshot(prev_c)
+    cls_mid = jax.jit(chex.assert_max_traces(classify, n=1))
+
+    def run(mid_centers, mid_pose=(1.0, 2.0, 0.0), ok=True, gate=P.motion_gate):
+        mid = _clusters(mid_centers or [(9.0, 9.0)], [(0, 0, 0, 0)] * max(len(mid_centers), 1),
+                        pose=mid_pose)
+        if not mid_centers:
+            mid = mid.replace(mask=np.zeros(K, bool))
+        p = P.replace(motion_gate=gate)
+        got = int(to_numpy(cls_mid(cur, prev, True, p, snapshot(mid), ok)).label[0])
+        ref = classify_ref(as_ref(cur), as_ref(prev_c), True, p,
+                           mid=as_ref(mid) if ok else None)
+        assert got == ref["label"][0] and not ref["tie"][0]
+        return got
+
+    assert run([(1.8, 1.0)]) == DYNAMIC                 # a cluster at the midpoint: a track
+    assert run([(1.8 + 0.45, 1.0)]) == DYNAMIC          # within the gate (0.5 m)
+    assert run([(1.8 + 0.55, 1.0)]) == NEW              # nothing there: two objects
+    assert run([]) == NEW                               # the middle scan saw nothing at all
+    assert run([], ok=False) == DYNAMIC                 # no middle scan: no check
+    assert run([], gate=0.0) == DYNAMIC                 # the check off
+    assert run([], mid_pose=(1.0, 2.0, np.pi)) == DYNAMIC   # midpoint behind it: no evidence
+    assert run([], mid_pose=(8.0, 2.0, np.pi)) == DYNAMIC     # beyond its window: no evidence
 
 
 # ------------------------------------------------------------------ ring buffer -----------

@@ -143,22 +143,42 @@ def coincidence_tau_ref(cur, comp):
     return tau
 
 
-def observable_ref(cur, comp, params):
-    """Points of `cur` inside the comparison scan's window and field of view (no occlusion)."""
-    qx, qy, qth = (float(v) for v in comp["pose"])
-    r = float(cur["resolution"])
+def in_view_ref(x, y, pose, r, params):
+    """Point (x, y) within rw r of `pose` and inside its field of view (no occlusion)."""
+    qx, qy, qth = (float(v) for v in pose)
     lo = math.radians(_f(params.fov_start_deg))
     width = math.radians(_f(params.beam_step_deg) * (params.n_beams - 1))
+    dx, dy = x - qx, y - qy
+    if math.hypot(dx, dy) >= params.rw * r:
+        return False
+    rel = (math.atan2(dy, dx) - qth - lo) % (2 * math.pi)     # angle past beam 0
+    return rel <= width + 1e-12 or width >= 2 * math.pi
+
+
+def observable_ref(cur, comp, params):
+    """Points of `cur` inside the comparison scan's window and field of view (no occlusion)."""
+    r = float(cur["resolution"])
     out = np.zeros(len(cur["valid"]), bool)
     for i in range(len(out)):
-        if not cur["valid"][i]:
-            continue
-        dx, dy = cur["points"][i][0] - qx, cur["points"][i][1] - qy
-        if math.hypot(dx, dy) >= params.rw * r:
-            continue
-        rel = (math.atan2(dy, dx) - qth - lo) % (2 * math.pi)     # angle past beam 0
-        out[i] = rel <= width + 1e-12 or width >= 2 * math.pi
+        if cur["valid"][i]:
+            out[i] = in_view_ref(cur["points"][i][0], cur["points"][i][1], comp["pose"], r,
+                                 params)
     return out
+
+
+def track_supported_ref(center, prev_center, mid, r, params):
+    """The track check for one association: (supported, near-tie). `mid`: the scan T/2
+    earlier (dict with pose, mask, center) or None."""
+    gate = _f(params.motion_gate)
+    if mid is None or gate <= 0:
+        return True, False
+    mx = 0.5 * (center[0] + prev_center[0])
+    my = 0.5 * (center[1] + prev_center[1])
+    if not in_view_ref(mx, my, mid["pose"], r, params):
+        return True, False
+    best = min((math.hypot(mid["center"][k][0] - mx, mid["center"][k][1] - my)
+                for k in range(len(mid["mask"])) if mid["mask"][k]), default=math.inf)
+    return best <= gate, abs(best - gate) < TIE_TOL
 
 
 def coincidence_observed_ref(cur, comp, params):
@@ -212,10 +232,11 @@ def robot_motion_ref(pose, prev_pose, T):
     return (dx / T, dy / T), math.hypot(dx, dy) / T, math.atan2(dy, dx)
 
 
-def classify_ref(cur, prev, prev_valid, params):
+def classify_ref(cur, prev, prev_valid, params, mid=None):
     """Eq. 12, the Fig. 4 tree and Eqs. 13-15 for each used slot of `cur`.
 
-    `prev` may carry ``velocity`` / ``dynamic`` (for ``smooth_motion``)."""
+    `prev` may carry ``velocity`` / ``dynamic`` (for ``smooth_motion``); `mid`: the scan T/2
+    earlier, for the track check (``motion_gate``), or None."""
     K = len(cur["mask"])
     T = _f(params.T)
     s1, s2 = _f(params.theta_s1), _f(params.theta_s2)
@@ -261,6 +282,12 @@ def classify_ref(cur, prev, prev_valid, params):
             label = STATIC_REF
         else:
             label = DYNAMIC_REF
+        if label == DYNAMIC_REF:
+            ok, near_tie = track_supported_ref(cur["center"][k], prev["center"][best_k], mid, r,
+                                               params)
+            tie |= near_tie
+            if not ok:
+                label = NEW_REF      # the scan T/2 earlier contradicts the track
         if best_k >= 0:
             tie |= (abs(best - s2) < TIE_TOL or abs(best - s1) < TIE_TOL
                     or abs(best_delta - t_delta) < TIE_TOL)

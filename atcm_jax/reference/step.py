@@ -41,7 +41,8 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     lag = int(round(float(params.T) / float(params.dt)))
     hist = state["history"]
     prev = hist[-lag] if len(hist) >= lag else None
-    perc = classify_ref(cur, prev, prev is not None, params)
+    mid = hist[-(lag // 2)] if 1 <= lag // 2 <= len(hist) else None
+    perc = classify_ref(cur, prev, prev is not None, params, mid=mid)
     snap = dict(cur, velocity=perc["velocity"], dynamic=perc["label"] == DYNAMIC_REF)
     history = (hist + [snap])[-params.history_len:]
 
