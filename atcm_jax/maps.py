@@ -75,7 +75,11 @@ def _mixed_experiment(shape):
     """Fig. 9 / Table 1: static S1-S3 beside the straight line start -> target (the robot must
     bend around S1 at A and S3 at D) and D1-D4 with Table 1's speeds and headings: D1 and D2
     cross behind / well ahead of the robot (detected, no action), D3 reaches the crossing point
-    with the robot (wait, O1), D4 comes head-on (Morphin, O2)."""
+    with the robot (wait, O1), D4 comes head-on (Morphin, O2). D4 starts behind the east wall
+    (hidden: the border is a wall) and walks into view, as an obstacle does; on a line 0.6 m
+    to the side of the robot's: a robot that sees a 0.8 m/s obstacle only within 4 m and
+    needs T = 2 s to classify it cannot avoid a dead-on one (README, "The paper's
+    experiments")."""
     occ = np.zeros(shape, bool)
     occ[11:13, 6] = True            # S1: x 2.75-3.25, y 5.25-6.25, just above the line
     occ[7:10, 11] = True            # S3: x 5.25-5.75, y 3.25-4.75, just below it
@@ -85,6 +89,6 @@ def _mixed_experiment(shape):
         _disc((2.0, 2.0), 0.450, 80.83, t_off=20.0),              # D1
         _disc((4.5, 1.5), 0.760, 62.47, t_off=20.0),              # D2
         _disc((7.07, 1.18), 0.510, 91.05, t_on=5.0, t_off=40.0),  # D3
-        _disc((9.6, 5.9), 0.805, 180.09, t_on=12.0, t_off=40.0),  # D4
+        _disc((10.5, 5.7), 0.805, 180.09, t_on=7.5, t_off=40.0),  # D4, enters through the east wall
     ]
     return occ, start, goal, dynamic

@@ -57,13 +57,16 @@ def test_mixed_events_and_detections(runs):
     morphin_static = [e for e in s["events"] if e["action"] == "morphin" and e["scenario"] == 1]
     assert len(morphin_static) >= 2                 # at A (S1) and at D (S3)
     assert _has(s["events"], obstacle="D3", scenario=4, action="wait")     # O1
-    assert _has(s["threats"], obstacle="D4")                               # O2
+    assert _has(s["threats"], obstacle="D4", scenario=5)                   # O2, head-on
     det = {d["obstacle"]: d for d in s["detections"]}
     assert set(det) == set(TABLE1)
-    # Table 1: the speeds the robot estimated for D1-D3 are within 10 %. D4, which enters the
-    # window already close and head-on, is estimated worse (see the README): not asserted.
-    for k in ("D1", "D2", "D3"):
+    # Table 1: the speeds the robot estimated for D1-D4 are within 10 %
+    for k in TABLE1:
         assert abs(det[k]["speed_mps"] - TABLE1[k][0]) <= 0.10 * TABLE1[k][0], det[k]
+    # D3's and D4's headings: the track check keeps pairings of two different obstacles out
+    for k in ("D3", "D4"):
+        err = (det[k]["heading_deg"] - TABLE1[k][1] + 180.0) % 360.0 - 180.0
+        assert abs(err) <= 25.0, det[k]
 
 
 def test_scenario_cli_writes_figure_animation_and_json(tmp_path):
