@@ -299,14 +299,16 @@ def test_static_world_moving_robot_rarely_dynamic():
     SPEC §4 as written labels 26 % of these clusters dynamic: static surface that comes into
     view has no comparison points in S_k(t), so xi = 0 at the Fig. 4 leaf. With the evidence
     rule (xi over the points the comparison scan could see, none -> NEW) it is 5.0 % (measured):
-    what remains is structure that was occluded T seconds earlier, which a scan-only rule cannot
-    tell from motion without the comparison ranges. The bound keeps that from creeping up."""
+    what remains is structure that was occluded T seconds earlier, paired with some other
+    cluster. The track check (motion_gate: the scan T/2 earlier must have a cluster at the
+    midpoint of that 'motion') takes it to 1.6 % (measured). The bound keeps it from creeping
+    up."""
     worlds, poses = _corridor_worlds(6)
     vel = np.tile(np.array([P.v_max, 0.0, 0.0], np.float32), (B, 1))
     _, c, per, _ = perceive_run(worlds, poses, vel, 200, P)
     m = np.asarray(c.mask)
     frac = np.sum((np.asarray(per.label) == DYNAMIC) & m) / m.sum()
-    assert m.sum() > 5000 and frac < 0.075, frac
+    assert m.sum() > 5000 and frac < 0.03, frac
 
 
 def test_no_evidence_at_the_xi_leaf_is_new():
