@@ -2,7 +2,9 @@
 
 The current scan's clusters are compared with the scan taken T seconds earlier (the comparison
 scan, ``lag = round(T / dt)`` control steps back), kept in a fixed ring buffer of
-``history_len`` `Snapshot` s (`history_init`, `history_push`, `history_get`).
+``history_len`` `Snapshot` s (`history_init`, `history_push`, `history_get`). The scan taken
+T/2 earlier (``middle_lag``) checks every dynamic pairing (`track_supported`, a gap filled
+here: ``Params.motion_gate``): a cluster paired with a different object is NEW, not DYNAMIC.
 
 Shapes are for one scan (``K = max_clusters``); ``vmap`` adds leading axes.
 """
