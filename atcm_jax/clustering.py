@@ -37,9 +37,7 @@ import jax.numpy as jnp
 from .geometry import beam_angles, beam_directions, beam_to_world, world_to_cell
 
 __all__ = ["Clusters", "cluster_scan", "coincidence", "coincidence_observed", "observable",
-           "in_view",
-           "coincidence_tau", "raster_size",
-           "uses_bit_raster", "CELL_NUDGE"]
+           "in_view", "coincidence_tau", "raster_size", "uses_bit_raster", "CELL_NUDGE"]
 
 #: Eq. 2 is evaluated this many cells beyond the hit point along the beam (see module doc).
 CELL_NUDGE = 1e-2

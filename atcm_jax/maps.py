@@ -89,6 +89,6 @@ def _mixed_experiment(shape):
         _disc((2.0, 2.0), 0.450, 80.83, t_off=20.0),              # D1
         _disc((4.5, 1.5), 0.760, 62.47, t_off=20.0),              # D2
         _disc((7.07, 1.18), 0.510, 91.05, t_on=5.0, t_off=40.0),  # D3
-        _disc((10.5, 5.7), 0.805, 180.09, t_on=7.5, t_off=40.0),  # D4, enters through the east wall
+        _disc((10.5, 5.7), 0.805, 180.09, t_on=7.5, t_off=40.0),  # D4: behind the east wall
     ]
     return occ, start, goal, dynamic
