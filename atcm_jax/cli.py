@@ -39,6 +39,19 @@ def _enable_compilation_cache():
             pass
 
 
+def _host_devices_for_batch_work():
+    """On a CPU, give XLA one host device per core (unless XLA_FLAGS already sets a count), so
+    that `evaluate` shards its batch over all cores: 56 -> 70 episodes/s at the default batch
+    on 2 cores (README, "Statistical evaluation"). Must run before JAX starts its backend."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    platforms = os.environ.get("JAX_PLATFORMS", "")
+    if "xla_force_host_platform_device_count" in flags or (platforms and "cpu" not in platforms):
+        return
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    if n and n > 1:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
 def _common(p: argparse.ArgumentParser):
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
@@ -187,6 +200,8 @@ def main(argv=None) -> int:
                 what = "merge: OUT"
                 out = out.parent if out.suffix.lower() in (".sqlite", ".db") else out
             _check_out_folder(out, what)
+        if args.command == "evaluate":
+            _host_devices_for_batch_work()
         _enable_compilation_cache()
         result = args.func(args)
     except UsageError as e:
