@@ -134,10 +134,7 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
                                                           params), worlds, st, s.ranges)
 
     def classify(x, c):
-        prev, ok = cls.history_get(x.history, cls.comparison_lag(params))
-        mid, mid_ok = cls.history_get(x.history, cls.middle_lag(params))
-        return (cls.classify(c, prev, ok, params, middle=mid, middle_valid=mid_ok),
-                cls.history_push(x.history, c))
+        return cls.classify_from_history(c, x.history, params)[0], cls.history_push(x.history, c)
     pc, _ = run("classification", classify, st, cl)
 
     def window(w, x, rg, c, p):

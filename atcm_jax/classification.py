@@ -19,7 +19,7 @@ from .clustering import Clusters, coincidence_observed, in_view, raster_size, us
 __all__ = ["STATIC", "NEW", "DYNAMIC", "NONE", "Perception", "Snapshot", "History", "snapshot",
            "history_init", "history_push", "history_get", "comparison_lag",
            "spatial_correlation", "associate", "decide", "classify", "robot_motion",
-           "middle_lag", "track_supported"]
+           "middle_lag", "track_supported", "classify_from_history"]
 
 #: labels (Fig. 4); NONE marks an unused cluster slot
 STATIC, NEW, DYNAMIC = 0, 1, 2
@@ -283,13 +283,14 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     xi = jnp.where(prev_valid, xi, 0.0)
     label = decide(sigma_max, delta, xi, assoc, current.mask, params, evidence=n_obs > 0)
     a = jnp.clip(assoc, 0, previous.center.shape[0] - 1)
+    partner = previous.center[a]
     if middle is not None:
-        ok = track_supported(current.center, previous.center[a], middle, middle_valid, params)
+        ok = track_supported(current.center, partner, middle, middle_valid, params)
         label = jnp.where((label == DYNAMIC) & ~ok, NEW, label)
     dyn = label == DYNAMIC
 
     T = jnp.asarray(params.T, jnp.float32)
-    disp = current.center - previous.center[a]                              # Eq. 13 (vector)
+    disp = current.center - partner                                         # Eq. 13 (vector)
     v_raw = jnp.where(dyn[:, None], disp / T, 0.0)                          # Eq. 14
     if params.smooth_motion:
         # along the track: average with the comparison cluster's own estimate when it was
@@ -310,3 +311,12 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
                       robot_velocity=jnp.where(prev_valid, rv, 0.0).astype(jnp.float32),
                       robot_speed=jnp.where(prev_valid, rs, 0.0).astype(jnp.float32),
                       robot_heading=jnp.where(prev_valid, rh, 0.0).astype(jnp.float32))
+
+
+def classify_from_history(current: Clusters, history: History, params):
+    """`classify` against the ring buffer: the scan T earlier as comparison, the one T/2
+    earlier for the track check. Returns ``(Perception, bool [] whether a comparison
+    existed)``; the buffer is not pushed."""
+    prev, prev_ok = history_get(history, comparison_lag(params))
+    mid, mid_ok = history_get(history, middle_lag(params))
+    return classify(current, prev, prev_ok, params, middle=mid, middle_valid=mid_ok), prev_ok

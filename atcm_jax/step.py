@@ -177,9 +177,7 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
     origin, r = world.origin, world.resolution
     s = scan(world, pose, t, params, key=key)
     clusters = cluster_scan(s.ranges, pose, origin, r, params)
-    prev, prev_ok = cls.history_get(history, cls.comparison_lag(params))
-    mid, mid_ok = cls.history_get(history, cls.middle_lag(params))
-    perc = cls.classify(clusters, prev, prev_ok, params, middle=mid, middle_valid=mid_ok)
+    perc, _ = cls.classify_from_history(clusters, history, params)
     history = cls.history_push(history, clusters, perc, active=active)
     K = params.max_clusters
     bc = clusters.beam_cluster

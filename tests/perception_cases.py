@@ -14,8 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from atcm_jax import Params, World, scan
-from atcm_jax.classification import (classify, comparison_lag, history_get, history_init,
-                                     history_push, middle_lag)
+from atcm_jax.classification import classify_from_history, history_init, history_push
 from atcm_jax.clustering import cluster_scan
 from atcm_jax.perception_quality import perception_quality
 
@@ -55,9 +54,7 @@ def random_world(rng, shape=GRID, n_dynamic_max=4):
 def _one(world, pose, t, hist, key, params):
     s = scan(world, pose, t, params, key)
     c = cluster_scan(s.ranges, pose, world.origin, world.resolution, params)
-    prev, ok = history_get(hist, comparison_lag(params))
-    mid, mid_ok = history_get(hist, middle_lag(params))
-    per = classify(c, prev, ok, params, middle=mid, middle_valid=mid_ok)
+    per, _ = classify_from_history(c, hist, params)
     q = perception_quality(c, per, s.hit, world, t)
     return history_push(hist, c, per), (s, c, per, q)
 

@@ -333,8 +333,7 @@ def _still(world, pose, key, params, n_scans):
     def body(hist, k):
         s = scan(world, pose, 0.0, params, key=k)
         c = cluster_scan(s.ranges, pose, world.origin, world.resolution, params)
-        prev, ok = cls.history_get(hist, cls.comparison_lag(params))
-        perc = cls.classify(c, prev, ok, params)
+        perc, ok = cls.classify_from_history(c, hist, params)
         return cls.history_push(hist, c, perc), (perc.label, ok)
 
     _, out = jax.lax.scan(body, cls.history_init(params), jax.random.split(key, n_scans))
