@@ -70,7 +70,7 @@ def bench_worlds(params, batch: int, unique: int = 256, seed: int = 0):
     return worlds, keys
 
 
-def _warm_states(worlds, keys, params, steps: int = 12):
+def warm_states(worlds, keys, params, steps: int = 12):
     """States a few steps into their episodes (history filled, window map non-empty)."""
     from .step import init_state, step
     st = jax.vmap(lambda w, k: init_state(w, params, k))(worlds, keys)
@@ -119,7 +119,7 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
     from .step import step
     from .window import neighbourhood_codes, update_perceived, update_window
     worlds, keys = bench_worlds(params, batch)
-    st = _warm_states(worlds, keys, params)
+    st = warm_states(worlds, keys, params)
     K = params.max_clusters
     out = {}
 
@@ -364,40 +364,3 @@ def markdown(res: dict) -> str:
               "it differently; `python benchmarks/profile_step.py` (`benchmarks/results/"
               "profile.md`) attributes the kernels of the benchmarked rollout itself."]
     return "\n".join(lines) + "\n"
-
-
-def _cmd(args) -> dict:
-    from .cli import UsageError
-    from .params import Params
-    batches = tuple(args.batch) if args.batch else DEFAULT_BATCHES
-    if any(b < 1 for b in batches):
-        raise UsageError("--batch: batch sizes must be >= 1")
-    params = Params.load(args.params) if args.params else Params()
-    quiet = args.json
-    res = run_bench(batches, params=params, quick=args.quick,
-                    progress=(lambda m: None) if quiet else
-                    (lambda m: print(m, file=sys.stderr, flush=True)))
-    if args.out:
-        from pathlib import Path
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        from .world import atomic_write_bytes
-        atomic_write_bytes(out / "bench.json", (json.dumps(res, indent=1) + "\n").encode())
-        if args.markdown:
-            atomic_write_bytes(Path(args.markdown), markdown(res).encode())
-    keys = ("raycast_mbeams_per_s", "step_robot_steps_per_s", "compile_s",
-            "numpy_reference_steps_per_s", "speedup_vs_reference", "speedup_batch", "peak_rss_mb")
-    summary = {k: res[k] for k in keys}
-    summary["stage_share"] = res["stages"]["share"]
-    summary["machine"] = res["machine"]
-    return summary
-
-
-def add_parser(sub, common):
-    p = sub.add_parser("bench", help="measure throughput (raycast, step, compile, memory)")
-    p.add_argument("--batch", type=int, nargs="+", help=f"batch sizes (default {DEFAULT_BATCHES})")
-    p.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
-    p.add_argument("--out", help="folder for bench.json")
-    p.add_argument("--markdown", help="also write the RESULTS.md table here (with --out)")
-    common(p)
-    p.set_defaults(func=_cmd)

@@ -73,9 +73,12 @@ class Perception:
                clusters, 0 otherwise.
     velocity:  float32 ``[K, 2]``, = velocity_raw, or smoothed along the track
                (``smooth_motion``).
-    speed:     float32 ``[K]``, |velocity| (Eq. 14); heading: float32 ``[K]``, atan2 (Eq. 15).
-    robot_velocity ``[2]``, robot_speed ``[]``, robot_heading ``[]``: the robot's own motion
-               over the same interval, from its poses (0 without a comparison).
+    speed:     float32 ``[K]``, |velocity| (Eq. 14).
+    heading:   float32 ``[K]``, atan2 of velocity (Eq. 15).
+    robot_velocity: float32 ``[2]``, the robot's own motion over the same interval, from its
+               poses (0 without a comparison).
+    robot_speed:   float32 ``[]``, its norm.
+    robot_heading: float32 ``[]``, its direction.
     """
 
     label: chex.Array
@@ -272,11 +275,22 @@ def track_supported(center, prev_center, middle, middle_valid, params):
 
 def classify(current: Clusters, previous, prev_valid, params, middle=None,
              middle_valid=False) -> Perception:
-    """Classify the clusters of `current` against the comparison scan `previous` (a `Snapshot`
-    or a `Clusters`, taken T seconds earlier on the same grid); `prev_valid`: bool, whether
-    there is one. `middle` (optional, with `middle_valid`): the scan taken T/2 earlier; a
-    dynamic cluster whose track it contradicts (`track_supported`) is NEW. Pure,
-    jit/vmap-able."""
+    """Classify the clusters of a scan and estimate their motion (SPEC §4-5, Fig. 4,
+    Eqs. 9-15).
+
+    Args:
+      current: `Clusters` of this scan (K slots).
+      previous: the comparison scan, taken T seconds earlier on the same grid: a `Snapshot`
+        or a `Clusters` (K2 slots).
+      prev_valid: bool ``[]``, whether there is one (none: every cluster is NEW).
+      params: `Params` (thresholds, ``T``, ``motion_gate``).
+      middle: optional `Snapshot` of the scan T/2 earlier; a DYNAMIC cluster whose track it
+        contradicts (`track_supported`) is NEW.
+      middle_valid: bool ``[]``, whether `middle` holds a scan.
+    Returns:
+      `Perception`: labels, association, Eq. 9-12 terms and velocities, ``[K]`` each.
+
+    Pure, jit/vmap-able."""
     prev_valid = jnp.asarray(prev_valid, bool)
     sigma_max, assoc, delta = associate(current, previous, prev_valid, params)
     xi, n_obs = coincidence_observed(current, previous, params)              # Eq. 9

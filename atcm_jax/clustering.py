@@ -162,10 +162,16 @@ def _dense_raster(rel, valid, R):
 
 
 def cluster_scan(ranges, pose, origin, resolution, params) -> Clusters:
-    """Cluster one scan (SPEC §3).
+    """Cluster one scan with the adaptive threshold (SPEC §3, Eqs. 3-9 less xi).
 
-    ranges: float ``[N]`` (+inf / NaN allowed); pose: ``[3]`` robot pose when scanned;
-    origin: ``[2]`` world position of cell (0, 0)'s centre; resolution: r (m per cell).
+    Args:
+      ranges: float ``[N]``, N = ``n_beams`` (+inf / NaN allowed: invalid beams end a cluster).
+      pose: float ``[3]``, the robot pose when scanned.
+      origin: float ``[2]``, world position of cell (0, 0)'s centre.
+      resolution: float ``[]``, r (m per cell).
+      params: `Params` (``lam``, ``theta0``, ``max_clusters`` K, ``min_points``, ``rw``).
+    Returns:
+      `Clusters`: per beam ``[N]``, per cluster slot ``[K]`` (masked), overflow counted.
     """
     N, K = params.n_beams, params.max_clusters
     M = params.rw + 1

@@ -28,7 +28,6 @@ import io
 import json
 import math
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -37,10 +36,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import worldgen
-from .store import Store, merge, store_paths
+from .step import check_inputs, check_resolution
+from .store import Store
 
-__all__ = ["evaluate", "summarize", "wilson", "write_plots", "store_path_for",
-           "ProgressBar", "Z95", "add_parsers"]
+__all__ = ["evaluate", "summarize", "wilson", "write_plots", "store_path_for", "Z95"]
 
 #: the two-sided 95 % normal quantile
 Z95 = 1.959963984540054
@@ -70,17 +69,13 @@ class _Source:
     (from files or given), indexed by episode modulo its size."""
 
     def __init__(self, worlds, params, world_kwargs):
-        from .scenario import check_inputs
         self.data = None
         if isinstance(worlds, str) and worlds == "random":
             self.kind = "random"
             self.kwargs = worldgen.check_kwargs(params, **world_kwargs)
             self.id = "random"
             self.n = None
-            from .motion import collision_patch_ok
-            if not collision_patch_ok(params, float(params.resolution)):
-                raise ValueError("Params.robot_radius: R + v_max*dt exceeds the contact test's "
-                                 f"reach of 1.5 cells at resolution {params.resolution} m")
+            check_resolution(params, float(params.resolution))
             return
         if world_kwargs:
             raise ValueError(f"evaluate: generator options {sorted(world_kwargs)} apply only "
@@ -395,20 +390,33 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
              num_steps: int | None = None, engine: str = "stream", chunk: int = 20,
              process_index: int | None = None, process_count: int | None = None,
              **world_kwargs) -> dict:
-    """Run episodes ``0 .. n_episodes-1`` (this process's share of them) and return the
-    summary (`summarize`) of the store.
+    """Run episodes ``0 .. n_episodes-1`` (this process's share of them) into a results store.
 
-    params: `Params` (default paper values). batch: episodes in flight (rounded up to a
-    multiple of the device count). worlds: ``"random"`` (generator options as keyword
-    arguments: `worldgen.DEFAULTS`), a path (directory of ROS ``.yaml`` maps or an ``.npz``
-    world set) or a `World` batch; episode i uses world ``i % N``. out: a directory for
-    ``results.sqlite`` (None: an in-memory store, whose records the summary returns under
-    ``"records"``). resume: complete an existing store (same params, seed, worlds, steps).
-    progress: None, True (a bar on stderr) or a callable ``f(done, total, elapsed_s)``.
-    devices: None (all local devices), a count, or a device list. num_steps: steps per
-    episode (default ``params.max_steps``). process_index / process_count: this process's
-    share (default `jax.process_index` / `jax.process_count`): blocks of `batch` consecutive
-    episodes go round-robin to the processes, each writing ``results.p{index}.sqlite``.
+    Args:
+      n_episodes: N; episode i takes its world and rollout keys from (seed, i) alone.
+      params: `Params` (default: the defaults).
+      batch: episodes in flight (rounded up to a multiple of the device count).
+      worlds: ``"random"`` (generator options as keyword arguments, `worldgen.DEFAULTS`), a
+        path (a directory of ROS ``.yaml`` maps or an ``.npz`` world set), or a `World` batch
+        ``[N_w, ...]``; episode i uses world ``i % N_w``.
+      seed: 0 .. 2**31 - 1.
+      out: a folder for ``results.sqlite`` (None: an in-memory store, whose records the
+        summary returns under ``"records"``).
+      resume: complete an existing store of the same run (params, seed, worlds, steps).
+      progress: None or a callable ``f(done, total, elapsed_s)`` called after every harvest
+        (`atcm_jax.cli.common.ProgressBar` draws a bar).
+      devices: None (all local devices), a count, or a device list.
+      num_steps: steps per episode (default ``params.max_steps``).
+      engine: ``"stream"`` (refill a slot as its episode ends) or ``"batch"``.
+      chunk: steps between harvests of the stream engine.
+      process_index / process_count: this process's share (default `jax.process_index` /
+        `jax.process_count`): blocks of `batch` consecutive episodes go round-robin to the
+        processes, each writing ``results.p{index}.sqlite``.
+    Returns:
+      the summary dict (`summarize`: rates over feasible episodes with Wilson 95 %
+      intervals, means) plus ``episodes_run``, ``wall_s``, ``compile_s``,
+      ``episodes_per_s``, ``out``, ``store``, ``devices``, ``batch``, ``steps``, ``seed``,
+      ``engine``, ``worlds``. Raises ValueError naming a bad argument.
     """
     from . import __version__
     from .params import Params
@@ -451,8 +459,7 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
                  for i in range(b * batch, min((b + 1) * batch, n_episodes)) if i not in done]
         eng = _engine_for(source, params, B, devs, chunk)
         compile_before = eng.compile_s
-        bar = ProgressBar(len(share)) if progress is True else None
-        cb = bar.update if bar else (progress if callable(progress) else None)
+        cb = progress
         n_done = 0
         t0 = time.perf_counter()
 
@@ -463,15 +470,11 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
             if cb:
                 cb(n_done, len(share), time.perf_counter() - t0)
 
-        try:
-            if share:
-                if engine == "stream":
-                    eng.run_stream(params, seed, share, num_steps, emit)
-                else:
-                    eng.run_batch(params, seed, share, num_steps, emit)
-        finally:
-            if bar:
-                bar.close()
+        if share:
+            if engine == "stream":
+                eng.run_stream(params, seed, share, num_steps, emit)
+            else:
+                eng.run_batch(params, seed, share, num_steps, emit)
         wall = time.perf_counter() - t0
         summary = summarize(store, n_episodes)
         summary.update(
@@ -522,37 +525,6 @@ def summarize(store, n_episodes: int | None = None) -> dict:
             store.close()
 
 
-# ============================================================================ progress ======
-class ProgressBar:
-    """A one-line progress bar with episodes/s on stderr (only drawn on a terminal)."""
-
-    def __init__(self, total: int, stream=None, width: int = 28):
-        self.total, self.width = total, width
-        self.stream = stream or sys.stderr
-        self.last = 0.0
-        self.drawn = False
-
-    def update(self, done: int, total: int, elapsed: float):
-        now = time.perf_counter()
-        if done < total and now - self.last < 0.2:
-            return
-        self.last = now
-        frac = done / total if total else 1.0
-        fill = int(round(frac * self.width))
-        rate = done / elapsed if elapsed > 0 else 0.0
-        eta = (total - done) / rate if rate > 0 else float("nan")
-        eta_s = f"{int(eta // 60)}m{int(eta % 60):02d}s" if math.isfinite(eta) else "--"
-        self.stream.write(f"\r[{'#' * fill}{'.' * (self.width - fill)}] {done}/{total} episodes"
-                          f"  {rate:6.2f} ep/s  ETA {eta_s} ")
-        self.stream.flush()
-        self.drawn = True
-
-    def close(self):
-        if self.drawn:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
 # ============================================================================ plots =========
 def _binned_rates(x, outcome, edges):
     rows = []
@@ -575,7 +547,7 @@ def write_plots(store, out_dir, bins: int = 6) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .world import atomic_write_bytes
+    from .atomic import write_bytes
     own = not isinstance(store, Store)
     if own:
         store = Store.open(store)
@@ -602,7 +574,7 @@ def write_plots(store, out_dir, bins: int = 6) -> list[str]:
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
         plt.close(fig)
-        atomic_write_bytes(out_dir / name, buf.getvalue())
+        write_bytes(out_dir / name, buf.getvalue())
         paths.append(str(out_dir / name))
 
     for x, label, name in ((dens, "static obstacle density (occupied fraction)",
@@ -652,113 +624,6 @@ def write_plots(store, out_dir, bins: int = 6) -> list[str]:
     ax.grid(alpha=0.3)
     save(fig, "clearance_hist.png")
     return paths
-
-
-# ============================================================================ CLI ===========
-def _pair(text, name, integer=False):
-    try:
-        vals = [int(v) if integer else float(v) for v in str(text).split(",")]
-    except ValueError:
-        raise ValueError(f"--{name}: expected a number or LO,HI (got {text!r})") from None
-    if len(vals) == 1:
-        vals = vals * 2
-    if len(vals) != 2:
-        raise ValueError(f"--{name}: expected a number or LO,HI (got {text!r})")
-    return tuple(vals)
-
-
-def _init_distributed(args):
-    coord = args.coordinator or os.environ.get("ATCM_COORDINATOR")
-    if not coord and not args.distributed:
-        return
-    kw = {}
-    if coord:
-        nproc = args.num_processes or os.environ.get("ATCM_NUM_PROCESSES")
-        pid = args.process_id if args.process_id is not None else os.environ.get("ATCM_PROCESS_ID")
-        if nproc is None or pid is None:
-            raise ValueError("--coordinator needs --num-processes and --process-id (or "
-                             "ATCM_NUM_PROCESSES and ATCM_PROCESS_ID)")
-        kw = dict(coordinator_address=coord, num_processes=int(nproc), process_id=int(pid))
-    try:
-        jax.distributed.initialize(**kw)
-    except Exception as e:
-        raise ValueError(f"jax.distributed: cannot initialise ({str(e).splitlines()[0]})") \
-            from None
-
-
-def cmd_evaluate(args) -> dict:
-    from .params import Params
-    if args.episodes < 1:
-        raise ValueError(f"--episodes: must be >= 1 (got {args.episodes})")
-    if args.batch < 1:
-        raise ValueError(f"--batch: must be >= 1 (got {args.batch})")
-    if args.steps is not None and args.steps < 1:
-        raise ValueError(f"--steps: must be >= 1 (got {args.steps})")
-    if args.resume and not args.out:
-        raise ValueError("--resume: needs --out DIR (the store to complete)")
-    if args.worlds != "random" and not Path(args.worlds).exists():
-        raise ValueError(f"--worlds: {args.worlds} does not exist")
-    params = Params() if args.params is None else Params.load(args.params)
-    kw = {}
-    if args.density is not None:
-        kw["density"] = _pair(args.density, "density")
-    if args.speed is not None:
-        kw["speed"] = _pair(args.speed, "speed")
-    if args.dynamic is not None:
-        kw["n_dynamic"] = _pair(args.dynamic, "dynamic", integer=True)
-    if kw and args.worlds != "random":
-        raise ValueError("--density/--speed/--dynamic apply only to --worlds random")
-    _init_distributed(args)
-    show = (not args.json) and sys.stderr.isatty()
-    res = evaluate(args.episodes, params=params, batch=args.batch, worlds=args.worlds,
-                   seed=args.seed, out=args.out, resume=args.resume, progress=True if show else
-                   None, num_steps=args.steps, engine=args.engine, devices=args.devices, **kw)
-    if args.plots:
-        if not args.out:
-            raise ValueError("--plots: needs --out DIR")
-        res["figures"] = write_plots(res["store"], args.out)
-    res.pop("records", None)
-    return res
-
-
-def cmd_merge(args) -> dict:
-    out = merge(args.out, args.inputs)
-    res = summarize(out)
-    res.update(out=str(out), inputs=[str(p) for i in args.inputs for p in store_paths(i)],
-               episodes_per_s=None)
-    return res
-
-
-def add_parsers(sub, common) -> None:
-    """Add the `evaluate` and `merge` subcommands to the CLI's subparsers."""
-    e = sub.add_parser("evaluate", help="run many episodes, store every record, summarise")
-    e.add_argument("--episodes", type=int, required=True, help="number of episodes N")
-    e.add_argument("--batch", type=int, default=256, help="episodes in flight (default 256)")
-    e.add_argument("--worlds", default="random",
-                   help="random (default), a directory of ROS .yaml maps, or an .npz world set")
-    e.add_argument("--out", help="folder of results.sqlite (and --plots figures)")
-    e.add_argument("--resume", action="store_true", help="complete the run stored in --out")
-    e.add_argument("--plots", action="store_true", help="write figures into --out")
-    e.add_argument("--steps", type=int, help="control steps per episode (default max_steps)")
-    e.add_argument("--density", help="random worlds: static density, D or LO,HI (0.05,0.2)")
-    e.add_argument("--speed", help="random worlds: obstacle speed m/s, V or LO,HI (0.2,0.8)")
-    e.add_argument("--dynamic", help="random worlds: dynamic obstacles, N or LO,HI (0,4)")
-    e.add_argument("--engine", choices=["stream", "batch"], default="stream",
-                   help="stream (refill slots as episodes end; default) or batch")
-    e.add_argument("--devices", type=int, help="use the first N local devices (default all)")
-    e.add_argument("--distributed", action="store_true",
-                   help="jax.distributed.initialize() with auto-detection (SLURM, ...)")
-    e.add_argument("--coordinator", help="HOST:PORT of process 0 (env ATCM_COORDINATOR)")
-    e.add_argument("--num-processes", type=int, help="processes in the run")
-    e.add_argument("--process-id", type=int, help="this process's index")
-    common(e)
-    e.set_defaults(func=cmd_evaluate)
-    m = sub.add_parser("merge", help="combine the stores of one run into OUT")
-    m.add_argument("out", help="output folder (OUT/results.sqlite) or .sqlite file")
-    m.add_argument("inputs", nargs="+", help="stores: .sqlite files or folders")
-    common(m)
-    m.set_defaults(func=cmd_merge)
-
 
 
 # ``atcm_jax.evaluate(...)`` calls `evaluate` (the package attribute is this module)

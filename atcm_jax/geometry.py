@@ -51,7 +51,7 @@ def table_dot(vec, table):
 
     How per-robot values meet tables that depend on the parameters only: XLA's CPU fusion
     would otherwise copy a table's sin / cos / asin into every robot's element of the
-    batched consumer (measured 3-5x slower); a dot operand is computed once.
+    batched consumer (several times slower); a dot operand is computed once.
     """
     return jnp.dot(vec, table, precision=jax.lax.Precision.HIGHEST)
 

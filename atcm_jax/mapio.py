@@ -5,6 +5,9 @@ image row 0 is the top of the map (largest y), ``p = (255 - v) / 255`` (or ``v /
 ``negate: 1``) is the occupancy probability; ``p > occupied_thresh`` is occupied,
 ``p < free_thresh`` free, anything between unknown. Unknown cells are taken as occupied: a
 robot must not plan or be placed through space nobody has seen.
+
+This module knows file formats only: it reads and writes plain arrays and dicts and never
+builds a `World` (`World.load` / `World.save` hand off to it, and validate what it reads).
 """
 from __future__ import annotations
 
@@ -15,34 +18,32 @@ from pathlib import Path
 
 import numpy as np
 
-from .world import World, atomic_write_bytes, check_arrays
+from .atomic import write_bytes
 
-__all__ = ["load_world", "save_world", "read_ros_map"]
+__all__ = ["read_world_file", "write_npz", "write_ros_map", "read_ros_map", "NPZ_KEYS"]
 
-_NPZ_KEYS = ("occupancy", "origin", "resolution", "start", "goal", "dyn_mask", "dyn_kind",
-             "dyn_size", "dyn_pos", "dyn_vel", "dyn_t_on", "dyn_t_off")
+NPZ_KEYS = ("occupancy", "origin", "resolution", "start", "goal", "dyn_mask", "dyn_kind",
+            "dyn_size", "dyn_pos", "dyn_vel", "dyn_t_on", "dyn_t_off")
 
 
-def load_world(path, start=None, goal=None, max_dynamic: int = 8) -> World:
+def read_world_file(path):
+    """Read a world file without building a `World`.
+
+    Args:
+      path: a ROS map_server ``.yaml`` (with its image) or an ``.npz`` written by `write_npz`.
+    Returns:
+      ``("npz", arrays)``: the `NPZ_KEYS` arrays, unvalidated; or ``("ros", (occupancy,
+      resolution, origin, meta))`` as `read_ros_map` returns them.
+    Raises ValueError starting with ``map file PATH`` for a missing, unreadable or foreign file.
+    """
     path = Path(path)
     if not path.exists():
         raise ValueError(f"map file {path}: does not exist")
     suffix = path.suffix.lower()
     if suffix == ".npz":
-        return _load_npz(path, start, goal)
+        return "npz", _read_npz(path)
     if suffix in (".yaml", ".yml"):
-        occ, res, origin, meta = read_ros_map(path)
-        st = start if start is not None else meta.get("start")
-        gl = goal if goal is not None else meta.get("goal")
-        if st is None or gl is None:
-            missing = "start" if st is None else "goal"
-            raise ValueError(f"map file {path}: no {missing} (add '{missing}:' to the YAML or "
-                             f"pass --{missing})")
-        dyn = meta.get("dynamic")
-        if dyn is not None and not isinstance(dyn, list):
-            raise ValueError(f"map file {path}: 'dynamic' must be a list of obstacles")
-        return _from_grid(path, occ, resolution=res, origin=origin, start=st, goal=gl,
-                          dynamic=dyn, max_dynamic=max_dynamic)
+        return "ros", read_ros_map(path)
     raise ValueError(f"map file {path}: unsupported type {suffix!r} (use .yaml or .npz)")
 
 
@@ -122,75 +123,51 @@ def read_ros_map(path):
     return occ, res, origin, meta
 
 
-def save_world(world: World, path) -> None:
-    path = Path(path)
-    if world.occupancy.ndim != 2:
-        raise ValueError("World.save: a single (unbatched) world is required")
-    suffix = path.suffix.lower()
-    if suffix == ".npz":
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **{k: np.asarray(getattr(world, k)) for k in _NPZ_KEYS},
-                            format=np.asarray("atcm-jax-world-1"))
-        atomic_write_bytes(path, buf.getvalue())
-        return
-    if suffix not in (".yaml", ".yml"):
-        raise ValueError(f"World.save: unsupported type {suffix!r} (use .yaml or .npz)")
+def write_npz(path, arrays: dict) -> None:
+    """Write the `NPZ_KEYS` arrays of one world to an ``.npz`` (atomically)."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **{k: np.asarray(arrays[k]) for k in NPZ_KEYS},
+                        format=np.asarray("atcm-jax-world-1"))
+    write_bytes(path, buf.getvalue())
+
+
+def write_ros_map(path, occupancy, resolution: float, origin, start, goal,
+                  dynamic: list) -> None:
+    """Write a ROS map_server map: ``path`` (YAML) and its ``.pgm`` beside it, trinary, with the
+    atcm-jax extra keys ``start``, ``goal`` and ``dynamic`` (a list of `World.from_grid`
+    dicts). `origin` is the centre of cell (0, 0), as in `World`. Both files atomically."""
     import yaml
-    occ = np.asarray(world.occupancy)
+    path = Path(path)
+    occ = np.asarray(occupancy)
     h, w = occ.shape
     img = np.where(np.flipud(occ), 0, 254).astype(np.uint8)
     pgm = f"P5\n{w} {h}\n255\n".encode() + img.tobytes()
-    r = float(world.resolution)
-    org = np.asarray(world.origin, float)
+    r = float(resolution)
+    org = np.asarray(origin, float)
     meta = {
         "image": path.with_suffix(".pgm").name,
         "resolution": r,
         "origin": [float(org[0] - r / 2), float(org[1] - r / 2), 0.0],
         "negate": 0, "occupied_thresh": 0.65, "free_thresh": 0.196, "mode": "trinary",
-        "start": [float(v) for v in np.asarray(world.start)],
-        "goal": [float(v) for v in np.asarray(world.goal)],
+        "start": [float(v) for v in np.asarray(start)],
+        "goal": [float(v) for v in np.asarray(goal)],
     }
-    dyn = world.dynamic_list()
-    if dyn:
-        meta["dynamic"] = json.loads(json.dumps(dyn).replace("Infinity", '".inf"'))
+    if dynamic:
+        meta["dynamic"] = json.loads(json.dumps(dynamic).replace("Infinity", '".inf"'))
         for d in meta["dynamic"]:
             if d.get("t_off") == ".inf":
                 del d["t_off"]
-    atomic_write_bytes(path.with_suffix(".pgm"), pgm)
-    atomic_write_bytes(path, yaml.safe_dump(meta, sort_keys=False).encode())
+    write_bytes(path.with_suffix(".pgm"), pgm)
+    write_bytes(path, yaml.safe_dump(meta, sort_keys=False).encode())
 
 
-def _load_npz(path, start, goal) -> World:
+def _read_npz(path) -> dict:
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in _NPZ_KEYS if k not in z]
-            d = {k: z[k] for k in _NPZ_KEYS if k in z}
+            missing = [k for k in NPZ_KEYS if k not in z]
+            d = {k: z[k] for k in NPZ_KEYS if k in z}
     except Exception as e:  # not a zip, pickled objects (numpy raises a ValueError), ...
         raise ValueError(f"map file {path}: unreadable .npz ({e.__class__.__name__})") from None
     if missing:
         raise ValueError(f"map file {path}: not an atcm-jax world (missing {missing[0]})")
-    # shapes, dtypes and values first: a wrong shape used to escape as a TypeError, and an
-    # obstacle kind other than disc/box was silently taken as a box
-    d = check_arrays(d, f"map file {path}", places=tuple(
-        k for k, v in (("start", start), ("goal", goal)) if v is None))   # others: from_grid
-    dyn = []
-    for k in np.nonzero(d["dyn_mask"])[0]:
-        item = {"position": d["dyn_pos"][k].tolist(), "velocity": d["dyn_vel"][k].tolist(),
-                "t_on": float(d["dyn_t_on"][k]), "t_off": float(d["dyn_t_off"][k])}
-        if int(d["dyn_kind"][k]) == 0:
-            item.update(shape="disc", radius=float(d["dyn_size"][k][0]))
-        else:
-            item.update(shape="box", size=(2 * d["dyn_size"][k]).tolist())
-        dyn.append(item)
-    return _from_grid(path, d["occupancy"], resolution=float(d["resolution"]),
-                      origin=d["origin"], start=d["start"] if start is None else start,
-                      goal=d["goal"] if goal is None else goal, dynamic=dyn,
-                      max_dynamic=int(d["dyn_mask"].shape[0]))
-
-
-def _from_grid(path, occ, **kw) -> World:
-    """`World.from_grid`, its refusals prefixed with the file they come from."""
-    try:
-        return World.from_grid(occ, **kw)
-    except ValueError as e:
-        raise ValueError(f"map file {path}: {e}") from None
+    return d

@@ -58,7 +58,7 @@ import numpy as np
 from .window import near_occupied_xy, neighbourhood_codes, table_dot
 
 __all__ = ["Morphin", "morphin", "morphin_soft", "soft_select", "hard_select", "unit_arcs",
-           "arc_samples", "arc_terms", "segment_entries"]
+           "arc_samples", "arc_terms", "arc_frame", "wrap_offset", "segment_entries"]
 
 
 @chex.dataclass(frozen=True)
@@ -92,7 +92,7 @@ class Morphin:
     turn_sign: chex.Array
 
 
-def _wrap(a):
+def wrap_offset(a):
     """phi0 + an offset of at most pi / 2 wrapped to (-pi, pi] (a select, no remainder)."""
     a = jnp.where(a > jnp.pi, a - 2 * jnp.pi, a)
     return jnp.where(a <= -jnp.pi, a + 2 * jnp.pi, a)
@@ -130,7 +130,7 @@ def unit_arcs(params):
     return k, s_end, chord * jnp.cos(half), chord * jnp.sin(half), s, k * s[0] / 2
 
 
-def _arc_frame(pose, obstacle_center, axis: str = "obstacle"):
+def arc_frame(pose, obstacle_center, axis: str = "obstacle"):
     """Unit fan-axis direction ``(ex, ey)`` and its angle phi0: the centre line to the obstacle
     (heading if degenerate), or with ``axis='heading'`` the robot's heading."""
     if axis == "heading":
@@ -165,7 +165,7 @@ def _arcs(pose, obstacle_center, r, params):
         jnp.concatenate([z_sa, z_sa, z_sa, s_end, z_a, z_a, z_a]),
         jnp.concatenate([z_sa, z_sa, z_sa, z_a, jnp.abs(k) * s_end, off, z_a]),
         jnp.concatenate([z_sa, z_sa, z_sa, z_a, z_a, z_a, k])])
-    ex, ey, phi0 = _arc_frame(pose, obstacle_center, params.arc_axis)
+    ex, ey, phi0 = arc_frame(pose, obstacle_center, params.arc_axis)
     rho = params.rw * r
     vec = jnp.stack([rho * ex, rho * ey, rho * ey, rho * ex, rho / params.v_max, rho / r,
                      jnp.ones_like(rho), 1.0 / rho])
@@ -300,23 +300,35 @@ def _weighted(params, length, turning, dist, entries):
 def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
             obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
             max_dynamic: int | None = None, check_dist=None) -> Morphin:
-    """Hard Morphin (SPEC §7, Eq. 16) for one robot.
+    """Hard Morphin (SPEC §7, Eq. 16) for one robot: score the ``A = 2m + 1`` arcs, pick the
+    cheapest finite one.
 
-    pose ``[3]``; obstacle_center ``[2]``: the threatening obstacle (centre line);
-    sub_target ``[2]``; perceived bool ``[H, W]`` (the window map: the only grid the robot
-    plans on); origin ``[2]``, r: the grid's; obs_center ``[K, 2]``, obs_radius ``[K]``,
-    obs_velocity ``[K, 2]``: the obstacles of this step; obs_dynamic bool ``[K]``: which are
-    tracked dynamic obstacles (label DYNAMIC and mask). codes: optional precomputed
-    `window.neighbourhood_codes(perceived, reach)`; reach: see `window`; max_dynamic: how many
-    dynamic obstacles (nearest first) are checked against the arcs (default
-    ``params.max_dynamic``, the number of moving obstacles a world may have).
+    Args:
+      pose: float ``[3]``.
+      obstacle_center: float ``[2]``, the threatening obstacle (the centre line's end).
+      sub_target: float ``[2]``.
+      perceived: bool ``[H, W]``, the window map (the only grid the robot plans on).
+      origin: float ``[2]``; r: float ``[]``: the grid's origin and resolution.
+      obs_center: float ``[K, 2]``; obs_radius: float ``[K]``; obs_velocity: float
+        ``[K, 2]``: the obstacles of this step.
+      obs_dynamic: bool ``[K]``, which are tracked dynamic obstacles (DYNAMIC and used).
+      params: `Params` (``eps1..eps4``, ``n_arcs_half``, ``arc_samples``, ...).
+      codes: optional precomputed `window.neighbourhood_codes(perceived, reach)`.
+      reach: see `window`.
+      max_dynamic: how many dynamic obstacles (nearest first) are checked against the arcs
+        (default ``params.max_dynamic``).
+      check_dist: float ``[]``, arcs are checked only this far (the goal's distance when it
+        is the sub-target: nothing beyond a goal the robot stops at blocks an arc).
+    Returns:
+      `Morphin`: the terms and cost of every arc ``[A]``, the chosen arc, and ``blocked``
+      (every arc infinite).
     """
     phi0, sx, sy, length, turning, dist, entries, arc_blocked, offset, kappa, free = arc_terms(
         pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
         obs_velocity, obs_dynamic, params, codes=codes, reach=reach, max_dynamic=max_dynamic,
         check_dist=check_dist)
     cost = jnp.where(arc_blocked, jnp.inf, _weighted(params, length, turning, dist, entries))
-    heading = _wrap(phi0 + offset)                            # direction to the first sample
+    heading = wrap_offset(phi0 + offset)                            # direction to the first sample
     best = jnp.argmin(cost).astype(jnp.int32)
     blocked = jnp.all(arc_blocked)
     return Morphin(kappa=kappa, length=length, turning=turning, dist=dist, entries=entries,
@@ -353,7 +365,7 @@ def soft_select(params, phi0, length, turning, dist, entries, arc_blocked, offse
                   _weighted(params, length, turning, dist, entries))
     z = -y / params.tau
     weights = jax.nn.softmax(z)
-    return (weights, _wrap(phi0 + jnp.sum(weights * offset)), jnp.sum(weights * kappa),
+    return (weights, wrap_offset(phi0 + jnp.sum(weights * offset)), jnp.sum(weights * kappa),
             -params.tau * jax.nn.logsumexp(z))
 
 
@@ -361,7 +373,7 @@ def hard_select(params, phi0, length, turning, dist, entries, arc_blocked, offse
     """The arg-min of `morphin` on precomputed `arc_terms`: ``(best, blocked, steer_heading,
     steer_kappa)``, equal to the fields of the same names of `morphin`."""
     cost = jnp.where(arc_blocked, jnp.inf, _weighted(params, length, turning, dist, entries))
-    heading = _wrap(phi0 + offset)
+    heading = wrap_offset(phi0 + offset)
     best = jnp.argmin(cost).astype(jnp.int32)
     blocked = jnp.all(arc_blocked)
     return (best, blocked, jnp.where(blocked, phi0, heading[best]),

@@ -2,18 +2,17 @@
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from .world import _umask
+from .atomic import atomic_path
 
-__all__ = ["save_figure", "draw_world", "plot_scan"]
+__all__ = ["pyplot", "save_figure", "draw_world", "plot_scan"]
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no display needed)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -21,18 +20,13 @@ def _plt():
 
 
 def save_figure(fig, path) -> Path:
+    """Write a matplotlib figure to `path` atomically and close it."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.stem + ".", suffix=path.suffix)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight")
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
+        with atomic_path(path, suffix=path.suffix) as tmp:
+            fig.savefig(tmp, dpi=120, bbox_inches="tight")
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        _plt().close(fig)
+        pyplot().close(fig)
     return path
 
 
@@ -71,7 +65,7 @@ def draw_world(ax, world, t: float = 0.0, cmap="Greys"):
 
 def plot_scan(world, pose, scan, params, path, t: float = 0.0, title: str | None = None):
     """Beams (grey: no return within range), hits (black: static cell, colour: dynamic)."""
-    plt = _plt()
+    plt = pyplot()
     from .geometry import beam_angles
     fig, ax = plt.subplots(figsize=(6.4, 6.4))
     draw_world(ax, world, t)
@@ -123,7 +117,7 @@ def plot_episode(world, traj, summary, params, path, title: str | None = None):
     """Paper-style figure (Figs. 7-9): map, dynamic obstacles' tracks, the windows V1..., the
     trajectory, detected static (S1...) and dynamic (D1...) obstacles with their estimated
     velocities, and predicted collision points O1... (waits and head-on Morphin calls)."""
-    plt = _plt()
+    plt = pyplot()
     n = int(np.sum(np.asarray(traj.active)))
     fig, ax = plt.subplots(figsize=(7.2, 7.2))
     draw_world(ax, world, t=-1.0)           # static map only
@@ -231,7 +225,7 @@ def jax_present(world, ts):
 def animate_episode(world, traj, params, path, every: int = 2, fps: int = 12):
     """GIF of the run: robot, its window, scan-free view of the true obstacles, the perceived
     clusters coloured by label, and the action."""
-    plt = _plt()
+    plt = pyplot()
     from matplotlib.animation import FuncAnimation, PillowWriter
     import matplotlib.patches as mpatches
     n = int(np.sum(np.asarray(traj.active)))
@@ -265,15 +259,9 @@ def animate_episode(world, traj, params, path, every: int = 2, fps: int = 12):
 
     anim = FuncAnimation(fig, draw, frames=frames)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.stem + ".", suffix=".gif")
-    os.close(fd)
     try:
-        anim.save(tmp, writer=PillowWriter(fps=fps), dpi=70)
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
+        with atomic_path(path, suffix=".gif") as tmp:
+            anim.save(tmp, writer=PillowWriter(fps=fps), dpi=70)
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
         plt.close(fig)
     return path

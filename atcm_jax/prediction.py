@@ -150,12 +150,21 @@ def time_to_collision(p, w, safety, horizon):
 
 def predict(pose, sub_target, center, radius, velocity, label, mask, params, *,
             speed_eps: float = 1e-3) -> Prediction:
-    """SPEC §6 for one robot.
+    """Collision prediction in the six scenarios (SPEC §6) for one robot.
 
-    pose: ``[3]`` (x, y, theta); sub_target: ``[2]``; center: ``[K, 2]`` (m); radius: ``[K]``
-    (m); velocity: ``[K, 2]`` (m/s; ignored unless DYNAMIC); label: int ``[K]`` (STATIC, NEW,
-    DYNAMIC); mask: bool ``[K]``. `speed_eps` (m/s): a dynamic obstacle slower than this is
-    treated as static.
+    Args:
+      pose: float ``[3]``, (x, y, theta).
+      sub_target: float ``[2]``, where the robot intends to go (at ``v_max``).
+      center: float ``[K, 2]``, obstacle centres (m).
+      radius: float ``[K]``, obstacle radii (m).
+      velocity: float ``[K, 2]``, estimated velocities (m/s; ignored unless DYNAMIC).
+      label: int ``[K]``, STATIC / NEW / DYNAMIC.
+      mask: bool ``[K]``, slots used.
+      params: `Params` (``horizon``, ``margin``, ``head_on_deg``, ...).
+      speed_eps: m/s; a dynamic obstacle slower than this is treated as static.
+    Returns:
+      `Prediction`: per obstacle ``[K]`` (time to collision, crossing times, scenario,
+      action) and the step's deciding scenario, action and obstacle slot.
     """
     f32 = jnp.float32
     pose = jnp.asarray(pose, f32)

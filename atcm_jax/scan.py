@@ -52,7 +52,7 @@ def _grid_ray_cells(tables, u0, v0, c, s, n_cross):
 
     tables: ``[3, H+2, W+2]``; u0, v0: scalars (cell units); c, s: ``[N]`` direction.
     The crossings are unrolled into running minima over ``[N]`` arrays: XLA's CPU backend
-    vectorises those but not a reduction over a short minor axis (measured 25x slower).
+    vectorises those but not a reduction over a short minor axis (much slower).
     """
     _, hp, wp = tables.shape
     flat = tables.reshape(-1)
@@ -139,11 +139,20 @@ def _dynamic_ray(world, x, y, c, s, t):
 
 @jax.jit
 def scan(world, pose, t, params, key=None) -> Scan:
-    """Scan of one unbatched world from `pose` = (x, y, theta) at time `t` (SPEC §2).
+    """Scan of one unbatched world (SPEC §2): the exact first hit of every beam.
 
-    Pure, jitted (params is a pytree: static fields recompile, numeric ones do not) and
-    vmap-able. With `key`, adds Gaussian range noise (`noise_std`) to returns and
-    drops beams (NaN) with probability `dropout`; hit ids stay the ground truth.
+    Args:
+      world: one unbatched `World` (static cells and the dynamic obstacles present at `t`).
+      pose: float ``[3]``, the scanner's (x, y, theta).
+      t: float ``[]``, time (s), for the dynamic obstacles.
+      params: `Params` (``n_beams``, beam angles, range).
+      key: optional PRNG key ``[2]``: adds Gaussian range noise (``noise_std``) to returns and
+        drops beams (NaN) with probability ``dropout``; hit ids stay the ground truth.
+    Returns:
+      `Scan` with ``ranges`` float32 ``[n_beams]`` (+inf: nothing within range) and ``hit``
+      int32 ``[n_beams]`` (-1 nothing, 0 static cell, k+1 dynamic obstacle k).
+
+    Pure, jitted (static Params fields recompile, numeric ones do not) and vmap-able.
     """
     pose = jnp.asarray(pose, jnp.float32)
     x, y, th = pose[0], pose[1], pose[2]

@@ -6,9 +6,8 @@ import math
 import jax
 import numpy as np
 
-from .motion import collision_patch_ok
 from .prediction import ACTION_NAMES
-from .step import OUTCOME_NAMES, rollout
+from .step import OUTCOME_NAMES, check_inputs, rollout
 
 __all__ = ["run_episode", "summarize", "events_of", "threats_of", "detections_of",
            "obstacle_name"]
@@ -19,16 +18,6 @@ def obstacle_name(truth: int):
     if truth < 0:
         return None
     return "static" if truth == 0 else f"D{truth}"
-
-
-def check_inputs(world, params):
-    """Concrete checks that the jitted step cannot make."""
-    if not collision_patch_ok(params, float(world.resolution)):
-        raise ValueError("Params.robot_radius: R + v_max*dt exceeds the contact test's reach "
-                         f"of 1.5 cells at resolution {float(world.resolution)} m")
-    if world.max_dynamic != params.max_dynamic:
-        raise ValueError(f"World.max_dynamic: world has {world.max_dynamic} obstacle slots but "
-                         f"Params.max_dynamic is {params.max_dynamic}")
 
 
 def run_episode(world, params, key=None, num_steps: int | None = None):

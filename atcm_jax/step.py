@@ -22,14 +22,14 @@ import jax.numpy as jnp
 from . import classification as cls
 from .clustering import cluster_scan
 from .morphin import morphin
-from .motion import dynamic_distance, static_distance, steer, unicycle
+from .motion import collision_patch_ok, dynamic_distance, static_distance, steer, unicycle
 from .perception_quality import perception_quality
 from .prediction import BLOCKED, CONTINUE, MORPHIN, WAIT, predict
 from .scan import scan
 from .window import near_occupied, neighbourhood_codes, update_perceived, update_window
 
 __all__ = ["State", "StepRecord", "Perceived", "init_state", "perceive", "step", "command",
-           "move", "rollout", "rollout_batch",
+           "move", "rollout", "rollout_batch", "check_inputs", "check_resolution",
            "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "OUTCOME_NAMES"]
 
 RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
@@ -38,18 +38,40 @@ OUTCOME_NAMES = ("running", "success", "collision", "timeout")
 
 @chex.dataclass(frozen=True)
 class State:
-    """Simulation state of one episode (leading batch axes under vmap).
+    """Simulation state of one episode (every leaf gains a leading ``[B]`` axis under vmap).
 
-    t, step: time (s) and steps done; pose ``[3]``; v, omega: last command;
-    done, outcome (RUNNING / SUCCESS / COLLISION / TIMEOUT), steps_to_end: int32;
-    perceived: bool ``[H, W]``, the window map; window_center, sub_target ``[2]``;
-    n_windows: windows built; history: `classification.History` ring buffer; key: PRNG key.
-    Metrics: path_length (m), min_clear_static / min_clear_dynamic (m, robot disc to obstacle;
-    the static one is capped at the contact test's reach), scenario_counts ``[7]``,
-    action_counts ``[4]``, wait_steps, overflow (clusters beyond K, summed), n_clusters and
-    n_correct (labels against ground truth), detected ``[D]`` (true obstacle ever classified
-    dynamic), first_detect ``[D]`` (step, -1 never), speed_err_sum, heading_err_sum,
-    motion_count (dynamic clusters on moving obstacles); last_action, last_scenario.
+    Attributes:
+      t:                 float32 ``[]``, time (s).
+      step:              int32 ``[]``, steps done.
+      pose:              float32 ``[3]``, (x, y, theta).
+      v, omega:          float32 ``[]``, the last command (m/s, rad/s).
+      done:              bool ``[]``, the episode has ended.
+      outcome:           int32 ``[]``, RUNNING / SUCCESS / COLLISION / TIMEOUT.
+      steps_to_end:      int32 ``[]``, steps the episode took (0 while running).
+      perceived:         bool ``[H, W]``, the window map: the only grid the robot plans on.
+      window_center:     float32 ``[2]``, centre of the current rolling window.
+      sub_target:        float32 ``[2]``, the current sub-target.
+      n_windows:         int32 ``[]``, windows built.
+      history:           `classification.History`, ring buffer of past scans' clusters.
+      key:               PRNG key ``[2]``.
+      path_length:       float32 ``[]``, metres driven.
+      min_clear_static:  float32 ``[]``, least distance robot disc to a static cell (m; capped
+                         at the contact test's reach).
+      min_clear_dynamic: float32 ``[]``, least distance robot disc to a dynamic obstacle (m).
+      scenario_counts:   int32 ``[7]``, steps per scenario code 0..6.
+      action_counts:     int32 ``[4]``, steps per action CONTINUE / WAIT / MORPHIN / BLOCKED.
+      wait_steps:        int32 ``[]``, steps spent waiting.
+      overflow:          int32 ``[]``, clusters beyond K, summed over the steps.
+      n_clusters:        int32 ``[]``, clusters labelled, summed over the steps.
+      n_correct:         int32 ``[]``, of those, labelled right against the ground truth.
+      detected:          bool ``[D]``, true obstacle k was ever classified dynamic.
+      first_detect:      int32 ``[D]``, step of its first dynamic classification (-1 never).
+      speed_err_sum:     float32 ``[]``, summed speed error of dynamic clusters on moving
+                         obstacles (m/s).
+      heading_err_sum:   float32 ``[]``, summed heading error of the same (rad).
+      motion_count:      int32 ``[]``, how many such clusters were summed.
+      last_action:       int32 ``[]``, the previous step's action.
+      last_scenario:     int32 ``[]``, the previous step's scenario code.
     """
 
     t: chex.Array
@@ -88,13 +110,31 @@ class State:
 class StepRecord:
     """What one step did (the trajectory is this with a leading ``[num_steps]`` axis).
 
-    t; pose ``[3]`` (before the move); new_pose ``[3]``; v, omega; sub_target,
-    window_center ``[2]``; new_window; scenario (0..6), action (CONTINUE/WAIT/MORPHIN/BLOCKED),
-    threat (deciding cluster slot, -1), threat_truth (its ground-truth id: 0 static, k+1
-    dynamic k, -1 none), cross_point ``[2]``; per cluster ``[K]``: mask, label, center ``[K, 2]``,
-    velocity ``[K, 2]``, truth; per true obstacle ``[D]``: det (its main cluster is DYNAMIC),
-    det_speed, det_heading (that cluster's estimates); arc (chosen Morphin arc, -1);
-    done, outcome (after the step); active (the step ran, i.e. the episode was not over).
+    Attributes:
+      t:             float32 ``[]``, time at the start of the step (s).
+      pose:          float32 ``[3]``, pose before the move.
+      new_pose:      float32 ``[3]``, pose after it.
+      v, omega:      float32 ``[]``, the command applied.
+      sub_target:    float32 ``[2]``, the sub-target steered to.
+      window_center: float32 ``[2]``, the rolling window's centre.
+      new_window:    bool ``[]``, a window was built this step.
+      scenario:      int32 ``[]``, the deciding scenario code, 0 (no threat) .. 6.
+      action:        int32 ``[]``, CONTINUE / WAIT / MORPHIN / BLOCKED.
+      threat:        int32 ``[]``, the deciding cluster slot (-1 none).
+      threat_truth:  int32 ``[]``, its ground-truth id (0 static, k+1 dynamic k, -1 none).
+      cross_point:   float32 ``[2]``, the predicted path crossing point of the threat.
+      mask:          bool ``[K]``, cluster slots used.
+      label:         int32 ``[K]``, STATIC / NEW / DYNAMIC per cluster.
+      center:        float32 ``[K, 2]``, cluster centres Z_k (m).
+      velocity:      float32 ``[K, 2]``, estimated velocities (m/s; 0 unless DYNAMIC).
+      truth:         int32 ``[K]``, ground-truth id of each cluster's majority of points.
+      det:           bool ``[D]``, true obstacle k's main cluster is DYNAMIC.
+      det_speed:     float32 ``[D]``, that cluster's speed estimate (m/s).
+      det_heading:   float32 ``[D]``, its heading estimate (rad).
+      arc:           int32 ``[]``, the Morphin arc followed (-1 none).
+      done:          bool ``[]``, the episode has ended after this step.
+      outcome:       int32 ``[]``, the outcome after this step.
+      active:        bool ``[]``, the step ran (the episode was not over before it).
     """
 
     t: chex.Array
@@ -122,6 +162,23 @@ class StepRecord:
     done: chex.Array
     outcome: chex.Array
     active: chex.Array
+
+
+def check_resolution(params, resolution: float) -> None:
+    """Refuse a resolution at which the step's contact test could miss a contact (a concrete
+    check, made once on the host: the jitted step cannot raise). Raises ValueError."""
+    if not collision_patch_ok(params, resolution):
+        raise ValueError("Params.robot_radius: R + v_max*dt exceeds the contact test's reach "
+                         f"of 1.5 cells at resolution {resolution} m")
+
+
+def check_inputs(world, params) -> None:
+    """The host-side checks of a world against the parameters before it is stepped: the
+    resolution (`check_resolution`) and the number of obstacle slots. Raises ValueError."""
+    check_resolution(params, float(world.resolution))
+    if world.max_dynamic != params.max_dynamic:
+        raise ValueError(f"World.max_dynamic: world has {world.max_dynamic} obstacle slots but "
+                         f"Params.max_dynamic is {params.max_dynamic}")
 
 
 def init_state(world, params, key) -> State:
@@ -259,7 +316,17 @@ def move(world, pose, t, step_count, v, omega, codes, params, unsafe=None):
 
 
 def step(world, state: State, params) -> tuple[State, StepRecord]:
-    """One ATCM control step of one episode (pure; see the module docstring)."""
+    """One ATCM control step of one episode (pure; see the module docstring).
+
+    Args:
+      world: one unbatched `World` (the truth: scanned, collision-checked, scored; never
+        planned on).
+      state: the episode's `State` before the step.
+      params: `Params`.
+    Returns:
+      ``(state, record)``: the `State` after the step (unchanged once the episode is over)
+      and its `StepRecord`.
+    """
     i32 = jnp.int32
     origin, r = world.origin, world.resolution
     pose, t = state.pose, state.t
@@ -322,7 +389,7 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         motion_count=state.motion_count + jnp.sum(q.motion_mask.astype(i32)),
         last_action=action, last_scenario=pred.step_scenario.astype(i32))
     # a finished episode stays exactly as it ended (the ring buffer, the largest part of the
-    # state, was already left alone by history_push: selecting all of it costs ~3 % of a step)
+    # state, was already left alone by history_push: a select over all of it is not free)
     frozen = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b),
                                     new.replace(history=state.history), state)
     new = frozen.replace(history=history)
@@ -342,9 +409,16 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
 def rollout(world, params, key, num_steps: int = 400, record: bool = True):
     """Run one episode for `num_steps` control steps with `lax.scan`.
 
-    Returns ``(final State, trajectory)``: the trajectory is a `StepRecord` with a leading
-    ``[num_steps]`` axis, or None with ``record=False`` (large batches). Steps after the end
-    (success, collision, timeout) leave the state unchanged (``active`` is False).
+    Args:
+      world: one unbatched `World`.
+      params: `Params`.
+      key: a PRNG key ``[2]`` (scan noise and dropout).
+      num_steps: control steps.
+      record: return the trajectory.
+    Returns:
+      ``(final, traj)``: the final `State`, and a `StepRecord` with a leading ``[num_steps]``
+      axis (None with ``record=False``). Steps after the end (success, collision, timeout)
+      leave the state unchanged and are recorded with ``active`` False.
     """
     state = init_state(world, params, key)
 
@@ -358,15 +432,23 @@ def rollout(world, params, key, num_steps: int = 400, record: bool = True):
 
 @functools.partial(jax.jit, static_argnames=("num_steps", "record"))
 def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = False):
-    """`rollout` over a leading batch axis of worlds and keys ``[B, 2]``, in lockstep.
+    """`rollout` of B episodes in lockstep (jitted).
 
-    Returns the final `State` ``[B, ...]`` and, with ``record=True``, the trajectory
-    ``[B, num_steps, ...]`` (as ``vmap(rollout)`` would). The batch axis is inside the time
-    loop (a `lax.scan` of the vmapped step), not around it: vmapping a scan makes JAX trace
-    its body three more times to find which carries are batched (measured: 2.5 of the 3.3 s
-    it took to trace a 400-step rollout)."""
+    Args:
+      worlds: a `World` batch, every leaf with a leading ``[B]`` axis (`World.stack`).
+      params: `Params` (numeric fields traced; shape fields static).
+      keys: PRNG keys ``[B, 2]``, one per episode.
+      num_steps: control steps (static).
+      record: also return the trajectory (static; memory grows with B * num_steps).
+    Returns:
+      ``(final, traj)``: the final `State` with leading ``[B]``, and the `StepRecord`
+      trajectory ``[B, num_steps, ...]`` (as ``vmap(rollout)`` would give) or None.
+
+    The batch axis is inside the time loop (a `lax.scan` of the vmapped step), not around it:
+    vmapping a scan makes JAX trace its body several more times to find which carries are
+    batched."""
     # vmap of the jitted step: its jaxpr is traced once, unbatched, then batched as a whole
-    # (about 10 % less tracing than batching every nested jnp call as it is traced)
+    # (less tracing than batching every nested jnp call as it is traced)
     vstep = jax.vmap(jax.jit(step), in_axes=(0, 0, None))
     state = jax.vmap(init_state, in_axes=(0, None, 0))(worlds, params, keys)
 

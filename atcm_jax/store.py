@@ -23,9 +23,10 @@ import json
 import math
 import os
 import sqlite3
-import tempfile
 from pathlib import Path
 from typing import Iterable, Sequence
+
+from .atomic import atomic_path
 
 __all__ = ["Store", "merge", "EPISODE_COLUMNS", "IDENTITY", "FORMAT_VERSION", "APPLICATION_ID",
            "store_paths"]
@@ -400,38 +401,36 @@ def merge(out, inputs: Sequence) -> Path:
             if why:
                 raise ValueError(f"merge: {f} is not the same run as {uniq[0]} ({why})")
         n_eps = max(int(r["n_episodes"]) for r in runs)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=out.parent, prefix="." + out.name + ".", suffix=".tmp")
-        os.close(fd)
-        os.unlink(tmp)
-        try:
-            run = {k: base[k] for k in IDENTITY}
-            run.update(n_episodes=n_eps, batch=base.get("batch"), process_index=0,
-                       process_count=1, created=min(r.get("created") or "" for r in runs))
-            dst = Store.create(tmp, run)
+        run = {k: base[k] for k in IDENTITY}
+        run.update(n_episodes=n_eps, batch=base.get("batch"), process_index=0,
+                   process_count=1, created=min(r.get("created") or "" for r in runs))
+        # the temporary name must not exist yet (SQLite creates it); its journal files are
+        # removed with it whatever happens
+        with atomic_path(out, create=False) as tmp:
             try:
-                for f, s in zip(uniq, stores):
-                    chunk = []
-                    for rec in s.records():
-                        chunk.append(rec)
-                        if len(chunk) >= 4096:
-                            _merge_write(dst, chunk, f)
-                            chunk = []
-                    _merge_write(dst, chunk, f)
-                dst.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-                dst.conn.execute("PRAGMA journal_mode = DELETE")
+                dst = Store.create(tmp, run)
+                try:
+                    for f, s in zip(uniq, stores):
+                        chunk = []
+                        for rec in s.records():
+                            chunk.append(rec)
+                            if len(chunk) >= 4096:
+                                _merge_write(dst, chunk, f)
+                                chunk = []
+                        _merge_write(dst, chunk, f)
+                    dst.conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+                    dst.conn.execute("PRAGMA journal_mode = DELETE")
+                finally:
+                    dst.close()
+                for s in stores:                 # an input may be the output: close first
+                    s.close()
+                for side in ("-wal", "-shm"):    # a stale WAL must not replay into the new file
+                    if os.path.exists(str(out) + side):
+                        os.unlink(str(out) + side)
             finally:
-                dst.close()
-            for s in stores:                     # an input may be the output: close first
-                s.close()
-            for side in ("-wal", "-shm"):        # a stale WAL must not replay into the new file
-                if os.path.exists(str(out) + side):
-                    os.unlink(str(out) + side)
-            os.replace(tmp, out)
-        finally:
-            for side in ("", "-wal", "-shm", "-journal"):
-                if os.path.exists(tmp + side):
-                    os.unlink(tmp + side)
+                for side in ("-wal", "-shm", "-journal"):
+                    if os.path.exists(tmp + side):
+                        os.unlink(tmp + side)
     finally:
         for s in stores:
             s.close()

@@ -24,7 +24,7 @@ Strategies (``n=None``: one unbatched item; ``n=64``: a batch with a leading axi
 JAX functions behind them (usable directly, `vmap`-able): `free_pose`, `free_poses`.
 
 Use them with ``settings(deadline=None)`` (the first example compiles) and a moderate
-``max_examples``; see README.md, "Property tests for your own planners".
+``max_examples``; see docs/testing.md.
 """
 from __future__ import annotations
 

@@ -17,10 +17,10 @@ larger clearance, cells farther away than `reach` are not seen.
 STATIC / NEW points are marked, so a cell hit by one beam and crossed by another stays
 occupied. Details in its docstring.
 
-Speed notes (XLA's CPU backend, measured): atan2 costs ~20 ns an element and sin / cos ~5 ns,
-so they are replaced by a polynomial (`fast_atan2`) or by rotations of constant tables
-(`table_dot`); a float remainder (`jnp.mod`) and integer division do not vectorise; a
-scatter costs ~10 ns an index (hence clearing per cell, and one scatter of N points for the
+Speed notes (XLA's CPU backend): atan2 costs several times sin / cos, and both far more than
+a multiply-add, so they are replaced by a polynomial (`fast_atan2`) or by rotations of constant
+tables (`table_dot`); a float remainder (`jnp.mod`) and integer division do not vectorise; a
+scatter is paid per index (hence clearing per cell, and one scatter of N points for the
 marks).
 """
 from __future__ import annotations
@@ -136,7 +136,7 @@ def _cleared_square(pose, ranges, origin, r, params, clear_tol):
     ``(ic + dx, jc + dy)``.
 
     Rule (an approximation of "every cell a beam passes through", chosen for speed: a
-    scatter of every crossing of every beam costs ~100x more on the CPU). A cell is cleared
+    scatter of every crossing of every beam costs far more on the CPU). A cell is cleared
     when the beam aimed closest to its centre ``m`` (distance ``|m|``, angular offset
     ``delta`` from that beam) passes within half a cell of the centre,
     ``|m| |delta| < 1/2``, and its free length ``l`` (range less `clear_tol`, in cells)

@@ -1,14 +1,13 @@
-"""`World`: the true environment of one episode (SPEC §0, §1), and its file formats.
+"""`World`: the true environment of one episode (SPEC §0, §1), and the validation of it.
 
 The robot never reads a `World` to plan (SPEC §1): the simulator uses it to scan, to detect
 collisions and to score. A batch of worlds is the same pytree with a leading axis on every leaf
-(`World.stack`), so `jax.vmap` runs episodes in lockstep.
+(`World.stack`), so `jax.vmap` runs episodes in lockstep. File formats are `atcm_jax.mapio`'s;
+`World.load` / `World.save` hand off to it.
 """
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Sequence
 
@@ -16,6 +15,8 @@ import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from . import mapio
 
 __all__ = ["World", "DISC", "BOX"]
 
@@ -122,19 +123,8 @@ class World:
 
     def dynamic_list(self) -> list[dict]:
         """The used dynamic obstacles as `from_grid` dicts (unbatched worlds)."""
-        out = []
-        for k in range(self.max_dynamic):
-            if not bool(self.dyn_mask[k]):
-                continue
-            d = {"position": [float(v) for v in self.dyn_pos[k]],
-                 "velocity": [float(v) for v in self.dyn_vel[k]],
-                 "t_on": float(self.dyn_t_on[k]), "t_off": float(self.dyn_t_off[k])}
-            if int(self.dyn_kind[k]) == DISC:
-                d.update(shape="disc", radius=float(self.dyn_size[k, 0]))
-            else:
-                d.update(shape="box", size=[2 * float(v) for v in self.dyn_size[k]])
-            out.append(d)
-        return out
+        return _dynamic_list({k: np.asarray(getattr(self, k)) for k in _DYN_FIELDS},
+                             range(self.max_dynamic))
 
     @staticmethod
     def stack(worlds: Sequence["World"]) -> "World":
@@ -148,15 +138,53 @@ class World:
 
         A map YAML may carry ``start: [x, y, theta]`` and ``goal: [x, y]`` (and, an atcm-jax
         extension, ``dynamic:`` as a list of `from_grid` dicts); `start`/`goal` override them.
+        The file formats are `atcm_jax.mapio`'s; the validation is `from_grid`'s. Raises
+        ValueError starting with ``map file PATH``.
         """
-        from . import mapio
-        return mapio.load_world(path, start=start, goal=goal, max_dynamic=max_dynamic)
+        where = f"map file {path}"
+        fmt, data = mapio.read_world_file(path)
+        if fmt == "npz":
+            # shapes, dtypes and values first: a wrong shape used to escape as a TypeError,
+            # and an obstacle kind other than disc/box was silently taken as a box
+            d = check_arrays(data, where, places=tuple(
+                k for k, v in (("start", start), ("goal", goal)) if v is None))
+            kw = dict(occupancy=d["occupancy"], resolution=float(d["resolution"]),
+                      origin=d["origin"], start=d["start"] if start is None else start,
+                      goal=d["goal"] if goal is None else goal,
+                      dynamic=_dynamic_list(d, range(d["dyn_mask"].shape[0])),
+                      max_dynamic=int(d["dyn_mask"].shape[0]))
+        else:
+            occ, res, origin, meta = data
+            st = start if start is not None else meta.get("start")
+            gl = goal if goal is not None else meta.get("goal")
+            if st is None or gl is None:
+                missing = "start" if st is None else "goal"
+                raise ValueError(f"{where}: no {missing} (add '{missing}:' to the YAML or "
+                                 f"pass --{missing})")
+            dyn = meta.get("dynamic")
+            if dyn is not None and not isinstance(dyn, list):
+                raise ValueError(f"{where}: 'dynamic' must be a list of obstacles")
+            kw = dict(occupancy=occ, resolution=res, origin=origin, start=st, goal=gl,
+                      dynamic=dyn, max_dynamic=max_dynamic)
+        try:
+            return cls.from_grid(**kw)
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
 
     def save(self, path) -> None:
         """Write ``.npz`` (everything) or ``.yaml`` + ``.pgm`` (ROS map_server, trinary, with
         start, goal and dynamic obstacles as extra keys). Written atomically."""
-        from . import mapio
-        mapio.save_world(self, path)
+        if self.occupancy.ndim != 2:
+            raise ValueError("World.save: a single (unbatched) world is required")
+        suffix = Path(path).suffix.lower()
+        if suffix == ".npz":
+            mapio.write_npz(path, {k: np.asarray(getattr(self, k)) for k in mapio.NPZ_KEYS})
+        elif suffix in (".yaml", ".yml"):
+            mapio.write_ros_map(path, np.asarray(self.occupancy), float(self.resolution),
+                                np.asarray(self.origin), np.asarray(self.start),
+                                np.asarray(self.goal), self.dynamic_list())
+        else:
+            raise ValueError(f"World.save: unsupported type {suffix!r} (use .yaml or .npz)")
 
 
 # ---------------------------------------------------------------------- helpers ----------
@@ -324,22 +352,21 @@ def _xy(xy, i):
     return f"({p[0]:g}, {p[1]:g})"
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write `data` to `path` via a temporary file in the same folder and `os.replace`."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix="." + path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o666 & ~_umask())         # mkstemp makes 0600; give a normal file's mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+_DYN_FIELDS = ("dyn_mask", "dyn_kind", "dyn_size", "dyn_pos", "dyn_vel", "dyn_t_on", "dyn_t_off")
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _dynamic_list(d: dict, slots) -> list[dict]:
+    """The used obstacle slots of the `dyn_*` arrays `d` as `from_grid` dicts."""
+    out = []
+    for k in slots:
+        if not bool(d["dyn_mask"][k]):
+            continue
+        item = {"position": [float(v) for v in d["dyn_pos"][k]],
+                "velocity": [float(v) for v in d["dyn_vel"][k]],
+                "t_on": float(d["dyn_t_on"][k]), "t_off": float(d["dyn_t_off"][k])}
+        if int(d["dyn_kind"][k]) == DISC:
+            item.update(shape="disc", radius=float(d["dyn_size"][k][0]))
+        else:
+            item.update(shape="box", size=[2 * float(v) for v in d["dyn_size"][k]])
+        out.append(item)
+    return out

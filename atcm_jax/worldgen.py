@@ -54,7 +54,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .world import BOX, DISC, World, atomic_write_bytes, check_arrays
+from .atomic import write_bytes
+from .world import BOX, DISC, World, check_arrays
 
 __all__ = ["inflate", "grid_distance", "world_info", "random_world", "random_worlds",
            "episode_keys", "load_worlds", "save_worlds", "world_source_id", "WORLD_FIELDS",
@@ -457,7 +458,7 @@ def save_worlds(path, worlds: World) -> None:
     buf = io.BytesIO()
     np.savez_compressed(buf, format=np.asarray(_BATCH_FORMAT),
                         **{k: np.asarray(getattr(worlds, k)) for k in WORLD_FIELDS})
-    atomic_write_bytes(path, buf.getvalue())
+    write_bytes(path, buf.getvalue())
 
 
 def world_source_id(path) -> str:

@@ -2,11 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
-import platform
-import statistics
-import time
-from pathlib import Path
 
 
 def machine_info() -> dict:
@@ -21,8 +16,6 @@ def time_compiled(fn, *args, repeats: int = 7, min_time: float = 0.0) -> dict:
 
 
 def write_json(path, obj) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+    """`obj` as indented JSON, written atomically (`atcm_jax.atomic`)."""
+    from atcm_jax.atomic import write_text
+    write_text(path, json.dumps(obj, indent=2))

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_info, write_json        # noqa: E402
 
 from atcm_jax import Params                        # noqa: E402
-from atcm_jax.maps import _disc, _mixed_experiment  # noqa: E402
+from atcm_jax.maps import disc_obstacle, mixed_experiment  # noqa: E402
 from atcm_jax.scenario import run_episode          # noqa: E402
 from atcm_jax.world import World                   # noqa: E402
 
@@ -36,9 +36,9 @@ GRIDS = {"coarse": ([6.0, 7.0, 8.0, 9.0], [4.8, 5.1, 5.4, 5.7]),
 
 
 def one(t_on, y):
-    occ, start, goal, dyn = _mixed_experiment(P.grid_shape)
+    occ, start, goal, dyn = mixed_experiment(P.grid_shape)
     d = list(dyn)
-    d[3] = _disc((10.5, y), 0.805, 180.09, t_on=t_on, t_off=40.0)
+    d[3] = disc_obstacle((10.5, y), 0.805, 180.09, t_on=t_on, t_off=40.0)
     w = World.from_grid(occ, resolution=0.5, origin=(0.0, 0.0), start=start, goal=goal,
                         dynamic=d, max_dynamic=P.max_dynamic)
     _, _, s = run_episode(w, P, jax.random.PRNGKey(0))

@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_info, write_json        # noqa: E402
 
 from atcm_jax import Params                        # noqa: E402
-from atcm_jax.bench import _warm_states, bench_step_host_devices, bench_worlds  # noqa: E402
+from atcm_jax.bench import warm_states, bench_step_host_devices, bench_worlds  # noqa: E402
 
 _TRIAD = r"""
 import json, time, jax, jax.numpy as jnp, numpy as np
@@ -51,7 +51,7 @@ def triad(processes: int) -> list[float]:
 def step_cost(params, batch: int = 1024) -> dict:
     from atcm_jax.step import step
     worlds, keys = bench_worlds(params, batch)
-    st = _warm_states(worlds, keys, params)
+    st = warm_states(worlds, keys, params)
     c = jax.jit(jax.vmap(step, in_axes=(0, 0, None))).lower(worlds, st, params).compile()
     ca = c.cost_analysis()
     ca = ca[0] if isinstance(ca, (list, tuple)) else ca

@@ -43,6 +43,7 @@ from common import machine_info, write_json  # noqa: E402
 
 from atcm_jax import Params  # noqa: E402
 from atcm_jax import tune as T  # noqa: E402
+from atcm_jax import relaxed as R  # noqa: E402
 
 
 def log_uniform(rng, n, lo=0.1, hi=10.0):
@@ -89,7 +90,7 @@ class Evaluator:
             ww = jax.tree_util.tree_map(lambda x: jnp.tile(x, (per,) + (1,) * (x.ndim - 1)),
                                         self.worlds)
             kk = jnp.tile(self.keys, (per, 1))
-            r = T.batch_objectives(ww, kk, U, self.u_mean, jnp.float32(tau),
+            r = R.batch_objectives(ww, kk, U, self.u_mean, jnp.float32(tau),
                                    jnp.full(per * W, hard), self.params, num_steps=self.steps)
             r = {k: np.asarray(v).reshape((per, W) + np.shape(v)[1:])[:len(chunk)]
                  for k, v in r.items()}
@@ -116,8 +117,8 @@ def main(argv=None):
     ap.add_argument("--figure", default=str(ROOT / "figures/tune_curve.png"))
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
-    from atcm_jax.cli import _enable_compilation_cache
-    _enable_compilation_cache()            # the CLI's persistent XLA cache (ATCM_JAX_CACHE)
+    from atcm_jax.cli.common import enable_compilation_cache
+    enable_compilation_cache()            # the CLI's persistent XLA cache (ATCM_JAX_CACHE)
 
     params = Params(max_steps=args.steps)
     S, B = args.steps, args.batch
@@ -148,7 +149,7 @@ def main(argv=None):
     for tau in taus:
         r = ev(Wts, tau=tau, hard=False)
         mj, mh = mean_j(r["J"]), mean_j(hard["J"])
-        J, g, _ = T.episode_grads(u0, um, jnp.float32(tau), sub, keys[:B], params, num_steps=S)
+        J, g, _ = R.episode_grads(u0, um, jnp.float32(tau), sub, keys[:B], params, num_steps=S)
         g = np.asarray(g)[feas_b]
         se = g.std(0, ddof=1) / math.sqrt(len(g))
         study["taus"][str(tau)] = dict(
@@ -296,8 +297,8 @@ def report(res) -> str:
 
 
 def figure(res, path):
-    from atcm_jax.tune import _pyplot, save_figure
-    plt = _pyplot()
+    from atcm_jax.plot import pyplot, save_figure
+    plt = pyplot()
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4))
     B = res["args"]["batch"]
     for name, r in res["gradient"].items():

@@ -22,6 +22,7 @@ from common import machine_info, write_json  # noqa: E402
 
 from atcm_jax import Params  # noqa: E402
 from atcm_jax import tune as T  # noqa: E402
+from atcm_jax import relaxed as R  # noqa: E402
 
 
 def main(argv=None):
@@ -32,8 +33,8 @@ def main(argv=None):
     ap.add_argument("--taus", default="0.03,0.3,3")
     ap.add_argument("--out", default=str(ROOT / "benchmarks/results/tune_grad_finite.json"))
     args = ap.parse_args(argv)
-    from atcm_jax.cli import _enable_compilation_cache
-    _enable_compilation_cache()
+    from atcm_jax.cli.common import enable_compilation_cache
+    enable_compilation_cache()
     t0 = time.perf_counter()
     params, B = Params(), 16
     n = -(-args.worlds // B) * B
@@ -44,7 +45,7 @@ def main(argv=None):
         J, G = [], []
         for i in range(0, n, B):
             w = T.jax.tree_util.tree_map(lambda x: x[i:i + B], worlds)
-            j, g, _ = T.episode_grads(u, jnp.mean(u), tau, w, keys[i:i + B], params,
+            j, g, _ = R.episode_grads(u, jnp.mean(u), tau, w, keys[i:i + B], params,
                                       num_steps=args.steps, record=False)
             J.append(np.asarray(j))
             G.append(np.asarray(g))

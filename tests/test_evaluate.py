@@ -27,7 +27,8 @@ import pytest
 
 from atcm_jax import Params
 from atcm_jax import worldgen as wg
-from atcm_jax.evaluate import ProgressBar, evaluate, summarize, wilson, write_plots
+from atcm_jax.cli.common import ProgressBar
+from atcm_jax.evaluate import evaluate, summarize, wilson, write_plots
 from atcm_jax.store import Store, merge
 
 CACHE = os.environ.get("ATCM_JAX_CACHE") or os.path.join(
@@ -354,8 +355,8 @@ def test_plots_written(ref, work):
 def test_progress_bar():
     buf = io.StringIO()
     bar = ProgressBar(10, stream=buf)
-    bar.update(5, 10, 2.0)
-    bar.update(10, 10, 4.0)
+    bar(5, 10, 2.0)
+    bar(10, 10, 4.0)
     bar.close()
     text = buf.getvalue()
     assert "10/10 episodes" in text and "2.50 ep/s" in text and text.endswith("\n")

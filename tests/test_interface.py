@@ -26,15 +26,15 @@ def test_evaluate_gets_one_host_device_per_core(monkeypatch):
     """`atcm-jax evaluate` on a CPU asks XLA for one host device per core, and leaves a device
     count the user set, or a non-CPU platform, alone."""
     import os
-    from atcm_jax.cli import _host_devices_for_batch_work
+    from atcm_jax.cli.common import host_devices_for_batch_work
     cores = len(os.sched_getaffinity(0))
     monkeypatch.delenv("JAX_PLATFORMS", raising=False)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
-    _host_devices_for_batch_work()
+    host_devices_for_batch_work()
     want = f" --xla_force_host_platform_device_count={cores}" if cores > 1 else ""
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false" + want
     for flags, platforms in (("--xla_force_host_platform_device_count=3", "cpu"), ("", "cuda")):
         monkeypatch.setenv("XLA_FLAGS", flags)
         monkeypatch.setenv("JAX_PLATFORMS", platforms)
-        _host_devices_for_batch_work()
+        host_devices_for_batch_work()
         assert os.environ["XLA_FLAGS"] == flags

@@ -34,6 +34,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 from atcm_jax import Params  # noqa: E402
 from atcm_jax import tune as T  # noqa: E402
+from atcm_jax import relaxed as R  # noqa: E402
 from atcm_jax.cli import main  # noqa: E402
 from atcm_jax.step import rollout_batch  # noqa: E402
 
@@ -60,7 +61,7 @@ def _batch(worlds, i):
 def first(worlds):
     w, f, k = _batch(worlds, 0)
     hard = jnp.arange(B) >= B // 2           # rows 4..7 run the hard policy
-    J, g, out = T.episode_grads(U0, UM, 1.0, w, k, P, num_steps=S, hard=hard)
+    J, g, out = R.episode_grads(U0, UM, 1.0, w, k, P, num_steps=S, hard=hard)
     return w, k, hard, np.asarray(J), np.asarray(g), out
 
 
@@ -70,8 +71,8 @@ def test_gradient_matches_finite_differences_with_perception_held_fixed(first):
     E = jnp.concatenate([jnp.zeros((1, 4)), h * jnp.eye(4), -h * jnp.eye(4)])
 
     def rep(u, world, c0, pcs, uns, hd):
-        p = T.params_with(P, T._eps(u, UM), 1.0)
-        return T.replay_objective(world, p, c0, pcs, uns, hd)["J"]
+        p = R.params_with(P, R.eps_of(u, UM), 1.0)
+        return R.replay_objective(world, p, c0, pcs, uns, hd)["J"]
     V = jax.jit(jax.vmap(jax.vmap(rep, (0, None, None, None, None, None)),
                          (None, 0, 0, 0, 0, 0)))(U0 + E, w, out["ctrl0"], out["percepts"],
                                                  out["unsafe"], hard)
@@ -99,7 +100,7 @@ def test_gradients_finite_on_64_worlds(worlds):
     n_nonzero = 0
     for i in range(64 // B):
         w, f, k = _batch(worlds, i)
-        J, g, _ = T.episode_grads(U0, UM, 1.0, w, k, P, num_steps=S, hard=jnp.zeros(B, bool))
+        J, g, _ = R.episode_grads(U0, UM, 1.0, w, k, P, num_steps=S, hard=jnp.zeros(B, bool))
         assert np.all(np.isfinite(np.asarray(J))) and np.all(np.isfinite(np.asarray(g)))
         n_nonzero += int(np.sum(np.any(np.asarray(g) != 0, 1)))
     assert n_nonzero >= 8          # Morphin ran (the weights matter) in a fair share of them
@@ -107,11 +108,11 @@ def test_gradients_finite_on_64_worlds(worlds):
 
 def test_log_parameterisation_keeps_weights_positive():
     u = jnp.array([[-40.0, 3.0, 0.0, 60.0], [1e-3, -1e-3, 5.0, -5.0]])
-    e = np.asarray(T._eps(u, UM))
+    e = np.asarray(R.eps_of(u, UM))
     assert np.all(e > 0) and np.all(np.isfinite(e))
     # modulo a common scale: the geometric mean is the paper weights'
     np.testing.assert_allclose(np.exp(np.log(e).mean(1)), np.exp(float(UM)), rtol=1e-5)
-    np.testing.assert_allclose(np.asarray(T._eps(U0, UM)), T.PAPER_WEIGHTS, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(R.eps_of(U0, UM)), T.PAPER_WEIGHTS, rtol=1e-6)
     for bad in ((1, 1, 0, 1), (1, -1, 1, 1), (1, 1, 1), (1, 1, float("nan"), 1)):
         with pytest.raises(ValueError):
             T.log_weights(bad)
