@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from . import bench, evaluate, scenario, tune
+from . import bench, compare, evaluate, scenario, tune
 from .common import (UsageError, Parser, check_out_folder, enable_compilation_cache,
                      host_devices_for_batch_work)
 
@@ -22,7 +22,7 @@ def build_parser() -> Parser:
     p = Parser(prog="atcm-jax",
                description="JAX batch simulator of the ATCM obstacle-avoidance system")
     sub = p.add_subparsers(dest="command", parser_class=Parser)
-    for module in (scenario, evaluate, tune, bench):
+    for module in (scenario, evaluate, compare, tune, bench):
         module.add_parsers(sub)
     return p
 
