@@ -1,0 +1,451 @@
+"""DWA: the dynamic window approach as ROS's dwa_local_planner runs it, batched in JAX.
+
+Per control step, for one robot, on what it perceived (never the true world):
+
+1. **costmap** (costmap_2d): an obstacle layer marks the cell of every scan return and clears
+   the cells beams pass through (`window.update_perceived`, every return marked); the
+   inflation layer gives each cell the cost of its distance ``d`` to the nearest marked cell
+   (centre to centre): 254 on it, 253 within the inscribed radius R, ``252 exp(-k (d - R))``
+   up to `inflation_radius`, else 0. Outside the map is lethal.
+2. **global plan** (navfn-like, every `replan_steps` steps or when the plan runs into an
+   inscribed cell): a wavefront (Dijkstra, 8-connected, no corner cutting) from the goal over
+   the cells below the inscribed cost, unknown space counted free (`worldgen.grid_distance`);
+   the path descends it from the robot's cell (`path_cells` cells at most).
+3. **local plan**: velocity samples ``vx_samples x vth_samples`` in the dynamic window
+   ``[v - a dt, v + a dt]`` (acceleration limits, the robot's speed limits), each simulated
+   at constant velocity over `sim_time` (`sim_points` Euler steps, as ROS's trajectory
+   generator), scored as dwa_local_planner does::
+
+       cost = 0.5 r pdist * path_dist(end) + 0.5 r gdist * goal_dist(end)
+            + 0.5 r pdist * path_dist(front)           # alignment (off near the goal)
+            + 0.5 r gdist * goal_dist(front, goal')    # goal front
+            + occdist * max_k costmap(p_k)
+
+   ``path_dist``: cells from the point to the global path (the polyline through its cells);
+   ``goal_dist``: the wavefront's value (navfn's potential, read continuously); ``front``: the point
+   `forward_point_distance` ahead of the trajectory's end along its heading, ``goal'`` the
+   goal moved as far on along the robot-to-goal direction (dwa_planner.cpp's front global
+   plan); the alignment term is dropped within `forward_point_distance` of the goal. A trajectory that touches a cell of
+   cost >= 253 is illegal. The cheapest legal trajectory's velocity is the command.
+4. **oscillation suppression** (OscillationCostFunction): after turning in place one way, the
+   other way is illegal until the robot has moved `oscillation_reset_dist`.
+5. **recovery** (move_base's rotate recovery): no legal trajectory: turn in place toward the
+   global path.
+
+Deviations from ROS, for a fixed-shape batch: the path and goal distances of step 3 are
+Euclidean to the path's cells and the wavefront's values (ROS runs two more grid searches per
+step); the costmap is the map's grid (ROS's local costmap is a rolling window of its own).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..motion import segment_point_distance
+from ..prediction import STATIC
+from ..window import update_perceived
+from .base import Planner
+
+__all__ = ["DWAParams", "DWAState", "init", "plan", "point_costs", "inflation_costs",
+           "wavefront", "global_plan", "samples", "trajectories", "score", "PLANNER", "LETHAL",
+           "INSCRIBED"]
+
+LETHAL, INSCRIBED = 254.0, 253.0
+
+
+def _static(default, doc):
+    return dataclasses.field(default=default, metadata={"static": True, "doc": doc})
+
+
+def _num(default, doc):
+    return dataclasses.field(default=default, metadata={"static": False, "doc": doc})
+
+
+@dataclasses.dataclass(frozen=True)
+class DWAParams:
+    """dwa_local_planner's parameters with ROS's defaults, for this robot (its radius, speed
+    and yaw-rate limits and control period come from `Params`). Static fields change shapes."""
+
+    vx_samples: int = _static(3, "forward-velocity samples (ROS vx_samples 3)")
+    vth_samples: int = _static(20, "yaw-rate samples (ROS vth_samples 20)")
+    sim_points: int = _static(17, "points per simulated trajectory (0.05 m apart at 0.5 m/s "
+                              "over 1.7 s; ROS's sim_granularity 0.025 m suits its 0.05 m "
+                              "costmaps)")
+    path_cells: int = _static(128, "longest global path kept (cells)")
+    inflation_cells: int = _static(2, "cells around a point searched for obstacles: exact "
+                                   "while inflation_radius <= (inflation_cells - 0.5) * r")
+    replan_steps: int = _static(5, "global replanning period (steps; 1 s at dt 0.2)")
+    acc_lim_x: float = _num(2.5, "m/s^2 (ROS 2.5)")
+    acc_lim_theta: float = _num(3.2, "rad/s^2 (ROS 3.2)")
+    sim_time: float = _num(1.7, "s simulated per trajectory (ROS 1.7)")
+    path_distance_bias: float = _num(32.0, "weight of the distance to the global path (ROS 32)")
+    goal_distance_bias: float = _num(24.0, "weight of the distance to the goal (ROS 24)")
+    occdist_scale: float = _num(0.01, "weight of the costmap cost (ROS 0.01)")
+    forward_point_distance: float = _num(0.325, "m ahead of the trajectory end (ROS 0.325)")
+    oscillation_reset_dist: float = _num(0.05, "m to move before turning back (ROS 0.05)")
+    inflation_radius: float = _num(0.55, "m (costmap_2d 0.55)")
+    cost_scaling_factor: float = _num(10.0, "1/m, decay of the inflated cost (costmap_2d 10)")
+
+    def __post_init__(self):
+        for n in ("vx_samples", "vth_samples", "sim_points", "path_cells", "inflation_cells",
+                  "replan_steps"):
+            v = getattr(self, n)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"DWAParams.{n}: must be an integer >= 1 (got {v!r})")
+        for n in _NUMERIC:
+            v = getattr(self, n)
+            if isinstance(v, (int, float, np.number)) and not isinstance(v, bool):
+                if not (math.isfinite(v) and v >= 0):
+                    raise ValueError(f"DWAParams.{n}: must be finite and >= 0 (got {v!r})")
+            elif not isinstance(v, jax.Array):
+                raise ValueError(f"DWAParams.{n}: must be a number (got {v!r})")
+        if isinstance(self.sim_time, (int, float)) and self.sim_time <= 0:
+            raise ValueError(f"DWAParams.sim_time: must be > 0 (got {self.sim_time!r})")
+
+    def replace(self, **changes) -> "DWAParams":
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        if unknown:
+            raise ValueError(f"DWAParams: unknown field(s) {sorted(unknown)}")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DWAParams":
+        if not isinstance(d, dict):
+            raise ValueError("DWAParams: expected an object of DWAParams fields")
+        return cls().replace(**d)
+
+
+_STATIC = tuple(f.name for f in dataclasses.fields(DWAParams) if f.metadata["static"])
+_NUMERIC = tuple(f.name for f in dataclasses.fields(DWAParams) if not f.metadata["static"])
+
+
+def _unflatten(aux, leaves):
+    obj = object.__new__(DWAParams)
+    for n, v in zip(_STATIC, aux):
+        object.__setattr__(obj, n, v)
+    for n, v in zip(_NUMERIC, leaves):
+        object.__setattr__(obj, n, v)
+    return obj
+
+
+jax.tree_util.register_pytree_node(
+    DWAParams, lambda p: ([getattr(p, n) for n in _NUMERIC],
+                          tuple(getattr(p, n) for n in _STATIC)), _unflatten)
+
+
+@chex.dataclass(frozen=True)
+class DWAState:
+    """What DWA keeps between steps.
+
+    Attributes:
+      perceived: bool ``[H, W]``, the obstacle layer (marked returns, cleared beams).
+      nav:       float32 ``[H, W]``, the wavefront: cells to the goal (+inf unreachable).
+      path:      float32 ``[P, 2]``, the global path's cell centres (world), from the robot.
+      path_n:    int32 ``[]``, cells of it that are used.
+      since:     int32 ``[]``, steps since the last global plan.
+      osc_sign:  float32 ``[]``, the forbidden turning direction's opposite (0: none).
+      osc_xy:    float32 ``[2]``, where the oscillation flag was set.
+    """
+
+    perceived: chex.Array
+    nav: chex.Array
+    path: chex.Array
+    path_n: chex.Array
+    since: chex.Array
+    osc_sign: chex.Array
+    osc_xy: chex.Array
+
+
+# ------------------------------------------------------------------------------ costmap ----
+def _cost_of_distance(d, pp: DWAParams, params):
+    """costmap_2d's cost of a distance d (m) to the nearest obstacle (0 inside one)."""
+    R = params.robot_radius
+    return jnp.where(d <= 0, LETHAL, jnp.where(
+        d <= R, INSCRIBED, jnp.where(d <= pp.inflation_radius,
+                                     252.0 * jnp.exp(-pp.cost_scaling_factor * (d - R)), 0.0)))
+
+
+def point_costs(pts, perceived, origin, r, pp: DWAParams, params):
+    """Inflated cost (0..254) of points ``[..., 2]`` from their exact distance to the nearest
+    marked cell (a closed square; outside the map counts as marked) within `inflation_cells`
+    cells: costmap_2d's inflation as if its cells were infinitely fine, so that a coarse map
+    does not hide contacts (a cell-centre distance can be off by half a cell)."""
+    k = pp.inflation_cells
+    g = jnp.arange(-k, k + 1)
+    offs = jnp.stack(jnp.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)      # [M, 2]
+    cell = _cell(pts, origin, r)
+    nb = cell[..., None, :] + offs                                            # [..., M, 2]
+    occ = _lookup(perceived, nb, True)
+    centre = origin + nb.astype(jnp.float32) * r
+    gap = jnp.maximum(jnp.abs(pts[..., None, :] - centre) - 0.5 * r, 0.0)
+    d = jnp.sqrt(jnp.sum(gap * gap, -1))
+    d = jnp.min(jnp.where(occ, d, jnp.inf), -1)
+    return _cost_of_distance(d, pp, params)
+
+
+def inflation_costs(perceived, origin, r, pp: DWAParams, params):
+    """The inflation layer at the cell centres: float32 ``[H, W]`` (`point_costs`)."""
+    h, w = perceived.shape
+    yy, xx = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+    centres = origin + jnp.stack([xx, yy], -1).astype(jnp.float32) * r
+    return point_costs(centres, perceived, origin, r, pp, params)
+
+
+def _cell(xy, origin, r):
+    return jnp.floor((xy - origin) / r + 0.5).astype(jnp.int32)
+
+
+def _lookup(grid, cells, fill):
+    h, w = grid.shape
+    ix, iy = cells[..., 0], cells[..., 1]
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    return jnp.where(inside, grid[jnp.clip(iy, 0, h - 1), jnp.clip(ix, 0, w - 1)], fill)
+
+
+# ------------------------------------------------------------------------- global plan ----
+_NEIGHBOURS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
+#: navfn's traversal cost of a cell, per cell of length: COST_NEUTRAL 50 + COST_FACTOR 0.8 *
+#: the costmap's cost, over COST_NEUTRAL (so a free cell costs 1)
+NAV_COST_FACTOR = 0.8 / 50.0
+
+
+def wavefront(cost, goal_cell, max_iters: int | None = None):
+    """navfn's potential: the cost of the cheapest 8-connected path (no corner cutting) from
+    every cell to `goal_cell` (ix, iy) through the cells below the inscribed cost, a step into
+    a cell costing its length times ``1 + NAV_COST_FACTOR * cost``; +inf where cut off.
+    Bellman-Ford sweeps in a `lax.while_loop` until nothing changes (H*W sweeps at most)."""
+    free = cost < INSCRIBED
+    h, w = cost.shape
+    ix, iy = goal_cell[0], goal_cell[1]
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    yy = jnp.arange(h)[:, None]
+    xx = jnp.arange(w)[None, :]
+    d0 = jnp.where((yy == iy) & (xx == ix) & free & inside, 0.0, jnp.inf).astype(jnp.float32)
+    weight = 1.0 + NAV_COST_FACTOR * jnp.where(free, cost, 0.0)
+    pf = jnp.pad(free, 1, constant_values=False)
+    sh = lambda a, dy, dx: a[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]  # noqa: E731
+    # a diagonal step from the neighbour at (dy, dx) needs both cells beside it free
+    dmask = {(dy, dx): sh(pf, dy, 0) & sh(pf, 0, dx)
+             for dy, dx in ((1, 1), (1, -1), (-1, 1), (-1, -1))}
+    max_iters = h * w if max_iters is None else max_iters
+
+    def sweep(d):
+        p = jnp.pad(d, 1, constant_values=jnp.inf)
+        best = d
+        for dy, dx in _NEIGHBOURS:
+            step = weight * (math.sqrt(2.0) if dy and dx else 1.0)
+            cand = sh(p, dy, dx) + step
+            if dy and dx:
+                cand = jnp.where(dmask[(dy, dx)], cand, jnp.inf)
+            best = jnp.minimum(best, cand)
+        return jnp.where(free, best, jnp.inf)
+
+    def cond(c):
+        return c[1] & (c[2] < max_iters)
+
+    def body(c):
+        d = sweep(c[0])
+        return d, jnp.any(d != c[0]), c[2] + 1
+
+    return jax.lax.while_loop(cond, body, (d0, jnp.asarray(True), jnp.asarray(0)))[0]
+
+
+def global_plan(cost, xy, goal, origin, r, pp: DWAParams):
+    """The wavefront from the goal (`wavefront`) and the path that descends it from `xy`
+    (module docstring, step 2). Returns ``(nav [H, W], path [P, 2], path_n)``; without a path
+    (goal or robot cut off) the path is the goal alone."""
+    nav = wavefront(cost, _cell(goal, origin, r))
+    P = pp.path_cells
+    pad = jnp.pad(nav, 1, constant_values=jnp.inf)
+    offs = jnp.asarray(_NEIGHBOURS, jnp.int32)
+    free = jnp.pad(cost < INSCRIBED, 1, constant_values=False)
+
+    def descend(cur, _):
+        here = pad[cur[1] + 1, cur[0] + 1]
+        nb = cur[None, :] + offs                                      # [8, 2]
+        val = pad[nb[:, 1] + 1, nb[:, 0] + 1]
+        side = free[cur[1] + 1, nb[:, 0] + 1] & free[nb[:, 1] + 1, cur[0] + 1]
+        val = jnp.where((offs[:, 0] != 0) & (offs[:, 1] != 0) & ~side, jnp.inf, val)
+        j = jnp.argmin(val)                  # the potential already holds the step costs
+        better = val[j] < here
+        nxt = jnp.where(better, nb[j], cur)
+        return nxt, (nxt, better)
+
+    start = _cell(xy, origin, r)
+    ok = jnp.isfinite(_lookup(nav, start, jnp.inf))
+    _, (cells, moved) = jax.lax.scan(descend, start, None, length=P - 1)
+    cells = jnp.concatenate([start[None], cells])                     # [P, 2]
+    n = 1 + jnp.sum(moved.astype(jnp.int32))
+    path = origin + cells.astype(jnp.float32) * r
+    path = jnp.where(ok, path, jnp.broadcast_to(goal, path.shape))
+    n = jnp.where(ok, n, 1).astype(jnp.int32)
+    return nav, path, n
+
+
+# ------------------------------------------------------------------------- local plan -----
+def samples(velocity, pp: DWAParams, params):
+    """The velocity samples of the dynamic window: ``(vx [S], vth [S])``, S = vx_samples *
+    vth_samples; the yaw-rate samples include 0 where the window spans it."""
+    v, w = velocity[0], velocity[1]
+    dt = params.dt
+    vlo = jnp.maximum(0.0, v - pp.acc_lim_x * dt)
+    vhi = jnp.minimum(params.v_max, v + pp.acc_lim_x * dt)
+    wlo = jnp.maximum(-params.omega_max, w - pp.acc_lim_theta * dt)
+    whi = jnp.minimum(params.omega_max, w + pp.acc_lim_theta * dt)
+    fx = jnp.linspace(0.0, 1.0, pp.vx_samples) if pp.vx_samples > 1 else jnp.ones(1)
+    fw = jnp.linspace(0.0, 1.0, pp.vth_samples) if pp.vth_samples > 1 else jnp.full(1, 0.5)
+    vx = vlo + (vhi - vlo) * fx
+    vth = wlo + (whi - wlo) * fw
+    spans = (wlo < 0) & (whi > 0)
+    j = jnp.argmin(jnp.abs(vth))
+    vth = jnp.where(spans & (jnp.arange(vth.shape[0]) == j), 0.0, vth)
+    vx, vth = jnp.meshgrid(vx, vth, indexing="ij")
+    return vx.reshape(-1), vth.reshape(-1)
+
+
+def trajectories(pose, vx, vth, pp: DWAParams):
+    """Constant-velocity Euler rollouts (ROS's trajectory generator): points ``[S, K, 2]``
+    after each of the K = sim_points steps, and the final headings ``[S]``."""
+    K = pp.sim_points
+    h = pp.sim_time / K
+    k = jnp.arange(K, dtype=jnp.float32)
+    th = pose[2] + vth[:, None] * h * k[None, :]                   # heading before step k
+    dx = jnp.cumsum(vx[:, None] * jnp.cos(th) * h, -1)
+    dy = jnp.cumsum(vx[:, None] * jnp.sin(th) * h, -1)
+    pts = jnp.stack([pose[0] + dx, pose[1] + dy], -1)
+    return pts, pose[2] + vth * h * K
+
+
+def score(pose, vx, vth, perceived, nav, path, path_n, goal, osc_sign, origin, r,
+          pp: DWAParams, params):
+    """Costs of the trajectories ``[S]`` (+inf: illegal) by the module docstring's step 3
+    and the oscillation rule (step 4)."""
+    pts, th_end = trajectories(pose, vx, vth, pp)
+    occ = jnp.max(point_costs(pts, perceived, origin, r, pp, params), -1)     # [S]
+    legal = occ < INSCRIBED
+    end = pts[:, -1]
+    front = end + pp.forward_point_distance * jnp.stack([jnp.cos(th_end), jnp.sin(th_end)], -1)
+
+    # the path as a polyline through its cells' centres (a lone cell: that point)
+    a, b = path[:-1], path[1:]
+    seg_used = (jnp.arange(1, path.shape[0]) < path_n) | (jnp.arange(1, path.shape[0]) == 1)
+
+    def path_dist(p):                                               # cells to the path
+        d = segment_point_distance(a[None], b[None], p[:, None, :]) / r
+        return jnp.min(jnp.where(seg_used[None, :], d, jnp.inf), -1)
+
+    g3 = jnp.arange(-1, 2)
+    offs3 = jnp.stack(jnp.meshgrid(g3, g3, indexing="xy"), -1).reshape(-1, 2)     # [9, 2]
+
+    def goal_dist(p):
+        # the wavefront read continuously: through the cheapest of the 9 cells around p
+        # (its potential plus the straight distance to its centre), and straight to the goal
+        # from next to the goal's cell (a cell-wise constant would not tell the points of one
+        # cell apart, and a robot inside the goal's cell would see no gain in moving)
+        c = _cell(p, origin, r)[..., None, :] + offs3                           # [..., 9, 2]
+        centre = origin + c.astype(jnp.float32) * r
+        via = _lookup(nav, c, jnp.inf) + jnp.sqrt(
+            jnp.sum((p[..., None, :] - centre) ** 2, -1)) / r
+        g = jnp.min(via, -1)
+        straight = jnp.sqrt(jnp.sum((p - goal) ** 2, -1)) / r
+        beside = jnp.max(jnp.abs(_cell(p, origin, r) - _cell(goal, origin, r)), -1) <= 1
+        g = jnp.where(beside, jnp.minimum(g, straight), g)
+        # off the wavefront (unreachable or outside the map): the straight distance
+        return jnp.where(jnp.isfinite(g), g, straight)
+
+    near_goal = jnp.sum((pose[:2] - goal) ** 2) <= pp.forward_point_distance ** 2
+    # the nose is drawn to the goal moved forward_point_distance on along the robot -> goal
+    # direction (so that it is drawn to where it will be, not held short of the goal)
+    to_goal = goal - pose[:2]
+    ang = jnp.arctan2(to_goal[1], to_goal[0])
+    goal_front = goal + pp.forward_point_distance * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+    def front_dist(p):
+        # beside the goal straight to the moved goal; farther off, the wavefront (the moved
+        # goal lies forward_point_distance beyond the goal on the way in)
+        beside = jnp.max(jnp.abs(_cell(p, origin, r) - _cell(goal, origin, r)), -1) <= 1
+        return jnp.where(beside, jnp.sqrt(jnp.sum((p - goal_front) ** 2, -1)) / r,
+                         goal_dist(p) + pp.forward_point_distance / r)
+
+    half = 0.5 * r
+    total = (half * pp.path_distance_bias * path_dist(end)
+             + half * pp.goal_distance_bias * goal_dist(end)
+             + jnp.where(near_goal, 0.0, half * pp.path_distance_bias * path_dist(front))
+             + half * pp.goal_distance_bias * front_dist(front)
+             + pp.occdist_scale * occ)
+    # oscillation: turning against the flagged direction is illegal
+    legal = legal & ~((osc_sign != 0) & (jnp.sign(vth) == -osc_sign))
+    return jnp.where(legal, total, jnp.inf)
+
+
+# ------------------------------------------------------------------------------ planner ----
+def init(obs, pp: DWAParams, params, grid_shape) -> DWAState:
+    """Nothing perceived, no plan yet (the first step plans)."""
+    P = pp.path_cells
+    return DWAState(perceived=jnp.zeros(grid_shape, bool),
+                    nav=jnp.full(grid_shape, jnp.inf, jnp.float32),
+                    path=jnp.broadcast_to(jnp.asarray(obs.goal, jnp.float32), (P, 2)),
+                    path_n=jnp.ones((), jnp.int32),
+                    since=jnp.asarray(pp.replan_steps, jnp.int32),
+                    osc_sign=jnp.zeros((), jnp.float32), osc_xy=jnp.zeros(2, jnp.float32))
+
+
+def plan(obs, st: DWAState, pp: DWAParams, params):
+    """One DWA step (module docstring): ``(v, omega, state, record)``."""
+    origin, r, pose, goal = obs.origin, obs.resolution, obs.pose, obs.goal
+    labels = jnp.where(jnp.isfinite(obs.ranges), STATIC, -1)
+    perceived = update_perceived(st.perceived, pose, obs.ranges, labels, origin, r, params)
+    cost = inflation_costs(perceived, origin, r, pp, params)
+
+    # global plan: at its period, or when the kept path now runs through an inscribed cell
+    used = jnp.arange(st.path.shape[0]) < st.path_n
+    blocked_path = jnp.any(used & (_lookup(cost, _cell(st.path, origin, r), LETHAL)
+                                   >= INSCRIBED))
+    replan = (st.since + 1 >= pp.replan_steps) | blocked_path
+    nav, path, path_n = jax.lax.cond(
+        replan, lambda: global_plan(cost, pose[:2], goal, origin, r, pp),
+        lambda: (st.nav, st.path, st.path_n))
+
+    # oscillation flag: reset once the robot has moved away from where it was set
+    moved = jnp.sum((pose[:2] - st.osc_xy) ** 2) > pp.oscillation_reset_dist ** 2
+    osc = jnp.where(moved, 0.0, st.osc_sign)
+
+    vx, vth = samples(obs.velocity, pp, params)
+    total = score(pose, vx, vth, perceived, nav, path, path_n, goal, osc, origin, r, pp,
+                  params)
+    best = jnp.argmin(total)
+    any_legal = jnp.isfinite(total[best])
+    # recovery: turn in place toward the path's next cell (or the goal)
+    nxt = path[jnp.minimum(1, path_n - 1)]
+    aim = jnp.where(jnp.sum((nxt - pose[:2]) ** 2) > 1e-12, nxt, goal) - pose[:2]
+    err = jnp.arctan2(aim[1], aim[0]) - pose[2]
+    err = jnp.arctan2(jnp.sin(err), jnp.cos(err))
+    rec_w = jnp.where(err >= 0, params.omega_max, -params.omega_max)
+    v = jnp.where(any_legal, vx[best], 0.0)
+    w = jnp.where(any_legal, vth[best], rec_w)
+    # a turn in place sets the flag against turning back
+    turning = (v <= 1e-6) & (jnp.abs(w) > 1e-6)
+    new_osc = jnp.where(turning & (osc == 0), jnp.sign(w), osc)
+    osc_xy = jnp.where(turning & (osc == 0), pose[:2], st.osc_xy)
+    nst = DWAState(perceived=perceived, nav=nav, path=path, path_n=path_n,
+                   since=jnp.where(replan, 0, st.since + 1).astype(jnp.int32),
+                   osc_sign=new_osc.astype(jnp.float32), osc_xy=osc_xy)
+    action = jnp.where(~any_legal, 3, jnp.where(v > 0, 0, 1)).astype(jnp.int32)
+    record = {"action": action, "n_legal": jnp.sum(jnp.isfinite(total)).astype(jnp.int32),
+              "replanned": replan}
+    return v, w, nst, record
+
+
+def _init(obs, pp, params, grid_shape):
+    return init(obs, DWAParams() if pp is None else pp, params, grid_shape)
+
+
+#: the DWA `Planner` (``--planner dwa``)
+PLANNER = Planner(name="dwa", init=_init, plan=plan, params=DWAParams())
