@@ -1,0 +1,213 @@
+"""Plain NumPy transcription of the DWA planner (`atcm_jax.planners.dwa`), loop by loop, in
+float64: the costmap's inflation, navfn's potential by Dijkstra (a priority queue, not sweeps),
+the path, the velocity samples, the trajectories and their scores. The oracle of its tests."""
+from __future__ import annotations
+
+import heapq
+import math
+
+import numpy as np
+
+__all__ = ["cost_of_distance_ref", "point_cost_ref", "inflation_costs_ref", "wavefront_ref",
+           "path_ref", "samples_ref", "trajectory_ref", "score_ref"]
+
+LETHAL, INSCRIBED = 254.0, 253.0
+NAV_COST_FACTOR = 0.8 / 50.0
+
+
+def _cell(x, y, origin, r):
+    return int(math.floor((x - origin[0]) / r + 0.5)), int(math.floor((y - origin[1]) / r + 0.5))
+
+
+def cost_of_distance_ref(d, pp, params):
+    R = float(params.robot_radius)
+    if d <= 0:
+        return LETHAL
+    if d <= R:
+        return INSCRIBED
+    if d <= float(pp.inflation_radius):
+        return 252.0 * math.exp(-float(pp.cost_scaling_factor) * (d - R))
+    return 0.0
+
+
+def point_cost_ref(x, y, perceived, origin, r, pp, params):
+    """Cost of one point: its exact distance to the nearest marked cell (a closed square;
+    outside the map is marked) among the cells within `inflation_cells` of its own."""
+    grid = np.asarray(perceived, bool)
+    h, w = grid.shape
+    ix, iy = _cell(x, y, origin, r)
+    k = int(pp.inflation_cells)
+    best = math.inf
+    for jy in range(iy - k, iy + k + 1):
+        for jx in range(ix - k, ix + k + 1):
+            marked = not (0 <= jx < w and 0 <= jy < h) or grid[jy, jx]
+            if not marked:
+                continue
+            cx, cy = origin[0] + jx * r, origin[1] + jy * r
+            ex = max(abs(x - cx) - r / 2, 0.0)
+            ey = max(abs(y - cy) - r / 2, 0.0)
+            best = min(best, math.hypot(ex, ey))
+    return cost_of_distance_ref(best, pp, params)
+
+
+def inflation_costs_ref(perceived, origin, r, pp, params):
+    grid = np.asarray(perceived, bool)
+    h, w = grid.shape
+    out = np.zeros((h, w))
+    for iy in range(h):
+        for ix in range(w):
+            out[iy, ix] = point_cost_ref(origin[0] + ix * r, origin[1] + iy * r, grid, origin,
+                                         r, pp, params)
+    return out
+
+
+def wavefront_ref(cost, goal_cell):
+    """Dijkstra from the goal cell over the cells below the inscribed cost; entering a cell
+    costs the step's length times 1 + NAV_COST_FACTOR * its cost; diagonal steps need both
+    cells beside them free."""
+    cost = np.asarray(cost, float)
+    h, w = cost.shape
+    free = cost < INSCRIBED
+    d = np.full((h, w), math.inf)
+    gx, gy = int(goal_cell[0]), int(goal_cell[1])
+    if not (0 <= gx < w and 0 <= gy < h) or not free[gy, gx]:
+        return d
+    d[gy, gx] = 0.0
+    pq = [(0.0, gx, gy)]
+    while pq:
+        dist, x, y = heapq.heappop(pq)
+        if dist > d[y, x]:
+            continue
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dx == 0 and dy == 0:
+                    continue
+                nx, ny = x + dx, y + dy
+                if not (0 <= nx < w and 0 <= ny < h) or not free[ny, nx]:
+                    continue
+                if dx and dy and not (free[y, nx] and free[ny, x]):
+                    continue
+                # a step between c and its neighbour n costs n's weight (the cell farther
+                # from the goal) times the step's length
+                nd = dist + (1.0 + NAV_COST_FACTOR * cost[ny, nx]) * math.hypot(dx, dy)
+                if nd < d[ny, nx]:
+                    d[ny, nx] = nd
+                    heapq.heappush(pq, (nd, nx, ny))
+    return d
+
+
+def path_ref(nav, cost, start_cell, n_cells):
+    """Steepest descent of `nav` from `start_cell`: the list of `n_cells` cells (repeating the
+    last where no neighbour is lower); a diagonal step needs both cells beside it below the
+    inscribed cost."""
+    nav = np.asarray(nav, float)
+    h, w = nav.shape
+    free = np.asarray(cost) < INSCRIBED
+    x, y = int(start_cell[0]), int(start_cell[1])
+    cells = [(x, y)]
+    for _ in range(n_cells - 1):
+        here = nav[y, x] if (0 <= x < w and 0 <= y < h) else math.inf
+        best, bx, by = math.inf, x, y
+        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1)):
+            nx, ny = x + dx, y + dy
+            if not (0 <= nx < w and 0 <= ny < h):
+                continue
+            if dx and dy and not (0 <= y < h and 0 <= x < w and free[y, nx] and free[ny, x]):
+                continue
+            if nav[ny, nx] < best:
+                best, bx, by = nav[ny, nx], nx, ny
+        if best < here:
+            x, y = bx, by
+        cells.append((x, y))
+    return cells
+
+
+def samples_ref(v, w, pp, params):
+    dt = float(params.dt)
+    vlo = max(0.0, v - float(pp.acc_lim_x) * dt)
+    vhi = min(float(params.v_max), v + float(pp.acc_lim_x) * dt)
+    wlo = max(-float(params.omega_max), w - float(pp.acc_lim_theta) * dt)
+    whi = min(float(params.omega_max), w + float(pp.acc_lim_theta) * dt)
+    nx, nw = int(pp.vx_samples), int(pp.vth_samples)
+    vxs = [vlo + (vhi - vlo) * i / (nx - 1) for i in range(nx)] if nx > 1 else [vhi]
+    ws = [wlo + (whi - wlo) * i / (nw - 1) for i in range(nw)] if nw > 1 else \
+        [(wlo + whi) / 2]
+    if wlo < 0 < whi:
+        j = min(range(nw), key=lambda i: abs(ws[i]))
+        ws[j] = 0.0
+    return [(a, b) for a in vxs for b in ws]
+
+
+def trajectory_ref(pose, vx, vth, pp):
+    """Euler steps at constant velocity: the K points after each step, the final heading."""
+    x, y, th = (float(v) for v in pose)
+    K = int(pp.sim_points)
+    h = float(pp.sim_time) / K
+    pts = []
+    for _ in range(K):
+        x += vx * math.cos(th) * h
+        y += vx * math.sin(th) * h
+        th += vth * h
+        pts.append((x, y))
+    return pts, th
+
+
+def _seg_dist(p, a, b):
+    ax, ay = a
+    bx, by = b
+    px, py = p
+    L2 = (bx - ax) ** 2 + (by - ay) ** 2
+    s = 0.0 if L2 == 0 else min(max(((px - ax) * (bx - ax) + (py - ay) * (by - ay)) / L2, 0), 1)
+    return math.hypot(ax + s * (bx - ax) - px, ay + s * (by - ay) - py)
+
+
+def score_ref(pose, vx, vth, perceived, nav, path, goal, osc_sign, origin, r, pp, params):
+    """The cost of one trajectory (+inf: illegal); `path`: the used path points (world)."""
+    nav = np.asarray(nav, float)
+    h, w = nav.shape
+    pts, th_end = trajectory_ref(pose, vx, vth, pp)
+    occ = max(point_cost_ref(px, py, perceived, origin, r, pp, params) for px, py in pts)
+    if occ >= INSCRIBED:
+        return math.inf
+    if osc_sign != 0 and np.sign(vth) == -osc_sign:
+        return math.inf
+    fpd = float(pp.forward_point_distance)
+    end = pts[-1]
+    front = (end[0] + fpd * math.cos(th_end), end[1] + fpd * math.sin(th_end))
+    segs = list(zip(path[:-1], path[1:])) if len(path) > 1 else [(path[0], path[0])]
+
+    def path_dist(p):
+        return min(_seg_dist(p, a, b) for a, b in segs) / r
+
+    gx, gy = _cell(goal[0], goal[1], origin, r)
+
+    def goal_dist(p):
+        cx, cy = _cell(p[0], p[1], origin, r)
+        g = math.inf
+        for jy in range(cy - 1, cy + 2):
+            for jx in range(cx - 1, cx + 2):
+                if 0 <= jx < w and 0 <= jy < h and math.isfinite(nav[jy, jx]):
+                    g = min(g, nav[jy, jx] + math.hypot(p[0] - origin[0] - jx * r,
+                                                        p[1] - origin[1] - jy * r) / r)
+        straight = math.hypot(p[0] - goal[0], p[1] - goal[1]) / r
+        if max(abs(cx - gx), abs(cy - gy)) <= 1:
+            g = min(g, straight)
+        return g if math.isfinite(g) else straight
+
+    ang = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
+    gf = (goal[0] + fpd * math.cos(ang), goal[1] + fpd * math.sin(ang))
+
+    def front_dist(p):
+        cx, cy = _cell(p[0], p[1], origin, r)
+        if max(abs(cx - gx), abs(cy - gy)) <= 1:
+            return math.hypot(p[0] - gf[0], p[1] - gf[1]) / r
+        return goal_dist(p) + fpd / r
+
+    near = (pose[0] - goal[0]) ** 2 + (pose[1] - goal[1]) ** 2 <= fpd ** 2
+    half = 0.5 * r
+    total = (half * float(pp.path_distance_bias) * path_dist(end)
+             + half * float(pp.goal_distance_bias) * goal_dist(end)
+             + (0.0 if near else half * float(pp.path_distance_bias) * path_dist(front))
+             + half * float(pp.goal_distance_bias) * front_dist(front)
+             + float(pp.occdist_scale) * occ)
+    return total
