@@ -234,7 +234,8 @@ def decide(sigma_max, delta, xi, assoc, mask, params, evidence=None):
         xi_leaf = jnp.where(evidence, xi_leaf, NEW)
     label = jnp.where(sigma_max > params.theta_s2, STATIC,
                       jnp.where(sigma_max < params.theta_s1, NEW,
-                                jnp.where(delta < params.theta_delta, STATIC, xi_leaf)))
+                                jnp.where(delta < params.theta_delta / params.ref_cell,
+                                          STATIC, xi_leaf)))
     label = jnp.where(assoc < 0, NEW, label)
     return jnp.where(mask, label, NONE).astype(jnp.int32)
 

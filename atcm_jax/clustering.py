@@ -22,6 +22,11 @@ hit (what a grid map must mark), and float32 / float64 computations agree.
 The coincidence (Eqs. 8–9) does not compare point pairs (``N x N``). The comparison scan is kept
 as a bit raster of its point cells over the window around the robot's cell at its time (``R``
 rows of ``R`` bits, ``R = 2 (rw + 1) + 1``; every point cell of a scan lies in that square).
+
+Grid: the cells here (point cells, S_k, templates, the raster) are those of the grid passed as
+`resolution`; the step passes the reference grid ``params.ref_cell`` (the paper's 0.5 m grid,
+origin at the map's origin), so that Eqs. 7-11 and their thresholds mean the same at any map
+resolution, and ``rw`` above is ``params.ref_rw``, the window radius in reference cells.
 A current point's ``tau`` is the best template overlap ``(3 - |dx|)(3 - |dy|)`` over the
 occupied raster cells at offsets ``|dx|, |dy| <= 2`` that also lie in its cluster's area
 ``S_k`` (offsets farther apart overlap nowhere): the 5 x 5 neighbourhood of every window cell
@@ -44,9 +49,10 @@ CELL_NUDGE = 1e-2
 
 
 def raster_size(params) -> int:
-    """R = 2 (rw + 1) + 1: side of the square of cells around the robot's cell that holds every
-    point cell of a scan (|ix - ix_R| <= rw + 1 for rho < rw r)."""
-    return 2 * (params.rw + 1) + 1
+    """R = 2 (rw + 1) + 1, rw = ``params.ref_rw`` (window radius in reference cells): side of
+    the square of cells around the robot's cell that holds every point cell of a scan
+    (|ix - ix_R| <= rw + 1 for rho < window_radius <= rw r)."""
+    return 2 * (params.ref_rw + 1) + 1
 
 
 def uses_bit_raster(params) -> bool:
@@ -60,7 +66,7 @@ class Clusters:
     """The clusters of one scan (SPEC §3, Eq. 4/5 without xi and V, which need a comparison).
 
     Per beam (N):
-      valid:        bool ``[N]``, finite ``rho < rw r`` (SPEC §3).
+      valid:        bool ``[N]``, finite ``rho < window_radius`` (SPEC §3).
       beam_cluster: int32 ``[N]``, slot 0..K-1 of the beam's cluster; -1 invalid, dropped
                     (``< min_points``) or overflowed beams.
       points:       float32 ``[N, 2]``, world position of each point (Eq. 1; 0 if invalid).
@@ -165,10 +171,11 @@ def cluster_scan(ranges, pose, origin, resolution, params) -> Clusters:
     """Cluster one scan (SPEC §3).
 
     ranges: float ``[N]`` (+inf / NaN allowed); pose: ``[3]`` robot pose when scanned;
-    origin: ``[2]`` world position of cell (0, 0)'s centre; resolution: r (m per cell).
+    origin: ``[2]`` world position of cell (0, 0)'s centre; resolution: m per cell of the grid
+    the cells are counted on, the reference grid ``params.ref_cell`` (module doc).
     """
     N, K = params.n_beams, params.max_clusters
-    M = params.rw + 1
+    M = params.ref_rw + 1
     R = raster_size(params)
     pose = jnp.asarray(pose, jnp.float32)
     origin = jnp.asarray(origin, jnp.float32)
@@ -176,7 +183,7 @@ def cluster_scan(ranges, pose, origin, resolution, params) -> Clusters:
     rho_in = jnp.asarray(ranges, jnp.float32)
     alpha = beam_angles(params)
 
-    valid = jnp.isfinite(rho_in) & (rho_in < params.rw * r)           # SPEC §3: inside window
+    valid = jnp.isfinite(rho_in) & (rho_in < params.window_radius)   # SPEC §3: inside window
     rho = jnp.where(valid, rho_in, 0.0)                                # keep NaN out of sums
 
     # -- runs: break flags -> prefix scans -> slots -------------------------------------
@@ -324,7 +331,7 @@ def coincidence_tau(current: Clusters, comparison, params):
     int32 ``[N]``. `comparison`: the `Clusters` (or `Snapshot`) of the comparison scan, on the
     same grid (origin, resolution)."""
     K = params.max_clusters
-    M = params.rw + 1
+    M = params.ref_rw + 1
     cid = current.beam_cluster
     frame = current.anchor - M
     rel = current.point_cell - frame[None, :]
@@ -352,10 +359,11 @@ def coincidence(current: Clusters, comparison, params):
 
 
 def in_view(points, pose, resolution, params):
-    """bool ``[...]``: `points` ``[..., 2]`` lie within ``rw r`` of `pose` and inside the
-    field of view (the beams' angular span about its heading). Occlusion is not modelled."""
+    """bool ``[...]``: `points` ``[..., 2]`` lie within ``window_radius`` of `pose` and inside
+    the field of view (the beams' angular span about its heading). Occlusion is not modelled.
+    (`resolution` is unused, kept for the signature.)"""
     d0, d1 = points[..., 0] - pose[0], points[..., 1] - pose[1]
-    near = d0 * d0 + d1 * d1 < (params.rw * resolution) ** 2       # no minor-axis sum
+    near = d0 * d0 + d1 * d1 < params.window_radius ** 2           # no minor-axis sum
     a0 = pose[2] + jnp.deg2rad(params.fov_start_deg)
     width = jnp.deg2rad(params.beam_step_deg * (params.n_beams - 1))
     a1 = a0 + width

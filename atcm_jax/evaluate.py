@@ -72,15 +72,14 @@ class _Source:
     def __init__(self, worlds, params, world_kwargs):
         from .scenario import check_inputs
         self.data = None
+        self.params = params        # the run's parameters, bound to the worlds' resolution
         if isinstance(worlds, str) and worlds == "random":
             self.kind = "random"
             self.kwargs = worldgen.check_kwargs(params, **world_kwargs)
             self.id = "random"
             self.n = None
-            from .motion import collision_patch_ok
-            if not collision_patch_ok(params, float(params.resolution)):
-                raise ValueError("Params.robot_radius: R + v_max*dt exceeds the contact test's "
-                                 f"reach of 1.5 cells at resolution {params.resolution} m")
+            from .scenario import check_params_at
+            check_params_at(params, float(params.resolution))
             return
         if world_kwargs:
             raise ValueError(f"evaluate: generator options {sorted(world_kwargs)} apply only "
@@ -104,10 +103,14 @@ class _Source:
         if D != params.max_dynamic:
             raise ValueError(f"World.max_dynamic: the worlds have {D} obstacle slots but "
                              f"Params.max_dynamic is {params.max_dynamic}")
-        for res in np.unique(np.asarray(batch.resolution)):
-            one = jax.tree_util.tree_map(lambda x: x[0], batch).replace(
-                resolution=jnp.asarray(res))
-            check_inputs(one, params)
+        res_all = np.unique(np.asarray(batch.resolution))
+        if res_all.size != 1:
+            raise ValueError("World.resolution: the worlds mix resolutions "
+                             f"{sorted(float(v) for v in res_all)}; evaluate one resolution "
+                             "at a time")
+        self.params = params.for_resolution(float(res_all[0]))
+        one = jax.tree_util.tree_map(lambda x: x[0], batch)
+        check_inputs(one, self.params)
         self.data = jax.tree_util.tree_map(jnp.asarray, batch)
 
     def episode(self, params, seed, idx, data):
@@ -272,7 +275,7 @@ class _Engine:
 
     # ------------------------------------------------------------------ batch -------------
     def run_batch(self, params, seed, indices, num_steps, emit):
-        from .step import rollout_batch
+        from .step import _rollout_batch as rollout_batch
         B = self.B
         indices = np.asarray(indices, np.int64)
         lim = jnp.asarray(num_steps, jnp.int32)
@@ -437,9 +440,10 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
         raise ValueError(f"worlds {worlds}: does not exist")
 
     source = _Source(worlds, params, world_kwargs)
+    user_params, params = params, source.params
     devs = _devices(devices)
     B = -(-batch // len(devs)) * len(devs)
-    run = dict(params=params.to_dict(), world_source=source.id,
+    run = dict(params=user_params.to_dict(), world_source=source.id,
                world_kwargs=json.loads(json.dumps(source.kwargs)), seed=seed,
                num_steps=num_steps, version=__version__, n_episodes=n_episodes, batch=B,
                process_index=pi, process_count=pc)

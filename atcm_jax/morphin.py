@@ -2,27 +2,30 @@
 
 Arcs. The centre line runs from the robot to the centre of the threatening obstacle, unit
 direction ``e0`` at angle ``phi0`` (the robot's heading if the two coincide). Arc ``j = -m..m``
-has curvature ``kappa_j = kappa_max j / m``, ``kappa_max = kappa_max_factor / (rw r)``, starts at
+has curvature ``kappa_j = kappa_max j / m``, ``kappa_max = kappa_max_factor / rho``, starts at
 the robot tangent to the centre line, and its point at arc length ``s`` is (closed form,
 ``sinc`` so that ``kappa = 0`` is the straight line)::
 
     p(s) = p_R + s sinc(kappa s / 2) (cos(phi0 + kappa s / 2), sin(phi0 + kappa s / 2))
 
 (``|p(s) - p_R| = s sinc(kappa s / 2)`` is the chord). The window circle is centred at the
-**robot** (SPEC §8: "a circular window of radius rw around the robot"; it is also the circle
-clustering uses). Why not the rolling-window centre: the robot may be up to ``rw r / 2`` off
-it, and then an arc of curvature ``2 / (rw r)`` (a circle of diameter ``rw r``) can lie wholly
-inside the window and never leave it. From the robot, an arc with ``|kappa| rw r / 2 <= 1``
-leaves the circle at ``s_end = (2 / |kappa|) asin(|kappa| rw r / 2)`` (``rw r`` for
+**robot** (``rho = window_radius``; SPEC §8: "a circular window of radius rw around the
+robot"; it is also the circle
+clustering uses). Why not the rolling-window centre: the robot may be up to ``rho / 2`` off
+it, and then an arc of curvature ``2 / rho`` (a circle of diameter ``rho``) can lie wholly
+inside the window and never leave it. From the robot, an arc with ``|kappa| rho / 2 <= 1``
+leaves the circle at ``s_end = (2 / |kappa|) asin(|kappa| rho / 2)`` (``rho`` for
 ``kappa = 0``); an arc too curved to reach it (``kappa_max_factor > 2``) ends at its farthest
 point from the robot, the half circle ``s_end = pi / |kappa|``. The ``S`` samples are at
 ``s_i = s_end (i + 1) / S``, ``i = 0..S-1`` (the robot's own position is not a sample: it would
-block every arc whenever the robot stands close to a wall). In units of ``rho = rw r`` the
+block every arc whenever the robot stands close to a wall). In units of ``rho`` the
 arcs depend on the parameters only, so they are computed once (`unit_arcs`) and each robot
 only rotates them onto its centre line (through one `window.table_dot`, so that XLA does not
 recompute the table's trigonometry for every robot).
 
-Eq. 16, in cells (``r`` the resolution):
+Eq. 16. P and dL are counted in cells of the reference grid (``c = params.ref_cell``, the
+paper's 0.5 m grid, origin at the map's origin), so that the weights eps keep their meaning
+at any map resolution; the infinities and W read the window map at its own resolution ``r``:
 
 * ``y_j = +inf`` if a sample is within ``R + margin`` of an occupied cell of the perceived grid
   (exact point-to-closed-square distance, `window.near_occupied`; outside the map is
@@ -30,14 +33,15 @@ Eq. 16, in cells (``r`` the resolution):
   ``t_i = s_i / v_max``; only the `max_dynamic` dynamic obstacles nearest the robot (by
   ``|Z - p_R| - R_s``) are checked, all of them when there are no more; only the samples with
   ``s_i <= arc_check_frac s_end`` are tested (default 1: the whole arc, as SPEC);
-* else ``y_j = eps1 P + eps2 M + eps3 dL + eps4 W`` with ``P = s_end / r``, ``M = |kappa| s_end``
-  (radians), ``dL`` = mean over samples of the distance (cells) from the sample's cell centre
-  (Eq. 2) to the sub-target, and ``W`` = number of free -> occupied steps in the sequence of
+* else ``y_j = eps1 P + eps2 M + eps3 dL + eps4 W`` with ``P = s_end / c``, ``M = |kappa| s_end``
+  (radians), ``dL`` = mean over samples of the distance (reference cells) from the sample's
+  reference cell centre (Eq. 2 with c) to the sub-target, and ``W`` = number of free ->
+  occupied steps (window map, cells of r) in the sequence of
   cells that the straight segment from the arc's end to the sub-target passes through (exact
   traversal, `segment_entries`; cells outside the map are occupied; only the
   ``ceil(2.5 rw) + 3`` grid lines per axis from the segment's lower end are tested, which
-  covers every segment the rolling window allows: sub-target within ``1.5 rw r`` of the
-  robot, arc end within ``rw r``).
+  covers every segment the rolling window allows: sub-target within ``1.5 rho`` of the
+  robot, arc end within ``rho``; rw = the window radius in map cells).
 
 Selection: hard arg-min of ``y`` (ties to the lower ``j``, i.e. the right-hand arc), with
 ``blocked`` when every ``y`` is infinite. Steering: ``heading_j`` = direction from the robot to
@@ -110,7 +114,7 @@ def _asin_over_x(x):
 
 
 def unit_arcs(params):
-    """The arcs in the centre-line frame, lengths in units of ``rho = rw r`` (SPEC §7).
+    """The arcs in the centre-line frame, lengths in units of ``rho = window_radius`` (SPEC §7).
 
     Returns ``(k [A], s_end [A], a [S, A], b [S, A], s [S, A], off [A])``: ``k = kappa rho``,
     ``s_end`` and ``s`` (arc lengths of the end and of the samples) over ``rho``, the samples
@@ -147,11 +151,12 @@ def _arc_frame(pose, obstacle_center, axis: str = "obstacle"):
 def _arcs(pose, obstacle_center, r, params):
     """Everything of the arcs for one robot through one `table_dot` (see there why).
 
-    Returns ``phi0, sx [S, A], sy [S, A], t [S, A] (s_i / v_max), P [A] (cells),
-    M [A] (rad), offset [A] (rad), kappa [A] (1/m)``.
+    Returns ``phi0, sx [S, A], sy [S, A], t [S, A] (s_i / v_max), P [A] (reference cells),
+    M [A] (rad), offset [A] (rad), kappa [A] (1/m)``. (`r` is unused: P is counted on the
+    reference grid.)
     """
     pose = jnp.asarray(pose, jnp.float32)
-    r = jnp.asarray(r, jnp.float32)
+    r = jnp.asarray(params.ref_cell, jnp.float32)
     S, A = params.arc_samples, 2 * params.n_arcs_half + 1
     k, s_end, a, b, s, off = unit_arcs(params)
     z_sa, z_a = jnp.zeros((S * A,)), jnp.zeros((A,))
@@ -166,7 +171,7 @@ def _arcs(pose, obstacle_center, r, params):
         jnp.concatenate([z_sa, z_sa, z_sa, z_a, jnp.abs(k) * s_end, off, z_a]),
         jnp.concatenate([z_sa, z_sa, z_sa, z_a, z_a, z_a, k])])
     ex, ey, phi0 = _arc_frame(pose, obstacle_center, params.arc_axis)
-    rho = params.rw * r
+    rho = jnp.asarray(params.window_radius, jnp.float32)
     vec = jnp.stack([rho * ex, rho * ey, rho * ey, rho * ex, rho / params.v_max, rho / r,
                      jnp.ones_like(rho), 1.0 / rho])
     out = table_dot(vec, table)
@@ -236,7 +241,7 @@ def segment_entries(x0, y0, end, grid, origin, r, *, max_lines: int | None = Non
 
 
 def arc_terms(pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
-              obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
+              obs_velocity, obs_dynamic, params, *, codes=None, reach: int | None = None,
               max_dynamic: int | None = None, check_dist=None):
     """Terms of Eq. 16 for every arc (see `morphin` for the arguments; `check_dist` (m): only
     samples at arc length <= check_dist can block, e.g. the distance to a goal the robot stops
@@ -252,12 +257,14 @@ def arc_terms(pose, obstacle_center, sub_target, perceived, origin, r, obs_cente
     goal = jnp.asarray(sub_target, f32)
     phi0, sx, sy, t_i, length, turning, offset, kappa = _arcs(pose, obstacle_center, r,
                                                               params)
+    reach = params.clear_cells if reach is None else reach
     if codes is None:
         codes = neighbourhood_codes(perceived, reach)
 
-    # dL: sample cells (Eq. 2) to the sub-target, in cells
-    dcx = jnp.floor((sx - origin[0]) / r + 0.5) + (origin[0] - goal[0]) / r
-    dcy = jnp.floor((sy - origin[1]) / r + 0.5) + (origin[1] - goal[1]) / r
+    # dL: sample cells (Eq. 2) to the sub-target, in cells of the reference grid
+    c = jnp.asarray(params.ref_cell, f32)
+    dcx = jnp.floor((sx - origin[0]) / c + 0.5) + (origin[0] - goal[0]) / c
+    dcy = jnp.floor((sy - origin[1]) / c + 0.5) + (origin[1] - goal[1]) / c
     dist = jnp.mean(jnp.sqrt(dcx * dcx + dcy * dcy), 0)
     # W: the rolling window keeps the sub-target within 1.5 rho of the robot
     entries = segment_entries(sx[-1], sy[-1], goal, perceived, origin, r,
@@ -298,7 +305,7 @@ def _weighted(params, length, turning, dist, entries):
 
 
 def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
-            obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
+            obs_velocity, obs_dynamic, params, *, codes=None, reach: int | None = None,
             max_dynamic: int | None = None, check_dist=None) -> Morphin:
     """Hard Morphin (SPEC §7, Eq. 16) for one robot.
 
@@ -307,7 +314,8 @@ def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
     plans on); origin ``[2]``, r: the grid's; obs_center ``[K, 2]``, obs_radius ``[K]``,
     obs_velocity ``[K, 2]``: the obstacles of this step; obs_dynamic bool ``[K]``: which are
     tracked dynamic obstacles (label DYNAMIC and mask). codes: optional precomputed
-    `window.neighbourhood_codes(perceived, reach)`; reach: see `window`; max_dynamic: how many
+    `window.neighbourhood_codes(perceived, reach)`; reach: see `window` (default
+    ``params.clear_cells``); max_dynamic: how many
     dynamic obstacles (nearest first) are checked against the arcs (default
     ``params.max_dynamic``, the number of moving obstacles a world may have).
     """
@@ -328,8 +336,8 @@ def morphin(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
 
 
 def morphin_soft(pose, obstacle_center, sub_target, perceived, origin, r, obs_center,
-                 obs_radius, obs_velocity, obs_dynamic, params, *, codes=None, reach: int = 1,
-                 max_dynamic: int | None = None, check_dist=None):
+                 obs_radius, obs_velocity, obs_dynamic, params, *, codes=None,
+                 reach: int | None = None, max_dynamic: int | None = None, check_dist=None):
     """Differentiable Morphin (SPEC §7): soft-min over arcs at temperature ``params.tau``.
 
     Same arguments as `morphin`. Blocked arcs cost ``params.inf_penalty`` instead of +inf;

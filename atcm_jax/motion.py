@@ -15,10 +15,12 @@ from .geometry import wrap_angle
 from .world import BOX
 
 __all__ = ["unicycle", "steer", "segment_box_distance", "segment_point_distance",
-           "static_distance", "dynamic_distance", "collision_patch_ok"]
+           "static_distance", "dynamic_distance", "collision_patch_ok", "contact_reach_m"]
 
-#: cells on each side of the robot's cell that the static contact test examines; it is exact
-#: while R + v_max*dt <= (PATCH - 0.5) * r (checked by `collision_patch_ok`).
+#: cells on each side of the robot's cell that the static contact test examines at the paper's
+#: 0.5 m grid (the default of `static_distance`); a run uses ``params.patch_cells``, derived
+#: from ``params.contact_reach`` and the map's resolution, so that the test is exact while
+#: R + v_max*dt <= (patch - 0.5) * r at any resolution (checked by `collision_patch_ok`).
 PATCH = 2
 
 
@@ -85,20 +87,29 @@ def segment_box_distance(a, b, lo, hi):
     return jnp.where(meets, 0.0, dist)
 
 
+def contact_reach_m(params, resolution) -> float:
+    """How far (m) from the robot's start the contact test sees at `resolution`:
+    ``(patch_cells - 1/2) r``, at least ``params.contact_reach``."""
+    p = params.for_resolution(resolution)
+    return (p.patch_cells - 0.5) * float(resolution)
+
+
 def collision_patch_ok(params, resolution) -> bool:
-    """Whether the static contact test's patch covers a whole step (concrete values only)."""
+    """Whether the static contact test's patch covers a whole step (concrete values only):
+    ``R + v_max dt <= (patch_cells - 1/2) r`` at `resolution`."""
     return float(params.robot_radius) + float(params.v_max) * float(params.dt) \
-        <= (PATCH - 0.5) * float(resolution) + 1e-9
+        <= contact_reach_m(params, resolution) + 1e-9
 
 
-def static_distance(occupancy, origin, resolution, a, b):
+def static_distance(occupancy, origin, resolution, a, b, patch: int = PATCH):
     """Smallest distance from the segment a-b (world, ``[2]``) to an occupied cell or to the
-    outside of the map, over the (2*PATCH+1)^2 cells around a's cell (exact for short segments,
-    see `collision_patch_ok`); capped at (PATCH - 0.5) * r."""
+    outside of the map, over the (2 patch + 1)^2 cells around a's cell (exact for segments
+    within ``(patch - 0.5) r`` of a with R, see `collision_patch_ok`); capped at
+    (patch - 0.5) * r. `patch` is static: ``params.patch_cells`` for a run."""
     h, w = occupancy.shape
     r = resolution
     ia = jnp.floor((a - origin) / r + 0.5).astype(jnp.int32)
-    offs = jnp.arange(-PATCH, PATCH + 1)
+    offs = jnp.arange(-patch, patch + 1)
     ix = ia[0] + offs[None, :]                          # [1, P]
     iy = ia[1] + offs[:, None]                          # [P, 1]
     inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
@@ -106,7 +117,7 @@ def static_distance(occupancy, origin, resolution, a, b):
     centre = origin + jnp.stack(jnp.broadcast_arrays(ix, iy), -1).astype(jnp.float32) * r
     lo, hi = centre - r / 2, centre + r / 2
     d = segment_box_distance(a, b, lo, hi)              # [P, P]
-    cap = (PATCH - 0.5) * r
+    cap = (patch - 0.5) * r
     return jnp.minimum(jnp.min(jnp.where(occ, d, jnp.inf)), cap)
 
 

@@ -2,12 +2,33 @@
 
 Two kinds of field:
 
-* **static** fields change array shapes (number of beams, window radius in cells, K, D, arcs,
-  samples, ring-buffer length, grid shape of generated worlds) or program structure (flags).
-  They are pytree *aux data*: changing one recompiles.
+* **static** fields change array shapes (number of beams, K, D, arcs, samples, ring-buffer
+  length, grid shape of generated worlds, and every length that is turned into a count of
+  cells: the map resolution, the window radius, the sensor range, the reaches of the clearance
+  and contact tests) or program structure (flags). They are pytree *aux data*: changing one
+  recompiles.
 * **numeric** fields are pytree *leaves*: they are traced under `jit`, so a new value reuses
   the compiled function, and `jax.vmap` can sweep them
   (``jax.vmap(lambda lam: scan(w, pose, 0., p.replace(lam=lam)))(lams)``).
+
+**Lengths are in metres** (the paper's values converted at its r = 0.5 m; SPEC §0). Counts of
+cells are derived, static, from a length and a grid (`docs/resolution.md`):
+
+* on the **map grid** (``resolution``, the map's own r): ``rw`` = window radius in cells,
+  ``scan_cells`` = sensor range in cells (the scanner's crossings, the window map's cleared
+  square), ``clear_cells`` (the clearance test's reach), ``patch_cells`` (the contact test's
+  patch), Morphin's ``W`` (free -> occupied steps of the window map);
+* on the **reference grid** (``ref_cell``, default 0.5 m, the paper's grid, origin at the
+  map's origin) whatever the map's resolution: what SPEC counts "in grids" for perception and
+  for the arc costs, so that the paper's thresholds and weights keep their meaning: the point
+  cells, areas S_k and 3 x 3 templates of Eqs. 7-9, delta of Eqs. 10/11 and theta_delta (given
+  in metres, compared as theta_delta / ref_cell), the cluster radius floor ref_cell / 2, P and
+  Delta L of Eq. 16; ``ref_rw`` = window radius in reference cells.
+
+A run binds its Params to its map's resolution (`Params.for_resolution`, done by `scan`,
+`rollout`, `rollout_batch`, `run_episode` and `evaluate` when the world is concrete), so a
+batch of one resolution compiles once. Old parameter files (``rw`` and ``range_cells`` in cells,
+``theta_delta`` in cells) are converted on load at their ``resolution``.
 
 Validation runs on construction and on `replace` for concrete values; traced values (inside
 `jit`/`vmap`) are not checked.
@@ -37,9 +58,21 @@ def _num(default, doc: str):
 class Params:
     # ------------------------------------------------------------------ static (shapes) ----
     n_beams: int = _static(361, "laser beams per scan (SPEC §2: 361)")
-    rw: int = _static(8, "rolling-window radius in cells (paper: 8)")
-    range_cells: int | None = _static(
-        None, "sensor range in cells; None means rw (SPEC §2: rho_max = rw*r)")
+    resolution: float = _static(0.5, "r, metres per cell of the map (paper 0.5); built-in and "
+                                "generated worlds use it, a run on a loaded map binds it to the "
+                                "map's own (Params.for_resolution)")
+    window_radius: float = _static(4.0, "rolling-window radius (m; paper: 8 cells of 0.5 m)")
+    sensor_range: float | None = _static(
+        None, "sensor range rho_max (m); None means window_radius (SPEC §2)")
+    ref_cell: float = _static(0.5, "the reference grid (m per cell; the paper's 0.5 m grid) on "
+                              "which SPEC's counts in cells are taken at any map resolution: "
+                              "point cells, S_k, the 3x3 templates of xi, delta, P, Delta L")
+    clearance_reach: float = _static(0.5, "largest clearance (m) the window-map clearance test "
+                                     "is exact for (R + margin must not exceed it); "
+                                     "ceil(clearance_reach / r) cells are examined")
+    contact_reach: float = _static(0.5, "largest R + v_max*dt (m) the swept contact test is "
+                                   "exact for; a patch of ceil(contact_reach / r + 1/2) cells "
+                                   "each side of the robot's cell is examined")
     max_clusters: int = _static(32, "K, clusters per scan (SPEC §3)")
     max_dynamic: int = _static(8, "D, dynamic obstacles per world (SPEC §1)")
     n_arcs_half: int = _static(10, "m: Morphin evaluates 2m+1 arcs (SPEC §7)")
@@ -54,8 +87,6 @@ class Params:
                             "assumes) or 'obstacle' (SPEC §7's literal centre line)")
 
     # ------------------------------------------------------------------ numeric (traced) ----
-    # worlds built by atcm-jax
-    resolution: float = _num(0.5, "r, metres per cell of built-in/generated worlds (paper)")
     # scanner, SPEC §2
     fov_start_deg: float = _num(-90.0, "angle of beam 0 relative to the heading (deg)")
     beam_step_deg: float = _num(0.5, "angular step between beams, also dphi of Eq. 3 (deg)")
@@ -71,7 +102,8 @@ class Params:
     # classification, SPEC §4
     theta_s1: float = _num(0.30, "theta_sigma1: below it a cluster is new (paper)")
     theta_s2: float = _num(0.70, "theta_sigma2: above it a cluster is static (paper)")
-    theta_delta: float = _num(0.4, "theta_delta, centre distance in cells (paper)")
+    theta_delta: float = _num(0.2, "theta_delta, centre distance (m; paper: 0.4 cells of "
+                              "0.5 m), compared in reference cells")
     theta_xi: float = _num(0.5, "theta_xi, coincidence threshold (paper)")
     T: float = _num(2.0, "comparison interval T (s), a multiple of dt")
     motion_gate: float = _num(0.5, "track check (m): a dynamic cluster is NEW unless the scan "
@@ -89,7 +121,7 @@ class Params:
     horizon: float = _num(5.0, "prediction horizon t_h (s)")
     head_on_deg: float = _num(30.0, "tolerance for head-on / same-direction (deg)")
     # Morphin, SPEC §7
-    kappa_max_factor: float = _num(2.0, "kappa_max = factor / (rw*r)")
+    kappa_max_factor: float = _num(2.0, "kappa_max = factor / window_radius (1/m)")
     eps1: float = _num(1.0, "epsilon_1 of Eq. 16, weight of P (paper)")
     eps2: float = _num(1.0, "epsilon_2 of Eq. 16, weight of M (paper)")
     eps3: float = _num(1.3, "epsilon_3 of Eq. 16, weight of Delta L (paper)")
@@ -104,15 +136,52 @@ class Params:
 
     # -- conveniences -----------------------------------------------------------------------
     def replace(self, **changes: Any) -> "Params":
-        unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
+        unknown = set(changes) - {f.name for f in dataclasses.fields(self)} - set(COMPAT_FIELDS)
         if unknown:
             raise ValueError(f"Params: unknown field(s) {sorted(unknown)}")
+        changes = _compat(changes, changes.get("resolution", self.resolution))
         return dataclasses.replace(self, **changes)
+
+    # -- cell counts derived from lengths (static; see the module doc) ----------------------
+    @property
+    def range_m(self) -> float:
+        """Sensor range rho_max in metres (``sensor_range``, or ``window_radius``)."""
+        return float(self.window_radius if self.sensor_range is None else self.sensor_range)
+
+    @property
+    def rw(self) -> int:
+        """Window radius in cells of the map grid, rounded up (the paper's 8 at 0.5 m)."""
+        return cells_for(self.window_radius, self.resolution)
 
     @property
     def scan_cells(self) -> int:
-        """Sensor range in cells (static)."""
-        return self.rw if self.range_cells is None else self.range_cells
+        """Sensor range in cells of the map grid, rounded up (static)."""
+        return cells_for(self.range_m, self.resolution)
+
+    @property
+    def ref_rw(self) -> int:
+        """Window radius in cells of the reference grid (``ref_cell``), rounded up."""
+        return cells_for(self.window_radius, self.ref_cell)
+
+    @property
+    def clear_cells(self) -> int:
+        """Cells each side that the window-map clearance test examines (``clearance_reach``)."""
+        return cells_for(self.clearance_reach, self.resolution)
+
+    @property
+    def patch_cells(self) -> int:
+        """Cells each side of the robot's cell that the contact test examines: the smallest
+        P with (P - 1/2) r >= contact_reach (2 at the paper's 0.5 m)."""
+        return cells_for(self.contact_reach + 0.5 * self.resolution, self.resolution)
+
+    def for_resolution(self, resolution) -> "Params":
+        """These parameters bound to a map of `resolution` (m per cell): ``resolution``
+        replaced (so the derived cell counts follow), every length in metres unchanged.
+        Returns self when it already matches (to float32 rounding)."""
+        r = float(resolution)
+        if same_resolution(r, self.resolution):
+            return self
+        return self.replace(resolution=r)
 
     @property
     def n_arcs(self) -> int:
@@ -129,11 +198,18 @@ class Params:
     def from_dict(cls, d: dict, base: "Params | None" = None) -> "Params":
         if not isinstance(d, dict):
             raise ValueError("Params: expected a JSON object of Params fields")
-        names = {f.name for f in dataclasses.fields(cls)}
+        names = {f.name for f in dataclasses.fields(cls)} | set(COMPAT_FIELDS)
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"Params: unknown field(s) {unknown}")
         d = dict(d)
+        if "rw" in d or "range_cells" in d:
+            # an old file: lengths counted in cells of its own resolution
+            res = d.get("resolution", (base or cls()).resolution)
+            td = d.get("theta_delta")
+            if isinstance(td, (int, float)) and not isinstance(td, bool) \
+                    and isinstance(res, (int, float)) and not isinstance(res, bool):
+                d["theta_delta"] = td * res
         if isinstance(d.get("grid_shape"), list):   # JSON has no tuples; anything else is
             d["grid_shape"] = tuple(d["grid_shape"])  # left to validation (tuple(5) raised)
         return (base or cls()).replace(**d)
@@ -154,6 +230,60 @@ class Params:
         if isinstance(d, dict) and isinstance(d.get("params"), dict):
             d = d["params"]  # tune's output wraps the fields
         return cls.from_dict(d)
+
+
+#: accepted by the constructor, `replace` and `from_dict` for old code and files: lengths in
+#: cells of the map at ``resolution`` (rw -> window_radius, range_cells -> sensor_range)
+COMPAT_FIELDS = ("rw", "range_cells")
+
+
+def cells_for(length: float, cell: float) -> int:
+    """Cells of size `cell` that cover `length` (both metres): ceil, at least 1, tolerant of
+    the float32 rounding of a map's resolution (4 m at 0.05 m is 80 cells, not 81)."""
+    x = float(length) / float(cell)
+    return max(1, math.ceil(x - 1e-6 * max(1.0, x)))
+
+
+def same_resolution(a, b) -> bool:
+    """Two resolutions equal up to float32 rounding (a world stores its r as float32)."""
+    a, b = float(a), float(b)
+    return abs(a - b) <= 1e-6 * max(abs(a), abs(b))
+
+
+def _compat(kw: dict, resolution) -> dict:
+    """Turn the old cell-count keywords into metres (at `resolution`)."""
+    if not any(k in kw for k in COMPAT_FIELDS):
+        return kw
+    kw = dict(kw)
+    for old, new, none_ok in (("rw", "window_radius", False),
+                              ("range_cells", "sensor_range", True)):
+        if old not in kw:
+            continue
+        v = kw.pop(old)
+        if v is None and none_ok:
+            kw[new] = None
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"Params.{old}: must be an integer >= 1 (cells; prefer "
+                             f"{new} in metres) (got {v!r})")
+        if isinstance(resolution, bool) or not isinstance(resolution, (int, float)) \
+                or not resolution > 0:
+            raise ValueError(f"Params.resolution: must be positive to convert {old} "
+                             f"(got {resolution!r})")
+        kw[new] = float(v) * float(resolution)
+    return kw
+
+
+_dataclass_init = Params.__init__
+
+
+def _init(self, *args, **kw):
+    kw = _compat(kw, kw.get("resolution", 0.5))
+    _dataclass_init(self, *args, **kw)
+
+
+_init.__doc__ = _dataclass_init.__doc__
+Params.__init__ = _init
 
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
@@ -230,7 +360,7 @@ def _validate(p: Params) -> None:
     def err(name, why):
         raise ValueError(f"Params.{name}: {why} (got {getattr(p, name)!r})")
 
-    for name, lo in (("n_beams", 2), ("rw", 1), ("max_clusters", 1), ("max_dynamic", 1),
+    for name, lo in (("n_beams", 2), ("max_clusters", 1), ("max_dynamic", 1),
                      ("n_arcs_half", 1), ("arc_samples", 2), ("boundary_samples", 4),
                      ("history_len", 1)):
         v = getattr(p, name)
@@ -238,10 +368,23 @@ def _validate(p: Params) -> None:
             err(name, "must be an integer")
         if v < lo:
             err(name, f"must be >= {lo}")
-    if p.range_cells is not None:
-        if isinstance(p.range_cells, bool) or not isinstance(p.range_cells, (int, np.integer)) \
-                or p.range_cells < 1:
-            err("range_cells", "must be None or an integer >= 1")
+    def length(name, none_ok=False):
+        v = getattr(p, name)
+        if v is None and none_ok:
+            return
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            err(name, "must be a number (metres)" + (" or None" if none_ok else ""))
+        if not (math.isfinite(v) and v > 0):
+            err(name, "must be positive and finite")
+    for name in ("resolution", "window_radius", "ref_cell", "clearance_reach", "contact_reach"):
+        length(name)
+    length("sensor_range", none_ok=True)
+    for name, cell in (("window_radius", p.resolution), ("window_radius", p.ref_cell),
+                       ("sensor_range", p.resolution), ("clearance_reach", p.resolution),
+                       ("contact_reach", p.resolution)):
+        v = getattr(p, name)
+        if v is not None and float(v) / float(cell) > 4096:
+            err(name, f"is more than 4096 cells of {cell} m")
     gs = p.grid_shape
     if (not isinstance(gs, tuple) or len(gs) != 2
             or not all(isinstance(g, (int, np.integer)) and not isinstance(g, bool) and g >= 2
@@ -275,7 +418,7 @@ def _validate(p: Params) -> None:
     pos = lambda v: v > 0 and math.isfinite(v)  # noqa: E731
     nonneg = lambda v: v >= 0 and math.isfinite(v)  # noqa: E731
     finite = math.isfinite
-    for n in ("resolution", "beam_step_deg", "lam", "T", "robot_radius", "v_max", "omega_max",
+    for n in ("beam_step_deg", "lam", "T", "robot_radius", "v_max", "omega_max",
               "dt", "goal_tol", "horizon", "kappa_max_factor", "tau"):
         check(n, pos, "must be positive and finite")
     for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",

@@ -79,7 +79,7 @@ def plot_scan(world, pose, scan, params, path, t: float = 0.0, title: str | None
     ang = th + np.asarray(beam_angles(params), float)
     rng = np.asarray(scan.ranges, float)
     hit = np.asarray(scan.hit)
-    rmax = params.scan_cells * float(world.resolution)
+    rmax = params.range_m
     shown = np.where(np.isfinite(rng), rng, rmax)
     ex, ey = x + shown * np.cos(ang), y + shown * np.sin(ang)
     for i in range(0, len(ang), 4):
@@ -129,7 +129,7 @@ def plot_episode(world, traj, summary, params, path, title: str | None = None):
     draw_world(ax, world, t=-1.0)           # static map only
     r = float(world.resolution)
     org = np.asarray(world.origin, float)
-    rw = params.rw * r
+    rw = float(params.window_radius)
     pose = np.asarray(traj.pose[:n])
     # windows
     nw = np.nonzero(np.asarray(traj.new_window[:n]))[0]
@@ -238,7 +238,7 @@ def animate_episode(world, traj, params, path, every: int = 2, fps: int = 12):
     frames = list(range(0, n, every))
     fig, ax = plt.subplots(figsize=(5.5, 5.5))
     r = float(world.resolution)
-    rw = params.rw * r
+    rw = float(params.window_radius)
     pose = np.asarray(traj.pose[:n])
     names = ("continue", "wait", "Morphin", "blocked")
     label_col = {0: "k", 1: "tab:cyan", 2: "tab:red"}

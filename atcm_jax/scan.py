@@ -8,7 +8,7 @@ occupied cells.
 
 Grid traversal is exact (no fixed-step march): in cell units ``u = (x - ox)/r + 1/2`` the cell
 boundaries are the integers, and the ray crosses at most ``L + 1`` of them per axis within the
-range ``L = scan_cells``. Every crossing is evaluated at once (fixed shape ``[n_beams, 2(L+1)]``),
+range ``L = scan_cells`` (the sensor range in cells of the map, rounded up). Every crossing is evaluated at once (fixed shape ``[n_beams, 2(L+1)]``),
 looking up the cell(s) on the far side; the hit is the earliest crossing that meets an occupied
 cell. A crossing exactly at a grid corner must see two cells; a precomputed OR-table of
 vertically (horizontally) adjacent cells makes that one lookup.
@@ -18,12 +18,30 @@ from __future__ import annotations
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .geometry import DIR_EPS, beam_directions
 from .world import BOX
 
-__all__ = ["Scan", "scan", "scan_batch", "grid_tables", "DIR_EPS"]
+__all__ = ["Scan", "scan", "scan_batch", "grid_tables", "DIR_EPS", "bind_params"]
 
+
+def bind_params(world, params):
+    """`params` bound to the world's resolution (`Params.for_resolution`) when that is a
+    concrete value (all equal over a batch); unchanged under a trace. The cell counts of the
+    static fields (the scanner's crossings, the window map's squares, patches) then match the
+    grid; inside your own `jit`, pass parameters already bound."""
+    r = getattr(world, "resolution", None)
+    if r is None or isinstance(r, jax.core.Tracer):
+        return params
+    try:
+        vals = np.unique(np.asarray(r, np.float64))
+    except Exception:  # noqa: BLE001 - anything not a plain array: leave it alone
+        return params
+    if vals.size != 1:
+        raise ValueError("World.resolution: a batch mixes resolutions "
+                         f"{sorted(float(v) for v in vals)}; run one resolution per batch")
+    return params.for_resolution(float(vals[0]))
 
 
 @chex.dataclass(frozen=True)
@@ -137,14 +155,19 @@ def _dynamic_ray(world, x, y, c, s, t):
     return best, best_k
 
 
-@jax.jit
 def scan(world, pose, t, params, key=None) -> Scan:
     """Scan of one unbatched world from `pose` = (x, y, theta) at time `t` (SPEC §2).
 
     Pure, jitted (params is a pytree: static fields recompile, numeric ones do not) and
     vmap-able. With `key`, adds Gaussian range noise (`noise_std`) to returns and
-    drops beams (NaN) with probability `dropout`; hit ids stay the ground truth.
+    drops beams (NaN) with probability `dropout`; hit ids stay the ground truth. `params` is
+    bound to the world's resolution first (`bind_params`).
     """
+    return _scan(world, pose, t, bind_params(world, params), key)
+
+
+@jax.jit
+def _scan(world, pose, t, params, key=None) -> Scan:
     pose = jnp.asarray(pose, jnp.float32)
     x, y, th = pose[0], pose[1], pose[2]
     c, s = beam_directions(pose, params)        # rotation of constant beam directions
@@ -157,7 +180,7 @@ def scan(world, pose, t, params, key=None) -> Scan:
     static_first = t_static <= t_dmin
     rng = jnp.where(static_first, t_static, t_dmin)
     hit = jnp.where(static_first, 0, k_dyn + 1).astype(jnp.int32)
-    within = rng <= L * r
+    within = rng <= params.range_m
     ranges = jnp.where(within, rng, jnp.inf).astype(jnp.float32)
     hit = jnp.where(within, hit, -1)
     if key is not None:
@@ -175,10 +198,14 @@ def scan(world, pose, t, params, key=None) -> Scan:
     return Scan(ranges=ranges, hit=hit)
 
 
-@jax.jit
 def scan_batch(worlds, poses, t, params, keys=None) -> Scan:
     """`scan` over a leading batch axis of worlds, poses ``[B, 3]`` and times ``[B]``."""
+    return _scan_batch(worlds, poses, t, bind_params(worlds, params), keys)
+
+
+@jax.jit
+def _scan_batch(worlds, poses, t, params, keys=None) -> Scan:
     t = jnp.broadcast_to(jnp.asarray(t, jnp.float32), poses.shape[:1])
     if keys is None:
-        return jax.vmap(lambda w, p, tt: scan(w, p, tt, params))(worlds, poses, t)
-    return jax.vmap(lambda w, p, tt, k: scan(w, p, tt, params, k))(worlds, poses, t, keys)
+        return jax.vmap(lambda w, p, tt: _scan(w, p, tt, params))(worlds, poses, t)
+    return jax.vmap(lambda w, p, tt, k: _scan(w, p, tt, params, k))(worlds, poses, t, keys)

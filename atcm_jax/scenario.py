@@ -6,7 +6,8 @@ import math
 import jax
 import numpy as np
 
-from .motion import collision_patch_ok
+from .motion import collision_patch_ok, contact_reach_m
+from .params import same_resolution
 from .prediction import ACTION_NAMES
 from .step import OUTCOME_NAMES, rollout
 
@@ -21,18 +22,41 @@ def obstacle_name(truth: int):
     return "static" if truth == 0 else f"D{truth}"
 
 
+def check_params_at(params, resolution: float) -> None:
+    """Concrete checks of `params` for a map of `resolution` (m per cell) that the jitted step
+    cannot make: the contact and clearance tests reach far enough (their reaches are static
+    lengths, `Params.contact_reach` / `clearance_reach`, turned into cells at `resolution`)."""
+    r = float(resolution)
+    R, v, dt = float(params.robot_radius), float(params.v_max), float(params.dt)
+    if not collision_patch_ok(params, r):
+        raise ValueError(f"Params.contact_reach: R + v_max*dt = {R + v * dt:g} m exceeds the "
+                         f"contact test's reach of {contact_reach_m(params, r):g} m at "
+                         f"resolution {r:g} m; raise contact_reach")
+    clear = R + float(params.margin)
+    reach = params.for_resolution(r).clear_cells * r      # exact up to this many metres
+    if clear > reach + 1e-9:
+        raise ValueError(f"Params.clearance_reach: R + margin = {clear:g} m exceeds the "
+                         f"clearance test's reach of {reach:g} m at resolution {r:g} m; "
+                         "raise clearance_reach")
+
+
 def check_inputs(world, params):
-    """Concrete checks that the jitted step cannot make."""
-    if not collision_patch_ok(params, float(world.resolution)):
-        raise ValueError("Params.robot_radius: R + v_max*dt exceeds the contact test's reach "
-                         f"of 1.5 cells at resolution {float(world.resolution)} m")
+    """Concrete checks that the jitted step cannot make (`params` bound to the world's
+    resolution, `Params.for_resolution`)."""
+    r = float(world.resolution)
+    if not same_resolution(r, params.resolution):
+        raise ValueError(f"Params.resolution: {params.resolution} m but the world's is {r} m "
+                         "(bind with params.for_resolution(world.resolution))")
+    check_params_at(params, r)
     if world.max_dynamic != params.max_dynamic:
         raise ValueError(f"World.max_dynamic: world has {world.max_dynamic} obstacle slots but "
                          f"Params.max_dynamic is {params.max_dynamic}")
 
 
 def run_episode(world, params, key=None, num_steps: int | None = None):
-    """Roll out one episode (recording the trajectory) and return (final, traj, summary)."""
+    """Roll out one episode (recording the trajectory) and return (final, traj, summary).
+    `params` is bound to the world's resolution first (`Params.for_resolution`)."""
+    params = params.for_resolution(float(world.resolution))
     check_inputs(world, params)
     key = jax.random.PRNGKey(0) if key is None else key
     n = int(params.max_steps) if num_steps is None else int(num_steps)

@@ -25,7 +25,7 @@ from .morphin import morphin
 from .motion import dynamic_distance, static_distance, steer, unicycle
 from .perception_quality import perception_quality
 from .prediction import BLOCKED, CONTINUE, MORPHIN, WAIT, predict
-from .scan import scan
+from .scan import bind_params, scan
 from .window import near_occupied, neighbourhood_codes, update_perceived, update_window
 
 __all__ = ["State", "StepRecord", "Perceived", "init_state", "perceive", "step", "command",
@@ -176,7 +176,8 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
     (always builds a window); `active` False leaves the ring buffer as it was."""
     origin, r = world.origin, world.resolution
     s = scan(world, pose, t, params, key=key)
-    clusters = cluster_scan(s.ranges, pose, origin, r, params)
+    # clusters are described on the reference grid (SPEC §0: the paper's cells, any map)
+    clusters = cluster_scan(s.ranges, pose, origin, params.ref_cell, params)
     perc, _ = cls.classify_from_history(clusters, history, params)
     history = cls.history_push(history, clusters, perc, active=active)
     K = params.max_clusters
@@ -188,10 +189,10 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
 
     # window map (§1) and rolling window (§8): planning uses only what was perceived
     perceived = update_perceived(perceived, pose, s.ranges, beam_label, origin, r, params)
-    codes = neighbourhood_codes(perceived)
+    codes = neighbourhood_codes(perceived, params.clear_cells)
     center, target, new_window = update_window(
         window_center, sub_target, pose, world.goal, perceived, origin, r, params,
-        force=first, codes=codes)
+        force=first, codes=codes, reach=params.clear_cells)
 
     # collision prediction (§6). The robot stops at the global goal, so when the goal is its
     # sub-target nothing it would meet only beyond the goal is a threat.
@@ -242,12 +243,14 @@ def move(world, pose, t, step_count, v, omega, codes, params, unsafe=None):
         guard = params.robot_radius + 0.5 * params.margin
         cand = jax.lax.stop_gradient(unicycle(pose, v, omega, params.dt))
         here = jax.lax.stop_gradient(pose)
-        unsafe = near_occupied(cand[:2], codes, origin, r, guard) & \
-            ~near_occupied(here[:2], codes, origin, r, guard)
+        reach = params.clear_cells
+        unsafe = near_occupied(cand[:2], codes, origin, r, guard, reach) & \
+            ~near_occupied(here[:2], codes, origin, r, guard, reach)
     v = jnp.where(unsafe, 0.0, v)
     new_pose = unicycle(pose, v, omega, params.dt)
     # contact during the step (exact swept test) and episode end
-    d_static = static_distance(world.occupancy, origin, r, pose[:2], new_pose[:2])
+    d_static = static_distance(world.occupancy, origin, r, pose[:2], new_pose[:2],
+                               params.patch_cells)
     d_dyn = jnp.min(dynamic_distance(world, pose[:2], new_pose[:2], t, t + params.dt))
     R = params.robot_radius
     collided = (d_static <= R) | (d_dyn <= R)
@@ -277,7 +280,7 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     dynamic = clusters.mask & (perc.label == cls.DYNAMIC)
     arcs = morphin(pose, clusters.center[idx], target, perceived, origin, r, clusters.center,
                    clusters.radius, perc.velocity, dynamic, params, codes=codes,
-                   max_dynamic=params.max_dynamic,
+                   reach=params.clear_cells, max_dynamic=params.max_dynamic,
                    check_dist=jnp.where(at_goal, dist_target, jnp.inf))
     action = pred.step_action
     action = jnp.where((action == MORPHIN) & arcs.blocked, BLOCKED, action).astype(i32)
@@ -338,14 +341,20 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     return new, rec
 
 
-@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
 def rollout(world, params, key, num_steps: int = 400, record: bool = True):
     """Run one episode for `num_steps` control steps with `lax.scan`.
 
     Returns ``(final State, trajectory)``: the trajectory is a `StepRecord` with a leading
     ``[num_steps]`` axis, or None with ``record=False`` (large batches). Steps after the end
-    (success, collision, timeout) leave the state unchanged (``active`` is False).
+    (success, collision, timeout) leave the state unchanged (``active`` is False). `params`
+    is first bound to the world's resolution (`scan.bind_params`).
     """
+    return _rollout(world, bind_params(world, params), key, num_steps=num_steps,
+                    record=record)
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
+def _rollout(world, params, key, num_steps: int = 400, record: bool = True):
     state = init_state(world, params, key)
 
     def body(st, _):
@@ -356,15 +365,21 @@ def rollout(world, params, key, num_steps: int = 400, record: bool = True):
     return final, traj
 
 
-@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
 def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = False):
-    """`rollout` over a leading batch axis of worlds and keys ``[B, 2]``, in lockstep.
+    """`rollout` over a leading batch axis of worlds and keys ``[B, 2]``, in lockstep (one
+    resolution per batch; `params` bound to it, `scan.bind_params`).
 
     Returns the final `State` ``[B, ...]`` and, with ``record=True``, the trajectory
     ``[B, num_steps, ...]`` (as ``vmap(rollout)`` would). The batch axis is inside the time
     loop (a `lax.scan` of the vmapped step), not around it: vmapping a scan makes JAX trace
     its body three more times to find which carries are batched (measured: 2.5 of the 3.3 s
     it took to trace a 400-step rollout)."""
+    return _rollout_batch(worlds, bind_params(worlds, params), keys, num_steps=num_steps,
+                          record=record)
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
+def _rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = False):
     # vmap of the jitted step: its jaxpr is traced once, unbatched, then batched as a whole
     # (about 10 % less tracing than batching every nested jnp call as it is traced)
     vstep = jax.vmap(jax.jit(step), in_axes=(0, 0, None))

@@ -102,8 +102,9 @@ def free_pose(world, key, params=None, t=0.0, clearance=None, tries: int = 64):
     [-pi, pi); the first of `tries` candidates that is free wins. If none is (``ok`` False),
     the world's start pose is returned. Pure JAX, unbatched (`free_poses` for batches).
 
-    The static clearance uses the contact test's patch, exact up to ``(PATCH - 0.5) r``:
-    `clearance` must stay below that (1.5 cells)."""
+    The static clearance uses the contact test's patch, exact up to ``(patch - 0.5) r``
+    (``patch = params.patch_cells``, params bound to the world's resolution): `clearance`
+    must stay below that (``contact_reach``)."""
     params = Params() if params is None else params
     R = params.robot_radius if clearance is None else clearance
     h, w = world.occupancy.shape
@@ -113,10 +114,12 @@ def free_pose(world, key, params=None, t=0.0, clearance=None, tries: int = 64):
     size = jnp.stack([w * r, h * r])
     xy = lo + jax.random.uniform(k_xy, (tries, 2), jnp.float32) * size
     th = jax.random.uniform(k_th, (tries,), jnp.float32, -math.pi, math.pi)
-    d_static = jax.vmap(lambda p: static_distance(world.occupancy, world.origin, r, p, p))(xy)
+    patch = params.patch_cells
+    d_static = jax.vmap(lambda p: static_distance(world.occupancy, world.origin, r, p, p,
+                                                  patch))(xy)
     t = jnp.asarray(t, jnp.float32)
     d_dyn = jax.vmap(lambda p: jnp.min(dynamic_distance(world, p, p, t, t)))(xy)
-    free = (d_static > R) & (d_dyn > R) & (R < (PATCH - 0.5) * r)
+    free = (d_static > R) & (d_dyn > R) & (R < (patch - 0.5) * r)
     i = jnp.argmax(free)
     ok = free[i]
     pose = jnp.where(ok, jnp.concatenate([xy[i], th[i][None]]), world.start)
@@ -237,10 +240,10 @@ def scans(n: int | None = 64, params=None, dropout=0.2, noise_std=0.0, t=(0.0, 1
 #: valid and sensible ranges (inclusive) of the numeric `Params` fields for `params_sets`.
 #: Every value inside passes `Params` validation; ``T`` is drawn as a whole number of control
 #: periods inside its range (and at most ``history_len``), ``v_max`` is capped so that the
-#: contact test covers a step (``R + v_max dt <= 1.5 r``), ``beam_step_deg`` so that the
-#: beams span at most 360 degrees.
+#: contact test covers a step (``R + v_max dt <= (patch_cells - 1/2) r``), ``beam_step_deg``
+#: so that the beams span at most 360 degrees. (The map resolution is a static field: a
+#: `base` fixes it.)
 RANGES = {
-    "resolution": (0.4, 0.6),
     "fov_start_deg": (-95.0, -85.0),
     "beam_step_deg": (0.45, 0.55),
     "noise_std": (0.0, 0.02),
@@ -252,7 +255,7 @@ RANGES = {
     "gamma_eta": (0.3, 0.7),
     "theta_s1": (0.15, 0.45),
     "theta_s2": (0.55, 0.85),
-    "theta_delta": (0.2, 1.0),
+    "theta_delta": (0.1, 0.5),
     "theta_xi": (0.3, 0.7),
     "T": (0.4, 3.0),
     "robot_radius": (0.1, 0.3),
@@ -274,10 +277,10 @@ RANGES = {
     "inf_penalty": (100.0, 1.0e4),
 }
 
-#: fields `params_sets` draws by default: every numeric field with a range except the generated
-#: worlds' `resolution` and the episode budget `max_steps`
+#: fields `params_sets` draws by default: every numeric field with a range except the episode
+#: budget `max_steps`
 DEFAULT_VARY = tuple(n for n in NUMERIC_FIELDS
-                     if n in RANGES and n not in ("resolution", "max_steps"))
+                     if n in RANGES and n not in ("max_steps",))
 _INT_FIELDS = ("min_points", "max_steps")
 
 
@@ -307,7 +310,7 @@ def params_sets(base=None, vary=None, ranges=None):
     if unranged:
         raise ValueError(f"params_sets: no range for {unranged} (pass ranges={{...}})")
     names = set(names)
-    r_cap = (PATCH - 0.5)
+    reach = (base.patch_cells - 0.5) * float(base.resolution)
 
     @st.composite
     def draw(d):
@@ -328,8 +331,7 @@ def params_sets(base=None, vary=None, ranges=None):
                                             min(float(hi), 360.0 / (base.n_beams - 1))))
         if "v_max" in names:
             lo, hi = rng["v_max"]
-            room = (r_cap * float(cur("resolution")) - float(cur("robot_radius"))) \
-                / float(cur("dt"))
+            room = (reach - float(cur("robot_radius"))) / float(cur("dt"))
             ch["v_max"] = d(_floats(min(float(lo), room), min(float(hi), room)))
         if "T" in names or "dt" in names:
             dt = float(cur("dt"))

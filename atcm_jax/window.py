@@ -10,7 +10,13 @@ the occupancy of the ``(2 reach + 1)^2`` cells around it (`neighbourhood_codes`,
 ``O(H W)``); a point reads the code of its own cell (one look-up) and tests the exact
 point-to-closed-square distance to each set bit. This is exact whenever the clearance is at
 most `reach` cells (default 1: ``R + margin <= r``; the defaults give 0.3 m vs 0.5 m); with a
-larger clearance, cells farther away than `reach` are not seen.
+larger clearance, cells farther away than `reach` are not seen. The step uses
+``reach = params.clear_cells`` (``ceil(clearance_reach / r)``: 1 at 0.5 m, 6 at 0.05 m). Reaches
+above 2 do not fit a bit code; there each cell carries instead the distance, in cells, to the
+nearest occupied cell at or left of it and at or right of it in its row (capped at
+``reach + 2``), and a point tests, for each of the ``2 reach + 1`` rows around it, the nearer of
+those two cells: the nearest occupied cell of a row is the nearest of that row's cells to
+the point in x, so this is the same exact test (`_row_distances`).
 
 **Perceived map update** (`update_perceived`): cells that beams cross are cleared first (if
 ``params.clearing``; per cell, by the beam aimed at its centre), then the cells of this scan's
@@ -49,9 +55,53 @@ CLEAR_TOL = 1e-3
 
 
 def _max_reach_check(reach: int) -> None:
-    if not isinstance(reach, int) or not 1 <= reach <= 2:
-        raise ValueError(f"reach must be 1 or 2 cells (a bit code of (2 reach + 1)^2 <= 25 "
-                         f"cells), got {reach!r}")
+    if isinstance(reach, bool) or not isinstance(reach, (int, np.integer)) or reach < 1:
+        raise ValueError(f"reach must be an integer >= 1 (cells), got {reach!r}")
+
+
+def _row_distances(grid, reach: int):
+    """Clearance table for ``reach > 2``: int32 ``[2, H + 2p, W + 2p]``, ``p = reach + 1``,
+    the map padded by p occupied cells. Entry ``[0, y, x]``: x minus the column of the nearest
+    occupied cell at or left of (x, y) in its row; ``[1, y, x]``: that of the nearest at or
+    right of it minus x; both capped at ``reach + 2`` (farther cells are beyond any tested
+    clearance)."""
+    g = jnp.asarray(grid, bool)
+    pad = reach + 1
+    occ = jnp.pad(g, pad, constant_values=True)
+    wp = occ.shape[1]
+    col = jnp.arange(wp, dtype=jnp.int32)[None, :]
+    big = jnp.int32(1 << 30)
+    left = jax.lax.cummax(jnp.where(occ, col, -big), axis=1)
+    right = jax.lax.cummin(jnp.where(occ, col, big), axis=1, reverse=True)
+    cap = reach + 2
+    return jnp.stack([jnp.minimum(col - left, cap), jnp.minimum(right - col, cap)])
+
+
+def _near_rows(x, y, table, origin, r, clearance, reach: int):
+    """`near_occupied_xy` on a `_row_distances` table (exact for clearance <= reach r)."""
+    _, hp, wp = table.shape
+    pad = reach + 1
+    u = (x - origin[0]) / r + 0.5
+    v = (y - origin[1]) / r + 0.5
+    fu, fv = jnp.floor(u), jnp.floor(v)
+    # clipped onto the padding, which is occupied: a point outside the map reads distance 0
+    ix = jnp.clip(fu.astype(jnp.int32) + pad, 0, wp - 1)
+    iy = jnp.clip(fv.astype(jnp.int32) + pad, 0, hp - 1)
+    au, av = u - fu, v - fv
+    c2 = (clearance / r) ** 2
+    flat = table.reshape(2, -1)
+    hit = jnp.zeros(jnp.shape(u), bool)
+    for dy in range(-reach, reach + 1):
+        ey = av - (dy + 1) if dy < 0 else (dy - av if dy > 0 else None)
+        row = jnp.clip(iy + dy, 0, hp - 1)
+        at = row * wp + ix
+        dl = flat[0][at].astype(u.dtype)
+        dr = flat[1][at].astype(u.dtype)
+        ex = jnp.minimum(au + (dl - 1.0), dr - au)
+        ex = jnp.where(dl == 0, 0.0, ex)                  # the cell itself is occupied
+        d2 = ex * ex + (ey * ey if ey is not None else 0.0)
+        hit = hit | (d2 <= c2)
+    return hit
 
 
 def neighbourhood_codes(grid, reach: int = 1):
@@ -61,8 +111,12 @@ def neighbourhood_codes(grid, reach: int = 1):
     ``(dy + reach) * (2 reach + 1) + (dx + reach)`` set iff cell ``(ix + dx, iy + dy)`` is
     occupied (outside the map: occupied). Indices beyond the ring are clipped onto it, whose
     own bit is set, so any point outside the map reads "occupied at distance 0".
+    For ``reach > 2`` it returns the row-distance table of `_row_distances` instead (module
+    doc); `near_occupied` takes either, given the same `reach`.
     """
     _max_reach_check(reach)
+    if reach > 2:
+        return _row_distances(grid, reach)
     g = jnp.asarray(grid, bool)
     h, w = g.shape
     pad = reach + 1
@@ -90,6 +144,8 @@ def near_occupied(points, codes, origin, r, clearance, reach: int = 1):
 def near_occupied_xy(x, y, codes, origin, r, clearance, reach: int = 1):
     """`near_occupied` with the coordinates as two arrays ``x, y: [...]``."""
     _max_reach_check(reach)
+    if reach > 2:
+        return _near_rows(x, y, codes, origin, r, clearance, reach)
     hp, wp = codes.shape
     u = (x - origin[0]) / r + 0.5
     v = (y - origin[1]) / r + 0.5
@@ -147,10 +203,11 @@ def _cleared_square(pose, ranges, origin, r, params, clear_tol):
     """
     f32 = jnp.float32
     L = params.scan_cells
+    Lr = params.range_m / r                             # the sensor range in cells
     n = params.n_beams
     step = jnp.deg2rad(jnp.asarray(params.beam_step_deg, f32))
     half = step * (n - 1) / 2
-    length = jnp.minimum(jnp.where(jnp.isinf(ranges), L, ranges / r), L) - clear_tol
+    length = jnp.minimum(jnp.where(jnp.isinf(ranges), Lr, ranges / r), Lr) - clear_tol
     ok = ~jnp.isnan(ranges) & (length > 0)              # NaN beams clear nothing
     free = jnp.where(ok, length, -1.0)
 
@@ -185,7 +242,7 @@ def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
       through strictly before their return"): a cell is cleared when the beam aimed closest
       to its centre passes within half a cell of that centre and reaches beyond it before
       its return (less `clear_tol` cells, so that float32 rounding never clears the hit
-      cell); a beam with no return counts up to the sensor range ``scan_cells * r``, a NaN
+      cell); a beam with no return counts up to the sensor range ``range_m``, a NaN
       beam clears nothing. Sound (only crossed cells are cleared); a cell whose centre is
       hidden keeps its mark. See `_cleared_square`. A robot outside the map clears nothing.
     * marking: cell (Eq. 2) of the point of every finite beam labelled STATIC or NEW, taken
@@ -223,14 +280,15 @@ def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
     return grid | marked.reshape(h, w)
 
 
-def sub_target(center, goal, codes, origin, r, params, *, reach: int = 1):
+def sub_target(center, goal, codes, origin, r, params, *, reach: int | None = None):
     """Sub-target of the window centred at `center` (SPEC §8).
 
     center, goal: ``[2]``; codes: `neighbourhood_codes` of the perceived grid. Returns
-    ``(sub_target [2], on_boundary bool)``.
+    ``(sub_target [2], on_boundary bool)``. `reach`: of `codes` (default
+    ``params.clear_cells``).
 
-    The goal itself if ``|goal - center| <= rw r``. Otherwise the boundary samples are
-    ``center + rw r (cos phi_k, sin phi_k)``, ``phi_k = phi_goal + 2 pi k / n_b``: sample 0
+    The goal itself if ``|goal - center| <= window_radius``. Otherwise the boundary samples are
+    ``center + window_radius (cos phi_k, sin phi_k)``, ``phi_k = phi_goal + 2 pi k / n_b``: sample 0
     points at the goal, and the distance to the goal grows with the angular offset
     ``min(k, n_b - k)``; the sub-target is the free sample (clearance ``R + margin`` from
     occupied perceived cells and the map's outside) of smallest offset, the counter-clockwise
@@ -238,9 +296,10 @@ def sub_target(center, goal, codes, origin, r, params, *, reach: int = 1):
     decided by rounding. If no sample is free: sample 0, the boundary point nearest the goal.
     """
     f32 = jnp.float32
+    reach = params.clear_cells if reach is None else reach
     center = jnp.asarray(center, f32)
     goal = jnp.asarray(goal, f32)
-    rho = params.rw * jnp.asarray(r, f32)
+    rho = jnp.asarray(params.window_radius, f32)
     d = goal - center
     dist = jnp.sqrt(d[0] * d[0] + d[1] * d[1])
     inside = dist <= rho
@@ -260,16 +319,16 @@ def sub_target(center, goal, codes, origin, r, params, *, reach: int = 1):
 
 
 def update_window(center, target, pose, goal, perceived, origin, r, params, *, force=False,
-                  codes=None, reach: int = 1):
+                  codes=None, reach: int | None = None):
     """Rolling window (SPEC §8). Returns ``(center [2], sub_target [2], new_window bool)``.
 
     center, target: the current window centre and sub-target ``[2]``; pose ``[3]``; goal
     ``[2]``; perceived: bool ``[H, W]`` (the window map after this step's update); origin,
     r: the grid's; force: build a window regardless (episode start); codes: optional
-    precomputed `neighbourhood_codes(perceived, reach)`.
+    precomputed `neighbourhood_codes(perceived, reach)`; reach: default ``params.clear_cells``.
 
     A new window, centred at the robot, is built when ``force``, when the robot is within
-    ``goal_tol`` of its sub-target, or when it is farther than ``rw r / 2`` from the window
+    ``goal_tol`` of its sub-target, or when it is farther than ``window_radius / 2`` from the window
     centre. Rule added here: if the current sub-target has since become non-free in the
     perceived map (a newly seen obstacle within ``R + margin``), it is re-chosen on the
     *same* window (``new_window`` stays False), so the robot does not aim into a wall.
@@ -278,9 +337,10 @@ def update_window(center, target, pose, goal, perceived, origin, r, params, *, f
     center = jnp.asarray(center, f32)
     target = jnp.asarray(target, f32)
     pr = jnp.asarray(pose, f32)[:2]
+    reach = params.clear_cells if reach is None else reach
     if codes is None:
         codes = neighbourhood_codes(perceived, reach)
-    rho = params.rw * jnp.asarray(r, f32)
+    rho = jnp.asarray(params.window_radius, f32)
     reached = jnp.sum((pr - target) ** 2) <= params.goal_tol ** 2
     left = jnp.sum((pr - center) ** 2) > (rho / 2) ** 2
     new = jnp.asarray(force, bool) | reached | left

@@ -156,7 +156,7 @@ def test_classify_tree_through_spatial_correlation():
     np.testing.assert_allclose(per.sigma_max[:4], sig.max(1), atol=1e-6)
     np.testing.assert_array_equal(per.assoc[:4], sig.argmax(1))
     # slot 1: eta = 1 - 1/9, sigma = 0.5/1.3 + 0.5/1.89 = 0.649 in the band, delta 0.3 < 0.4
-    assert P.theta_s1 < per.sigma_max[1] < P.theta_s2 and per.delta[1] < P.theta_delta
+    assert P.theta_s1 < per.sigma_max[1] < P.theta_s2 and per.delta[1] < P.theta_delta / P.ref_cell
     assert P.theta_s1 < per.sigma_max[2] < P.theta_s2 and per.xi[2] == 0
     assert per.sigma_max[3] < P.theta_s1
     np.testing.assert_array_equal(per.label[:5], [STATIC, STATIC, DYNAMIC, NEW, NONE])

@@ -17,7 +17,9 @@ from worldgen import random_world
 def test_paper_defaults():
     p = Params()
     assert (p.n_beams, p.rw, p.lam, p.resolution) == (361, 8, 1.2, 0.5)
-    assert (p.theta_s1, p.theta_s2, p.theta_delta, p.theta_xi) == (0.30, 0.70, 0.4, 0.5)
+    # theta_delta in metres: the paper's 0.4 cells of 0.5 m
+    assert (p.theta_s1, p.theta_s2, p.theta_delta, p.theta_xi) == (0.30, 0.70, 0.2, 0.5)
+    assert (p.window_radius, p.range_m, p.ref_cell) == (4.0, 4.0, 0.5)
     assert (p.eps1, p.eps2, p.eps3, p.eps4) == (1.0, 1.0, 1.3, 0.6)
     assert (p.gamma_delta, p.gamma_eta, p.T) == (0.5, 0.5, 2.0)
     assert p.scan_cells == 8 and p.n_arcs == 21
@@ -27,7 +29,8 @@ def test_static_and_numeric_split():
     p = Params()
     leaves, treedef = jax.tree_util.tree_flatten(p)
     assert len(leaves) == len(NUMERIC_FIELDS)
-    assert {"n_beams", "rw", "max_clusters", "max_dynamic", "n_arcs_half", "arc_samples",
+    assert {"n_beams", "window_radius", "sensor_range", "resolution", "ref_cell",
+            "max_clusters", "max_dynamic", "n_arcs_half", "arc_samples",
             "grid_shape"} <= set(STATIC_FIELDS)
     assert not set(STATIC_FIELDS) & set(NUMERIC_FIELDS)
     # a value change keeps the treedef (no recompile); a shape change does not
@@ -177,3 +180,44 @@ def test_random_worlds_round_trip_npz(tmp_path):
         w = random_world(rng)
         w.save(tmp_path / f"w{i}.npz")
         _assert_same_world(w, World.load(tmp_path / f"w{i}.npz"))
+
+
+@pytest.mark.parametrize("r,rw,scan,clear,patch", [
+    (0.5, 8, 8, 1, 2), (0.15, 27, 27, 4, 4), (0.05, 80, 80, 10, 11), (0.02, 200, 200, 25, 26),
+    (1.0, 4, 4, 1, 1)])
+def test_cell_counts_follow_the_resolution(r, rw, scan, clear, patch):
+    """Lengths stay in metres; the static cell counts are derived per resolution (float32
+    rounding of a map's r does not add a cell); the reference grid does not move."""
+    for res in (r, float(np.float32(r))):
+        p = Params().for_resolution(res)
+        assert (p.rw, p.scan_cells, p.clear_cells, p.patch_cells) == (rw, scan, clear, patch)
+        assert p.ref_rw == 8 and p.window_radius == 4.0 and p.theta_delta == 0.2
+        assert (p.patch_cells - 0.5) * res >= p.contact_reach * (1 - 1e-6)
+        assert p.clear_cells * res >= p.clearance_reach * (1 - 1e-6)
+    p = Params()
+    assert p.for_resolution(np.float32(0.5)) is p          # already bound: no new treedef
+
+
+def test_old_cell_fields_are_converted():
+    """`rw` / `range_cells` (cells of the map at `resolution`) are still accepted by the
+    constructor, `replace` and old parameter files, whose theta_delta was in cells too."""
+    assert Params(rw=6).window_radius == 3.0 and Params(rw=6).rw == 6
+    assert Params(rw=8, resolution=0.25).window_radius == 2.0
+    assert Params().replace(range_cells=10).sensor_range == 5.0
+    assert Params().replace(range_cells=None).sensor_range is None
+    old = Params().to_dict()
+    for k in ("window_radius", "sensor_range", "ref_cell", "clearance_reach", "contact_reach"):
+        old.pop(k)
+    old.update(rw=8, range_cells=None, theta_delta=0.4)
+    assert Params.from_dict(old) == Params()
+    old.update(rw=16, resolution=0.25, theta_delta=0.8)      # an old 0.25 m setting
+    p = Params.from_dict(old)
+    assert (p.window_radius, p.theta_delta, p.rw) == (4.0, 0.2, 16)
+    with pytest.raises(ValueError, match="Params.rw"):
+        Params(rw=2.5)
+    with pytest.raises(ValueError, match="Params.window_radius"):
+        Params(window_radius=-1.0)
+    with pytest.raises(ValueError, match="Params.sensor_range"):
+        Params(sensor_range=0.0)
+    with pytest.raises(ValueError, match="Params.resolution"):
+        Params(resolution="a")

@@ -13,6 +13,9 @@ from worldgen import random_world, closed_cells_free
 
 P = Params()
 N_WORLDS_PER_KIND = 60
+#: finer maps (SPEC §0: any resolution; lengths in metres, so the 4 m range crosses 27 or 80
+#: cells): (resolution, grid shape, worlds), larger grids so that the range stays inside
+FINE = ((0.15, (30, 30), 12), (0.05, (50, 50), 8))
 
 
 def _poses(rng, world, kind):
@@ -72,7 +75,37 @@ def _make_cases(seed):
                 continue
             cases.append((kind, wld, pose, float(rng.uniform(0, 3))))
             made += 1
+    for r, shape, n in FINE:
+        made = 0
+        while made < n:
+            kind = ("random", "near_wall", "cell_edge", "grid_line")[made % 4]
+            wld = random_world(rng, shape=shape, r=r, overlap_static=rng.random() < 0.5,
+                               density=rng.uniform(0.02, 0.1))
+            pose = _poses(rng, wld, kind)
+            if pose is None:
+                continue
+            cases.append((kind, wld, pose, float(rng.uniform(0, 3))))
+            made += 1
     return cases
+
+
+def _group_scan(cases, params):
+    """Scan every case, one `scan_batch` per (resolution, grid shape) with `params` bound to
+    that resolution (a batch has one resolution; its cell counts are static)."""
+    groups = {}
+    for i, c in enumerate(cases):
+        groups.setdefault((float(c[1].resolution), np.asarray(c[1].occupancy).shape), []).append(i)
+    ranges = [None] * len(cases)
+    hits = [None] * len(cases)
+    for (r, _), idx in groups.items():
+        pr = params.for_resolution(r)
+        worlds = World.stack([cases[i][1] for i in idx])
+        poses = jnp.stack([cases[i][2] for i in idx])
+        ts = jnp.asarray([cases[i][3] for i in idx], jnp.float32)
+        out = jax.jit(lambda w, p, t: scan_batch(w, p, t, pr))(worlds, poses, ts)
+        for j, i in enumerate(idx):
+            ranges[i], hits[i] = np.asarray(out.ranges[j]), np.asarray(out.hit[j])
+    return np.stack(ranges), np.stack(hits)
 
 
 CASES = _make_cases(1234)
@@ -80,12 +113,7 @@ CASES = _make_cases(1234)
 
 @pytest.fixture(scope="module")
 def jax_scans():
-    worlds = World.stack([c[1] for c in CASES])
-    poses = jnp.stack([c[2] for c in CASES])
-    ts = jnp.asarray([c[3] for c in CASES], jnp.float32)
-    f = jax.jit(lambda w, p, t: scan_batch(w, p, t, P))
-    out = f(worlds, poses, ts)
-    return np.asarray(out.ranges), np.asarray(out.hit)
+    return _group_scan(CASES, P)
 
 
 def _close(a, b, tol):
@@ -100,6 +128,7 @@ def test_scan_matches_reference_on_random_worlds(jax_scans):
     must still fall inside the perturbed reference's range of values and stay very rare."""
     ranges, hits = jax_scans
     assert len(CASES) >= 200
+    assert {round(float(c[1].resolution), 6) for c in CASES} >= {0.5, 0.25, 0.15, 0.05}
     n_beams = n_ill = 0
     kinds_seen = set()
     for i, (kind, wld, pose, t) in enumerate(CASES):
@@ -129,7 +158,7 @@ def test_scan_matches_reference_on_random_worlds(jax_scans):
 
 def test_ranges_are_positive_or_inf_and_hits_consistent(jax_scans):
     ranges, hits = jax_scans
-    rmax = np.array([P.scan_cells * float(c[1].resolution) for c in CASES])[:, None]
+    rmax = np.full((len(CASES), 1), P.range_m)         # metres at every resolution
     finite = np.isfinite(ranges)
     # zero only when the robot stands inside a (moving) obstacle: start cells are free
     zero = ranges == 0

@@ -212,7 +212,7 @@ def arc_ref(pose, obstacle_center, r, params):
     """phi0, kappas, s_end, samples [A][S] (x, y), s_i [A][S] via the centre of rotation."""
     x, y, th = _vec(pose)
     ox, oy = _vec(obstacle_center)
-    rho = params.rw * r
+    rho = float(params.window_radius)
     if params.arc_axis == "heading":
         phi0 = th                              # the fan about the robot's heading
     elif (ox - x) ** 2 + (oy - y) ** 2 > 1e-12:
@@ -299,13 +299,14 @@ def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_cen
                     (check_dist is None or s <= check_dist):
                 blocked = True
         res["free"].append(len(pts) if free is None else free)
-        P = ends[a] / r
+        c = float(params.ref_cell)               # P and dL in cells of the reference grid
+        P = ends[a] / c
         M = abs(kap) * ends[a]
         dsum = 0.0
         for px, py in pts:
-            ix = math.floor((px - org[0]) / r + 0.5)
-            iy = math.floor((py - org[1]) / r + 0.5)
-            dsum += math.hypot(org[0] + ix * r - gx, org[1] + iy * r - gy) / r
+            ix = math.floor((px - org[0]) / c + 0.5)
+            iy = math.floor((py - org[1]) / c + 0.5)
+            dsum += math.hypot(org[0] + ix * c - gx, org[1] + iy * c - gy) / c
         dL = dsum / len(pts)
         W = segment_entries_ref(pts[-1], (gx, gy), grid, org, r)
         cost = math.inf if blocked else eps[0] * P + eps[1] * M + eps[2] * dL + eps[3] * W
@@ -337,7 +338,7 @@ def crossed_cells_ref(shape, pose, ranges, origin, r, params, grow=0.0):
     r = _f(r)
     x, y, th = _vec(pose)
     u0, v0 = _cell_units((x, y), _vec(origin), r)
-    n_max = params.scan_cells
+    n_max = params.range_m / r               # the sensor range in cells
     cleared = np.zeros((h, w), bool)
     for i in range(params.n_beams):
         if math.isnan(ranges[i]):
@@ -380,7 +381,7 @@ def update_perceived_ref(perceived, pose, ranges, beam_label, origin, r, params,
     org = _vec(origin)
     r = _f(r)
     rng = _vec(ranges)
-    n, L = params.n_beams, params.scan_cells
+    n, L = params.n_beams, params.range_m / r    # the sensor range in cells
     step = math.radians(_f(params.beam_step_deg))
     start = math.radians(_f(params.fov_start_deg))
 
@@ -444,7 +445,7 @@ def sub_target_ref(center, goal, perceived, origin, r, params):
     gx, gy = _vec(goal)
     r = _f(r)
     org = _vec(origin)
-    rho = params.rw * r
+    rho = float(params.window_radius)
     if math.hypot(gx - cx, gy - cy) <= rho:
         return (gx, gy), False
     n = params.boundary_samples
@@ -468,7 +469,7 @@ def update_window_ref(center, target, pose, goal, perceived, origin, r, params, 
     x, y, _ = _vec(pose)
     c, t = _vec(center), _vec(target)
     r32 = _f(r)
-    rho = params.rw * r32
+    rho = float(params.window_radius)
     reached = math.hypot(x - t[0], y - t[1]) <= _f(params.goal_tol)
     left = math.hypot(x - c[0], y - c[1]) > rho / 2
     new = bool(force) or reached or left

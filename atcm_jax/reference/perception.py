@@ -48,7 +48,7 @@ def cluster_scan_ref(ranges, pose, origin, resolution, params, max_clusters=None
     alpha = beam_angles_ref(params)
     dphi = math.radians(_f(params.beam_step_deg))
     lam, theta0 = _f(params.lam), _f(params.theta0)
-    rw_m = params.rw * r
+    rw_m = float(params.window_radius)
 
     valid = [math.isfinite(p) and p < rw_m for p in rho]
     pts = [beam_to_world_ref(pose, rho[i], alpha[i]) if valid[i] else None for i in range(N)]
@@ -149,7 +149,7 @@ def in_view_ref(x, y, pose, r, params):
     lo = math.radians(_f(params.fov_start_deg))
     width = math.radians(_f(params.beam_step_deg) * (params.n_beams - 1))
     dx, dy = x - qx, y - qy
-    if math.hypot(dx, dy) >= params.rw * r:
+    if math.hypot(dx, dy) >= float(params.window_radius):
         return False
     rel = (math.atan2(dy, dx) - qth - lo) % (2 * math.pi)     # angle past beam 0
     return rel <= width + 1e-12 or width >= 2 * math.pi
@@ -240,7 +240,8 @@ def classify_ref(cur, prev, prev_valid, params, mid=None):
     K = len(cur["mask"])
     T = _f(params.T)
     s1, s2 = _f(params.theta_s1), _f(params.theta_s2)
-    t_delta, t_xi = _f(params.theta_delta), _f(params.theta_xi)
+    # theta_delta in metres, delta in cells of the clusters' (reference) grid
+    t_delta, t_xi = _f(params.theta_delta) / float(params.ref_cell), _f(params.theta_xi)
     r = _f(cur["resolution"])
     out = dict(label=np.full(K, NONE_REF, np.int64), assoc=np.full(K, -1, np.int64),
                sigma_max=np.zeros(K), delta=np.zeros(K), xi=np.zeros(K),

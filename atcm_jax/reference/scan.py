@@ -71,8 +71,7 @@ def scan_ref(world, pose, t, params, beams=None):
     r = float(np.float32(world.resolution))
     ox, oy = (float(v) for v in np.asarray(world.origin, np.float32))
     x, y, th = (float(v) for v in np.asarray(pose, np.float32))
-    L = params.scan_cells
-    rmax = L * r
+    rmax = params.range_m
     # occupied squares in metres: map cells plus the border ring, only those within range
     padded = np.pad(occ, 1, constant_values=True)
     boxes = []

@@ -37,7 +37,7 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     goal = np.asarray(world.goal, np.float32).astype(float)
     pose, t = np.asarray(state["pose"], float), float(state["t"])
     ranges, hits = scan_ref(world, pose, t, params)
-    cur = cluster_scan_ref(ranges, pose, origin, r, params)
+    cur = cluster_scan_ref(ranges, pose, origin, float(params.ref_cell), params)  # ref grid
     lag = int(round(float(params.T) / float(params.dt)))
     hist = state["history"]
     prev = hist[-lag] if len(hist) >= lag else None
