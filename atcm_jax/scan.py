@@ -209,3 +209,8 @@ def _scan_batch(worlds, poses, t, params, keys=None) -> Scan:
     if keys is None:
         return jax.vmap(lambda w, p, tt: _scan(w, p, tt, params))(worlds, poses, t)
     return jax.vmap(lambda w, p, tt, k: _scan(w, p, tt, params, k))(worlds, poses, t, keys)
+
+
+# the un-jitted bodies (without the binding), for callers that jit a scan themselves
+scan.__wrapped__ = _scan.__wrapped__
+scan_batch.__wrapped__ = _scan_batch.__wrapped__

@@ -393,3 +393,8 @@ def _rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fa
     if record:
         traj = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), traj)
     return final, traj
+
+
+# the un-jitted bodies (without the binding), for callers that jit a rollout themselves
+rollout.__wrapped__ = _rollout.__wrapped__
+rollout_batch.__wrapped__ = _rollout_batch.__wrapped__

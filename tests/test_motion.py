@@ -1,5 +1,6 @@
 """Unicycle, steering and the contact test against the reference (SPEC §1)."""
 import jax
+import pytest
 import jax.numpy as jnp
 import numpy as np
 
@@ -98,3 +99,87 @@ def test_dynamic_distance_matches_dense_reference():
         assert np.array_equal(fin, np.isfinite(d[i]))
         # inside a disc the reference is negative too; inside a box both are 0
         np.testing.assert_allclose(d[i][fin], ref[fin], atol=3e-4)
+
+
+# ------------------------------------------------------------------ any resolution ----
+def _near_wall_segments(rng, occ, r, n):
+    """Steps of length <= v_max dt from free points near occupied cells (within ~R + step of
+    one), so that many of them touch or nearly touch a cell."""
+    h, w = occ.shape
+    occupied = np.argwhere(occ)
+    out = []
+    while len(out) < n:
+        iy, ix = occupied[rng.integers(len(occupied))]
+        a = np.array([ix, iy], float) * r + rng.uniform(-1, 1, 2) * (0.5 * r + 0.35)
+        if not (0 <= a[0] / r + 0.5 < w and 0 <= a[1] / r + 0.5 < h):
+            continue
+        step = rng.uniform(0, P.v_max * P.dt)
+        ang = rng.uniform(-np.pi, np.pi)
+        out.append((a, a + step * np.array([np.cos(ang), np.sin(ang)])))
+    return out
+
+
+@pytest.mark.parametrize("r,shape", [(0.5, (12, 12)), (0.15, (24, 24)), (0.05, (40, 40))])
+def test_swept_contact_is_exact_at_any_resolution(r, shape):
+    """The contact test's patch (params.patch_cells at the map's resolution) sees every cell a
+    step can touch: its distance equals the dense reference's over the whole map (up to the
+    reach it reports), and no contact goes unreported."""
+    pr = P.for_resolution(r)
+    assert collision_patch_ok(pr, r)
+    rng = np.random.default_rng(int(r * 1000))
+    f = jax.jit(jax.vmap(lambda w, a, b: static_distance(w.occupancy, w.origin, w.resolution,
+                                                          a, b, pr.patch_cells)))
+    worlds, A, B = [], [], []
+    for _ in range(6):
+        w = random_world(rng, shape=shape, r=r, density=0.08)
+        for a, b in _near_wall_segments(rng, np.asarray(w.occupancy), r, 8):
+            worlds.append(w), A.append(a), B.append(b)
+    d = np.asarray(f(World.stack(worlds), jnp.asarray(np.array(A), jnp.float32),
+                     jnp.asarray(np.array(B), jnp.float32)))
+    cap = (pr.patch_cells - 0.5) * r
+    assert cap >= P.robot_radius + P.v_max * P.dt
+    R = P.robot_radius
+    touched = 0
+    for i, (w, a, b) in enumerate(zip(worlds, A, B)):
+        ref = static_distance_ref(w.occupancy, w.origin, r, a, b, samples=201)
+        np.testing.assert_allclose(d[i], min(ref, cap), atol=2e-4)
+        if ref <= R - 1e-3:
+            touched += 1
+            assert d[i] <= R, "an unreported contact"
+        if ref > R + 1e-3:
+            assert d[i] > R
+    assert touched >= 3                       # the property was exercised
+
+
+@pytest.mark.parametrize("r", [0.5, 0.15, 0.05])
+def test_clearance_test_is_exact_at_any_resolution(r):
+    """`window.near_occupied` at reach params.clear_cells (bit codes up to 2 cells, row
+    distances beyond) equals the brute-force reference for R + margin and the safety guard."""
+    from atcm_jax.reference import near_occupied_ref
+    from atcm_jax.window import near_occupied, neighbourhood_codes
+    pr = P.for_resolution(r)
+    reach = pr.clear_cells
+    rng = np.random.default_rng(7 + int(r * 100))
+    h = w = int(round(3.0 / r))
+    occ = rng.random((h, w)) < 0.03
+    occ[h // 3, :w // 2] = True
+    codes = neighbourhood_codes(jnp.asarray(occ), reach)
+    pts = rng.uniform(-0.2, w * r, (400, 2))
+    for clearance in (P.robot_radius + P.margin, P.robot_radius + 0.5 * P.margin, 0.05):
+        got = np.asarray(jax.jit(lambda p: near_occupied(p, codes, jnp.zeros(2), r, clearance,
+                                                         reach))(jnp.asarray(pts, jnp.float32)))
+        for i, p in enumerate(pts):
+            want = near_occupied_ref(p, occ, (0.0, 0.0), r, clearance)
+            if got[i] != want:       # only a float32 tie at the clearance itself may differ
+                u, v = p / r + 0.5
+                assert abs(_dist_cells(occ, u, v) - clearance / r) < 1e-3, (p, got[i], want)
+
+
+def _dist_cells(occ, u, v):
+    h, w = occ.shape
+    best = min(u, v, w - u, h - v)
+    for iy, ix in np.argwhere(occ):
+        ex = max(ix - u, 0.0, u - (ix + 1))
+        ey = max(iy - v, 0.0, v - (iy + 1))
+        best = min(best, float(np.hypot(ex, ey)))
+    return best

@@ -13,11 +13,15 @@ from atcm_jax import Params
 from atcm_jax.reference.step import init_state_ref, rollout_ref, step_ref
 from atcm_jax.step import rollout
 
-from worldgen import random_world
+from worldgen import random_world, resample_world
 
 # fewer beams, a smaller map: the same geometry at a quarter of the reference's cost
 P = Params(n_beams=91, beam_step_deg=2.0, max_steps=60, grid_shape=(12, 12))
 STEPS = 45
+#: resolution -> (worlds, steps): the paper's grid, and the same worlds resampled at the
+#: resolutions of real maps (BARN's 0.15 m, map_server's 0.05 m), fewer and shorter there
+#: (the reference's cost grows with the cells)
+RESOLUTIONS = {0.5: (4, STEPS), 0.15: (2, 30), 0.05: (1, 25)}
 
 
 def _cases():
@@ -33,24 +37,33 @@ def _cases():
 CASES = _cases()
 
 
-@pytest.fixture(scope="module")
-def jax_runs():
-    runs = []
-    for w in CASES:
-        final, traj = rollout(w, P, jax.random.PRNGKey(0), num_steps=STEPS)
-        runs.append(jax.device_get(traj))
-    return runs
+def _worlds(r):
+    n, _ = RESOLUTIONS[r]
+    return [w if r == 0.5 else resample_world(w, r) for w in CASES[:n]]
 
 
-def test_teacher_forced_steps_agree(jax_runs):
+_RUNS = {}
+
+
+def _jax_runs(r):
+    if r not in _RUNS:
+        steps = RESOLUTIONS[r][1]
+        _RUNS[r] = [jax.device_get(rollout(w, P, jax.random.PRNGKey(0), num_steps=steps)[1])
+                    for w in _worlds(r)]
+    return _RUNS[r]
+
+
+@pytest.mark.parametrize("r", list(RESOLUTIONS))
+def test_teacher_forced_steps_agree(r):
     n_steps = n_same = 0
-    for w, traj in zip(CASES, jax_runs):
+    Pr = P.for_resolution(r)
+    for w, traj in zip(_worlds(r), _jax_runs(r)):
         st = init_state_ref(w, P)
         n = int(np.sum(traj.active))
         for i in range(n):
             st["pose"] = np.asarray(traj.pose[i], float)
             st["t"] = float(traj.t[i])
-            st, rec = step_ref(w, st, P)
+            st, rec = step_ref(w, st, Pr)
             n_steps += 1
             same = (rec["action"] == int(traj.action[i])
                     and rec["scenario"] == int(traj.scenario[i]))
@@ -59,13 +72,15 @@ def test_teacher_forced_steps_agree(jax_runs):
                 np.testing.assert_allclose(rec["sub_target"], traj.sub_target[i], atol=1e-4)
                 np.testing.assert_allclose(rec["new_pose"][:2], traj.new_pose[i][:2], atol=1e-4)
                 np.testing.assert_array_equal(rec["label"], traj.label[i])
-    assert n_steps >= 100
+    assert n_steps >= (100 if r == 0.5 else 20)
     assert n_same == n_steps, f"{n_steps - n_same} of {n_steps} steps decided differently"
 
 
-def test_free_running_episodes_agree(jax_runs):
-    for w, traj in zip(CASES, jax_runs):
-        _, recs = rollout_ref(w, P, STEPS)
+@pytest.mark.parametrize("r", list(RESOLUTIONS))
+def test_free_running_episodes_agree(r):
+    Pr = P.for_resolution(r)
+    for w, traj in zip(_worlds(r), _jax_runs(r)):
+        _, recs = rollout_ref(w, Pr, RESOLUTIONS[r][1])
         for i, rec in enumerate(recs):
             if not rec["active"]:
                 assert not traj.active[i]

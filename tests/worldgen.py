@@ -68,3 +68,22 @@ def closed_cells_free(occ, u, v):
             if not (0 <= ix < w and 0 <= iy < h) or occ[iy, ix]:
                 return False
     return True
+
+
+def resample_world(world, r):
+    """The same world on a grid of resolution `r` (nearest coarse cell of each fine cell
+    centre; same area, start, goal and dynamic obstacles): the paper-scale random worlds at
+    the resolutions of real maps (a random world drawn cell by cell at 0.05 m would be dust)."""
+    occ = np.asarray(world.occupancy, bool)
+    rc = float(world.resolution)
+    oc = np.asarray(world.origin, float)
+    h, w = occ.shape
+    hf, wf = int(round(h * rc / r)), int(round(w * rc / r))
+    of = oc - rc / 2 + r / 2
+    ix = np.floor((of[0] + np.arange(wf) * r - oc[0]) / rc + 0.5).astype(int).clip(0, w - 1)
+    iy = np.floor((of[1] + np.arange(hf) * r - oc[1]) / rc + 0.5).astype(int).clip(0, h - 1)
+    fine = occ[iy[:, None], ix[None, :]]
+    return World.from_grid(fine, resolution=r, origin=tuple(of),
+                           start=tuple(np.asarray(world.start, float)),
+                           goal=tuple(np.asarray(world.goal, float)),
+                           dynamic=world.dynamic_list(), max_dynamic=world.max_dynamic)
