@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import worldgen
-from .step import check_inputs, check_resolution
+from .step import check_inputs, check_params_at
 from .store import Store
 
 __all__ = ["evaluate", "summarize", "wilson", "write_plots", "store_path_for", "Z95"]
@@ -70,12 +70,13 @@ class _Source:
 
     def __init__(self, worlds, params, world_kwargs):
         self.data = None
+        self.params = params        # the run's parameters, bound to the worlds' resolution
         if isinstance(worlds, str) and worlds == "random":
             self.kind = "random"
             self.kwargs = worldgen.check_kwargs(params, **world_kwargs)
             self.id = "random"
             self.n = None
-            check_resolution(params, float(params.resolution))
+            check_params_at(params, float(params.resolution))
             return
         if world_kwargs:
             raise ValueError(f"evaluate: generator options {sorted(world_kwargs)} apply only "
@@ -99,10 +100,14 @@ class _Source:
         if D != params.max_dynamic:
             raise ValueError(f"World.max_dynamic: the worlds have {D} obstacle slots but "
                              f"Params.max_dynamic is {params.max_dynamic}")
-        for res in np.unique(np.asarray(batch.resolution)):
-            one = jax.tree_util.tree_map(lambda x: x[0], batch).replace(
-                resolution=jnp.asarray(res))
-            check_inputs(one, params)
+        res_all = np.unique(np.asarray(batch.resolution))
+        if res_all.size != 1:
+            raise ValueError("World.resolution: the worlds mix resolutions "
+                             f"{sorted(float(v) for v in res_all)}; evaluate one resolution "
+                             "at a time")
+        self.params = params.for_resolution(float(res_all[0]))
+        one = jax.tree_util.tree_map(lambda x: x[0], batch)
+        check_inputs(one, self.params)
         self.data = jax.tree_util.tree_map(jnp.asarray, batch)
 
     def episode(self, params, seed, idx, data):
@@ -267,7 +272,7 @@ class _Engine:
 
     # ------------------------------------------------------------------ batch -------------
     def run_batch(self, params, seed, indices, num_steps, emit):
-        from .step import rollout_batch
+        from .step import _rollout_batch as rollout_batch
         B = self.B
         indices = np.asarray(indices, np.int64)
         lim = jnp.asarray(num_steps, jnp.int32)
@@ -445,9 +450,10 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
         raise ValueError(f"worlds {worlds}: does not exist")
 
     source = _Source(worlds, params, world_kwargs)
+    user_params, params = params, source.params
     devs = _devices(devices)
     B = -(-batch // len(devs)) * len(devs)
-    run = dict(params=params.to_dict(), world_source=source.id,
+    run = dict(params=user_params.to_dict(), world_source=source.id,
                world_kwargs=json.loads(json.dumps(source.kwargs)), seed=seed,
                num_steps=num_steps, version=__version__, n_episodes=n_episodes, batch=B,
                process_index=pi, process_count=pc)

@@ -21,7 +21,9 @@ def obstacle_name(truth: int):
 
 
 def run_episode(world, params, key=None, num_steps: int | None = None):
-    """Roll out one episode (recording the trajectory) and return (final, traj, summary)."""
+    """Roll out one episode (recording the trajectory) and return (final, traj, summary).
+    `params` is bound to the world's resolution first (`Params.for_resolution`)."""
+    params = params.for_resolution(float(world.resolution))
     check_inputs(world, params)
     key = jax.random.PRNGKey(0) if key is None else key
     n = int(params.max_steps) if num_steps is None else int(num_steps)

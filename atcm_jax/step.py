@@ -22,14 +22,16 @@ import jax.numpy as jnp
 from . import classification as cls
 from .clustering import cluster_scan
 from .morphin import morphin
-from .motion import collision_patch_ok, dynamic_distance, static_distance, steer, unicycle
+from .motion import (collision_patch_ok, contact_reach_m, dynamic_distance, static_distance,
+                     steer, unicycle)
+from .params import same_resolution
 from .perception_quality import perception_quality
 from .prediction import BLOCKED, CONTINUE, MORPHIN, WAIT, predict
-from .scan import scan
+from .scan import bind_params, scan
 from .window import near_occupied, neighbourhood_codes, update_perceived, update_window
 
 __all__ = ["State", "StepRecord", "Perceived", "init_state", "perceive", "step", "command",
-           "move", "rollout", "rollout_batch", "check_inputs", "check_resolution",
+           "move", "rollout", "rollout_batch", "check_inputs", "check_params_at",
            "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "OUTCOME_NAMES"]
 
 RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
@@ -164,18 +166,34 @@ class StepRecord:
     active: chex.Array
 
 
-def check_resolution(params, resolution: float) -> None:
-    """Refuse a resolution at which the step's contact test could miss a contact (a concrete
-    check, made once on the host: the jitted step cannot raise). Raises ValueError."""
-    if not collision_patch_ok(params, resolution):
-        raise ValueError("Params.robot_radius: R + v_max*dt exceeds the contact test's reach "
-                         f"of 1.5 cells at resolution {resolution} m")
+def check_params_at(params, resolution: float) -> None:
+    """Concrete checks of `params` for a map of `resolution` (m per cell) that the jitted step
+    cannot make: the contact and clearance tests reach far enough (their reaches are static
+    lengths, `Params.contact_reach` / `clearance_reach`, turned into cells at `resolution`).
+    Raises ValueError."""
+    r = float(resolution)
+    R, v, dt = float(params.robot_radius), float(params.v_max), float(params.dt)
+    if not collision_patch_ok(params, r):
+        raise ValueError(f"Params.contact_reach: R + v_max*dt = {R + v * dt:g} m exceeds the "
+                         f"contact test's reach of {contact_reach_m(params, r):g} m at "
+                         f"resolution {r:g} m; raise contact_reach")
+    clear = R + float(params.margin)
+    reach = params.for_resolution(r).clear_cells * r      # exact up to this many metres
+    if clear > reach + 1e-9:
+        raise ValueError(f"Params.clearance_reach: R + margin = {clear:g} m exceeds the "
+                         f"clearance test's reach of {reach:g} m at resolution {r:g} m; "
+                         "raise clearance_reach")
 
 
 def check_inputs(world, params) -> None:
-    """The host-side checks of a world against the parameters before it is stepped: the
-    resolution (`check_resolution`) and the number of obstacle slots. Raises ValueError."""
-    check_resolution(params, float(world.resolution))
+    """The host-side checks of a world against the parameters before it is stepped (`params`
+    bound to the world's resolution, `Params.for_resolution`): the resolution, the reaches
+    (`check_params_at`) and the number of obstacle slots. Raises ValueError."""
+    r = float(world.resolution)
+    if not same_resolution(r, params.resolution):
+        raise ValueError(f"Params.resolution: {params.resolution} m but the world's is {r} m "
+                         "(bind with params.for_resolution(world.resolution))")
+    check_params_at(params, r)
     if world.max_dynamic != params.max_dynamic:
         raise ValueError(f"World.max_dynamic: world has {world.max_dynamic} obstacle slots but "
                          f"Params.max_dynamic is {params.max_dynamic}")
@@ -233,7 +251,8 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
     (always builds a window); `active` False leaves the ring buffer as it was."""
     origin, r = world.origin, world.resolution
     s = scan(world, pose, t, params, key=key)
-    clusters = cluster_scan(s.ranges, pose, origin, r, params)
+    # clusters are described on the reference grid (SPEC §0: the paper's cells, any map)
+    clusters = cluster_scan(s.ranges, pose, origin, params.ref_cell, params)
     perc, _ = cls.classify_from_history(clusters, history, params)
     history = cls.history_push(history, clusters, perc, active=active)
     K = params.max_clusters
@@ -245,10 +264,10 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
 
     # window map (§1) and rolling window (§8): planning uses only what was perceived
     perceived = update_perceived(perceived, pose, s.ranges, beam_label, origin, r, params)
-    codes = neighbourhood_codes(perceived)
+    codes = neighbourhood_codes(perceived, params.clear_cells)
     center, target, new_window = update_window(
         window_center, sub_target, pose, world.goal, perceived, origin, r, params,
-        force=first, codes=codes)
+        force=first, codes=codes, reach=params.clear_cells)
 
     # collision prediction (§6). The robot stops at the global goal, so when the goal is its
     # sub-target nothing it would meet only beyond the goal is a threat.
@@ -299,12 +318,14 @@ def move(world, pose, t, step_count, v, omega, codes, params, unsafe=None):
         guard = params.robot_radius + 0.5 * params.margin
         cand = jax.lax.stop_gradient(unicycle(pose, v, omega, params.dt))
         here = jax.lax.stop_gradient(pose)
-        unsafe = near_occupied(cand[:2], codes, origin, r, guard) & \
-            ~near_occupied(here[:2], codes, origin, r, guard)
+        reach = params.clear_cells
+        unsafe = near_occupied(cand[:2], codes, origin, r, guard, reach) & \
+            ~near_occupied(here[:2], codes, origin, r, guard, reach)
     v = jnp.where(unsafe, 0.0, v)
     new_pose = unicycle(pose, v, omega, params.dt)
     # contact during the step (exact swept test) and episode end
-    d_static = static_distance(world.occupancy, origin, r, pose[:2], new_pose[:2])
+    d_static = static_distance(world.occupancy, origin, r, pose[:2], new_pose[:2],
+                               params.patch_cells)
     d_dyn = jnp.min(dynamic_distance(world, pose[:2], new_pose[:2], t, t + params.dt))
     R = params.robot_radius
     collided = (d_static <= R) | (d_dyn <= R)
@@ -344,7 +365,7 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     dynamic = clusters.mask & (perc.label == cls.DYNAMIC)
     arcs = morphin(pose, clusters.center[idx], target, perceived, origin, r, clusters.center,
                    clusters.radius, perc.velocity, dynamic, params, codes=codes,
-                   max_dynamic=params.max_dynamic,
+                   reach=params.clear_cells, max_dynamic=params.max_dynamic,
                    check_dist=jnp.where(at_goal, dist_target, jnp.inf))
     action = pred.step_action
     action = jnp.where((action == MORPHIN) & arcs.blocked, BLOCKED, action).astype(i32)
@@ -405,13 +426,12 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     return new, rec
 
 
-@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
 def rollout(world, params, key, num_steps: int = 400, record: bool = True):
     """Run one episode for `num_steps` control steps with `lax.scan`.
 
     Args:
       world: one unbatched `World`.
-      params: `Params`.
+      params: `Params`, first bound to the world's resolution (`scan.bind_params`).
       key: a PRNG key ``[2]`` (scan noise and dropout).
       num_steps: control steps.
       record: return the trajectory.
@@ -420,6 +440,12 @@ def rollout(world, params, key, num_steps: int = 400, record: bool = True):
       axis (None with ``record=False``). Steps after the end (success, collision, timeout)
       leave the state unchanged and are recorded with ``active`` False.
     """
+    return _rollout(world, bind_params(world, params), key, num_steps=num_steps,
+                    record=record)
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
+def _rollout(world, params, key, num_steps: int = 400, record: bool = True):
     state = init_state(world, params, key)
 
     def body(st, _):
@@ -430,13 +456,13 @@ def rollout(world, params, key, num_steps: int = 400, record: bool = True):
     return final, traj
 
 
-@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
 def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = False):
-    """`rollout` of B episodes in lockstep (jitted).
+    """`rollout` of B episodes in lockstep (jitted; one resolution per batch).
 
     Args:
       worlds: a `World` batch, every leaf with a leading ``[B]`` axis (`World.stack`).
-      params: `Params` (numeric fields traced; shape fields static).
+      params: `Params` (numeric fields traced; shape fields static), bound to the worlds'
+        resolution (`scan.bind_params`).
       keys: PRNG keys ``[B, 2]``, one per episode.
       num_steps: control steps (static).
       record: also return the trajectory (static; memory grows with B * num_steps).
@@ -447,6 +473,12 @@ def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fal
     The batch axis is inside the time loop (a `lax.scan` of the vmapped step), not around it:
     vmapping a scan makes JAX trace its body several more times to find which carries are
     batched."""
+    return _rollout_batch(worlds, bind_params(worlds, params), keys, num_steps=num_steps,
+                          record=record)
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
+def _rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = False):
     # vmap of the jitted step: its jaxpr is traced once, unbatched, then batched as a whole
     # (less tracing than batching every nested jnp call as it is traced)
     vstep = jax.vmap(jax.jit(step), in_axes=(0, 0, None))
@@ -460,3 +492,8 @@ def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fal
     if record:
         traj = jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), traj)
     return final, traj
+
+
+# the un-jitted bodies (without the binding), for callers that jit a rollout themselves
+rollout.__wrapped__ = _rollout.__wrapped__
+rollout_batch.__wrapped__ = _rollout_batch.__wrapped__
