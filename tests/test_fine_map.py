@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from atcm_jax import Params, World
-from atcm_jax.scenario import check_inputs, run_episode
+from atcm_jax.scenario import run_episode
+from atcm_jax.step import check_inputs
 
 R_MAP = 0.05
 

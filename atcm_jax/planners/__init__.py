@@ -14,8 +14,8 @@ BUILTIN = ("atcm", "dwa")
 
 
 def get_planner(name: str):
-    """The `Planner` named `name`: ``"dwa"`` or ``"MODULE:ATTR"`` (a `Planner`, or a callable
-    returning one). ``"atcm"`` returns None: ATCM runs on its own step (`atcm_jax.step`).
+    """The `Planner` named `name`: ``"dwa"`` or ``"MODULE:ATTR"`` (an attribute that is a
+    `Planner`). ``"atcm"`` returns None: ATCM runs on its own step (`atcm_jax.step`).
     Raises ValueError for an unknown name or an attribute that is not a planner."""
     if name == "atcm":
         return None
@@ -32,8 +32,6 @@ def get_planner(name: str):
         raise ValueError(f"planner {name}: cannot import {mod} ({e})") from None
     except AttributeError:
         raise ValueError(f"planner {name}: {mod} has no attribute {attr!r}") from None
-    if not isinstance(obj, Planner) and callable(obj):
-        obj = obj()
     if not isinstance(obj, Planner):
         raise ValueError(f"planner {name}: {attr} is not an atcm_jax.planners.Planner")
     return obj

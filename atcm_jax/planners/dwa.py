@@ -71,7 +71,9 @@ class DWAParams:
     """dwa_local_planner's parameters with ROS's defaults, for this robot (its radius, speed
     and yaw-rate limits and control period come from `Params`). Static fields change shapes."""
 
-    vx_samples: int = _static(3, "forward-velocity samples (ROS vx_samples 3)")
+    vx_samples: int = _static(8, "forward-velocity samples: ROS's 3 span a window of "
+                              "+-acc_lim_x/20 Hz (0.06 m/s apart); at dt = 0.2 s the window "
+                              "is the whole 0..v_max, which 8 cover as finely")
     vth_samples: int = _static(20, "yaw-rate samples (ROS vth_samples 20)")
     sim_points: int = _static(17, "points per simulated trajectory (0.05 m apart at 0.5 m/s "
                               "over 1.7 s; ROS's sim_granularity 0.025 m suits its 0.05 m "
