@@ -2,9 +2,12 @@
 
 ROS conventions (map_server): ``origin`` is the pose of the *lower-left corner* of the image,
 image row 0 is the top of the map (largest y), ``p = (255 - v) / 255`` (or ``v / 255`` with
-``negate: 1``) is the occupancy probability; ``p > occupied_thresh`` is occupied,
-``p < free_thresh`` free, anything between unknown. Unknown cells are taken as occupied: a
-robot must not plan or be placed through space nobody has seen.
+``negate: 1``) is the occupancy probability; the three ``mode`` values (trinary, scale, raw)
+are read as map_server reads them (`read_ros_grid`). The simulated world is binary
+(`read_ros_map`): occupied where map_server says occupied, free where it says free, and every
+other cell (unknown: the 205 grey of map_saver's trinary images, or between the thresholds)
+follows the `unknown` option: ``"occupied"`` by default (a robot must not plan or be placed
+through space nobody has seen), or ``"free"``.
 """
 from __future__ import annotations
 
@@ -17,13 +20,17 @@ import numpy as np
 
 from .world import World, atomic_write_bytes, check_arrays
 
-__all__ = ["load_world", "save_world", "read_ros_map"]
+__all__ = ["load_world", "save_world", "read_ros_map", "read_ros_grid", "UNKNOWN_CHOICES"]
 
 _NPZ_KEYS = ("occupancy", "origin", "resolution", "start", "goal", "dyn_mask", "dyn_kind",
              "dyn_size", "dyn_pos", "dyn_vel", "dyn_t_on", "dyn_t_off")
 
 
-def load_world(path, start=None, goal=None, max_dynamic: int = 8) -> World:
+def load_world(path, start=None, goal=None, max_dynamic: int = 8,
+               unknown: str = "occupied") -> World:
+    """A `World` from a ROS map (``.yaml``) or an ``.npz`` of `save_world`; `unknown`: what
+    the unknown cells of a ROS map are (`read_ros_map`; an ``.npz`` is binary already)."""
+    _check_unknown(unknown)
     path = Path(path)
     if not path.exists():
         raise ValueError(f"map file {path}: does not exist")
@@ -31,7 +38,7 @@ def load_world(path, start=None, goal=None, max_dynamic: int = 8) -> World:
     if suffix == ".npz":
         return _load_npz(path, start, goal)
     if suffix in (".yaml", ".yml"):
-        occ, res, origin, meta = read_ros_map(path)
+        occ, res, origin, meta = read_ros_map(path, unknown=unknown)
         st = start if start is not None else meta.get("start")
         gl = goal if goal is not None else meta.get("goal")
         if st is None or gl is None:
@@ -46,12 +53,98 @@ def load_world(path, start=None, goal=None, max_dynamic: int = 8) -> World:
     raise ValueError(f"map file {path}: unsupported type {suffix!r} (use .yaml or .npz)")
 
 
-def read_ros_map(path):
-    """Parse a map_server YAML and its image. Returns (occupancy [H, W] bool with row = y,
-    resolution, origin of cell (0, 0)'s centre, the YAML dict)."""
-    import yaml
-    from PIL import Image, UnidentifiedImageError
+UNKNOWN_CHOICES = ("occupied", "free")
 
+
+def _check_unknown(unknown):
+    if unknown not in UNKNOWN_CHOICES:
+        raise ValueError(f"unknown: must be 'occupied' or 'free' (got {unknown!r})")
+    return unknown
+
+
+def read_ros_grid(path):
+    """Parse a map_server YAML and its image into map_server's occupancy values.
+
+    Returns ``(values, resolution, origin, meta)``: `values` int8 ``[H, W]`` with row = y
+    (image row 0 is the top of the map), ``-1`` unknown and ``0..100`` the occupancy in
+    per cent, as map_server publishes them in its ``OccupancyGrid``; `origin` is the centre of
+    cell (0, 0) (the YAML's origin is the corner of the image); `meta` the YAML dict.
+
+    The grey level of a pixel is the mean of its colour channels (``[0, 255]``; 16-bit images
+    are scaled to that range); ``p = (255 - grey) / 255`` (``grey / 255`` with ``negate: 1``)
+    is its occupancy probability. Per ``mode`` (map_server's and nav2_map_server's rules):
+
+    * ``trinary`` (default): ``p > occupied_thresh`` -> 100, ``p < free_thresh`` -> 0, else
+      -1 (unknown; the 205 grey of map_saver's images). An alpha channel is averaged in with
+      the colour channels, as map_server does in this mode.
+    * ``scale``: a pixel that is not opaque -> -1; ``p > occupied_thresh`` -> 100,
+      ``p < free_thresh`` -> 0; in between the probability is kept as a value,
+      ``rint(100 * (p - free_thresh) / (occupied_thresh - free_thresh))``.
+    * ``raw``: the grey level itself is the value: ``0..100`` the occupancy in per cent, above
+      100 (255 above all, -1 as a signed byte) unknown; alpha and ``negate`` are ignored (as
+      the map_server documentation and nav2_map_server have it).
+    """
+    values, _, _, res, origin, meta = _cells(path)
+    return values, res, origin, meta
+
+
+def read_ros_map(path, unknown: str = "occupied"):
+    """Parse a map_server YAML and its image. Returns (occupancy [H, W] bool with row = y,
+    resolution, origin of cell (0, 0)'s centre, the YAML dict).
+
+    The simulated world is binary. A cell is an obstacle where map_server says occupied
+    (``p > occupied_thresh``; in ``raw`` mode the value read as ``p = value / 100``) and free
+    where it says free (``p < free_thresh``); every other cell (unknown, and in ``scale`` and
+    ``raw`` modes a probability between the two thresholds) is not known to be free and
+    follows `unknown`: ``"occupied"`` (default: the inside of walls and the outside of the
+    mapped area are what is usually unknown, and a robot must not be placed or driven through
+    space nobody has seen) or ``"free"``."""
+    _check_unknown(unknown)
+    _, occupied, free, res, origin, meta = _cells(path)
+    occ = occupied | (~free & (unknown == "occupied"))
+    return occ, res, origin, meta
+
+
+def _cells(path):
+    """(values, occupied, free, resolution, origin, meta), grids with row = y."""
+    meta, img_path, res, org, mode, occ_t, free_t, negate = _read_yaml(path)
+    grey, alpha, n_colour = _read_image(path, img_path)
+    if mode == "raw":
+        v = np.rint(grey)
+        known = v <= 100
+        values = np.where(known, v, -1)
+        occupied = known & (v / 100.0 > occ_t)
+        free = known & (v / 100.0 < free_t)
+    else:
+        if mode == "trinary" and alpha is not None:
+            grey = (grey * n_colour + alpha) / (n_colour + 1)
+        p = grey / 255.0 if negate else (255.0 - grey) / 255.0
+        occupied = p > occ_t
+        free = p < free_t
+        values = np.where(occupied, 100, np.where(free, 0, -1))
+        if mode == "scale":
+            mid = np.rint(100.0 * (p - free_t) / max(occ_t - free_t, 1e-12))
+            values = np.where(values == -1, np.clip(mid, 0, 100), values)
+            if alpha is not None:
+                opaque = alpha >= 255
+                values = np.where(opaque, values, -1)
+                occupied, free = occupied & opaque, free & opaque
+    flip = np.flipud                                 # image row 0 is the top (largest y)
+    origin = (org[0] + res / 2, org[1] + res / 2)    # corner of the image -> centre of cell (0, 0)
+    return flip(values.astype(np.int8)), flip(occupied), flip(free), res, origin, meta
+
+
+def _thresholds(meta, path):
+    try:
+        occ_t = float(meta.get("occupied_thresh", 0.65))
+        free_t = float(meta.get("free_thresh", 0.196))
+    except (TypeError, ValueError):
+        raise ValueError(f"map file {path}: thresholds and negate must be numbers") from None
+    return occ_t, free_t
+
+
+def _read_yaml(path):
+    import yaml
     path = Path(path)
     try:
         meta = yaml.safe_load(path.read_text())
@@ -80,28 +173,51 @@ def read_ros_map(path):
         raise ValueError(f"map file {path}: origin must be finite [x, y, yaw]")
     if len(org) == 3 and abs(org[2]) > 1e-9:
         raise ValueError(f"map file {path}: rotated maps (origin yaw != 0) are not supported")
+    occ_t, free_t = _thresholds(meta, path)
+    neg = meta.get("negate", 0)
+    if isinstance(neg, bool):
+        neg = int(neg)
     try:
-        occ_t = float(meta.get("occupied_thresh", 0.65))
-        free_t = float(meta.get("free_thresh", 0.196))
-        negate = int(meta.get("negate", 0))
+        negate = int(neg)
     except (TypeError, ValueError):
         raise ValueError(f"map file {path}: thresholds and negate must be numbers") from None
-    if not (0 <= free_t <= occ_t <= 1):
+    if negate not in (0, 1):
+        raise ValueError(f"map file {path}: negate must be 0 or 1 (got {neg!r})")
+    if not (math.isfinite(occ_t) and math.isfinite(free_t) and 0 <= free_t <= occ_t <= 1):
         raise ValueError(f"map file {path}: need 0 <= free_thresh <= occupied_thresh <= 1")
     img_path = Path(str(meta["image"]))
     if not img_path.is_absolute():
         img_path = path.parent / img_path
     if not img_path.exists():
         raise ValueError(f"map file {path}: image {img_path.name} not found")
+    return meta, img_path, res, org, mode, occ_t, free_t, negate
+
+
+def _read_image(path, img_path):
+    """Grey level (mean of the colour channels, ``[0, 255]``) ``[H, W]`` of the image, its
+    alpha channel (``[0, 255]``; None without one), image row 0 first, and its number of
+    colour channels."""
+    from PIL import Image, UnidentifiedImageError
     try:
         with Image.open(img_path) as im:
             im.load()
-            if im.mode in ("RGB", "RGBA", "LA", "P"):
-                arr = np.asarray(im.convert("RGB"), dtype=float).mean(axis=-1)
-            elif im.mode in ("L", "I", "I;16", "F", "1"):
+            alpha = None
+            n_colour = 1
+            if im.mode == "P":
+                im = im.convert("RGBA" if "transparency" in im.info else "RGB")
+            if im.mode in ("RGB", "RGBA", "LA"):
+                a = np.asarray(im, dtype=float)
+                if im.mode in ("RGBA", "LA"):
+                    alpha = a[..., -1]
+                    a = a[..., :-1]
+                n_colour = a.shape[-1]
+                arr = a.mean(axis=-1)
+            elif im.mode in ("L", "1"):
+                arr = np.asarray(im.convert("L"), dtype=float)
+            elif im.mode in ("I", "I;16", "I;16B", "I;16L"):
+                arr = np.asarray(im, dtype=float) * (255.0 / 65535.0)   # 16-bit grey
+            elif im.mode == "F":
                 arr = np.asarray(im, dtype=float)
-                if im.mode == "1":
-                    arr = arr * 255.0
             else:
                 raise ValueError(f"map file {path}: image mode {im.mode} unsupported")
     except (UnidentifiedImageError, OSError):
@@ -110,16 +226,7 @@ def read_ros_map(path):
         raise ValueError(f"map file {path}: image must be a 2-D grey image")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"map file {path}: image has non-finite values")
-    if mode == "raw":
-        occ = arr > occ_t * 100.0
-        unknown = np.zeros_like(occ)
-    else:
-        p = arr / 255.0 if negate else (255.0 - arr) / 255.0
-        occ = p > occ_t
-        unknown = ~occ & ~(p < free_t)
-    occ = np.flipud(occ | unknown)          # image row 0 is the top (largest y)
-    origin = (org[0] + res / 2, org[1] + res / 2)  # corner of the image -> centre of cell (0, 0)
-    return occ, res, origin, meta
+    return arr, alpha, n_colour
 
 
 def save_world(world: World, path) -> None:

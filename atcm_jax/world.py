@@ -143,14 +143,20 @@ class World:
 
     # ------------------------------------------------------------------ files ------------
     @classmethod
-    def load(cls, path, start=None, goal=None, max_dynamic: int = 8) -> "World":
+    def load(cls, path, start=None, goal=None, max_dynamic: int = 8,
+             unknown: str = "occupied") -> "World":
         """Read a ROS map_server map (``.yaml`` + ``.pgm``/``.png``) or an ``.npz`` from `save`.
 
         A map YAML may carry ``start: [x, y, theta]`` and ``goal: [x, y]`` (and, an atcm-jax
         extension, ``dynamic:`` as a list of `from_grid` dicts); `start`/`goal` override them.
+        All three map_server modes (trinary, scale, raw) and ``negate`` are read as map_server
+        reads them; cells not known to be free (unknown, or between the thresholds) are
+        obstacles with ``unknown="occupied"`` (default) and free space with ``"free"``
+        (`mapio.read_ros_map`).
         """
         from . import mapio
-        return mapio.load_world(path, start=start, goal=goal, max_dynamic=max_dynamic)
+        return mapio.load_world(path, start=start, goal=goal, max_dynamic=max_dynamic,
+                                unknown=unknown)
 
     def save(self, path) -> None:
         """Write ``.npz`` (everything) or ``.yaml`` + ``.pgm`` (ROS map_server, trinary, with

@@ -402,11 +402,12 @@ def episode_keys(seed, index):
 
 
 # ----------------------------------------------------------------------------- files -----
-def load_worlds(path, params=None) -> World:
+def load_worlds(path, params=None, unknown: str = "occupied") -> World:
     """A world set from files, as one batch with a leading axis: a directory of ROS maps
     (``*.yaml``/``*.yml``, sorted by name, each with ``start`` and ``goal``), an ``.npz`` batch
     written by `save_worlds`, or a single world file (``.yaml`` or ``.npz`` of `World.save`).
-    All worlds must have the same grid shape and number of dynamic slots."""
+    All worlds must have the same grid shape and number of dynamic slots. `unknown`: what the
+    unknown cells of ROS maps are (``"occupied"`` or ``"free"``, `mapio.read_ros_map`)."""
     path = Path(path)
     D = 8 if params is None else params.max_dynamic
     if not path.exists():
@@ -415,7 +416,7 @@ def load_worlds(path, params=None) -> World:
         files = sorted([*path.glob("*.yaml"), *path.glob("*.yml")])
         if not files:
             raise ValueError(f"worlds {path}: no .yaml maps in this directory")
-        worlds = [World.load(f, max_dynamic=D) for f in files]
+        worlds = [World.load(f, max_dynamic=D, unknown=unknown) for f in files]
         shapes = {w.shape for w in worlds}
         if len(shapes) > 1:
             raise ValueError(f"worlds {path}: maps of different grid shapes {sorted(shapes)} "
@@ -435,7 +436,7 @@ def load_worlds(path, params=None) -> World:
             return World.stack([World.load(path, max_dynamic=D)])
         return _checked_batch(data, path)
     if path.suffix.lower() in (".yaml", ".yml"):
-        return World.stack([World.load(path, max_dynamic=D)])
+        return World.stack([World.load(path, max_dynamic=D, unknown=unknown)])
     raise ValueError(f"worlds {path}: use a directory of .yaml maps or an .npz")
 
 
