@@ -108,6 +108,8 @@ class _Source:
             one = jax.tree_util.tree_map(lambda x: x[0], batch).replace(
                 resolution=jnp.asarray(res))
             check_inputs(one, params)
+        from .placement import check_start_goal
+        check_start_goal(batch, params)
         self.data = jax.tree_util.tree_map(jnp.asarray, batch)
 
     def episode(self, params, seed, idx, data):

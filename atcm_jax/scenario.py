@@ -22,13 +22,16 @@ def obstacle_name(truth: int):
 
 
 def check_inputs(world, params):
-    """Concrete checks that the jitted step cannot make."""
+    """Concrete checks that the jitted step cannot make, among them a start or goal too close
+    to an obstacle for the inflated robot (`placement.check_start_goal`)."""
+    from .placement import check_start_goal
     if not collision_patch_ok(params, float(world.resolution)):
         raise ValueError("Params.robot_radius: R + v_max*dt exceeds the contact test's reach "
                          f"of 1.5 cells at resolution {float(world.resolution)} m")
     if world.max_dynamic != params.max_dynamic:
         raise ValueError(f"World.max_dynamic: world has {world.max_dynamic} obstacle slots but "
                          f"Params.max_dynamic is {params.max_dynamic}")
+    check_start_goal(world, params)
 
 
 def run_episode(world, params, key=None, num_steps: int | None = None):

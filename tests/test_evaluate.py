@@ -260,8 +260,17 @@ def test_mismatched_resume_refused(ref, work):
 def test_world_set_from_file(ref, work):
     from atcm_jax import World
     from worldgen import random_world
+    from atcm_jax.placement import check_start_goal
     rng = np.random.default_rng(3)
-    worlds = World.stack([random_world(rng, density=0.1, n_dyn=2) for _ in range(3)])
+    keep = []
+    while len(keep) < 3:            # evaluate refuses a start or goal touching a wall
+        w = random_world(rng, density=0.1, n_dyn=2)
+        try:
+            check_start_goal(w, P)
+        except ValueError:
+            continue
+        keep.append(w)
+    worlds = World.stack(keep)
     path = os.path.join(work, "set.npz")
     wg.save_worlds(path, worlds)
     s = evaluate(6, params=P, batch=4, seed=SEED, num_steps=STEPS, worlds=path)
