@@ -287,20 +287,29 @@ def random_world(key, params, **kw):
     each dynamic obstacle meets the nominal path). Pure and `vmap`-able over `key`; the
     keyword arguments (`DEFAULTS`) are concrete Python values."""
     o = check_kwargs(params, **kw)
-    H, W = params.grid_shape
-    D = params.max_dynamic
-    r = jnp.asarray(params.resolution, jnp.float32)
+    return rect_world(key, params, o, params.grid_shape, params.resolution, 1,
+                      int(o["max_rect"]), max_cells=3)
+
+
+def rect_world(key, params, o, shape, resolution, side_lo: int, side_hi: int,
+               max_cells: int = 3):
+    """`random_world` on a grid of static `shape` (H, W) at `resolution` (may be traced)
+    with rectangle sides of `side_lo`..`side_hi` cells; `o`: checked options
+    (`check_kwargs`); `inflate` examines `max_cells` cells (static: exact while the clearance
+    is at most ``(max_cells + 0.5) * resolution``)."""
+    H, W = shape
+    r = jnp.asarray(resolution, jnp.float32)
     origin = jnp.zeros(2, jnp.float32)
     k_den, k_rect, k_start, k_goal, k_head, k_ndyn, k_dyn = jax.random.split(key, 7)
 
     # static rectangles until the target density is reached
     target = _uniform(k_den, o["density"])
-    M, S = int(o["max_rects"]), int(o["max_rect"])
+    M = int(o["max_rects"])
     kr = jax.random.split(k_rect, 4)
     x0 = jax.random.randint(kr[0], (M,), 0, W)
     y0 = jax.random.randint(kr[1], (M,), 0, H)
-    rw = jax.random.randint(kr[2], (M,), 1, S + 1)
-    rh = jax.random.randint(kr[3], (M,), 1, S + 1)
+    rw = jax.random.randint(kr[2], (M,), side_lo, side_hi + 1)
+    rh = jax.random.randint(kr[3], (M,), side_lo, side_hi + 1)
     yy = jnp.arange(H)[:, None]
     xx = jnp.arange(W)[None, :]
     occ = jnp.zeros((H, W), bool)
@@ -314,11 +323,11 @@ def random_world(key, params, **kw):
     # start and goal in the robot's free space
     clearance = (params.robot_radius + params.margin) if o["clearance"] is None else o["clearance"]
     sub = int(o["sub"])
-    fine = ~inflate(chosen, r, clearance, sub=sub)      # robot-centre positions, sub x finer
+    fine = ~inflate(chosen, r, clearance, max_cells=max_cells, sub=sub)  # sub x finer
     free = fine[::sub, ::sub]                           # ... at the cell centres
     cx = origin[0] + xx.astype(jnp.float32) * r
     cy = origin[1] + yy.astype(jnp.float32) * r
-    min_sep = _default_min_sep((H, W), params.resolution) if o["min_sep"] is None else o["min_sep"]
+    min_sep = _default_min_sep((H, W), resolution) if o["min_sep"] is None else o["min_sep"]
     # up to `start_tries` start cells: keep the first from which a far enough goal exists
     def try_start(kt):
         s_flat, any_free = _pick(kt, free)
@@ -337,6 +346,24 @@ def random_world(key, params, **kw):
     g_flat = jnp.where(any_far, g_flat, far_flat)
     gc = jnp.stack([g_flat % W, g_flat // W]).astype(jnp.int32)
     goal = origin + gc.astype(jnp.float32) * r
+    start, dyn, P, t_cross = start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal,
+                                                     params)
+    world = World(occupancy=chosen, origin=origin, resolution=r, start=start, goal=goal, **dyn)
+    dg = jnp.where(any_free, _at(dist, gc, jnp.inf), jnp.inf)
+    sep_g = jnp.sqrt(jnp.sum((goal - start_xy) ** 2))
+    info = _facts(world, dg * r, sep_g, min_sep)
+    info["cross_point"] = P.astype(jnp.float32)
+    info["cross_time"] = t_cross.astype(jnp.float32)
+    return world, info
+
+
+def start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal, params):
+    """The start pose (heading at the goal plus a uniform error of at most
+    ``o["heading_noise"]``) and the dynamic obstacles crossing the nominal path (the module
+    docstring; options `o` as `check_kwargs` gives them). Returns ``(start [3], World dynamic
+    fields, cross points [D, 2], cross times [D])``."""
+    D = params.max_dynamic
+    goal = goal.astype(jnp.float32)
     path = goal - start_xy
     seg = jnp.sqrt(jnp.sum(path ** 2))
     path_angle = jnp.arctan2(path[1], path[0])
@@ -369,21 +396,13 @@ def random_world(key, params, **kw):
         * (path / jnp.maximum(seg, 1e-6))[None, :]
     gap = jnp.sqrt(jnp.sum((pos0 - robot_then) ** 2, -1))
     mask = (jnp.arange(D) < n_dyn) & (gap >= params.robot_radius + extent + 0.5)
-
-    world = World(occupancy=chosen, origin=origin, resolution=r, start=start.astype(jnp.float32),
-                  goal=goal.astype(jnp.float32), dyn_mask=mask,
-                  dyn_kind=jnp.where(is_box, BOX, DISC).astype(jnp.int32),
-                  dyn_size=size.astype(jnp.float32),
-                  dyn_pos=jnp.where(mask[:, None], pos0, 0.0).astype(jnp.float32),
-                  dyn_vel=jnp.where(mask[:, None], vel, 0.0).astype(jnp.float32),
-                  dyn_t_on=jnp.where(mask, t_on, 0.0).astype(jnp.float32),
-                  dyn_t_off=jnp.full((D,), jnp.inf, jnp.float32))
-    dg = jnp.where(any_free, _at(dist, gc, jnp.inf), jnp.inf)
-    sep_g = jnp.sqrt(jnp.sum(path ** 2))
-    info = _facts(world, dg * r, sep_g, min_sep)
-    info["cross_point"] = P.astype(jnp.float32)
-    info["cross_time"] = t_cross.astype(jnp.float32)
-    return world, info
+    dyn = dict(dyn_mask=mask, dyn_kind=jnp.where(is_box, BOX, DISC).astype(jnp.int32),
+               dyn_size=size.astype(jnp.float32),
+               dyn_pos=jnp.where(mask[:, None], pos0, 0.0).astype(jnp.float32),
+               dyn_vel=jnp.where(mask[:, None], vel, 0.0).astype(jnp.float32),
+               dyn_t_on=jnp.where(mask, t_on, 0.0).astype(jnp.float32),
+               dyn_t_off=jnp.full((D,), jnp.inf, jnp.float32))
+    return start.astype(jnp.float32), dyn, P, t_cross
 
 
 def random_worlds(key, n: int, params, **kw):

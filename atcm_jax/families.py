@@ -1,0 +1,254 @@
+"""World families for evaluation: random worlds of a named kind, in JAX (pure, keyed,
+`vmap`-able, fixed shapes per option set), each ``family_world(name, key, params, **options)
+-> (World, info)`` with the info dict of `worldgen.random_world` (``feasible``,
+``shortest_m``, ``density``, ``n_dynamic``, ``mean_speed``, ``start_goal_m``, ``cross_point``,
+``cross_time``) and a few facts of its own.
+
+* ``"rectangles"``: today's generator (`worldgen.random_world`) -- with no options beyond
+  `worldgen.DEFAULTS` exactly it; with ``resolution`` (m per cell, static) and/or
+  ``map_size`` ((width, height) in metres, default the ``Params.grid_shape`` world at
+  ``Params.resolution``) and ``rect`` ((lo, hi) rectangle side in metres, default one cell
+  to ``max_rect`` cells of ``Params.resolution``) the same generator on any grid: the same
+  layout in metres at another resolution.
+* ``"clutter"``: cellular-automaton obstacle fields in the style of the BARN benchmark
+  (Perille et al., 2020). The field is ``length`` x ``width`` metres (4.5 x 4.5) of CA cells of
+  ``ca_cell`` m (0.15), between a free start zone and a free goal zone (``zone`` m long
+  each, along x) and two walls (``wall`` m thick) along both long sides; the robot starts in
+  the middle of the start zone facing the goal, in the middle of the goal zone. A field is
+  drawn as (1) an exact random fill: ``round(f * n)`` of the field's ``n`` CA cells, ``f``
+  uniform in ``fill`` (0.15, 0.35); (2) ``s`` smoothing iterations, ``s`` uniform in
+  ``smooth`` (2, 4) inclusive, of the CA rule: a free cell with at least ``birth`` (5) of its
+  8 neighbours occupied becomes occupied, an occupied cell with fewer than ``keep`` (2)
+  occupied neighbours becomes free (cells outside the field count as free neighbours: BARN
+  names a fill and a clear threshold; these two values are this project's choice, which keeps
+  the field's density near the initial fill, where the cave rule 5/4 empties a 15-35 %
+  field); (3)
+  only feasible fields are kept: up to ``max_tries`` (16) fields are drawn in turn and the
+  first in which a path exists for the inflated robot (`worldgen.inflate` +
+  `worldgen.grid_distance`, the feasibility rule of `worldgen`) is the world (if none is,
+  the last one, with ``feasible`` False). The map is sampled from the CA grid at
+  ``resolution`` (default ``ca_cell``): any resolution, the same field in metres. Dynamic
+  obstacles as in `worldgen` (``n_dynamic``, default none: BARN's worlds are static).
+  Extra info: ``fill`` (the initial fill fraction), ``smooth_iters``, ``tries`` (fields drawn).
+
+Every option is a concrete Python value (shapes and loop bounds depend on them); the key alone
+decides the world.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import worldgen
+from .world import World
+
+__all__ = ["FAMILIES", "CLUTTER_DEFAULTS", "check_family", "family_world", "family_worlds",
+           "clutter_world", "rectangles_world", "ca_step", "office_grid"]
+
+FAMILIES = ("rectangles", "clutter")
+
+#: the clutter family's own options (besides worldgen's dynamic-obstacle, clearance and
+#: heading options)
+CLUTTER_DEFAULTS = dict(resolution=None, ca_cell=0.15, width=4.5, length=4.5, zone=1.5,
+                        wall=0.15, fill=(0.15, 0.35), smooth=(2, 4), birth=5, keep=2,
+                        max_tries=16)
+_CLUTTER_WG = dict(n_dynamic=(0, 0), heading_noise=0.0)   # worldgen options, other defaults
+_RECT_OWN = ("resolution", "map_size", "rect")
+_RECT_ONLY = ("density", "max_rects", "max_rect", "min_sep", "goal_reachable", "start_tries")
+
+
+def _max_cells(clearance: float, r: float) -> int:
+    """Cells `inflate` must examine to be exact at `clearance` (one spare)."""
+    return max(int(math.ceil(clearance / r - 0.5)), 0) + 1
+
+
+def _clearance(params, o) -> float:
+    return float(params.robot_radius) + float(params.margin) if o.get("clearance") is None \
+        else float(o["clearance"])
+
+
+def check_family(name, params, **kw) -> dict:
+    """Validate a family's options (concrete values) and fill in the defaults; the result is
+    what `family_world` takes (it also holds derived static sizes)."""
+    if name not in FAMILIES:
+        raise ValueError(f"family: unknown family {name!r} (choose from {', '.join(FAMILIES)})")
+    if name == "rectangles":
+        own = {k: kw.pop(k) for k in _RECT_OWN if k in kw}
+        o = worldgen.check_kwargs(params, **kw)
+        if not own:
+            return dict(o, _plain=True)
+        r = float(own.get("resolution", params.resolution))
+        if not (math.isfinite(r) and r > 0):
+            raise ValueError(f"family rectangles.resolution: must be > 0 (got {r})")
+        H0, W0 = params.grid_shape
+        size = own.get("map_size", (W0 * float(params.resolution),
+                                    H0 * float(params.resolution)))
+        w_m, h_m = worldgen._range(size)
+        if not (w_m > 0 and h_m > 0 and math.isfinite(w_m + h_m)):
+            raise ValueError(f"family rectangles.map_size: need (width, height) > 0 m (got {size!r})")
+        W, H = int(round(w_m / r)), int(round(h_m / r))
+        if W < 2 or H < 2:
+            raise ValueError(f"family rectangles.map_size: {size!r} is under two cells at {r} m")
+        lo_m, hi_m = worldgen._range(own.get("rect", (float(params.resolution),
+                                                      o["max_rect"] * float(params.resolution))))
+        if not 0 < lo_m <= hi_m:
+            raise ValueError(f"family rectangles.rect: need 0 < lo <= hi m (got {own['rect']!r})")
+        lo, hi = max(int(round(lo_m / r)), 1), max(int(round(hi_m / r)), 1)
+        return dict(o, _plain=False, resolution=r, map_size=(w_m, h_m), rect=(lo_m, hi_m),
+                    _shape=(H, W), _sides=(lo, hi), _max_cells=_max_cells(_clearance(params, o), r))
+    own = {k: kw.pop(k) for k in list(CLUTTER_DEFAULTS) if k in kw}
+    for k in _RECT_ONLY:
+        if k in kw:
+            raise ValueError(f"family clutter.{k}: a rectangles option, not a clutter one")
+    o = worldgen.check_kwargs(params, **dict(_CLUTTER_WG, **kw))
+    c = dict(CLUTTER_DEFAULTS, **own)
+    ca = float(c["ca_cell"])
+    r = ca if c["resolution"] is None else float(c["resolution"])
+    for k in ("ca_cell", "width", "length", "zone"):
+        v = ca if k == "ca_cell" else float(c[k])
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"family clutter.{k}: must be > 0 (got {c[k]!r})")
+    if not (math.isfinite(r) and r > 0):
+        raise ValueError(f"family clutter.resolution: must be > 0 (got {c['resolution']!r})")
+    if not float(c["wall"]) >= 0:
+        raise ValueError(f"family clutter.wall: must be >= 0 (got {c['wall']!r})")
+    lo, hi = worldgen._range(c["fill"])
+    if not 0 <= lo <= hi <= 1:
+        raise ValueError(f"family clutter.fill: need 0 <= lo <= hi <= 1 (got {c['fill']!r})")
+    s_lo, s_hi = worldgen._range(c["smooth"])
+    if not (s_lo == int(s_lo) and s_hi == int(s_hi) and 0 <= s_lo <= s_hi):
+        raise ValueError(f"family clutter.smooth: need integers 0 <= lo <= hi (got {c['smooth']!r})")
+    for k, top in (("birth", 9), ("keep", 9)):
+        if isinstance(c[k], bool) or int(c[k]) != c[k] or not 0 <= c[k] <= top:
+            raise ValueError(f"family clutter.{k}: must be an integer in 0..{top}")
+    if isinstance(c["max_tries"], bool) or int(c["max_tries"]) != c["max_tries"] \
+            or c["max_tries"] < 1:
+        raise ValueError("family clutter.max_tries: must be an integer >= 1")
+    fx, fy = int(round(float(c["length"]) / ca)), int(round(float(c["width"]) / ca))
+    if fx < 1 or fy < 1:
+        raise ValueError("family clutter: the field is under one CA cell")
+    L = float(c["length"]) + 2 * float(c["zone"])
+    Wd = float(c["width"]) + 2 * float(c["wall"])
+    nx, ny = int(round(L / r)), int(round(Wd / r))
+    if nx < 2 or ny < 2:
+        raise ValueError(f"family clutter.resolution: {r} m leaves under two cells a side")
+    out = dict(o, **c)
+    out.update(resolution=r, ca_cell=ca, fill=(lo, hi), smooth=(int(s_lo), int(s_hi)),
+               _field=(fy, fx), _shape=(ny, nx),
+               _max_cells=_max_cells(_clearance(params, o), r))
+    return out
+
+
+def _wg_opts(o):
+    return {k: v for k, v in o.items() if k in worldgen.DEFAULTS}
+
+
+def family_world(name, key, params, **kw):
+    """One world of family `name` from `key`: ``(World, info)`` (module docstring)."""
+    o = check_family(name, params, **kw)
+    return (_rectangles if name == "rectangles" else _clutter)(key, params, o)
+
+
+def family_worlds(name, key, n: int, params, **kw):
+    """`n` worlds of family `name` (a batch with a leading axis); world i from
+    ``jax.random.fold_in(key, i)``, as `worldgen.random_worlds`."""
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+    return jax.vmap(lambda k: family_world(name, k, params, **kw))(keys)
+
+
+# ----------------------------------------------------------------------------- rectangles --
+def rectangles_world(key, params, **kw):
+    """A world of the rectangles family (module docstring)."""
+    return _rectangles(key, params, check_family("rectangles", params, **kw))
+
+
+def _rectangles(key, params, o):
+    if o["_plain"]:
+        return worldgen.random_world(key, params, **_wg_opts(o))
+    return worldgen.rect_world(key, params, _wg_opts(o), o["_shape"], o["resolution"],
+                               *o["_sides"], max_cells=o["_max_cells"])
+
+
+# ----------------------------------------------------------------------------- clutter -----
+def ca_step(grid, birth: int, keep: int):
+    """One smoothing iteration of the CA rule on a bool grid ``[h, w]`` (cells outside count
+    as free): a free cell with >= `birth` occupied neighbours (of 8) becomes occupied, an
+    occupied cell with < `keep` occupied neighbours becomes free."""
+    g = grid.astype(jnp.int32)
+    n = sum(worldgen._shift(g, dy, dx, 0) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
+            if (dy, dx) != (0, 0))
+    return jnp.where(grid, n >= keep, n >= birth)
+
+
+def clutter_world(key, params, **kw):
+    """A world of the clutter family (module docstring)."""
+    return _clutter(key, params, check_family("clutter", params, **kw))
+
+
+def _clutter(key, params, o):
+    r, ca = o["resolution"], o["ca_cell"]
+    fy, fx = o["_field"]
+    ny, nx = o["_shape"]
+    zone, wall = float(o["zone"]), float(o["wall"])
+    Wd = ny * r
+    sub = int(o["sub"])
+    clearance = (params.robot_radius + params.margin) if o["clearance"] is None else o["clearance"]
+    # static sampling of the CA grid at the map's cell centres (map corner at (0, 0))
+    xc = (np.arange(nx) + 0.5) * r
+    yc = (np.arange(ny) + 0.5) * r
+    jx = np.floor((xc - zone) / ca + 1e-9).astype(np.int64)
+    jy = np.floor((yc - wall) / ca + 1e-9).astype(np.int64)
+    in_field = ((jx >= 0) & (jx < fx))[None, :] & ((jy >= 0) & (jy < fy))[:, None]
+    walls = ((yc < wall) | (yc > Wd - wall))[:, None] & np.ones((1, nx), bool)
+    jxc, jyc = np.clip(jx, 0, fx - 1), np.clip(jy, 0, fy - 1)
+    origin = jnp.asarray([r / 2, r / 2], jnp.float32)
+    sc = np.array([int(zone / 2 / r), int(Wd / 2 / r)])
+    gc = np.array([min(int((nx * r - zone / 2) / r), nx - 1), sc[1]])
+    n = fx * fy
+    lo, hi = o["fill"]
+    k_lo, k_hi = int(math.ceil(lo * n - 1e-9)), int(math.floor(hi * n + 1e-9))
+    s_lo, s_hi = o["smooth"]
+    birth, keep = int(o["birth"]), int(o["keep"])
+    k_fields, k_head, k_ndyn, k_dyn = jax.random.split(key, 4)
+
+    def attempt(t):
+        kf, kr, ki = jax.random.split(jax.random.fold_in(k_fields, t), 3)
+        f = jax.random.uniform(kf, (), jnp.float32, lo, hi)
+        count = jnp.clip(jnp.round(f * n).astype(jnp.int32), k_lo, k_hi)
+        rank = jnp.argsort(jnp.argsort(jax.random.uniform(kr, (n,))))
+        field = (rank < count).reshape(fy, fx)
+        iters = jax.random.randint(ki, (), s_lo, s_hi + 1)
+        field = jax.lax.fori_loop(0, s_hi, lambda i, g: jnp.where(i < iters,
+                                                                   ca_step(g, birth, keep), g),
+                                  field)
+        occ = jnp.asarray(walls) | (jnp.asarray(in_field) & field[jyc][:, jxc])
+        fine = ~worldgen.inflate(occ, r, clearance, max_cells=o["_max_cells"], sub=sub)
+        dist = worldgen.grid_distance(fine, jnp.asarray(sc * sub))
+        dg = worldgen._at(dist, jnp.asarray(gc * sub), jnp.inf) / sub * r
+        return occ, count.astype(jnp.float32) / n, iters, dg
+
+    def cond(c):
+        t, dg = c[0], c[-1]
+        return (t < int(o["max_tries"])) & ~jnp.isfinite(dg)
+
+    def body(c):
+        t = c[0]
+        return (t + 1,) + attempt(t)
+
+    init = (jnp.asarray(0, jnp.int32), jnp.zeros((ny, nx), bool), jnp.asarray(0.0, jnp.float32),
+            jnp.asarray(0, jnp.int32), jnp.asarray(jnp.inf, jnp.float32))
+    tries, occ, fill, iters, dg = jax.lax.while_loop(cond, body, init)
+    start_xy = origin + jnp.asarray(sc, jnp.float32) * r
+    goal = origin + jnp.asarray(gc, jnp.float32) * r
+    start, dyn, P, t_cross = worldgen.start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o,
+                                                              start_xy, goal, params)
+    world = World(occupancy=occ, origin=origin, resolution=jnp.asarray(r, jnp.float32),
+                  start=start, goal=goal.astype(jnp.float32), **dyn)
+    sep = jnp.sqrt(jnp.sum((goal - start_xy) ** 2))
+    info = worldgen._facts(world, dg, sep, 0.0)
+    info.update(cross_point=P.astype(jnp.float32), cross_time=t_cross.astype(jnp.float32),
+                fill=fill, smooth_iters=iters, tries=tries)
+    return world, info
