@@ -66,30 +66,113 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
 
 # ============================================================================ sources =======
 class _Source:
-    """Where episode worlds come from: "random" (the generator with `kwargs`) or a World batch
-    (from files or given), indexed by episode modulo its size."""
+    """Where episode worlds come from: "random" (a world family's generator with `kwargs`) or
+    one group of a world set (same grid shape and resolution), indexed by episode modulo the
+    set's size `n`; the group's `members` are the world indices it holds."""
 
-    def __init__(self, worlds, params, world_kwargs):
-        from .scenario import check_inputs
-        self.data = None
-        if isinstance(worlds, str) and worlds == "random":
-            self.kind = "random"
-            self.kwargs = worldgen.check_kwargs(params, **world_kwargs)
-            self.id = "random"
-            self.n = None
-            from .motion import collision_patch_ok
-            if not collision_patch_ok(params, float(params.resolution)):
-                raise ValueError("Params.robot_radius: R + v_max*dt exceeds the contact test's "
-                                 f"reach of 1.5 cells at resolution {params.resolution} m")
-            return
-        if world_kwargs:
-            raise ValueError(f"evaluate: generator options {sorted(world_kwargs)} apply only "
-                             "to random worlds")
-        self.kind = "worlds"
-        self.kwargs = {}
+    def __init__(self, kind, sid, kwargs, n=None, data=None, members=None, family=None):
+        self.kind, self.id, self.kwargs, self.n, self.data = kind, sid, kwargs, n, data
+        self.members, self.family = members, family
+
+    def episode(self, params, seed, idx, data):
+        """(world, info, rollout key) of one episode (traced)."""
+        kw, kr = worldgen.episode_keys(seed, jnp.maximum(idx, 0))
+        if self.kind == "random":
+            if self.family is None:
+                world, info = worldgen.random_world(kw, params, **self.kwargs)
+            else:
+                from . import families
+                world, info = families.family_world(self.family, kw, params, **self.kwargs)
+            info = {k: info[k] for k in _INFO_KEYS}
+            info["world_index"] = jnp.maximum(idx, 0).astype(jnp.int32)
+        else:
+            j = jnp.maximum(idx, 0) % self.n
+            loc = data["lookup"][j]
+            world = jax.tree_util.tree_map(lambda x: x[data["map_of"][loc]], data["maps"])
+            world = world.replace(start=data["start"][loc], goal=data["goal"][loc])
+            info = {k: data["info"][k][loc] for k in _INFO_KEYS}
+            info["world_index"] = j.astype(jnp.int32)
+        return world, info, kr
+
+
+def _info_options(params, resolution):
+    """`worldgen.world_info`'s static options for a map at `resolution`: `inflate` exact at
+    the clearance, the half-cell grid (sub 2) while a cell is over a quarter of the
+    clearance (on fine maps a half cell changes a gap's free width by little)."""
+    c = float(params.robot_radius) + float(params.margin)
+    r = float(resolution)
+    return dict(max_cells=max(int(math.ceil(c / r - 0.5)), 0) + 1,
+                sub=2 if c / r < 4 else 1)
+
+
+def _group_source(group, n, sid, params) -> _Source:
+    """A world-set group (`worldsets.load_map_set` layout) as a source; the facts of every
+    world (`worldgen.world_info`: feasibility, shortest path, ...) are computed once here."""
+    from .scenario import check_inputs
+    from .worldsets import group_worlds
+    maps = jax.tree_util.tree_map(jnp.asarray, group["maps"])
+    D = int(np.asarray(maps.dyn_mask).shape[-1])
+    if D != params.max_dynamic:
+        raise ValueError(f"World.max_dynamic: the worlds have {D} obstacle slots but "
+                         f"Params.max_dynamic is {params.max_dynamic}")
+    worlds = group_worlds(group)
+    res = np.unique(np.asarray(maps.resolution))
+    for r in res:
+        one = jax.tree_util.tree_map(lambda x: x[0], worlds).replace(resolution=jnp.asarray(r))
+        check_inputs(one, params)
+    from .placement import check_start_goal
+    check_start_goal(worlds, params)
+    opts = _info_options(params, float(np.max(res)) if len(res) == 1 else float(np.min(res)))
+    info = jax.device_get(jax.jit(lambda w: jax.lax.map(
+        lambda x: worldgen.world_info(x, params, min_sep=0.0, **opts), w))(worlds))
+    members = np.asarray(group["members"], np.int64)
+    lookup = np.zeros(n, np.int32)
+    lookup[members] = np.arange(len(members), dtype=np.int32)
+    data = dict(maps=maps, start=jnp.asarray(group["start"], jnp.float32),
+                goal=jnp.asarray(group["goal"], jnp.float32),
+                map_of=jnp.asarray(group["map_of"], jnp.int32), lookup=jnp.asarray(lookup),
+                info={k: jnp.asarray(info[k]) for k in _INFO_KEYS})
+    return _Source("worlds", sid, {}, n=n, data=data, members=members)
+
+
+def _sources(worlds, params, world_kwargs, family, pairs, seed, unknown, min_dist=None):
+    """(sources, id, kwargs) of a run: one source for random worlds, one per group (grid
+    shape and resolution) for a world set."""
+    if isinstance(worlds, str) and worlds == "random":
+        if pairs is not None:
+            raise ValueError("evaluate: pairs applies to maps (worlds=DIR), not random worlds")
+        if family is None or family == "rectangles" and not (
+                set(world_kwargs) & {"resolution", "map_size", "rect"}):
+            kwargs = worldgen.check_kwargs(params, **world_kwargs)
+            fam, sid, res = None, "random", float(params.resolution)
+        else:
+            from . import families
+            o = families.check_family(family, params, **world_kwargs)
+            kwargs = {k: v for k, v in o.items() if not k.startswith("_")}
+            fam, sid = family, f"family:{family}"
+            res = float(o.get("resolution", params.resolution))
+        from .motion import collision_patch_ok
+        if not collision_patch_ok(params, res):
+            raise ValueError("Params.robot_radius: R + v_max*dt exceeds the contact test's "
+                             f"reach of 1.5 cells at resolution {res} m")
+        return [_Source("random", sid, kwargs, family=fam)], sid, kwargs
+    if world_kwargs:
+        raise ValueError(f"evaluate: generator options {sorted(world_kwargs)} apply only "
+                         "to random worlds")
+    if family is not None:
+        raise ValueError("evaluate: family applies to random worlds (worlds='random')")
+    is_maps = isinstance(worlds, (str, os.PathLike)) and (
+        Path(worlds).is_dir() or Path(worlds).suffix.lower() in (".yaml", ".yml"))
+    if is_maps:
+        from .worldsets import load_map_set
+        groups, n, sid = load_map_set(worlds, params, pairs=pairs, seed=seed, unknown=unknown,
+                                      min_dist=min_dist)
+    else:
+        if pairs is not None:
+            raise ValueError("evaluate: pairs applies to ROS maps (a directory or a .yaml)")
         if isinstance(worlds, (str, os.PathLike)):
-            batch = worldgen.load_worlds(worlds, params)
-            self.id = worldgen.world_source_id(worlds)
+            batch = worldgen.load_worlds(worlds, params, unknown=unknown)
+            sid = worldgen.world_source_id(worlds)
         else:
             batch = worlds
             if np.asarray(batch.occupancy).ndim == 2:
@@ -98,33 +181,11 @@ class _Source:
             for k in worldgen.WORLD_FIELDS:
                 a = np.ascontiguousarray(np.asarray(getattr(batch, k)))
                 h.update(k.encode() + str(a.shape).encode() + str(a.dtype).encode() + a.tobytes())
-            self.id = f"worlds#sha256={h.hexdigest()[:16]}"
-        self.n = int(np.asarray(batch.occupancy).shape[0])
-        D = int(np.asarray(batch.dyn_mask).shape[-1])
-        if D != params.max_dynamic:
-            raise ValueError(f"World.max_dynamic: the worlds have {D} obstacle slots but "
-                             f"Params.max_dynamic is {params.max_dynamic}")
-        for res in np.unique(np.asarray(batch.resolution)):
-            one = jax.tree_util.tree_map(lambda x: x[0], batch).replace(
-                resolution=jnp.asarray(res))
-            check_inputs(one, params)
-        from .placement import check_start_goal
-        check_start_goal(batch, params)
-        self.data = jax.tree_util.tree_map(jnp.asarray, batch)
-
-    def episode(self, params, seed, idx, data):
-        """(world, info, rollout key) of one episode (traced)."""
-        kw, kr = worldgen.episode_keys(seed, jnp.maximum(idx, 0))
-        if self.kind == "random":
-            world, info = worldgen.random_world(kw, params, **self.kwargs)
-            info = {k: info[k] for k in _INFO_KEYS}
-            info["world_index"] = jnp.maximum(idx, 0).astype(jnp.int32)
-        else:
-            j = jnp.maximum(idx, 0) % self.n
-            world = jax.tree_util.tree_map(lambda x: x[j], data)
-            info = worldgen.world_info(world, params, min_sep=0.0)
-            info["world_index"] = j.astype(jnp.int32)
-        return world, info, kr
+            sid = f"worlds#sha256={h.hexdigest()[:16]}"
+        n = int(np.asarray(batch.occupancy).shape[0])
+        groups = [dict(maps=batch, start=np.asarray(batch.start), goal=np.asarray(batch.goal),
+                       map_of=np.arange(n, dtype=np.int32), members=np.arange(n))]
+    return [_group_source(g, n, sid, params) for g in groups], sid, {}
 
 
 # ============================================================================ engine ========
@@ -301,9 +362,10 @@ def _engine_for(source: _Source, params, B, devs, chunk) -> _Engine:
     static Params fields, batch, devices and chunk: numeric Params fields and the seed are
     arguments, so a new value reuses the compiled code."""
     from jax.sharding import Mesh
-    data_sig = None if source.data is None else tuple(
-        (k, tuple(np.shape(getattr(source.data, k)))) for k in worldgen.WORLD_FIELDS)
-    key = (source.kind, json.dumps(source.kwargs, sort_keys=True), source.n, data_sig,
+    data_sig = None if source.data is None else str(jax.tree_util.tree_map(
+        lambda x: tuple(np.shape(x)), source.data))
+    key = (source.kind, source.family, json.dumps(source.kwargs, sort_keys=True), source.n,
+           data_sig,
            jax.tree_util.tree_structure(params), B, tuple(d.id for d in devs), chunk)
     eng = _ENGINES.get(key)
     if eng is None:
@@ -396,9 +458,19 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
              out=None, resume: bool = False, progress=None, devices=None,
              num_steps: int | None = None, engine: str = "stream", chunk: int = 20,
              process_index: int | None = None, process_count: int | None = None,
-             **world_kwargs) -> dict:
+             family: str | None = None, pairs: int | None = None, unknown: str = "occupied",
+             min_dist: float | None = None, **world_kwargs) -> dict:
     """Run episodes ``0 .. n_episodes-1`` (this process's share of them) and return the
     summary (`summarize`) of the store.
+
+    family: the random-world family (`families.FAMILIES`; None: today's generator,
+    `worldgen.random_world`), its options as keyword arguments. A world set of ROS maps
+    (worlds = a directory of ``.yaml`` maps or one ``.yaml``) may mix grid sizes and
+    resolutions: it runs as groups of one shape and resolution, each compiled once
+    (`worldsets.load_map_set`); maps with ``start``/``goal`` keys give one world each, maps
+    without them `pairs` random feasible start/goal pairs (`placement.random_pairs`, at
+    least `min_dist` m apart, default a quarter of the map's diagonal; drawn from the seed).
+    unknown: what the unknown cells of ROS maps are, ``"occupied"`` (default) or ``"free"``.
 
     params: `Params` (default paper values). batch: episodes in flight (rounded up to a
     multiple of the device count). worlds: ``"random"`` (generator options as keyword
@@ -438,24 +510,30 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
             and not Path(worlds).exists():
         raise ValueError(f"worlds {worlds}: does not exist")
 
-    source = _Source(worlds, params, world_kwargs)
+    from .mapio import _check_unknown
+    _check_unknown(unknown)
+    t_setup = time.perf_counter()
+    sources, sid, skw = _sources(worlds, params, world_kwargs, family, pairs, seed, unknown,
+                                 min_dist)
+    setup_s = time.perf_counter() - t_setup
     devs = _devices(devices)
     B = -(-batch // len(devs)) * len(devs)
-    run = dict(params=params.to_dict(), world_source=source.id,
-               world_kwargs=json.loads(json.dumps(source.kwargs)), seed=seed,
+    run = dict(params=params.to_dict(), world_source=sid,
+               world_kwargs=json.loads(json.dumps(skw)), seed=seed,
                num_steps=num_steps, version=__version__, n_episodes=n_episodes, batch=B,
                process_index=pi, process_count=pc)
+    if family is not None:
+        run["family"] = family
     path = None if out is None else store_path_for(out, pi, pc)
     store = Store.create(":memory:", run) if path is None else Store.open_run(path, run, resume)
     try:
         done = store.done_indices()
         share = [i for b in range(pi, -(-n_episodes // batch), pc)
                  for i in range(b * batch, min((b + 1) * batch, n_episodes)) if i not in done]
-        eng = _engine_for(source, params, B, devs, chunk)
-        compile_before = eng.compile_s
         bar = ProgressBar(len(share)) if progress is True else None
         cb = bar.update if bar else (progress if callable(progress) else None)
         n_done = 0
+        compile_s = 0.0
         t0 = time.perf_counter()
 
         def emit(records):
@@ -466,22 +544,31 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
                 cb(n_done, len(share), time.perf_counter() - t0)
 
         try:
-            if share:
+            share_arr = np.asarray(share, np.int64)
+            for source in sources:
+                mine = share_arr if source.members is None else share_arr[
+                    np.isin(share_arr % source.n, source.members)]
+                if not len(mine):
+                    continue
+                eng = _engine_for(source, params, B, devs, chunk)
+                compile_before = eng.compile_s
                 if engine == "stream":
-                    eng.run_stream(params, seed, share, num_steps, emit)
+                    eng.run_stream(params, seed, mine.tolist(), num_steps, emit)
                 else:
-                    eng.run_batch(params, seed, share, num_steps, emit)
+                    eng.run_batch(params, seed, mine.tolist(), num_steps, emit)
+                compile_s += eng.compile_s - compile_before
         finally:
             if bar:
                 bar.close()
         wall = time.perf_counter() - t0
         summary = summarize(store, n_episodes)
         summary.update(
-            episodes_run=n_done, wall_s=round(wall, 3), compile_s=round(eng.compile_s - compile_before, 3),
+            episodes_run=n_done, wall_s=round(wall, 3), compile_s=round(compile_s, 3),
+            setup_s=round(setup_s, 3), groups=len(sources),
             episodes_per_s=(round(n_done / wall, 3) if n_done and wall > 0 else None),
             out=None if out is None else str(out), store=None if path is None else str(path),
             devices=len(devs), batch=B, steps=num_steps, seed=seed, engine=engine,
-            process_index=pi, process_count=pc, worlds=source.id)
+            process_index=pi, process_count=pc, worlds=sid)
         if path is None:
             summary["records"] = list(store.records())
         return summary

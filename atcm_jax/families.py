@@ -252,3 +252,60 @@ def _clutter(key, params, o):
     info.update(cross_point=P.astype(jnp.float32), cross_time=t_cross.astype(jnp.float32),
                 fill=fill, smooth_iters=iters, tries=tries)
     return world, info
+
+
+# ----------------------------------------------------------------------------- office ------
+def office_grid(seed=0, resolution: float = 0.05, size=(15.0, 10.0), corridor=(1.6, 2.2),
+                room=(3.0, 5.0), door=(0.9, 1.1), wall=0.15, margin=0.5, desks=(0, 3)):
+    """An office-like floor plan as a SLAM map shows it (NumPy, for tests and examples):
+    map_server values int8 ``[H, W]`` (row = y): 100 walls and furniture, 0 free, -1 unknown.
+
+    A building of `size` (width, height) m with outer walls `wall` m thick, a corridor of width
+    uniform in `corridor` along its middle (x), rooms of width uniform in `room` on both sides
+    of the corridor, each with a door of width uniform in `door` onto the corridor and a few
+    desks (0.6 x 1.2 m boxes, their number uniform in `desks`) kept clear of the door; around
+    the building a band of `margin` m that nobody has mapped (unknown). Random by `seed`."""
+    rng = np.random.default_rng(seed)
+    r = float(resolution)
+    bw, bh = float(size[0]), float(size[1])
+    W = int(round((bw + 2 * margin) / r))
+    H = int(round((bh + 2 * margin) / r))
+    v = np.full((H, W), -1, np.int8)
+    cells = lambda m: int(round(m / r))  # noqa: E731
+    m0, t = cells(margin), max(cells(wall), 1)
+    x0, x1, y0, y1 = m0, m0 + cells(bw), m0, m0 + cells(bh)
+    v[y0:y1, x0:x1] = 100
+    v[y0 + t:y1 - t, x0 + t:x1 - t] = 0
+    cw = rng.uniform(*corridor)
+    cy0 = y0 + cells((bh - cw) / 2)
+    cy1 = cy0 + cells(cw)
+    v[cy0 - t:cy0, x0:x1] = 100                      # corridor walls
+    v[cy1:cy1 + t, x0:x1] = 100
+    for lo, hi, side in ((y0 + t, cy0 - t, -1), (cy1 + t, y1 - t, 1)):
+        x = x0 + t
+        while x < x1 - t:
+            rw = cells(rng.uniform(*room))
+            xe = min(x + rw, x1 - t)
+            if x1 - t - xe < cells(room[0]) / 2:     # no sliver of a room at the end
+                xe = x1 - t
+            if xe < x1 - t:
+                v[lo:hi, xe:xe + t] = 100            # wall between rooms
+            dw = cells(rng.uniform(*door))
+            dx = int(rng.integers(x + t, max(xe - dw - t, x + t + 1)))
+            wy = slice(cy0 - t, cy0) if side < 0 else slice(cy1, cy1 + t)
+            v[wy, dx:dx + dw] = 0                    # the door
+            for _ in range(int(rng.integers(desks[0], desks[1] + 1))):
+                dwx, dwy = (cells(1.2), cells(0.6)) if rng.random() < 0.5 else (cells(0.6),
+                                                                                 cells(1.2))
+                if xe - x - dwx - 2 * t <= 0 or hi - lo - dwy - 2 * t <= 0:
+                    continue
+                px = int(rng.integers(x + t, xe - dwx - t + 1))
+                py = int(rng.integers(lo + t, hi - dwy - t + 1))
+                near_door = (px < dx + dw + cells(0.8)) and (px + dwx > dx - cells(0.8)) and \
+                    (abs((py if side < 0 else py + dwy) - (lo if side > 0 else hi)) < cells(1.5)
+                     or (side < 0 and hi - (py + dwy) < cells(1.5))
+                     or (side > 0 and py - lo < cells(1.5)))
+                if not near_door:
+                    v[py:py + dwy, px:px + dwx] = 100
+            x = xe + t
+    return v

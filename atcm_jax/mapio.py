@@ -20,7 +20,8 @@ import numpy as np
 
 from .world import World, atomic_write_bytes, check_arrays
 
-__all__ = ["load_world", "save_world", "read_ros_map", "read_ros_grid", "UNKNOWN_CHOICES"]
+__all__ = ["load_world", "save_world", "read_ros_map", "read_ros_grid", "write_ros_map",
+           "UNKNOWN_CHOICES"]
 
 _NPZ_KEYS = ("occupancy", "origin", "resolution", "start", "goal", "dyn_mask", "dyn_kind",
              "dyn_size", "dyn_pos", "dyn_vel", "dyn_t_on", "dyn_t_off")
@@ -264,6 +265,35 @@ def save_world(world: World, path) -> None:
             if d.get("t_off") == ".inf":
                 del d["t_off"]
     atomic_write_bytes(path.with_suffix(".pgm"), pgm)
+    atomic_write_bytes(path, yaml.safe_dump(meta, sort_keys=False).encode())
+
+
+def write_ros_map(path, values, resolution: float, origin=(0.0, 0.0), start=None, goal=None,
+                  extra: dict | None = None) -> None:
+    """Write map_server values (``[H, W]``, row = y: 100 occupied, 0 free, -1 unknown; a bool
+    grid is taken as occupied / free) as a trinary ROS map: ``path`` (``.yaml``) and its
+    ``.pgm`` (0 occupied, 254 free, 205 unknown, as map_saver writes them). `origin`: the
+    lower-left corner of the map (the YAML's origin). Optional ``start``/``goal`` keys and
+    `extra` YAML keys. Written atomically."""
+    import yaml
+    path = Path(path)
+    v = np.asarray(values)
+    if v.dtype == np.bool_:
+        v = np.where(v, 100, 0)
+    if v.ndim != 2 or v.size == 0:
+        raise ValueError("write_ros_map: values must be a 2-D grid")
+    img = np.where(v >= 100, 0, np.where(v == 0, 254, 205)).astype(np.uint8)[::-1]
+    h, w = v.shape
+    meta = {"image": path.with_suffix(".pgm").name, "resolution": float(resolution),
+            "origin": [float(origin[0]), float(origin[1]), 0.0], "negate": 0,
+            "occupied_thresh": 0.65, "free_thresh": 0.196, "mode": "trinary"}
+    if start is not None:
+        meta["start"] = [float(x) for x in start]
+    if goal is not None:
+        meta["goal"] = [float(x) for x in goal]
+    meta.update(extra or {})
+    atomic_write_bytes(path.with_suffix(".pgm"), f"P5\n{w} {h}\n255\n".encode()
+                       + np.ascontiguousarray(img).tobytes())
     atomic_write_bytes(path, yaml.safe_dump(meta, sort_keys=False).encode())
 
 

@@ -73,3 +73,95 @@ def check_start_goal(world, params, clearance=None) -> None:
                 raise ValueError(
                     f"{at}World.{name}: ({xy[0]:g}, {xy[1]:g}) is {d:.3g} m from {what}"
                     f"{inside}, closer than robot_radius + margin = {c:g} m")
+
+
+# ----------------------------------------------------------------------------- pairs -------
+def components(free):
+    """Connected components of the bool grid `free` ``[h, w]`` under the moves of
+    `worldgen.grid_distance` (8-connected, a diagonal step only when both cells beside it
+    are free): int32 labels, the largest flat index of the component, -1 where not free.
+    Label propagation (largest label over the neighbours) with pointer jumping (a cell takes
+    the label of the cell its label names, which lies in the same component), in a
+    `lax.while_loop` until nothing changes."""
+    from .worldgen import _shift
+    free = jnp.asarray(free, bool)
+    h, w = free.shape
+    lab0 = jnp.where(free, jnp.arange(h * w, dtype=jnp.int32).reshape(h, w), -1)
+    straight = [(0, 1), (0, -1), (1, 0), (-1, 0)]
+    diag = [(1, 1), (1, -1), (-1, 1), (-1, -1)]
+    dmask = {(dy, dx): _shift(free, dy, 0, False) & _shift(free, 0, dx, False)
+             for dy, dx in diag}
+
+    def sweep(lab):
+        best = lab
+        for dy, dx in straight:
+            best = jnp.maximum(best, _shift(lab, dy, dx, -1))
+        for dy, dx in diag:
+            best = jnp.maximum(best, jnp.where(dmask[(dy, dx)], _shift(lab, dy, dx, -1), -1))
+        best = jnp.where(free, best, -1)
+        flat = best.reshape(-1)
+        jump = jnp.where(best >= 0, flat[jnp.maximum(best, 0)], -1)
+        return jnp.where(free, jnp.maximum(best, jump), -1)
+
+    def body(c):
+        lab, _ = c
+        new = sweep(lab)
+        return new, jnp.any(new != lab)
+
+    lab, _ = jax.lax.while_loop(lambda c: c[1], body, (lab0, jnp.asarray(True)))
+    return lab
+
+
+def random_pairs(key, occupancy, origin, resolution, n: int, params, min_dist=None,
+                 clearance=None, heading_noise: float = math.pi / 4, tries: int = 8,
+                 sub: int = 2):
+    """`n` random start/goal pairs on a map: ``(starts [n, 3], goals [n, 2], ok [n])``.
+
+    Each start and goal is a cell centre free for the inflated robot (`worldgen.inflate` at
+    `clearance`, default ``R + margin``, on the grid `sub` times finer than the cells); the
+    goal lies in the start's connected component of that grid (`components`: a path exists,
+    the feasibility rule of `worldgen`) and at least `min_dist` metres from the start (default
+    a quarter of the map's diagonal). Per pair, `tries` start cells are drawn and the first
+    with such a goal is kept (``ok`` False if none had one). The start heading points at the
+    goal plus a uniform error of at most `heading_noise`. Pure JAX, keyed (pair k from
+    ``fold_in(key, k)``); `resolution`, `n`, `tries` and `sub` are concrete (shapes),
+    `occupancy` a concrete-shaped ``[H, W]`` grid."""
+    from .worldgen import _pick, inflate
+    occ = jnp.asarray(occupancy, bool)
+    H, W = occ.shape
+    r = float(resolution)
+    c = float(params.robot_radius) + float(params.margin) if clearance is None \
+        else float(clearance)
+    if min_dist is None:
+        min_dist = 0.25 * r * math.hypot(W - 1, H - 1)
+    max_cells = max(int(math.ceil(c / r - 0.5)), 0) + 1
+    fine = ~inflate(occ, r, c, max_cells=max_cells, sub=sub)
+    lab = components(fine)[::sub, ::sub]                 # labels at the cell centres
+    free = lab >= 0
+    org = jnp.asarray(origin, jnp.float32)
+    yy, xx = jnp.mgrid[0:H, 0:W]
+    cxy = org + jnp.stack([xx, yy], -1).astype(jnp.float32) * r
+
+    def one(k):
+        ks, kg, kh = jax.random.split(k, 3)
+
+        def try_start(kt):
+            s_flat, _ = _pick(kt, free)
+            s_xy = cxy.reshape(-1, 2)[s_flat]
+            far = jnp.sqrt(jnp.sum((cxy - s_xy) ** 2, -1)) >= min_dist
+            pool = free & (lab == lab.reshape(-1)[s_flat]) & far
+            return jnp.any(pool), s_flat, pool
+
+        good, s_flat, pools = jax.vmap(try_start)(jax.random.split(ks, tries))
+        first = jnp.argmax(good)
+        g_flat, _ = _pick(kg, pools[first])
+        s_xy = cxy.reshape(-1, 2)[s_flat[first]]
+        g_xy = cxy.reshape(-1, 2)[g_flat]
+        d = g_xy - s_xy
+        th = jnp.arctan2(d[1], d[0]) + jax.random.uniform(kh, (), jnp.float32, -heading_noise,
+                                                          heading_noise)
+        th = jnp.arctan2(jnp.sin(th), jnp.cos(th))
+        return jnp.concatenate([s_xy, th[None]]), g_xy, good[first]
+
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+    return jax.lax.map(one, keys)

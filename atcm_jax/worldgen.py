@@ -105,6 +105,10 @@ def inflate(occupancy, resolution, clearance, max_cells: int = 3, sub: int = 1):
     for pb in range(sub):
         row = []
         for pa in range(sub):
+            if k > 3:           # many offsets: one correlation instead of an unrolled loop
+                row.append(_inflate_conv(p, h, w, k, K, pa / sub, pb / sub, resolution,
+                                         clearance))
+                continue
             blocked = jnp.zeros(occ.shape, bool)
             for dy in range(-k, k + 1 + (1 if pb else 0)):
                 for dx in range(-k, k + 1 + (1 if pa else 0)):
@@ -120,6 +124,23 @@ def inflate(occupancy, resolution, clearance, max_cells: int = 3, sub: int = 1):
     full = jnp.moveaxis(full, -4, -3)                   # [..., H, pb, W, pa]
     full = full.reshape(lead + (h * sub, w * sub))
     return full[..., :sub * (h - 1) + 1, :sub * (w - 1) + 1]
+
+
+def _inflate_conv(p, h, w, k, K, fa, fb, resolution, clearance):
+    """`inflate` for one sub-grid phase (position at cell offset (fa, fb)) as a correlation of
+    the padded occupancy `p` with the 0/1 kernel of the offsets closer than `clearance`
+    (sums of at most (2k+2)^2 ones: exact in float32)."""
+    dys = np.arange(-k, k + 1 + (1 if fb else 0))
+    dxs = np.arange(-k, k + 1 + (1 if fa else 0))
+    ey = np.maximum(np.abs(fb - dys) - 0.5, 0.0)[:, None]
+    ex = np.maximum(np.abs(fa - dxs) - 0.5, 0.0)[None, :]
+    unit = np.sqrt(ex * ex + ey * ey).astype(np.float32)        # distance in cells
+    kern = (resolution * jnp.asarray(unit) < clearance).astype(jnp.float32)
+    lead = p.shape[:-2]
+    x = p[..., K - k:, K - k:].astype(jnp.float32)
+    x = x.reshape((-1, 1) + x.shape[-2:])
+    out = jax.lax.conv_general_dilated(x, kern[None, None], (1, 1), "VALID")
+    return out[:, 0, :h, :w].reshape(lead + (h, w)) > 0.5
 
 
 def grid_distance(free, start_cell, diagonal: bool = True, max_iters: int | None = None):
