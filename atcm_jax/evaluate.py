@@ -82,7 +82,8 @@ class _Source:
                 world, info = worldgen.random_world(kw, params, **self.kwargs)
             else:
                 from . import families
-                world, info = families.family_world(self.family, kw, params, **self.kwargs)
+                world, info = families.family_world_checked(self.family, kw, params,
+                                                            self.kwargs)
             info = {k: info[k] for k in _INFO_KEYS}
             info["world_index"] = jnp.maximum(idx, 0).astype(jnp.int32)
         else:
@@ -147,8 +148,8 @@ def _sources(worlds, params, world_kwargs, family, pairs, seed, unknown, min_dis
             fam, sid, res = None, "random", float(params.resolution)
         else:
             from . import families
-            o = families.check_family(family, params, **world_kwargs)
-            kwargs = {k: v for k, v in o.items() if not k.startswith("_")}
+            kwargs = families.check_family(family, params, **world_kwargs)
+            o = kwargs
             fam, sid = family, f"family:{family}"
             res = float(o.get("resolution", params.resolution))
         from .motion import collision_patch_ok

@@ -46,6 +46,7 @@ from . import worldgen
 from .world import World
 
 __all__ = ["FAMILIES", "CLUTTER_DEFAULTS", "check_family", "family_world", "family_worlds",
+           "family_world_checked",
            "clutter_world", "rectangles_world", "ca_step", "office_grid"]
 
 FAMILIES = ("rectangles", "clutter")
@@ -148,7 +149,11 @@ def _wg_opts(o):
 
 def family_world(name, key, params, **kw):
     """One world of family `name` from `key`: ``(World, info)`` (module docstring)."""
-    o = check_family(name, params, **kw)
+    return family_world_checked(name, key, params, check_family(name, params, **kw))
+
+
+def family_world_checked(name, key, params, o):
+    """`family_world` with options `o` already checked (`check_family`'s result)."""
     return (_rectangles if name == "rectangles" else _clutter)(key, params, o)
 
 
