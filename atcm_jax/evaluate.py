@@ -96,16 +96,6 @@ class _Source:
         return world, info, kr
 
 
-def _info_options(params, resolution):
-    """`worldgen.world_info`'s static options for a map at `resolution`: `inflate` exact at
-    the clearance, the half-cell grid (sub 2) while a cell is over a quarter of the
-    clearance (on fine maps a half cell changes a gap's free width by little)."""
-    c = float(params.robot_radius) + float(params.margin)
-    r = float(resolution)
-    return dict(max_cells=max(int(math.ceil(c / r - 0.5)), 0) + 1,
-                sub=2 if c / r < 4 else 1)
-
-
 def _group_source(group, n, sid, params) -> _Source:
     """A world-set group (`worldsets.load_map_set` layout) as a source; the facts of every
     world (`worldgen.world_info`: feasibility, shortest path, ...) are computed once here."""
@@ -123,7 +113,8 @@ def _group_source(group, n, sid, params) -> _Source:
         check_inputs(one, params)
     from .placement import check_start_goal
     check_start_goal(worlds, params)
-    opts = _info_options(params, float(np.max(res)) if len(res) == 1 else float(np.min(res)))
+    from .placement import feasibility_options
+    opts = feasibility_options(params, float(np.min(res)))
     info = jax.device_get(jax.jit(lambda w: jax.lax.map(
         lambda x: worldgen.world_info(x, params, min_sep=0.0, **opts), w))(worlds))
     members = np.asarray(group["members"], np.int64)

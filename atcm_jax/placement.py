@@ -15,7 +15,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["obstacle_distance", "check_start_goal", "random_pairs", "components"]
+__all__ = ["obstacle_distance", "check_start_goal", "random_pairs", "components",
+           "feasibility_options"]
+
+
+def feasibility_options(params, resolution) -> dict:
+    """Static options (``max_cells``, ``sub``) of `worldgen.inflate` / `worldgen.world_info`
+    for maps at `resolution` (concrete): `inflate` exact at the clearance ``R + margin``, on
+    the half-cell grid (sub 2) while a cell is over a quarter of the clearance (on finer maps
+    a half cell changes a gap's free width by little, and the full grid costs 4 times more)."""
+    c = float(params.robot_radius) + float(params.margin)
+    r = float(resolution)
+    return dict(max_cells=max(int(math.ceil(c / r - 0.5)), 0) + 1, sub=2 if c / r < 4 else 1)
 
 
 def obstacle_distance(occupancy, origin, resolution, xy, reach: float):
@@ -66,7 +77,7 @@ def check_start_goal(world, params, clearance=None) -> None:
             if lead else ""
         for name, xy in (("start", starts[i][:2]), ("goal", goals[i])):
             d, cell = obstacle_distance(occs[i], orgs[i], res[i], xy, c)
-            if d < c:
+            if d < c - 1e-9:             # float32 maps: equality within rounding is allowed
                 what = "the edge of the map" if cell is None else \
                     f"an obstacle (cell ix={cell[0]}, iy={cell[1]})"
                 inside = " (inside it)" if d == 0.0 else ""

@@ -52,7 +52,7 @@ def load_map_set(path, params, pairs: int | None = None, seed: int = 0,
     hash, pairs, unknown). A map without ``start``/``goal`` needs `pairs`; pairs that cannot
     be drawn (no two free cells far enough apart in one component) are refused naming the
     map."""
-    from .placement import random_pairs
+    from .placement import feasibility_options, random_pairs
     from .worldgen import world_source_id
     if pairs is not None and (isinstance(pairs, bool) or int(pairs) != pairs or pairs < 1):
         raise ValueError(f"evaluate: pairs must be an integer >= 1 (got {pairs!r})")
@@ -73,9 +73,10 @@ def load_map_set(path, params, pairs: int | None = None, seed: int = 0,
                 missing = "start" if meta.get("start") is None else "goal"
                 raise ValueError(f"map file {f}: no {missing} (add '{missing}:' to the YAML, "
                                  "or draw random start/goal pairs: pairs=N, --pairs N)")
+            sub = feasibility_options(params, res)["sub"]    # the grid of the world facts
             s, g, ok = jax.device_get(jax.jit(
                 lambda k, o: random_pairs(k, o, origin, res, int(pairs), params,
-                                          min_dist=min_dist))(pairs_key(seed, m), occ))
+                                          min_dist=min_dist, sub=sub))(pairs_key(seed, m), occ))
             if not np.all(ok):
                 raise ValueError(f"map file {f}: no feasible start/goal pair for the robot "
                                  f"(pair {int(np.argmin(ok))}: no two free cells at least the "
