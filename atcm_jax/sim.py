@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 from .motion import dynamic_distance, static_distance, unicycle
 from .planners.base import Observation
-from .scan import scan
+from .scan import bind_params, scan
 
 __all__ = ["SimState", "Metrics", "Episode", "SimRecord", "observe", "contact_and_end",
            "init_episode", "episode_step", "rollout_planner", "rollout_planner_batch",
@@ -144,7 +144,8 @@ def contact_and_end(world, pose, new_pose, t, step_count, params):
     swept robot centre to a static cell and to a dynamic obstacle (m), and RUNNING / SUCCESS /
     COLLISION / TIMEOUT (a contact wins over reaching the goal in the same step)."""
     origin, r = world.origin, world.resolution
-    d_static = static_distance(world.occupancy, origin, r, pose[:2], new_pose[:2])
+    d_static = static_distance(world.occupancy, origin, r, pose[:2], new_pose[:2],
+                               params.patch_cells)
     d_dyn = jnp.min(dynamic_distance(world, pose[:2], new_pose[:2], t, t + params.dt))
     R = params.robot_radius
     collided = (d_static <= R) | (d_dyn <= R)
@@ -225,15 +226,26 @@ def episode_step(world, ep: Episode, planner, pp, params) -> tuple[Episode, SimR
     return new, rec
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "num_steps", "record"))
 def rollout_planner(world, planner, pp, params, key, num_steps: int = 400,
                     record: bool = True):
-    """One episode with `planner` for `num_steps` steps (`lax.scan`).
+    """One episode with `planner` for `num_steps` steps (`lax.scan`, jitted).
 
+    Args:
+      world: one unbatched `World`.
+      planner: a `Planner` (static).
+      pp: the planner's parameters (traced leaves).
+      params: `Params`, bound to the world's resolution first (`scan.bind_params`).
+      key: PRNG key ``[2]``.
     Returns:
       ``(final Episode, trajectory)``: a `SimRecord` with a leading ``[num_steps]`` axis, or
       None with ``record=False``.
     """
+    return _rollout(world, planner, pp, bind_params(world, params), key, num_steps=num_steps,
+                    record=record)
+
+
+@functools.partial(jax.jit, static_argnames=("planner", "num_steps", "record"))
+def _rollout(world, planner, pp, params, key, num_steps, record):
     ep = init_episode(world, planner, pp, params, key)
 
     def body(e, _):
@@ -243,12 +255,17 @@ def rollout_planner(world, planner, pp, params, key, num_steps: int = 400,
     return jax.lax.scan(body, ep, None, length=num_steps)
 
 
-@functools.partial(jax.jit, static_argnames=("planner", "num_steps", "record"))
 def rollout_planner_batch(worlds, planner, pp, params, keys, num_steps: int = 400,
                           record: bool = False):
-    """`rollout_planner` of B episodes in lockstep: worlds with a leading ``[B]`` axis, keys
-    ``[B, 2]``. Returns the final `Episode` ``[B, ...]`` and the trajectory
+    """`rollout_planner` of B episodes in lockstep: worlds with a leading ``[B]`` axis (one
+    resolution), keys ``[B, 2]``. Returns the final `Episode` ``[B, ...]`` and the trajectory
     ``[B, num_steps, ...]`` (``record=True``) or None."""
+    return _rollout_batch(worlds, planner, pp, bind_params(worlds, params), keys,
+                          num_steps=num_steps, record=record)
+
+
+@functools.partial(jax.jit, static_argnames=("planner", "num_steps", "record"))
+def _rollout_batch(worlds, planner, pp, params, keys, num_steps, record):
     ep = jax.vmap(init_episode, (0, None, None, None, 0))(worlds, planner, pp, params, keys)
     vstep = jax.vmap(episode_step, (0, 0, None, None, None))
 

@@ -22,20 +22,20 @@ import jax.numpy as jnp
 from . import classification as cls
 from .clustering import cluster_scan
 from .morphin import morphin
-from .motion import (collision_patch_ok, contact_reach_m, dynamic_distance, static_distance,
-                     steer, unicycle)
+from .motion import collision_patch_ok, contact_reach_m, steer, unicycle
 from .params import same_resolution
 from .perception_quality import perception_quality
+from .placement import check_start_goal
 from .prediction import BLOCKED, CONTINUE, MORPHIN, WAIT, predict
 from .scan import bind_params, scan
+from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, contact_and_end  # noqa: F401
 from .window import near_occupied, neighbourhood_codes, update_perceived, update_window
 
 __all__ = ["State", "StepRecord", "Perceived", "init_state", "perceive", "step", "command",
-           "move", "rollout", "rollout_batch", "check_inputs", "check_params_at",
+           "move", "rollout", "rollout_batch", "rollout_batch_bound", "check_inputs",
+           "check_params_at",
            "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "OUTCOME_NAMES"]
 
-RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
-OUTCOME_NAMES = ("running", "success", "collision", "timeout")
 
 
 @chex.dataclass(frozen=True)
@@ -188,7 +188,8 @@ def check_params_at(params, resolution: float) -> None:
 def check_inputs(world, params) -> None:
     """The host-side checks of a world against the parameters before it is stepped (`params`
     bound to the world's resolution, `Params.for_resolution`): the resolution, the reaches
-    (`check_params_at`) and the number of obstacle slots. Raises ValueError."""
+    (`check_params_at`), the number of obstacle slots, and a start or goal too close to an
+    obstacle for the inflated robot (`placement.check_start_goal`). Raises ValueError."""
     r = float(world.resolution)
     if not same_resolution(r, params.resolution):
         raise ValueError(f"Params.resolution: {params.resolution} m but the world's is {r} m "
@@ -197,6 +198,7 @@ def check_inputs(world, params) -> None:
     if world.max_dynamic != params.max_dynamic:
         raise ValueError(f"World.max_dynamic: world has {world.max_dynamic} obstacle slots but "
                          f"Params.max_dynamic is {params.max_dynamic}")
+    check_start_goal(world, params)
 
 
 def init_state(world, params, key) -> State:
@@ -323,17 +325,9 @@ def move(world, pose, t, step_count, v, omega, codes, params, unsafe=None):
             ~near_occupied(here[:2], codes, origin, r, guard, reach)
     v = jnp.where(unsafe, 0.0, v)
     new_pose = unicycle(pose, v, omega, params.dt)
-    # contact during the step (exact swept test) and episode end
-    d_static = static_distance(world.occupancy, origin, r, pose[:2], new_pose[:2],
-                               params.patch_cells)
-    d_dyn = jnp.min(dynamic_distance(world, pose[:2], new_pose[:2], t, t + params.dt))
-    R = params.robot_radius
-    collided = (d_static <= R) | (d_dyn <= R)
-    reached = jnp.sum((new_pose[:2] - world.goal) ** 2) <= params.goal_tol ** 2
-    timeout = step_count + 1 >= params.max_steps
-    outcome = jnp.where(collided, COLLISION,
-                        jnp.where(reached, SUCCESS, jnp.where(timeout, TIMEOUT, RUNNING)))
-    return new_pose, v, unsafe, d_static, d_dyn, outcome.astype(jnp.int32)
+    # contact during the step (exact swept test) and episode end: the simulator's
+    d_static, d_dyn, outcome = contact_and_end(world, pose, new_pose, t, step_count, params)
+    return new_pose, v, unsafe, d_static, d_dyn, outcome
 
 
 def step(world, state: State, params) -> tuple[State, StepRecord]:
@@ -473,12 +467,14 @@ def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fal
     The batch axis is inside the time loop (a `lax.scan` of the vmapped step), not around it:
     vmapping a scan makes JAX trace its body several more times to find which carries are
     batched."""
-    return _rollout_batch(worlds, bind_params(worlds, params), keys, num_steps=num_steps,
+    return rollout_batch_bound(worlds, bind_params(worlds, params), keys, num_steps=num_steps,
                           record=record)
 
 
 @functools.partial(jax.jit, static_argnames=("num_steps", "record"))
-def _rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = False):
+def rollout_batch_bound(worlds, params, keys, num_steps: int = 400, record: bool = False):
+    """`rollout_batch` for `params` already bound to the worlds' resolution: the jitted
+    function itself (``.lower(...).compile()`` ahead of time, as `evaluate` does)."""
     # vmap of the jitted step: its jaxpr is traced once, unbatched, then batched as a whole
     # (less tracing than batching every nested jnp call as it is traced)
     vstep = jax.vmap(jax.jit(step), in_axes=(0, 0, None))
@@ -496,4 +492,4 @@ def _rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fa
 
 # the un-jitted bodies (without the binding), for callers that jit a rollout themselves
 rollout.__wrapped__ = _rollout.__wrapped__
-rollout_batch.__wrapped__ = _rollout_batch.__wrapped__
+rollout_batch.__wrapped__ = rollout_batch_bound.__wrapped__

@@ -7,6 +7,7 @@ collisions and to score. A batch of worlds is the same pytree with a leading axi
 """
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Sequence
@@ -133,16 +134,20 @@ class World:
 
     # ------------------------------------------------------------------ files ------------
     @classmethod
-    def load(cls, path, start=None, goal=None, max_dynamic: int = 8) -> "World":
+    def load(cls, path, start=None, goal=None, max_dynamic: int = 8,
+             unknown: str = "occupied") -> "World":
         """Read a ROS map_server map (``.yaml`` + ``.pgm``/``.png``) or an ``.npz`` from `save`.
 
         A map YAML may carry ``start: [x, y, theta]`` and ``goal: [x, y]`` (and, an atcm-jax
         extension, ``dynamic:`` as a list of `from_grid` dicts); `start`/`goal` override them.
-        The file formats are `atcm_jax.mapio`'s; the validation is `from_grid`'s. Raises
-        ValueError starting with ``map file PATH``.
+        All three map_server modes (trinary, scale, raw) and ``negate`` are read as map_server
+        reads them; cells not known to be free (unknown, or between the thresholds) are
+        obstacles with ``unknown="occupied"`` (default) and free space with ``"free"``
+        (`mapio.read_ros_map`). The file formats are `atcm_jax.mapio`'s; the validation is
+        `from_grid`'s. Raises ValueError starting with ``map file PATH``.
         """
         where = f"map file {path}"
-        fmt, data = mapio.read_world_file(path)
+        fmt, data = mapio.read_world_file(path, unknown=unknown)
         if fmt == "npz":
             # shapes, dtypes and values first: a wrong shape used to escape as a TypeError,
             # and an obstacle kind other than disc/box was silently taken as a box
@@ -180,9 +185,15 @@ class World:
         if suffix == ".npz":
             mapio.write_npz(path, {k: np.asarray(getattr(self, k)) for k in mapio.NPZ_KEYS})
         elif suffix in (".yaml", ".yml"):
-            mapio.write_ros_map(path, np.asarray(self.occupancy), float(self.resolution),
-                                np.asarray(self.origin), np.asarray(self.start),
-                                np.asarray(self.goal), self.dynamic_list())
+            r = float(self.resolution)
+            dyn = json.loads(json.dumps(self.dynamic_list()).replace("Infinity", '".inf"'))
+            for d in dyn:                       # YAML has no infinity: an open end is left out
+                if d.get("t_off") == ".inf":
+                    del d["t_off"]
+            mapio.write_ros_map(path, np.asarray(self.occupancy), r,
+                                np.asarray(self.origin, float) - r / 2,   # the image's corner
+                                np.asarray(self.start), np.asarray(self.goal),
+                                extra={"dynamic": dyn} if dyn else None)
         else:
             raise ValueError(f"World.save: unsupported type {suffix!r} (use .yaml or .npz)")
 

@@ -106,6 +106,10 @@ def inflate(occupancy, resolution, clearance, max_cells: int = 3, sub: int = 1):
     for pb in range(sub):
         row = []
         for pa in range(sub):
+            if k > 3:           # many offsets: one correlation instead of an unrolled loop
+                row.append(_inflate_conv(p, h, w, k, K, pa / sub, pb / sub, resolution,
+                                         clearance))
+                continue
             blocked = jnp.zeros(occ.shape, bool)
             for dy in range(-k, k + 1 + (1 if pb else 0)):
                 for dx in range(-k, k + 1 + (1 if pa else 0)):
@@ -121,6 +125,23 @@ def inflate(occupancy, resolution, clearance, max_cells: int = 3, sub: int = 1):
     full = jnp.moveaxis(full, -4, -3)                   # [..., H, pb, W, pa]
     full = full.reshape(lead + (h * sub, w * sub))
     return full[..., :sub * (h - 1) + 1, :sub * (w - 1) + 1]
+
+
+def _inflate_conv(p, h, w, k, K, fa, fb, resolution, clearance):
+    """`inflate` for one sub-grid phase (position at cell offset (fa, fb)) as a correlation of
+    the padded occupancy `p` with the 0/1 kernel of the offsets closer than `clearance`
+    (sums of at most (2k+2)^2 ones: exact in float32)."""
+    dys = np.arange(-k, k + 1 + (1 if fb else 0))
+    dxs = np.arange(-k, k + 1 + (1 if fa else 0))
+    ey = np.maximum(np.abs(fb - dys) - 0.5, 0.0)[:, None]
+    ex = np.maximum(np.abs(fa - dxs) - 0.5, 0.0)[None, :]
+    unit = np.sqrt(ex * ex + ey * ey).astype(np.float32)        # distance in cells
+    kern = (resolution * jnp.asarray(unit) < clearance).astype(jnp.float32)
+    lead = p.shape[:-2]
+    x = p[..., K - k:, K - k:].astype(jnp.float32)
+    x = x.reshape((-1, 1) + x.shape[-2:])
+    out = jax.lax.conv_general_dilated(x, kern[None, None], (1, 1), "VALID")
+    return out[:, 0, :h, :w].reshape(lead + (h, w)) > 0.5
 
 
 def grid_distance(free, start_cell, diagonal: bool = True, max_iters: int | None = None):
@@ -288,20 +309,29 @@ def random_world(key, params, **kw):
     each dynamic obstacle meets the nominal path). Pure and `vmap`-able over `key`; the
     keyword arguments (`DEFAULTS`) are concrete Python values."""
     o = check_kwargs(params, **kw)
-    H, W = params.grid_shape
-    D = params.max_dynamic
-    r = jnp.asarray(params.resolution, jnp.float32)
+    return rect_world(key, params, o, params.grid_shape, params.resolution, 1,
+                      int(o["max_rect"]), max_cells=3)
+
+
+def rect_world(key, params, o, shape, resolution, side_lo: int, side_hi: int,
+               max_cells: int = 3):
+    """`random_world` on a grid of static `shape` (H, W) at `resolution` (may be traced)
+    with rectangle sides of `side_lo`..`side_hi` cells; `o`: checked options
+    (`check_kwargs`); `inflate` examines `max_cells` cells (static: exact while the clearance
+    is at most ``(max_cells + 0.5) * resolution``)."""
+    H, W = shape
+    r = jnp.asarray(resolution, jnp.float32)
     origin = jnp.zeros(2, jnp.float32)
     k_den, k_rect, k_start, k_goal, k_head, k_ndyn, k_dyn = jax.random.split(key, 7)
 
     # static rectangles until the target density is reached
     target = _uniform(k_den, o["density"])
-    M, S = int(o["max_rects"]), int(o["max_rect"])
+    M = int(o["max_rects"])
     kr = jax.random.split(k_rect, 4)
     x0 = jax.random.randint(kr[0], (M,), 0, W)
     y0 = jax.random.randint(kr[1], (M,), 0, H)
-    rw = jax.random.randint(kr[2], (M,), 1, S + 1)
-    rh = jax.random.randint(kr[3], (M,), 1, S + 1)
+    rw = jax.random.randint(kr[2], (M,), side_lo, side_hi + 1)
+    rh = jax.random.randint(kr[3], (M,), side_lo, side_hi + 1)
     yy = jnp.arange(H)[:, None]
     xx = jnp.arange(W)[None, :]
     occ = jnp.zeros((H, W), bool)
@@ -315,11 +345,11 @@ def random_world(key, params, **kw):
     # start and goal in the robot's free space
     clearance = (params.robot_radius + params.margin) if o["clearance"] is None else o["clearance"]
     sub = int(o["sub"])
-    fine = ~inflate(chosen, r, clearance, sub=sub)      # robot-centre positions, sub x finer
+    fine = ~inflate(chosen, r, clearance, max_cells=max_cells, sub=sub)  # sub x finer
     free = fine[::sub, ::sub]                           # ... at the cell centres
     cx = origin[0] + xx.astype(jnp.float32) * r
     cy = origin[1] + yy.astype(jnp.float32) * r
-    min_sep = _default_min_sep((H, W), params.resolution) if o["min_sep"] is None else o["min_sep"]
+    min_sep = _default_min_sep((H, W), resolution) if o["min_sep"] is None else o["min_sep"]
     # up to `start_tries` start cells: keep the first from which a far enough goal exists
     def try_start(kt):
         s_flat, any_free = _pick(kt, free)
@@ -338,6 +368,24 @@ def random_world(key, params, **kw):
     g_flat = jnp.where(any_far, g_flat, far_flat)
     gc = jnp.stack([g_flat % W, g_flat // W]).astype(jnp.int32)
     goal = origin + gc.astype(jnp.float32) * r
+    start, dyn, P, t_cross = start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal,
+                                                     params)
+    world = World(occupancy=chosen, origin=origin, resolution=r, start=start, goal=goal, **dyn)
+    dg = jnp.where(any_free, _at(dist, gc, jnp.inf), jnp.inf)
+    sep_g = jnp.sqrt(jnp.sum((goal - start_xy) ** 2))
+    info = _facts(world, dg * r, sep_g, min_sep)
+    info["cross_point"] = P.astype(jnp.float32)
+    info["cross_time"] = t_cross.astype(jnp.float32)
+    return world, info
+
+
+def start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal, params):
+    """The start pose (heading at the goal plus a uniform error of at most
+    ``o["heading_noise"]``) and the dynamic obstacles crossing the nominal path (the module
+    docstring; options `o` as `check_kwargs` gives them). Returns ``(start [3], World dynamic
+    fields, cross points [D, 2], cross times [D])``."""
+    D = params.max_dynamic
+    goal = goal.astype(jnp.float32)
     path = goal - start_xy
     seg = jnp.sqrt(jnp.sum(path ** 2))
     path_angle = jnp.arctan2(path[1], path[0])
@@ -370,21 +418,13 @@ def random_world(key, params, **kw):
         * (path / jnp.maximum(seg, 1e-6))[None, :]
     gap = jnp.sqrt(jnp.sum((pos0 - robot_then) ** 2, -1))
     mask = (jnp.arange(D) < n_dyn) & (gap >= params.robot_radius + extent + 0.5)
-
-    world = World(occupancy=chosen, origin=origin, resolution=r, start=start.astype(jnp.float32),
-                  goal=goal.astype(jnp.float32), dyn_mask=mask,
-                  dyn_kind=jnp.where(is_box, BOX, DISC).astype(jnp.int32),
-                  dyn_size=size.astype(jnp.float32),
-                  dyn_pos=jnp.where(mask[:, None], pos0, 0.0).astype(jnp.float32),
-                  dyn_vel=jnp.where(mask[:, None], vel, 0.0).astype(jnp.float32),
-                  dyn_t_on=jnp.where(mask, t_on, 0.0).astype(jnp.float32),
-                  dyn_t_off=jnp.full((D,), jnp.inf, jnp.float32))
-    dg = jnp.where(any_free, _at(dist, gc, jnp.inf), jnp.inf)
-    sep_g = jnp.sqrt(jnp.sum(path ** 2))
-    info = _facts(world, dg * r, sep_g, min_sep)
-    info["cross_point"] = P.astype(jnp.float32)
-    info["cross_time"] = t_cross.astype(jnp.float32)
-    return world, info
+    dyn = dict(dyn_mask=mask, dyn_kind=jnp.where(is_box, BOX, DISC).astype(jnp.int32),
+               dyn_size=size.astype(jnp.float32),
+               dyn_pos=jnp.where(mask[:, None], pos0, 0.0).astype(jnp.float32),
+               dyn_vel=jnp.where(mask[:, None], vel, 0.0).astype(jnp.float32),
+               dyn_t_on=jnp.where(mask, t_on, 0.0).astype(jnp.float32),
+               dyn_t_off=jnp.full((D,), jnp.inf, jnp.float32))
+    return start.astype(jnp.float32), dyn, P, t_cross
 
 
 def random_worlds(key, n: int, params, **kw):
@@ -403,11 +443,12 @@ def episode_keys(seed, index):
 
 
 # ----------------------------------------------------------------------------- files -----
-def load_worlds(path, params=None) -> World:
+def load_worlds(path, params=None, unknown: str = "occupied") -> World:
     """A world set from files, as one batch with a leading axis: a directory of ROS maps
     (``*.yaml``/``*.yml``, sorted by name, each with ``start`` and ``goal``), an ``.npz`` batch
     written by `save_worlds`, or a single world file (``.yaml`` or ``.npz`` of `World.save`).
-    All worlds must have the same grid shape and number of dynamic slots."""
+    All worlds must have the same grid shape and number of dynamic slots. `unknown`: what the
+    unknown cells of ROS maps are (``"occupied"`` or ``"free"``, `mapio.read_ros_map`)."""
     path = Path(path)
     D = 8 if params is None else params.max_dynamic
     if not path.exists():
@@ -416,7 +457,7 @@ def load_worlds(path, params=None) -> World:
         files = sorted([*path.glob("*.yaml"), *path.glob("*.yml")])
         if not files:
             raise ValueError(f"worlds {path}: no .yaml maps in this directory")
-        worlds = [World.load(f, max_dynamic=D) for f in files]
+        worlds = [World.load(f, max_dynamic=D, unknown=unknown) for f in files]
         shapes = {w.shape for w in worlds}
         if len(shapes) > 1:
             raise ValueError(f"worlds {path}: maps of different grid shapes {sorted(shapes)} "
@@ -436,7 +477,7 @@ def load_worlds(path, params=None) -> World:
             return World.stack([World.load(path, max_dynamic=D)])
         return _checked_batch(data, path)
     if path.suffix.lower() in (".yaml", ".yml"):
-        return World.stack([World.load(path, max_dynamic=D)])
+        return World.stack([World.load(path, max_dynamic=D, unknown=unknown)])
     raise ValueError(f"worlds {path}: use a directory of .yaml maps or an .npz")
 
 
