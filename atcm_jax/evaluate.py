@@ -23,6 +23,7 @@ Memory is flat in the number of episodes: one batch of states on the device, no 
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -30,6 +31,7 @@ import math
 import os
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -202,10 +204,59 @@ def _rec_arrays(state, world, info, idx, limit):
     return out
 
 
+def _sim_rec_arrays(ep, world, info, idx, limit):
+    """`_rec_arrays` of an `atcm_jax.sim.Episode` (any planner): the simulator's metrics;
+    the perception counts, which only ATCM has, are zero (NULL in the store)."""
+    i32 = jnp.int32
+    m = ep.metrics
+    zero = jnp.zeros(idx.shape, i32)
+    out = dict(info)
+    out.update(
+        idx=idx, finished=_finished(ep, idx, limit), outcome=ep.outcome, done=ep.done,
+        step=ep.step, steps_to_end=ep.steps_to_end, path_length=m.path_length,
+        min_clear_static=m.min_clear_static, min_clear_dynamic=m.min_clear_dynamic,
+        scenario_counts=m.scenario_counts, action_counts=m.action_counts,
+        wait_steps=m.wait_steps, overflow=zero, n_clusters=zero, n_correct=zero,
+        n_detected=zero, speed_err_sum=jnp.zeros(idx.shape, jnp.float32),
+        heading_err_sum=jnp.zeros(idx.shape, jnp.float32), motion_count=zero)
+    return out
+
+
+class _Program(NamedTuple):
+    """What an engine runs per episode: ``init(world, params, key)``, ``step(world, state,
+    params) -> state``, ``records(state, world, info, idx, limit)`` (batched) and
+    ``rollout(worlds, params, keys, num_steps)`` (jitted, with ``.lower``)."""
+    init: Any
+    step: Any
+    records: Any
+    rollout: Any
+
+
+def _program(planner, planner_params) -> _Program:
+    """ATCM's own step (``planner`` None), or a `planners.Planner` run by `atcm_jax.sim`."""
+    if planner is None:
+        from .step import init_state, rollout_batch_bound, step
+        return _Program(init_state, lambda w, s, p: step(w, s, p)[0], _rec_arrays,
+                        rollout_batch_bound)
+    from . import sim
+    pl, pp = planner, planner_params
+
+    @functools.partial(jax.jit, static_argnames=("num_steps",))
+    def rollout(worlds, params, keys, num_steps):
+        return sim.rollout_planner_batch_bound(worlds, pl, pp, params, keys,
+                                               num_steps=num_steps)
+
+    return _Program(lambda w, p, k: sim.init_episode(w, pl, pp, p, k),
+                    lambda w, e, p: sim.episode_step(w, e, pl, pp, p)[0], _sim_rec_arrays,
+                    rollout)
+
+
 class _Engine:
-    def __init__(self, source: _Source, params, B: int, mesh, chunk: int):
+    def __init__(self, source: _Source, params, B: int, mesh, chunk: int,
+                 program: _Program):
         from jax.sharding import NamedSharding, PartitionSpec as P
-        from .step import init_state, step
+        init_state, step, rec_arrays = program.init, program.step, program.records
+        self.program = program
         self.source, self.B, self.chunk = source, B, chunk
         self.shard = NamedSharding(mesh, P("ep"))
         self.rep = NamedSharding(mesh, P())
@@ -229,7 +280,7 @@ class _Engine:
 
         def advance(params, slots, limit):
             world, idx = slots["world"], slots["idx"]
-            vstep = jax.vmap(lambda w, s: step(w, s, params)[0])
+            vstep = jax.vmap(lambda w, s: step(w, s, params))
 
             def cond(c):
                 st, i = c
@@ -246,10 +297,10 @@ class _Engine:
 
             st, _ = jax.lax.while_loop(cond, body, (slots["state"], jnp.asarray(0, jnp.int32)))
             slots = dict(slots, state=st)
-            return slots, _rec_arrays(st, world, slots["info"], idx, limit)
+            return slots, rec_arrays(st, world, slots["info"], idx, limit)
 
         def final_records(params, pool, final, limit):
-            return _rec_arrays(final, pool["world"], pool["info"], pool["idx"], limit)
+            return rec_arrays(final, pool["world"], pool["info"], pool["idx"], limit)
 
         sh = self.shard
         self.make_pool = jax.jit(make_pool, out_shardings=sh)
@@ -327,7 +378,7 @@ class _Engine:
 
     # ------------------------------------------------------------------ batch -------------
     def run_batch(self, params, seed, indices, num_steps, emit):
-        from .step import rollout_batch_bound as rollout_batch
+        rollout_batch = self.program.rollout
         B = self.B
         indices = np.asarray(indices, np.int64)
         lim = jnp.asarray(num_steps, jnp.int32)
@@ -349,19 +400,23 @@ class _Engine:
 _ENGINES: dict = {}
 
 
-def _engine_for(source: _Source, params, B, devs, chunk) -> _Engine:
+def _engine_for(source: _Source, params, B, devs, chunk, planner=None,
+                planner_params=None) -> _Engine:
     """Engines are cached (their compiled functions with them) per source kind and options,
-    static Params fields, batch, devices and chunk: numeric Params fields and the seed are
-    arguments, so a new value reuses the compiled code."""
+    static Params fields, batch, devices, chunk and planner (with its parameters, closed
+    over): numeric Params fields and the seed are arguments, so a new value reuses the
+    compiled code."""
     from jax.sharding import Mesh
     data_sig = None if source.data is None else str(jax.tree_util.tree_map(
         lambda x: tuple(np.shape(x)), source.data))
     key = (source.kind, source.family, json.dumps(source.kwargs, sort_keys=True), source.n,
            data_sig,
-           jax.tree_util.tree_structure(params), B, tuple(d.id for d in devs), chunk)
+           jax.tree_util.tree_structure(params), B, tuple(d.id for d in devs), chunk,
+           planner, planner_params)
     eng = _ENGINES.get(key)
     if eng is None:
-        eng = _Engine(source, params, B, Mesh(np.array(devs), ("ep",)), chunk)
+        eng = _Engine(source, params, B, Mesh(np.array(devs), ("ep",)), chunk,
+                      _program(planner, planner_params))
         if len(_ENGINES) >= 8:
             _ENGINES.pop(next(iter(_ENGINES)))
         _ENGINES[key] = eng
@@ -446,12 +501,34 @@ def _check_pos_int(name, v, lo=1):
     return int(v)
 
 
+def _resolve_planner(planner, planner_params):
+    """``(Planner or None for ATCM, its parameters, {"name", "params"})`` of `evaluate`'s
+    planner argument; the identity goes into the store's run record."""
+    from .planners import Planner, get_planner
+    if isinstance(planner, Planner):
+        pl, name = planner, planner.name
+    elif isinstance(planner, str):
+        pl, name = get_planner(planner), planner
+    else:
+        raise ValueError(f"evaluate: planner must be a name or a Planner (got {planner!r})")
+    if pl is None:
+        if planner_params is not None:
+            raise ValueError("evaluate: planner_params apply to other planners than atcm "
+                             "(ATCM's are the Params)")
+        return None, None, {"name": "atcm", "params": None}
+    pp = pl.params if planner_params is None else planner_params
+    to_dict = getattr(pp, "to_dict", None)
+    ident = to_dict() if callable(to_dict) else (None if pp is None else repr(pp))
+    return pl, pp, {"name": name, "params": json.loads(json.dumps(ident, default=str))}
+
+
 def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", seed: int = 0,
              out=None, resume: bool = False, progress=None, devices=None,
              num_steps: int | None = None, engine: str = "stream", chunk: int = 20,
              process_index: int | None = None, process_count: int | None = None,
              family: str | None = None, pairs: int | None = None, unknown: str = "occupied",
-             min_dist: float | None = None, **world_kwargs) -> dict:
+             min_dist: float | None = None, planner="atcm", planner_params=None,
+             **world_kwargs) -> dict:
     """Run episodes ``0 .. n_episodes-1`` (this process's share of them) into a results store.
 
     Args:
@@ -482,6 +559,9 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
         (`placement.random_pairs`, at least `min_dist` m apart, default a quarter of the
         map's diagonal; drawn from the seed).
       unknown: what the unknown cells of ROS maps are, ``"occupied"`` (default) or ``"free"``.
+      planner: ``"atcm"`` (the paper's system, `atcm_jax.step`), ``"dwa"``,
+        ``"MODULE:ATTR"`` or a `planners.Planner` (run by `atcm_jax.sim`).
+      planner_params: the planner's parameters (default its own, ``Planner.params``).
     Returns:
       the summary dict (`summarize`: rates over feasible episodes with Wilson 95 %
       intervals, means) plus ``episodes_run``, ``wall_s``, ``compile_s``, ``setup_s``,
@@ -522,7 +602,11 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
     setup_s = time.perf_counter() - t_setup
     devs = _devices(devices)
     B = -(-batch // len(devs)) * len(devs)
-    run = dict(params=params.to_dict(), world_source=sid,
+    pl, pp, plan_id = _resolve_planner(planner, planner_params)
+    run_params = params.to_dict()
+    if pl is not None:          # ATCM runs keep the identity their stores always had
+        run_params.update(planner=plan_id["name"], planner_params=plan_id["params"])
+    run = dict(params=run_params, world_source=sid,
                world_kwargs=json.loads(json.dumps(skw)), seed=seed,
                num_steps=num_steps, version=__version__, n_episodes=n_episodes, batch=B,
                process_index=pi, process_count=pc)
@@ -552,7 +636,7 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
                 np.isin(share_arr % source.n, source.members)]
             if not len(mine):
                 continue
-            eng = _engine_for(source, source.params, B, devs, chunk)
+            eng = _engine_for(source, source.params, B, devs, chunk, pl, pp)
             compile_before = eng.compile_s
             if engine == "stream":
                 eng.run_stream(source.params, seed, mine.tolist(), num_steps, emit)
@@ -567,7 +651,7 @@ def evaluate(n_episodes: int, params=None, batch: int = 256, worlds="random", se
             episodes_per_s=(round(n_done / wall, 3) if n_done and wall > 0 else None),
             out=None if out is None else str(out), store=None if path is None else str(path),
             devices=len(devs), batch=B, steps=num_steps, seed=seed, engine=engine,
-            process_index=pi, process_count=pc, worlds=sid)
+            process_index=pi, process_count=pc, worlds=sid, planner=plan_id["name"])
         if path is None:
             summary["records"] = list(store.records())
         return summary

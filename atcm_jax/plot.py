@@ -8,7 +8,8 @@ import numpy as np
 
 from .atomic import atomic_path
 
-__all__ = ["pyplot", "save_figure", "draw_world", "plot_scan"]
+__all__ = ["pyplot", "save_figure", "draw_world", "plot_scan", "plot_episode", "plot_trajectory",
+           "animate_episode"]
 
 
 def pyplot():
@@ -193,6 +194,35 @@ def plot_episode(world, traj, summary, params, path, title: str | None = None):
             k += 1
             ax.plot(*cp, "x", color="k", ms=9, mew=2)
             ax.text(cp[0] + 0.1, cp[1] + 0.1, f"O{k}", fontsize=9)
+    ax.plot(*np.asarray(world.start)[:2], "s", color="tab:green", ms=8, label="start")
+    ax.plot(*np.asarray(world.goal), "*", color="gold", ms=15, mec="k", label="target")
+    ax.legend(loc="upper left", fontsize=7)
+    ax.set_title(title or f"{summary.get('scenario', '')}: {summary['outcome']} in "
+                 f"{summary['time_s']:.1f} s")
+    return save_figure(fig, path)
+
+
+def plot_trajectory(world, traj, summary, path, title: str | None = None):
+    """A planner's episode (`atcm_jax.sim.SimRecord` trajectory): the map, the dynamic
+    obstacles' tracks, the robot's path (dots where it did not translate), start and goal."""
+    plt = pyplot()
+    n = int(np.sum(np.asarray(traj.active)))
+    fig, ax = plt.subplots(figsize=(7.2, 7.2))
+    draw_world(ax, world, t=-1.0)
+    ts = np.asarray(traj.t[:n])
+    cent = np.asarray(jax_centers(world, ts))
+    pres = np.asarray(jax_present(world, ts))
+    for k in range(cent.shape[1]):
+        if pres[:, k].any():
+            ax.plot(cent[pres[:, k], k, 0], cent[pres[:, k], k, 1], "--", color="tab:orange",
+                    lw=0.8, alpha=0.8)
+    pose = np.asarray(traj.new_pose[:n])
+    pose = np.concatenate([np.asarray(traj.pose[:1]), pose]) if n else pose
+    ax.plot(pose[:, 0], pose[:, 1], "-", color="tab:blue", lw=1.2, label="path")
+    still = np.asarray(traj.v[:n]) <= 0
+    if still.any():
+        ax.plot(pose[1:][still, 0], pose[1:][still, 1], ".", color="k", ms=3,
+                label="not translating")
     ax.plot(*np.asarray(world.start)[:2], "s", color="tab:green", ms=8, label="start")
     ax.plot(*np.asarray(world.goal), "*", color="gold", ms=15, mec="k", label="target")
     ax.legend(loc="upper left", fontsize=7)

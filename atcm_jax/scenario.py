@@ -9,8 +9,8 @@ import numpy as np
 from .prediction import ACTION_NAMES
 from .step import OUTCOME_NAMES, check_inputs, rollout
 
-__all__ = ["run_episode", "summarize", "events_of", "threats_of", "detections_of",
-           "obstacle_name"]
+__all__ = ["run_episode", "run_planner_episode", "summarize", "events_of", "threats_of",
+           "detections_of", "obstacle_name"]
 
 
 def obstacle_name(truth: int):
@@ -113,3 +113,46 @@ def summarize(final, traj, params, world, name: str = "") -> dict:
         "threats": threats_of(traj),
         "detections": detections_of(traj, world),
     }
+
+
+def run_planner_episode(world, planner, planner_params, params, key=None,
+                        num_steps: int | None = None):
+    """One episode of another planner than ATCM (`atcm_jax.sim`): ``(final, traj, summary)``
+    with the summary keys of `summarize` that any planner has (outcome, steps, time, path,
+    clearances; the events from the planner's ``action`` record when it reports one;
+    no detections: the planner is not ATCM's perception)."""
+    from .sim import rollout_planner
+    params = params.for_resolution(float(world.resolution))
+    check_inputs(world, params)
+    key = jax.random.PRNGKey(0) if key is None else key
+    n = int(params.max_steps) if num_steps is None else int(num_steps)
+    final, traj = rollout_planner(world, planner, planner_params, params, key, num_steps=n)
+    final, traj = jax.device_get((final, traj))
+    active = int(np.sum(np.asarray(traj.active)))
+    steps = int(final.steps_to_end) if bool(final.done) else active
+    outcome = OUTCOME_NAMES[int(final.outcome)]
+    outcome = "timeout" if outcome == "running" else outcome
+    m = final.metrics
+    cd = float(m.min_clear_dynamic)
+    events = []
+    if "action" in traj.planner:
+        last = None
+        for i in range(active):
+            a = int(traj.planner["action"][i])
+            if a != last and 0 <= a < len(ACTION_NAMES):
+                events.append({"step": i, "t": round(float(traj.t[i]), 4), "scenario": 0,
+                               "action": ACTION_NAMES[a], "obstacle": None,
+                               "position": [round(float(v), 3) for v in traj.pose[i][:2]]})
+            last = a
+    summary = {
+        "scenario": "", "planner": planner.name, "outcome": outcome, "steps": steps,
+        "time_s": round(steps * float(params.dt), 4),
+        "path_length_m": round(float(m.path_length), 4),
+        "min_clearance_m": round(min(float(m.min_clear_static), cd), 4),
+        "min_clearance_static_m": round(float(m.min_clear_static), 4),
+        "min_clearance_dynamic_m": round(cd, 4) if math.isfinite(cd) else None,
+        "wait_steps": int(m.wait_steps),
+        "action_counts": {a: int(c) for a, c in zip(ACTION_NAMES, m.action_counts)},
+        "events": events, "detections": [],
+    }
+    return final, traj, summary

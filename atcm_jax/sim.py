@@ -23,6 +23,7 @@ from .scan import bind_params, scan
 
 __all__ = ["SimState", "Metrics", "Episode", "SimRecord", "observe", "contact_and_end",
            "init_episode", "episode_step", "rollout_planner", "rollout_planner_batch",
+           "rollout_planner_batch_bound",
            "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "OUTCOME_NAMES"]
 
 RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
@@ -260,12 +261,15 @@ def rollout_planner_batch(worlds, planner, pp, params, keys, num_steps: int = 40
     """`rollout_planner` of B episodes in lockstep: worlds with a leading ``[B]`` axis (one
     resolution), keys ``[B, 2]``. Returns the final `Episode` ``[B, ...]`` and the trajectory
     ``[B, num_steps, ...]`` (``record=True``) or None."""
-    return _rollout_batch(worlds, planner, pp, bind_params(worlds, params), keys,
+    return rollout_planner_batch_bound(worlds, planner, pp, bind_params(worlds, params), keys,
                           num_steps=num_steps, record=record)
 
 
 @functools.partial(jax.jit, static_argnames=("planner", "num_steps", "record"))
-def _rollout_batch(worlds, planner, pp, params, keys, num_steps, record):
+def rollout_planner_batch_bound(worlds, planner, pp, params, keys, num_steps: int = 400,
+                                record: bool = False):
+    """`rollout_planner_batch` for `params` already bound to the worlds' resolution (the
+    jitted function itself)."""
     ep = jax.vmap(init_episode, (0, None, None, None, 0))(worlds, planner, pp, params, keys)
     vstep = jax.vmap(episode_step, (0, 0, None, None, None))
 

@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["UsageError", "Parser", "add_common", "load_params", "parse_numbers", "ProgressBar",
+__all__ = ["UsageError", "Parser", "add_common", "add_planner_option", "load_params", "parse_numbers", "ProgressBar",
            "progress_bar", "enable_compilation_cache", "host_devices_for_batch_work",
            "check_out_folder"]
 
@@ -28,6 +28,13 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     p.add_argument("--params", metavar="FILE", help="JSON object of Params fields")
+
+
+def add_planner_option(p: argparse.ArgumentParser) -> None:
+    """--planner atcm|dwa|MODULE:ATTR (INTERFACE.md)."""
+    p.add_argument("--planner", default="atcm",
+                   help="atcm (default), dwa, or MODULE:ATTR naming an "
+                        "atcm_jax.planners.Planner (docs/planners.md)")
 
 
 def load_params(args):

@@ -4,7 +4,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from .common import UsageError, add_common, load_params, parse_numbers, progress_bar
+from .common import (UsageError, add_common, add_planner_option, load_params, parse_numbers,
+                     progress_bar)
 
 __all__ = ["add_parsers", "cmd_evaluate", "cmd_merge"]
 
@@ -57,12 +58,18 @@ def cmd_evaluate(args) -> dict:
         kw["n_dynamic"] = _range(args.dynamic, "dynamic", integer=True)
     if kw and args.worlds != "random":
         raise UsageError("--density/--speed/--dynamic apply only to --worlds random")
+    if args.family is not None and args.worlds != "random":
+        raise UsageError("--family: applies to random worlds (not with --worlds PATH)")
+    if args.pairs is not None and (args.worlds == "random" or args.pairs < 1):
+        raise UsageError("--pairs: needs --worlds DIR of ROS maps and a count >= 1")
     _init_distributed(args)
     bar = progress_bar(args, 0)          # its total: this process's share of the episodes
     try:
         res = evaluate(args.episodes, params=params, batch=args.batch, worlds=args.worlds,
                        seed=args.seed, out=args.out, resume=args.resume, progress=bar,
-                       num_steps=args.steps, engine=args.engine, devices=args.devices, **kw)
+                       num_steps=args.steps, engine=args.engine, devices=args.devices,
+                       planner=args.planner, family=args.family, pairs=args.pairs,
+                       unknown=args.unknown, min_dist=args.min_dist, **kw)
     finally:
         if bar is not None:
             bar.close()
@@ -95,6 +102,16 @@ def add_parsers(sub) -> None:
     e.add_argument("--density", help="random worlds: static density, D or LO,HI (0.05,0.2)")
     e.add_argument("--speed", help="random worlds: obstacle speed m/s, V or LO,HI (0.2,0.8)")
     e.add_argument("--dynamic", help="random worlds: dynamic obstacles, N or LO,HI (0,4)")
+    e.add_argument("--family", help="random-world family: rectangles (the default generator), "
+                                    "clutter (BARN-style cellular-automaton fields), ...")
+    e.add_argument("--pairs", type=int,
+                   help="maps without start/goal: N random feasible start/goal pairs each")
+    e.add_argument("--min-dist", type=float, dest="min_dist",
+                   help="with --pairs: least start-goal distance in m (default a quarter of "
+                        "the map's diagonal)")
+    e.add_argument("--unknown", choices=["occupied", "free"], default="occupied",
+                   help="what the unknown cells of ROS maps are (default occupied)")
+    add_planner_option(e)
     e.add_argument("--engine", choices=["stream", "batch"], default="stream",
                    help="stream (refill slots as episodes end; default) or batch")
     e.add_argument("--devices", type=int, help="use the first N local devices (default all)")

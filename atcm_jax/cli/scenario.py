@@ -4,7 +4,7 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
-from .common import UsageError, add_common, load_params, parse_numbers
+from .common import UsageError, add_common, add_planner_option, load_params, parse_numbers
 
 __all__ = ["add_parsers", "cmd_scenario", "cmd_scan_demo", "format_scenario"]
 
@@ -49,7 +49,8 @@ def _world(args, params):
     if not path.exists():
         raise UsageError(f"scenario: {args.name!r} is neither {', '.join(SCENARIOS)} nor a "
                          "map file")
-    return World.load(path, start=start, goal=goal, max_dynamic=params.max_dynamic), path.stem
+    return World.load(path, start=start, goal=goal, max_dynamic=params.max_dynamic,
+                      unknown=args.unknown), path.stem
 
 
 #: trajectory fields kept in NAME_trajectory.npz
@@ -64,24 +65,40 @@ def cmd_scenario(args) -> dict:
     import numpy as np
 
     from ..atomic import write_bytes, write_text
-    from ..plot import animate_episode, plot_episode
-    from ..scenario import run_episode
+    from ..planners import get_planner
+    from ..plot import animate_episode, plot_episode, plot_trajectory
+    from ..scenario import run_episode, run_planner_episode
     params = load_params(args)
+    planner = get_planner(args.planner)
     world, name = _world(args, params)
     if args.steps is not None and args.steps < 1:
         raise UsageError("--steps: must be >= 1")
-    final, traj, summary = run_episode(world, params, jax.random.PRNGKey(args.seed),
-                                       num_steps=args.steps)
-    summary["scenario"] = name
+    key = jax.random.PRNGKey(args.seed)
     out = Path(args.out)
-    fig = plot_episode(world, traj, summary, params, out / f"scenario_{name}.png",
-                       title=f"ATCM, {name}: {summary['outcome']} in {summary['time_s']:.1f} s")
+    if planner is None:
+        final, traj, summary = run_episode(world, params, key, num_steps=args.steps)
+        summary["scenario"] = name
+        fig = plot_episode(world, traj, summary, params, out / f"scenario_{name}.png",
+                           title=f"ATCM, {name}: {summary['outcome']} in "
+                                 f"{summary['time_s']:.1f} s")
+        keep = {k: v for k, v in traj.items() if k in _TRAJ_KEYS}
+    else:
+        final, traj, summary = run_planner_episode(world, planner, planner.params, params,
+                                                   key, num_steps=args.steps)
+        summary["scenario"] = name
+        fig = plot_trajectory(world, traj, summary, out / f"scenario_{name}_{planner.name}.png",
+                              title=f"{planner.name}, {name}: {summary['outcome']} in "
+                                    f"{summary['time_s']:.1f} s")
+        keep = {"t": traj.t, "pose": traj.pose, "new_pose": traj.new_pose, "v": traj.v,
+                "omega": traj.omega}
+        name = f"{name}_{planner.name}"
+    summary["planner"] = args.planner
     files = {"figure": str(fig)}
-    if args.gif or (args.gif is None and name == "mixed"):
+    if planner is None and (args.gif or (args.gif is None and name == "mixed")):
         files["animation"] = str(animate_episode(world, traj, params, out / f"scenario_{name}.gif"))
     buf = io.BytesIO()
     n = summary["steps"]
-    np.savez_compressed(buf, **{k: np.asarray(v)[:n] for k, v in traj.items() if k in _TRAJ_KEYS})
+    np.savez_compressed(buf, **{k: np.asarray(v)[:n] for k, v in keep.items()})
     write_bytes(out / f"{name}_trajectory.npz", buf.getvalue())
     files["trajectory"] = str(out / f"{name}_trajectory.npz")
     summary["files"] = files
@@ -168,5 +185,8 @@ def add_parsers(sub) -> None:
     sc.add_argument("--gif", dest="gif", action="store_true", default=None,
                     help="also write an animation (default: only for mixed)")
     sc.add_argument("--no-gif", dest="gif", action="store_false")
+    add_planner_option(sc)
+    sc.add_argument("--unknown", choices=["occupied", "free"], default="occupied",
+                    help="what the unknown cells of a ROS map are (default occupied)")
     add_common(sc)
     sc.set_defaults(func=cmd_scenario, text=format_scenario)
