@@ -39,7 +39,7 @@ import numpy as np
 from . import worldgen
 from .store import Store, merge, store_paths
 
-__all__ = ["evaluate", "summarize", "wilson", "write_plots", "store_path_for",
+__all__ = ["evaluate", "summarize", "wilson", "mcnemar_exact", "write_plots", "store_path_for",
            "ProgressBar", "Z95", "add_parsers"]
 
 #: the two-sided 95 % normal quantile
@@ -62,6 +62,20 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     lo = 0.0 if k == 0 else max(0.0, centre - half)
     hi = 1.0 if k == n else min(1.0, centre + half)
     return lo, hi
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Exact two-sided McNemar p of a paired comparison with `b` and `c` discordant pairs
+    (pairs where only the first, only the second succeeded): ``min(1, 2 P[X <= min(b, c)])``
+    for ``X ~ Binomial(b + c, 1/2)``; 1 when there is no discordant pair."""
+    for name, v in (("b", b), ("c", c)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"mcnemar_exact: {name} must be an integer >= 0 (got {v!r})")
+    n, k = int(b) + int(c), min(int(b), int(c))
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
 
 
 # ============================================================================ sources =======

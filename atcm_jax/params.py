@@ -22,7 +22,7 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["Params", "STATIC_FIELDS", "NUMERIC_FIELDS"]
+__all__ = ["Params", "STATIC_FIELDS", "NUMERIC_FIELDS", "PAPER_RULES"]
 
 
 def _static(default, doc: str):
@@ -52,6 +52,10 @@ class Params:
     arc_axis: str = _static("heading", "Morphin fan axis: 'heading' (the robot's heading, which "
                             "is the centre line when the robot faces the obstacle, as the paper "
                             "assumes) or 'obstacle' (SPEC §7's literal centre line)")
+    safety_feedback: bool = _static(
+        False, "a continue / Morphin step that the safety layer stops turns in place as a "
+        "blocked step (and starts a committed turn) instead of standing with its heading "
+        "command; False: the stop is silent (issue 15)")
 
     # ------------------------------------------------------------------ numeric (traced) ----
     # worlds built by atcm-jax
@@ -94,6 +98,23 @@ class Params:
     eps2: float = _num(1.0, "epsilon_2 of Eq. 16, weight of M (paper)")
     eps3: float = _num(1.3, "epsilon_3 of Eq. 16, weight of Delta L (paper)")
     eps4: float = _num(0.6, "epsilon_4 of Eq. 16, weight of W (paper)")
+    # livelock rules beyond the paper (issue 15)
+    turn_commit_deg: float = _num(0.0, "committed turn: once a blocked step picks a side, "
+                                  "every non-translating continue / Morphin / blocked step "
+                                  "turns that way until the robot has turned this far (deg, "
+                                  "net) or moved turn_commit_m; 0: off (the paper's memory "
+                                  "lasts only over consecutive blocked steps)")
+    turn_commit_m: float = _num(0.5, "translation (m) that ends a committed turn")
+    turn_commit_creep: float = _num(0.5, "under a committed turn, a continue / Morphin step "
+                                    "slower than this fraction of v_max counts as not "
+                                    "translating (a turn toward a sub-target far to the side "
+                                    "creeps at v_max cos(error))")
+    progress_s: float = _num(0.0, "progress monitor: when the robot has come no closer to "
+                             "the goal (by progress_m) for this long (s), it recovers: it "
+                             "drives for recover_s toward the freest direction of its window "
+                             "map; 0: off")
+    progress_m: float = _num(0.25, "approach (m) that counts as progress for progress_s")
+    recover_s: float = _num(4.0, "duration of a recovery drive (s)")
     arc_check_frac: float = _num(1.0, "fraction of each arc, from the robot, that must be free "
                                  "(SPEC §7: the whole arc to the window boundary)")
     tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
@@ -101,6 +122,12 @@ class Params:
 
     def __post_init__(self):
         _validate(self)
+
+    @classmethod
+    def paper(cls, **changes: Any) -> "Params":
+        """The preset with only the paper's own rules: every rule added beyond it (issue 15's
+        livelock rules: `PAPER_RULES`) off, everything else as `Params()`; `changes` as `replace`."""
+        return cls(**PAPER_RULES).replace(**changes)
 
     # -- conveniences -----------------------------------------------------------------------
     def replace(self, **changes: Any) -> "Params":
@@ -155,6 +182,9 @@ class Params:
             d = d["params"]  # tune's output wraps the fields
         return cls.from_dict(d)
 
+
+#: the fields that `Params.paper()` sets: the paper's rule for every option added beyond it
+PAPER_RULES = dict(safety_feedback=False, turn_commit_deg=0.0, progress_s=0.0)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
@@ -249,7 +279,7 @@ def _validate(p: Params) -> None:
         err("grid_shape", "must be a pair of integers >= 2")
     if p.arc_axis not in ("heading", "obstacle"):
         err("arc_axis", "must be 'heading' or 'obstacle'")
-    for name in ("clearing", "smooth_motion"):
+    for name in ("clearing", "smooth_motion", "safety_feedback"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 
@@ -284,6 +314,12 @@ def _validate(p: Params) -> None:
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
     check("arc_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")
+    check("turn_commit_deg", lambda v: 0 <= v <= 720, "must be in [0, 720]")
+    check("turn_commit_m", pos, "must be positive and finite")
+    check("turn_commit_creep", lambda v: 0 <= v <= 1, "must be in [0, 1]")
+    check("progress_s", nonneg, "must be >= 0 and finite")
+    check("progress_m", nonneg, "must be >= 0 and finite")
+    check("recover_s", pos, "must be positive and finite")
     check("theta_s1", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     check("theta_s2", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     check("theta_xi", lambda v: 0 <= v <= 1, "must be in [0, 1]")

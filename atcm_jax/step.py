@@ -18,18 +18,21 @@ from typing import Any, NamedTuple
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import classification as cls
 from .clustering import cluster_scan
 from .morphin import morphin
 from .motion import dynamic_distance, static_distance, steer, unicycle
 from .perception_quality import perception_quality
-from .prediction import BLOCKED, CONTINUE, MORPHIN, WAIT, predict
+from .prediction import BLOCKED, CONTINUE, CROSS_SAME_TIME, MORPHIN, WAIT, predict
 from .scan import scan
-from .window import near_occupied, neighbourhood_codes, update_perceived, update_window
+from .window import (near_occupied, near_occupied_xy, neighbourhood_codes, update_perceived,
+                     update_window)
 
 __all__ = ["State", "StepRecord", "Perceived", "init_state", "perceive", "step", "command",
-           "move", "rollout", "rollout_batch",
+           "move", "safety_stop", "blocked_sign", "livelock_rules", "turn_update",
+           "freest_heading", "progress_monitor", "rollout", "rollout_batch",
            "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "OUTCOME_NAMES"]
 
 RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
@@ -50,6 +53,10 @@ class State:
     n_correct (labels against ground truth), detected ``[D]`` (true obstacle ever classified
     dynamic), first_detect ``[D]`` (step, -1 never), speed_err_sum, heading_err_sum,
     motion_count (dynamic clusters on moving obstacles); last_action, last_scenario.
+    Committed turn (``Params.turn_commit_deg``): turn_dir (-1 / +1, 0 none), turn_acc (rad
+    turned that way since it began), turn_xy ``[2]`` (where it began). Progress monitor (``Params.progress_s``):
+    best_goal (m, the nearest the robot came to the goal), progress_step (step of the last
+    progress or recovery start), recover_left (recovery steps left), recover_heading (rad).
     """
 
     t: chex.Array
@@ -82,6 +89,13 @@ class State:
     motion_count: chex.Array
     last_action: chex.Array
     last_scenario: chex.Array
+    turn_dir: chex.Array
+    turn_acc: chex.Array
+    turn_xy: chex.Array
+    best_goal: chex.Array
+    progress_step: chex.Array
+    recover_left: chex.Array
+    recover_heading: chex.Array
 
 
 @chex.dataclass(frozen=True)
@@ -145,7 +159,11 @@ def init_state(world, params, key) -> State:
         detected=jnp.zeros(D, bool), first_detect=jnp.full(D, -1, i32),
         speed_err_sum=jnp.zeros((), f32), heading_err_sum=jnp.zeros((), f32),
         motion_count=jnp.zeros((), i32),
-        last_action=jnp.asarray(CONTINUE, i32), last_scenario=jnp.zeros((), i32))
+        last_action=jnp.asarray(CONTINUE, i32), last_scenario=jnp.zeros((), i32),
+        turn_dir=jnp.zeros((), f32), turn_acc=jnp.zeros((), f32), turn_xy=pose[:2],
+        best_goal=jnp.sqrt(jnp.sum((pose[:2] - jnp.asarray(world.goal, f32)) ** 2)),
+        progress_step=jnp.zeros((), i32), recover_left=jnp.zeros((), i32),
+        recover_heading=jnp.zeros((), f32))
 
 
 class Perceived(NamedTuple):
@@ -208,17 +226,28 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
                      at_goal=at_goal, pred=pred)
 
 
+def blocked_sign(turn_sign, last_action, last_omega, turn_dir=None):
+    """The side (-1 / +1) a blocked step turns to: a committed turn's (`turn_dir` != 0),
+    else the last step's if that was a blocked turn, else `turn_sign` (the side whose arc
+    stays free longest)."""
+    sign = jnp.where((last_action == BLOCKED) & (last_omega != 0), jnp.sign(last_omega),
+                     turn_sign)
+    if turn_dir is not None:
+        sign = jnp.where(turn_dir != 0, turn_dir, sign)
+    return sign
+
+
 def command(pose, heading_target, dist_target, at_goal, action, arc_heading, turn_sign,
-            last_action, last_omega, params):
+            last_action, last_omega, params, turn_dir=None):
     """``(v, omega)`` for the step's action (shared by `step` and the tuner's relaxed step):
-    continue / wait toward the sub-target, Morphin along `arc_heading`, blocked: turn in place.
+    continue / wait toward the sub-target, Morphin along `arc_heading`, blocked: turn in place
+    (to the side of `blocked_sign`; `turn_dir`: the committed turn, None or 0 for none).
     """
     heading = jnp.where(action == MORPHIN, arc_heading, heading_target)
     # blocked (every arc infinite): stay put, turning in place toward the side whose arc stays
     # free longest, so that the next fan of arcs differs (waiting alone never ends a static block)
     # (keep turning the same way while the block lasts, or the fan would swing back and forth)
-    sign = jnp.where((last_action == BLOCKED) & (last_omega != 0), jnp.sign(last_omega),
-                     turn_sign)
+    sign = blocked_sign(turn_sign, last_action, last_omega, turn_dir)
     heading = jnp.where(action == BLOCKED, pose[2] + sign * params.omega_max * params.dt,
                         heading)
     # without a threat, slow down so as not to overshoot the global goal
@@ -226,6 +255,99 @@ def command(pose, heading_target, dist_target, at_goal, action, arc_heading, tur
     speed = jnp.where((action == WAIT) | (action == BLOCKED), 0.0, speed)
     heading = jnp.where((dist_target > 1e-6) | (action != CONTINUE), heading, pose[2])
     return steer(pose, heading, speed, params)
+
+
+def safety_stop(pose, v, omega, codes, origin, r, params):
+    """Whether the safety layer stops this step's translation: the move ``(v, omega)`` would
+    end within ``R + margin / 2`` of a perceived cell (window-map `codes`) although the robot
+    is not there now. A discrete guard: no gradient."""
+    guard = params.robot_radius + 0.5 * params.margin
+    cand = jax.lax.stop_gradient(unicycle(pose, v, omega, params.dt))
+    here = jax.lax.stop_gradient(pose)
+    return near_occupied(cand[:2], codes, origin, r, guard) & \
+        ~near_occupied(here[:2], codes, origin, r, guard)
+
+
+def livelock_rules(pose, action, v, omega, blocked_cmd, unsafe, state, params):
+    """The issue-15 rules between the command and the move: ``(action, v, omega, unsafe,
+    turn_dir, turn_acc, turn_xy)`` before the move (the commitment's end is `turn_update`'s).
+
+    * safety feedback (``params.safety_feedback``): a continue / Morphin step whose
+      translation the safety layer stops becomes a blocked step (it turns in place, to the
+      side of `blocked_sign`) instead of standing with its heading command, so the decision
+      knows the stop;
+    * committed turn (``params.turn_commit_deg`` > 0): while a turn is committed, a continue /
+      Morphin step that would hardly translate (v below ``turn_commit_creep v_max`` from
+      steering, or stopped by the safety layer) turns the committed way too, so that in-place steps cannot alternate between the two sides.
+      A blocked step with no commitment starts one (its side, here, its pose).
+    `blocked_cmd`: ``(v, omega)`` of the blocked turn of this step.
+    """
+    committed = state.turn_dir != 0
+    go = (action == CONTINUE) | (action == MORPHIN)
+    still = unsafe | (v < params.turn_commit_creep * params.v_max)
+    to_block = go & (committed & (params.turn_commit_deg > 0) & still)
+    if params.safety_feedback:
+        to_block = to_block | (go & unsafe)
+    action = jnp.where(to_block, BLOCKED, action).astype(jnp.int32)
+    v = jnp.where(to_block, blocked_cmd[0], v)
+    omega = jnp.where(to_block, blocked_cmd[1], omega)
+    unsafe = unsafe & ~to_block
+    start = (params.turn_commit_deg > 0) & (action == BLOCKED) & ~committed
+    turn_dir = jnp.where(start, jnp.sign(omega), state.turn_dir)
+    turn_acc = jnp.where(start, 0.0, state.turn_acc)
+    turn_xy = jnp.where(start, pose[:2], state.turn_xy)
+    return action, v, omega, unsafe, turn_dir, turn_acc, turn_xy
+
+
+def turn_update(new_pose, omega, turn_dir, turn_acc, turn_xy, params):
+    """After the move: the turn accumulated in the committed direction, and the commitment's
+    end once it reaches ``turn_commit_deg`` (1e-3 rad tolerance, so that an exact multiple
+    of ``omega_max dt`` ends it on both float32 and float64) or the robot is
+    ``turn_commit_m`` from where it began. Returns ``(turn_dir, turn_acc)``."""
+    acc = turn_acc + turn_dir * omega * params.dt
+    d2 = jnp.sum((new_pose[:2] - turn_xy) ** 2)
+    end = (acc >= jnp.deg2rad(params.turn_commit_deg) - 1e-3) | (d2 >= params.turn_commit_m ** 2)
+    end = end | (params.turn_commit_deg <= 0)
+    return jnp.where(end, 0.0, turn_dir), jnp.where(end, 0.0, acc)
+
+
+#: directions the recovery compares, and samples along each per cell of the window radius
+RECOVER_DIRECTIONS = 16
+RECOVER_SAMPLES_PER_CELL = 2
+
+
+def freest_heading(pose, goal, codes, origin, r, params):
+    """The recovery direction: of `RECOVER_DIRECTIONS` directions evenly spaced from the one
+    to the goal, the one with the most leading free samples (clearance ``R + margin`` on the
+    window map, every half cell up to ``rw r``); ties to the smaller angular offset from the
+    goal direction, counter-clockwise first (as `window.sub_target` ranks)."""
+    f32 = jnp.float32
+    n, S = RECOVER_DIRECTIONS, RECOVER_SAMPLES_PER_CELL * params.rw
+    d = jnp.asarray(goal, f32) - pose[:2]
+    phi = jnp.arctan2(d[1], d[0]) + jnp.asarray(2 * np.pi * np.arange(n) / n, f32)   # [n]
+    s = params.rw * jnp.asarray(r, f32) * jnp.asarray(np.arange(1, S + 1) / S, f32)  # [S]
+    x = pose[0] + s[:, None] * jnp.cos(phi)[None, :]
+    y = pose[1] + s[:, None] * jnp.sin(phi)[None, :]
+    hit = near_occupied_xy(x, y, codes, origin, r, params.robot_radius + params.margin)
+    free = jnp.argmax(jnp.concatenate([hit, jnp.ones_like(hit[:1])], 0), 0)        # [n]
+    k = np.arange(n)
+    rank = jnp.asarray(2 * np.minimum(k, n - k) + (k > n // 2))
+    best = jnp.argmax(free * (2 * n + 2) - rank)
+    return phi[best]
+
+
+def progress_monitor(pose, goal, step_count, state, params):
+    """Progress monitor (``params.progress_s`` > 0): progress is coming ``progress_m`` closer
+    to the goal than ever before; after ``progress_s`` without progress (counted in steps) a
+    recovery of ``recover_s`` begins (and the clock restarts). Returns ``(best_goal,
+    progress_step, trigger)``."""
+    d = jnp.sqrt(jnp.sum((pose[:2] - goal) ** 2))
+    improved = d < state.best_goal - params.progress_m
+    best = jnp.where(improved, d, state.best_goal)
+    since = jnp.where(improved, step_count, state.progress_step)
+    n = jnp.round(params.progress_s / params.dt).astype(jnp.int32)
+    trigger = (params.progress_s > 0) & (state.recover_left <= 0) & (step_count - since >= n)
+    return best, jnp.where(trigger, step_count, since), trigger
 
 
 def move(world, pose, t, step_count, v, omega, codes, params, unsafe=None):
@@ -239,11 +361,7 @@ def move(world, pose, t, step_count, v, omega, codes, params, unsafe=None):
     # which reads only this scan's clusters, cannot see them)
     origin, r = world.origin, world.resolution
     if unsafe is None:
-        guard = params.robot_radius + 0.5 * params.margin
-        cand = jax.lax.stop_gradient(unicycle(pose, v, omega, params.dt))
-        here = jax.lax.stop_gradient(pose)
-        unsafe = near_occupied(cand[:2], codes, origin, r, guard) & \
-            ~near_occupied(here[:2], codes, origin, r, guard)
+        unsafe = safety_stop(pose, v, omega, codes, origin, r, params)
     v = jnp.where(unsafe, 0.0, v)
     new_pose = unicycle(pose, v, omega, params.dt)
     # contact during the step (exact swept test) and episode end
@@ -287,10 +405,33 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         arc_heading = pose[2] + arcs.steer_kappa * params.v_max * params.dt
     else:
         arc_heading = arcs.steer_heading
-    v, omega = command(pose, heading_target, dist_target, at_goal, action, arc_heading,
-                       arcs.turn_sign, state.last_action, state.omega, params)
+    cmd = (pose, heading_target, dist_target, at_goal)
+    ctx = (arc_heading, arcs.turn_sign, state.last_action, state.omega, params)
+    v, omega = command(*cmd, action, *ctx, turn_dir=state.turn_dir)
+    unsafe = safety_stop(pose, v, omega, codes, origin, r, params)
+    blocked_cmd = command(*cmd, BLOCKED, *ctx, turn_dir=state.turn_dir)
+    action, v, omega, unsafe, turn_dir, turn_acc, turn_xy = livelock_rules(
+        pose, action, v, omega, blocked_cmd, unsafe, state, params)
+    # progress monitor and recovery: drive toward the freest direction of the window map
+    # unless a dynamic obstacle decides the step (a wait, or a Morphin for one)
+    best_goal, progress_step, trigger = progress_monitor(pose, world.goal, state.step, state,
+                                                         params)
+    rec_left = jnp.where(trigger, jnp.round(params.recover_s / params.dt).astype(i32),
+                         state.recover_left)
+    rec_heading = jnp.where(trigger, freest_heading(pose, world.goal, codes, origin, r,
+                                                    params), state.recover_heading)
+    recovering = (rec_left > 0) & (pred.step_scenario < CROSS_SAME_TIME)  # 0 .. 3
+    v_rec, omega_rec = steer(pose, rec_heading, params.v_max, params)
+    unsafe_rec = safety_stop(pose, v_rec, omega_rec, codes, origin, r, params)
+    action = jnp.where(recovering, CONTINUE, action).astype(i32)
+    v, omega = jnp.where(recovering, v_rec, v), jnp.where(recovering, omega_rec, omega)
+    unsafe = jnp.where(recovering, unsafe_rec, unsafe)
+    # a recovery ends when its time is up or the safety layer stops it; it drops a commitment
+    rec_left = jnp.where(recovering, jnp.where(unsafe_rec, 0, rec_left - 1), rec_left)
+    turn_dir = jnp.where(recovering, 0.0, turn_dir)
     new_pose, v, _, d_static, d_dyn, outcome = move(world, pose, t, state.step, v, omega,
-                                                    codes, params)
+                                                    codes, params, unsafe=unsafe)
+    turn_dir, turn_acc = turn_update(new_pose, omega, turn_dir, turn_acc, turn_xy, params)
     t1 = t + params.dt
     R = params.robot_radius
     done = outcome != RUNNING
@@ -320,7 +461,9 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         speed_err_sum=state.speed_err_sum + jnp.sum(q.speed_error),
         heading_err_sum=state.heading_err_sum + jnp.sum(q.heading_error),
         motion_count=state.motion_count + jnp.sum(q.motion_mask.astype(i32)),
-        last_action=action, last_scenario=pred.step_scenario.astype(i32))
+        last_action=action, last_scenario=pred.step_scenario.astype(i32),
+        turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=turn_xy, best_goal=best_goal,
+        progress_step=progress_step, recover_left=rec_left, recover_heading=rec_heading)
     # a finished episode stays exactly as it ended (the ring buffer, the largest part of the
     # state, was already left alone by history_push: selecting all of it costs ~3 % of a step)
     frozen = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b),

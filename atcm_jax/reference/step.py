@@ -25,7 +25,10 @@ def init_state_ref(world, params) -> dict:
     start = np.asarray(world.start, np.float32).astype(float)
     return dict(t=0.0, step=0, pose=start, done=False, outcome=RUNNING,
                 perceived=np.zeros(np.asarray(world.occupancy).shape, bool),
-                window_center=start[:2].copy(), sub_target=start[:2].copy(), history=[])
+                window_center=start[:2].copy(), sub_target=start[:2].copy(), history=[],
+                turn_dir=0.0, turn_acc=0.0, turn_xy=start[:2].copy(),
+                best_goal=math.hypot(*(start[:2] - np.asarray(world.goal, np.float32))),
+                progress_step=0, recover_left=0, recover_heading=0.0)
 
 
 def step_ref(world, state: dict, params, contact_samples: int = 201):
@@ -67,19 +70,34 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     heading_target = math.atan2(target[1] - pose[1], target[0] - pose[0])
     heading = heading_target
     arc = -1
-    if action == MORPHIN:
-        k = pred["step_index"]
+    turn_dir = float(state.get("turn_dir", 0.0))
+    commit_on = float(params.turn_commit_deg) > 0
+
+    def arcs():
+        k = max(pred["step_index"], 0)
         dyn = cur["mask"] & (perc["label"] == DYNAMIC_REF)
-        m = morphin_ref(pose, cur["center"][k], target, perceived, origin, r, cur["center"],
-                        cur["radius"], perc["velocity"], dyn, params,
-                        max_dynamic=params.max_dynamic,
-                        check_dist=dist_target if at_goal else None)
+        return morphin_ref(pose, cur["center"][k], target, perceived, origin, r, cur["center"],
+                           cur["radius"], perc["velocity"], dyn, params,
+                           max_dynamic=params.max_dynamic,
+                           check_dist=dist_target if at_goal else None)
+
+    def turn_heading(m):
+        """Blocked: turn in place; the committed side, else keep turning the same way, else
+        the side whose arc stays free longest."""
+        if turn_dir != 0:
+            sign = turn_dir
+        elif state.get("last_action") == BLOCKED and state.get("omega", 0.0) != 0.0:
+            sign = math.copysign(1.0, state["omega"])
+        else:
+            sign = m["turn_sign"]
+        return pose[2] + sign * float(params.omega_max) * float(params.dt)
+
+    m = None
+    if action == MORPHIN:
+        m = arcs()
         if m["blocked"]:
             action = BLOCKED
-            sign = m["turn_sign"]
-            if state.get("last_action") == BLOCKED and state.get("omega", 0.0) != 0.0:
-                sign = math.copysign(1.0, state["omega"])    # keep turning the same way
-            heading = pose[2] + sign * float(params.omega_max) * float(params.dt)
+            heading = turn_heading(m)
         else:
             arc = m["best"]
             if params.arc_axis == "heading":      # follow the arc's curvature this step
@@ -94,10 +112,55 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     v, omega = steer_ref(pose, heading, speed, params)
     guard = float(np.float32(params.robot_radius)) + 0.5 * float(np.float32(params.margin))
     cand = unicycle_ref(pose, v, omega, dt)
-    if near_occupied_ref(cand[:2], perceived, origin, r, guard) and \
-            not near_occupied_ref(pose[:2], perceived, origin, r, guard):
+    unsafe = near_occupied_ref(cand[:2], perceived, origin, r, guard) and \
+        not near_occupied_ref(pose[:2], perceived, origin, r, guard)
+    # issue 15: a continue / Morphin step that cannot translate turns in place as a blocked
+    # step when the safety layer stopped it (safety_feedback) or a turn is committed
+    if action in (CONTINUE, MORPHIN) and (
+            (params.safety_feedback and unsafe)
+            or (commit_on and turn_dir != 0
+                and (unsafe or v < float(np.float32(params.turn_commit_creep))
+                     * float(np.float32(params.v_max))))):
+        action, arc, unsafe = BLOCKED, -1, False
+        v, omega = steer_ref(pose, turn_heading(m if m is not None else arcs()), 0.0, params)
+    # progress monitor (progress_s > 0): no approach to the goal by progress_m for
+    # progress_s starts a recovery drive toward the freest direction of the window map, in
+    # the steps that no dynamic obstacle decides (scenarios 0 to 3)
+    step_i = state["step"]
+    best = float(state.get("best_goal", math.inf))
+    since = int(state.get("progress_step", 0))
+    rec_left = int(state.get("recover_left", 0))
+    rec_heading = float(state.get("recover_heading", 0.0))
+    d_goal = math.hypot(pose[0] - goal[0], pose[1] - goal[1])
+    if d_goal < best - float(params.progress_m):
+        best, since = d_goal, step_i
+    if float(params.progress_s) > 0 and rec_left <= 0 and \
+            step_i - since >= round(float(params.progress_s) / dt):
+        rec_left = round(float(params.recover_s) / dt)
+        rec_heading = freest_heading_ref(pose, goal, perceived, origin, r, params)
+        since = step_i
+    if rec_left > 0 and pred["step_scenario"] < 4:
+        action, arc = CONTINUE, -1
+        v, omega = steer_ref(pose, rec_heading, v_max, params)
+        cand = unicycle_ref(pose, v, omega, dt)
+        unsafe = near_occupied_ref(cand[:2], perceived, origin, r, guard) and \
+            not near_occupied_ref(pose[:2], perceived, origin, r, guard)
+        rec_left = 0 if unsafe else rec_left - 1
+        turn_dir = 0.0                 # a recovery drops a committed turn
+    if unsafe:
         v = 0.0                    # safety layer: no translation into a perceived cell's reach
     new_pose = unicycle_ref(pose, v, omega, dt)
+    # committed turn: begins at a blocked step, ends after turn_commit_deg (net) or
+    # turn_commit_m of translation from where it began
+    turn_acc = float(state.get("turn_acc", 0.0))
+    turn_xy = np.asarray(state.get("turn_xy", pose[:2]), float)
+    if commit_on and action == BLOCKED and turn_dir == 0:
+        turn_dir, turn_acc, turn_xy = math.copysign(1.0, omega), 0.0, pose[:2].copy()
+    turn_acc += turn_dir * omega * dt
+    if turn_dir != 0 and (
+            turn_acc >= math.radians(float(params.turn_commit_deg)) - 1e-3
+            or math.hypot(*(new_pose[:2] - turn_xy)) >= float(params.turn_commit_m)):
+        turn_dir, turn_acc = 0.0, 0.0
 
     R = float(params.robot_radius)
     d_static = static_distance_ref(world.occupancy, origin, r, pose[:2], new_pose[:2],
@@ -109,7 +172,9 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     timeout = state["step"] + 1 >= int(params.max_steps)
     outcome = COLLISION if collided else SUCCESS if reached else TIMEOUT if timeout else RUNNING
     new = dict(t=t + dt, step=state["step"] + 1, pose=new_pose, done=outcome != RUNNING,
-               last_action=action, omega=omega,
+               last_action=action, omega=omega, turn_dir=turn_dir, turn_acc=turn_acc,
+               turn_xy=turn_xy, best_goal=best, progress_step=since, recover_left=rec_left,
+               recover_heading=rec_heading,
                outcome=outcome, perceived=perceived, window_center=center, sub_target=target,
                history=history)
     rec = dict(active=True, t=t, pose=pose, new_pose=new_pose, sub_target=target,
@@ -119,6 +184,36 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
                mask=cur["mask"], center=cur["center"], perceived=perceived, outcome=outcome,
                d_static=d_static, d_dyn=d_dyn)
     return new, rec
+
+
+def freest_heading_ref(pose, goal, perceived, origin, r, params, n=16, per_cell=2):
+    """Recovery direction (atcm_jax.step.freest_heading): of n directions evenly spaced from
+    the one to the goal, the one whose straight line keeps clearance R + margin from the
+    window map for the most samples (every 1/per_cell cell up to rw r); ties to the
+    smaller angular offset from the goal direction, counter-clockwise first."""
+    grid = np.asarray(perceived, bool)
+    clear = float(np.float32(params.robot_radius)) + float(np.float32(params.margin))
+    S = per_cell * params.rw
+    rho = params.rw * r
+    phig = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
+    occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
+                if grid[iy, ix]]
+    order = [0]
+    for off in range(1, n // 2 + 1):
+        order += [off] if off == n - off else [off, n - off]
+    best_k, best_free = 0, -1
+    for k in order:                        # rank order: the first maximum wins the tie
+        phi = phig + 2 * math.pi * k / n
+        free = 0
+        for i in range(1, S + 1):
+            s = rho * i / S
+            if near_occupied_ref((pose[0] + s * math.cos(phi), pose[1] + s * math.sin(phi)),
+                                 grid, origin, r, clear, occupied):
+                break
+            free += 1
+        if free > best_free:
+            best_k, best_free = k, free
+    return phig + 2 * math.pi * best_k / n
 
 
 def rollout_ref(world, params, num_steps: int):

@@ -1,0 +1,244 @@
+"""Why episodes fail (issue 15): every episode that does not succeed, classified.
+
+Rolls out the episodes of ``atcm-jax evaluate --seed SEED`` (the default random worlds, episode
+``i`` from `worldgen.episode_keys(seed, i)`, `params.max_steps` steps) once per preset, keeping
+only a slim per-step trace (pose after the step, action, commanded v and omega), and sorts
+every feasible episode that does not succeed into one class:
+
+* ``collision/<static|dynamic>/<standing|turning|moving>``: what it hit (the dynamic clearance
+  reached 0, else a static cell) and what the robot did in the step of contact (translation
+  > 0: moving; else a turn in place: turning; else standing);
+* ``livelock/<pattern>``: a timeout whose last `--still-s` seconds stayed within `--still-m` of
+  the final position; pattern: ``2-cycle`` (the action changes in at least 40 % of those
+  steps), else the most frequent action of the window (``wait``, ``blocked``, ``continue``,
+  ``morphin``);
+* ``local_minimum``: a timeout that moved but came no closer to the goal in its last
+  `--no-approach-s` seconds than before them (by `--approach-m`);
+* ``slow``: a timeout still approaching the goal.
+
+Presets: ``paper`` (`Params.paper()`: only the paper's rules) and ``default`` (`Params()`), or
+any ``NAME:field=value,field=value`` variant of the defaults (``--preset`` repeated). Paired
+comparisons (same worlds, same keys) of each preset against the first: success and collision
+rates with Wilson 95 % intervals and the exact McNemar p of success.
+
+    PYTHONPATH=$PWD python benchmarks/failure_modes.py [--episodes 512] [--seed 0]
+        [--preset paper --preset default] [--out benchmarks/results/failure_modes.json]
+        [--md docs/failure_modes.md]
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine_info, write_json        # noqa: E402
+
+from atcm_jax import Params                        # noqa: E402
+from atcm_jax.evaluate import mcnemar_exact, wilson  # noqa: E402
+from atcm_jax.prediction import ACTION_NAMES       # noqa: E402
+from atcm_jax.step import COLLISION, SUCCESS, init_state, step  # noqa: E402
+from atcm_jax.world import atomic_write_bytes      # noqa: E402
+from atcm_jax import worldgen                      # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps",))
+def _rollout_slim(seed, idx, params, num_steps):
+    """The episodes ``idx`` of seed `seed` (as `evaluate` builds them): final state, feasibility
+    and the slim trace ``xy [B, T, 2], action [B, T], v [B, T], omega [B, T], active [B, T]``."""
+    kw, kr = jax.vmap(lambda i: worldgen.episode_keys(seed, i))(idx)
+    worlds, info = jax.vmap(lambda k: worldgen.random_world(k, params))(kw)
+    vstep = jax.vmap(step, in_axes=(0, 0, None))
+    state = jax.vmap(init_state, in_axes=(0, None, 0))(worlds, params, kr)
+
+    def body(st, _):
+        nst, rec = vstep(worlds, st, params)
+        slim = (rec.new_pose[:, :2], rec.action.astype(jnp.int8), rec.v, rec.omega, rec.active)
+        return nst, slim
+
+    final, (xy, action, v, omega, active) = jax.lax.scan(body, state, None, length=num_steps)
+    sw = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731
+    return final, info["feasible"], worlds.goal, (sw(xy), sw(action), sw(v), sw(omega),
+                                                 sw(active))
+
+
+def classify(outcome, min_clear_dynamic, goal, xy, action, v, omega, active, dt, *,
+             still_s=10.0, still_m=0.1, no_approach_s=20.0, approach_m=0.1) -> str:
+    """The failure class of one episode (module doc); "success" for a success."""
+    if outcome == SUCCESS:
+        return "success"
+    n = int(active.sum())                      # steps run
+    if outcome == COLLISION:
+        last = n - 1
+        what = "dynamic" if min_clear_dynamic <= 0 else "static"
+        doing = ("moving" if abs(v[last]) > 1e-6 else
+                 "turning" if abs(omega[last]) > 1e-6 else "standing")
+        return f"collision/{what}/{doing}"
+    xy, action = xy[:n], action[:n]
+    w = max(1, int(round(still_s / dt)))
+    tail = xy[-w:]
+    if n >= w and np.max(np.hypot(*(tail - xy[-1]).T)) < still_m:
+        acts = action[-w:]
+        changes = np.mean(acts[1:] != acts[:-1]) if w > 1 else 0.0
+        if changes >= 0.4:
+            return "livelock/2-cycle"
+        return "livelock/" + ACTION_NAMES[int(np.bincount(acts, minlength=4).argmax())]
+    m = max(1, int(round(no_approach_s / dt)))
+    d = np.hypot(*(xy - goal).T)
+    if n > m and d[-m:].min() > d[:-m].min() - approach_m:
+        return "local_minimum"
+    return "slow"
+
+
+def run_preset(params, seed, episodes, batch, **kw) -> dict:
+    idx_all = np.arange(episodes, dtype=np.int32)
+    rows = []
+    t0 = time.perf_counter()
+    for b0 in range(0, episodes, batch):
+        idx = idx_all[b0:b0 + batch]
+        pad = batch - len(idx)
+        idx_p = np.concatenate([idx, np.full(pad, idx[-1], np.int32)])
+        final, feas, goal, tr = jax.device_get(
+            _rollout_slim(jnp.asarray(seed, jnp.uint32), jnp.asarray(idx_p), params,
+                          int(params.max_steps)))
+        xy, action, v, omega, active = tr
+        for j in range(len(idx)):
+            cls = classify(int(final.outcome[j]), float(final.min_clear_dynamic[j]), goal[j],
+                           xy[j], action[j], v[j], omega[j], active[j], float(params.dt), **kw)
+            rows.append(dict(episode=int(idx[j]), feasible=bool(feas[j]),
+                             outcome=int(final.outcome[j]), cls=cls))
+    wall = time.perf_counter() - t0
+    feas = [r for r in rows if r["feasible"]]
+    n = len(feas)
+    counts = collections.Counter(r["cls"] for r in feas)
+    out = dict(episodes=episodes, feasible=n, wall_s=round(wall, 1), classes=dict(
+        sorted(counts.items())))
+    k_s = counts["success"]
+    k_c = sum(v for c, v in counts.items() if c.startswith("collision"))
+    k_t = n - k_s - k_c
+    for name, k in (("success", k_s), ("collision", k_c), ("timeout", k_t)):
+        out[name] = k / n if n else None
+        out[f"{name}_ci95"] = list(wilson(k, n))
+    k_stand = sum(v for c, v in counts.items() if c.startswith("collision")
+                  and not c.endswith("/moving"))
+    out["collisions_standing_or_turning_share"] = k_stand / k_c if k_c else None
+    out["per_episode"] = {r["episode"]: r["cls"] for r in feas}
+    return out
+
+
+def paired(a: dict, b: dict) -> dict:
+    common = sorted(set(a["per_episode"]) & set(b["per_episode"]))
+    sa = np.array([a["per_episode"][e] == "success" for e in common])
+    sb = np.array([b["per_episode"][e] == "success" for e in common])
+    only_a, only_b = int(np.sum(sa & ~sb)), int(np.sum(~sa & sb))
+    return dict(paired=len(common), success_a=int(sa.sum()), success_b=int(sb.sum()),
+                only_a=only_a, only_b=only_b, mcnemar_p=mcnemar_exact(only_a, only_b))
+
+
+def parse_preset(text: str):
+    if text == "paper":
+        return "paper", Params.paper()
+    if text == "default":
+        return "default", Params()
+    name, _, rest = text.partition(":")
+    base = Params.paper() if name.startswith("paper") else Params()
+    changes = {}
+    for item in filter(None, rest.split(",")):
+        k, _, val = item.partition("=")
+        changes[k] = json.loads(val)
+    return name, base.replace(**changes)
+
+
+def markdown(res: dict) -> str:
+    names = list(res["presets"])
+    classes = sorted({c for p in res["presets"].values() for c in p["classes"]}
+                     - {"success"})
+    lines = [
+        "# Failure modes on the default random worlds",
+        "",
+        f"`{res['command']}`: {res['episodes']} episodes of seed {res['seed']} "
+        "(the worlds of `atcm-jax evaluate --seed` with the same seed), each preset on the "
+        "same worlds and keys; rates over the feasible episodes. Classes: "
+        "benchmarks/failure_modes.py.",
+        "",
+        "| | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+
+    def cell(p, k):
+        n = p["feasible"]
+        return f"{k} ({100 * k / n:.1f} %)" if n else "-"
+    for rate in ("success", "collision", "timeout"):
+        row = [f"{100 * p[rate]:.1f} % [{100 * p[rate + '_ci95'][0]:.1f}, "
+               f"{100 * p[rate + '_ci95'][1]:.1f}]" for p in res["presets"].values()]
+        lines.append(f"| **{rate}** (95 % Wilson) | " + " | ".join(row) + " |")
+    for c in classes:
+        lines.append(f"| {c} | " + " | ".join(cell(p, p["classes"].get(c, 0))
+                                             for p in res["presets"].values()) + " |")
+    lines.append("| collisions while standing or turning, share of collisions | " + " | ".join(
+        "-" if p["collisions_standing_or_turning_share"] is None
+        else f"{100 * p['collisions_standing_or_turning_share']:.0f} %"
+        for p in res["presets"].values()) + " |")
+    lines += ["", f"Paired against `{names[0]}` (success; exact McNemar):", ""]
+    for name, c in res["paired"].items():
+        lines.append(f"- `{name}`: {c['success_b']} vs {c['success_a']} successes of "
+                     f"{c['paired']}; only `{name}` {c['only_b']}, only `{names[0]}` "
+                     f"{c['only_a']}; p = {c['mcnemar_p']:.3g}")
+    lines += ["", "Presets:", ""]
+    for name, d in res["preset_fields"].items():
+        lines.append(f"- `{name}`: {d}")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=512)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--preset", action="append", default=None,
+                    help="paper, default or NAME:field=value,... (repeatable)")
+    ap.add_argument("--still-s", type=float, default=10.0)
+    ap.add_argument("--still-m", type=float, default=0.1)
+    ap.add_argument("--no-approach-s", type=float, default=20.0)
+    ap.add_argument("--approach-m", type=float, default=0.1)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "failure_modes.json"))
+    ap.add_argument("--md", default=str(ROOT / "docs" / "failure_modes.md"),
+                    help="markdown table ('' for none)")
+    a = ap.parse_args(argv)
+    presets = [parse_preset(t) for t in (a.preset or ["paper", "default"])]
+    kw = dict(still_s=a.still_s, still_m=a.still_m, no_approach_s=a.no_approach_s,
+              approach_m=a.approach_m)
+    base = Params().to_dict()
+    res = dict(command="python benchmarks/failure_modes.py " + " ".join(
+        argv if argv is not None else sys.argv[1:]), episodes=a.episodes, seed=a.seed,
+        thresholds=kw, presets={}, preset_fields={}, paired={})
+    for name, p in presets:
+        r = run_preset(p, a.seed, a.episodes, a.batch, **kw)
+        res["presets"][name] = r
+        res["preset_fields"][name] = {k: v for k, v in p.to_dict().items() if base[k] != v}
+        print(name, {k: r[k] for k in ("success", "collision", "timeout", "wall_s")},
+              json.dumps(r["classes"]), flush=True)
+    first = presets[0][0]
+    for name, _ in presets[1:]:
+        res["paired"][name] = paired(res["presets"][first], res["presets"][name])
+        print(name, "vs", first, res["paired"][name], flush=True)
+    res["machine"] = machine_info()
+    write_json(a.out, res)
+    if a.md:
+        atomic_write_bytes(a.md, markdown(res).encode())
+    print(json.dumps({k: v for k, v in res.items() if k != "presets"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

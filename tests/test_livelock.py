@@ -1,0 +1,123 @@
+"""Issue 15's livelock rules: the committed turn and the safety feedback (`Params` options),
+`Params.paper()`, the JAX step against the reference with the rules on, and the behaviour they
+exist for: a robot facing a long wall with its goal behind it no longer turns back and forth
+on one spot."""
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from atcm_jax import Params, World
+from atcm_jax.params import PAPER_RULES
+from atcm_jax.prediction import BLOCKED, HEAD_ON, SAME_DIRECTION, STATIC_AHEAD, WAIT
+from atcm_jax.reference.step import init_state_ref, step_ref
+from atcm_jax.step import rollout
+
+from worldgen import random_world
+
+RULES = dict(turn_commit_deg=180.0, safety_feedback=True)
+
+
+def test_paper_preset_turns_the_new_rules_off():
+    p = Params.paper()
+    assert p.turn_commit_deg == 0 and p.safety_feedback is False
+    for k, v in PAPER_RULES.items():
+        assert getattr(p, k) == v
+    # everything else is the defaults'
+    d, base = p.to_dict(), Params().to_dict()
+    assert {k for k in d if d[k] != base[k]} <= set(PAPER_RULES)
+    assert Params.paper(lam=1.5).lam == 1.5 and Params.paper(lam=1.5).turn_commit_deg == 0
+    q = Params(**RULES)
+    assert Params.from_dict(q.to_dict()) == q
+
+
+@pytest.mark.parametrize("field,value", [("turn_commit_deg", -1.0), ("turn_commit_deg", 1e3),
+                                         ("turn_commit_m", 0.0), ("turn_commit_creep", 1.5),
+                                         ("safety_feedback", 1)])
+def test_bad_rule_values_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        Params(**{field: value})
+
+
+def _wall_world():
+    # a wall 8 m long across the straight line to a goal 4 m ahead: the way round is 3-4 m
+    # to either side
+    occ = np.zeros((20, 20), bool)
+    occ[2:18, 10] = True
+    return World.from_grid(occ, resolution=0.5, origin=(0.0, 0.0), start=(3.0, 5.0, 0.0),
+                           goal=(7.0, 5.0))
+
+
+def _in_place_reversals(traj):
+    """Steps at which a robot that did not translate in this step nor the one before turns
+    the other way than in the step before (the 2-cycle's signature)."""
+    n = int(np.sum(traj.active))
+    moved = np.hypot(*(traj.new_pose[:n, :2] - traj.pose[:n, :2]).T) > 1e-6
+    om = np.asarray(traj.omega[:n])
+    act = np.asarray(traj.action[:n])
+    still = ~moved & (act != WAIT)
+    return [i for i in range(1, n) if still[i] and still[i - 1] and om[i] * om[i - 1] < 0]
+
+
+def test_no_in_place_oscillation_in_front_of_a_wall():
+    w = _wall_world()
+    steps = 200
+    _, paper = rollout(w, Params.paper(), jax.random.PRNGKey(0), num_steps=steps)
+    _, new = rollout(w, Params(**RULES), jax.random.PRNGKey(0), num_steps=steps)
+    paper, new = jax.device_get(paper), jax.device_get(new)
+    # the paper's rules: the robot ends on one spot, alternating its turn every step
+    rev = _in_place_reversals(paper)
+    assert len(rev) > steps // 3
+    xy = paper.new_pose[:, :2]
+    assert np.max(np.hypot(*(xy[-50:] - xy[-1]).T)) < 0.1
+    # committed turn: a reversal in place needs the commitment to have ended, after at least
+    # turn_commit_deg of net turning: reversals are rare and far apart
+    rev = _in_place_reversals(new)
+    per = math.ceil(math.radians(RULES["turn_commit_deg"]) / (Params().omega_max * Params().dt))
+    assert len(rev) <= steps // per
+    assert all(b - a >= per - 1 for a, b in zip(rev, rev[1:]))
+    xy = new.new_pose[:, :2]
+    assert np.max(np.hypot(*(xy[-50:] - xy[-1]).T)) > 0.5       # it keeps moving
+
+
+# --------------------------------------------------------------- JAX against the reference ----
+P = Params(n_beams=91, beam_step_deg=2.0, max_steps=80, grid_shape=(12, 12), **RULES)
+STEPS = 70
+
+
+def _cases():
+    rng = np.random.default_rng(7)
+    out = []
+    while len(out) < 5:
+        w = random_world(rng, shape=(12, 12), density=0.14, n_dyn=int(rng.integers(0, 2)))
+        if np.hypot(*(np.asarray(w.goal) - np.asarray(w.start[:2]))) > 3.0:
+            out.append(w)
+    return out
+
+
+def test_reference_agrees_with_the_rules_on():
+    cases = _cases()
+    n_steps = n_same = n_rule = 0
+    for w in cases:
+        _, traj = rollout(w, P, jax.random.PRNGKey(0), num_steps=STEPS)
+        traj = jax.device_get(traj)
+        st = init_state_ref(w, P)
+        for i in range(int(np.sum(traj.active))):
+            st["pose"] = np.asarray(traj.pose[i], float)      # teacher forcing (see
+            st["t"] = float(traj.t[i])                         # test_step_reference)
+            st, rec = step_ref(w, st, P)
+            n_steps += 1
+            a = int(traj.action[i])
+            # a blocked step without a Morphin scenario is one that the rules turned
+            n_rule += a == BLOCKED and int(traj.scenario[i]) not in (STATIC_AHEAD, HEAD_ON,
+                                                                    SAME_DIRECTION)
+            if rec["action"] == a and rec["scenario"] == int(traj.scenario[i]):
+                n_same += 1
+                np.testing.assert_allclose(rec["new_pose"][:2], traj.new_pose[i][:2],
+                                           atol=1e-4)
+                dth = rec["new_pose"][2] - float(traj.new_pose[i][2])
+                assert abs(math.remainder(dth, 2 * math.pi)) < 1e-4
+    assert n_steps >= 150
+    assert n_rule >= 3, "the cases do not exercise the rules"
+    assert n_same == n_steps, f"{n_steps - n_same} of {n_steps} steps decided differently"
