@@ -27,7 +27,8 @@ import pytest
 
 from atcm_jax import Params
 from atcm_jax import worldgen as wg
-from atcm_jax.evaluate import ProgressBar, evaluate, summarize, wilson, write_plots
+from atcm_jax.evaluate import (ProgressBar, evaluate, mcnemar_exact, summarize, wilson,
+                               write_plots)
 from atcm_jax.store import Store, merge
 
 CACHE = os.environ.get("ATCM_JAX_CACHE") or os.path.join(
@@ -189,6 +190,19 @@ def test_wilson_against_hand_values():
     assert wilson(0, 0) == (0.0, 1.0)
     with pytest.raises(ValueError):
         wilson(3, 2)
+
+
+def test_mcnemar_exact_against_hand_values():
+    # two-sided exact: 2 P[Binomial(b + c, 1/2) <= min(b, c)], capped at 1
+    assert mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(3, 3) == 1.0
+    assert mcnemar_exact(0, 5) == pytest.approx(2 / 32)
+    assert mcnemar_exact(1, 9) == pytest.approx(2 * 11 / 1024)
+    assert mcnemar_exact(9, 1) == mcnemar_exact(1, 9)
+    assert mcnemar_exact(4, 59) < 1e-12
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="b"):
+            mcnemar_exact(bad, 3)
 
 
 def test_summary_counts_feasible_only(ref):

@@ -96,17 +96,23 @@ def _cases():
     return out
 
 
-def test_reference_agrees_with_the_rules_on():
+@pytest.mark.parametrize("monitor", [False, True])
+def test_reference_agrees_with_the_rules_on(monitor):
+    # the progress monitor with a short patience, so that recoveries happen within the cases
+    p = P.replace(progress_s=3.0, recover_s=2.0) if monitor else P
     cases = _cases()
-    n_steps = n_same = n_rule = 0
+    n_steps = n_same = n_rule = n_recover = 0
     for w in cases:
-        _, traj = rollout(w, P, jax.random.PRNGKey(0), num_steps=STEPS)
+        final, traj = rollout(w, p, jax.random.PRNGKey(0), num_steps=STEPS)
         traj = jax.device_get(traj)
-        st = init_state_ref(w, P)
+        if monitor:        # the monitor changed this episode's decisions
+            _, plain = rollout(w, P, jax.random.PRNGKey(0), num_steps=STEPS)
+            n_recover += not np.array_equal(np.asarray(plain.omega), traj.omega)
+        st = init_state_ref(w, p)
         for i in range(int(np.sum(traj.active))):
             st["pose"] = np.asarray(traj.pose[i], float)      # teacher forcing (see
             st["t"] = float(traj.t[i])                         # test_step_reference)
-            st, rec = step_ref(w, st, P)
+            st, rec = step_ref(w, st, p)
             n_steps += 1
             a = int(traj.action[i])
             # a blocked step without a Morphin scenario is one that the rules turned
@@ -120,4 +126,5 @@ def test_reference_agrees_with_the_rules_on():
                 assert abs(math.remainder(dth, 2 * math.pi)) < 1e-4
     assert n_steps >= 150
     assert n_rule >= 3, "the cases do not exercise the rules"
+    assert n_recover >= 2 or not monitor, "the cases do not exercise the progress monitor"
     assert n_same == n_steps, f"{n_steps - n_same} of {n_steps} steps decided differently"
