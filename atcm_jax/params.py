@@ -99,7 +99,7 @@ class Params:
     eps3: float = _num(1.3, "epsilon_3 of Eq. 16, weight of Delta L (paper)")
     eps4: float = _num(0.6, "epsilon_4 of Eq. 16, weight of W (paper)")
     # livelock rules beyond the paper (issue 15)
-    turn_commit_deg: float = _num(0.0, "committed turn: once a blocked step picks a side, "
+    turn_commit_deg: float = _num(180.0, "committed turn: once a blocked step picks a side, "
                                   "every non-translating continue / Morphin / blocked step "
                                   "turns that way until the robot has turned this far (deg, "
                                   "net) or moved turn_commit_m; 0: off (the paper's memory "
@@ -109,7 +109,7 @@ class Params:
                                     "slower than this fraction of v_max counts as not "
                                     "translating (a turn toward a sub-target far to the side "
                                     "creeps at v_max cos(error))")
-    progress_s: float = _num(0.0, "progress monitor: when the robot has come no closer to "
+    progress_s: float = _num(20.0, "progress monitor: when the robot has come no closer to "
                              "the goal (by progress_m) for this long (s), it recovers: it "
                              "drives for recover_s toward the freest direction of its window "
                              "map; 0: off")

@@ -16,7 +16,8 @@ from atcm_jax.step import rollout
 from worldgen import random_world
 
 # fewer beams, a smaller map: the same geometry at a quarter of the reference's cost
-P = Params(n_beams=91, beam_step_deg=2.0, max_steps=60, grid_shape=(12, 12))
+# the paper's rules (tests/test_livelock.py runs issue 15's rules against the reference)
+P = Params.paper(n_beams=91, beam_step_deg=2.0, max_steps=60, grid_shape=(12, 12))
 STEPS = 45
 
 

@@ -37,9 +37,11 @@ from atcm_jax import tune as T  # noqa: E402
 from atcm_jax.cli import main  # noqa: E402
 from atcm_jax.step import rollout_batch  # noqa: E402
 
-P = Params(n_beams=91, beam_step_deg=2.0, max_clusters=8, n_arcs_half=4, arc_samples=6,
-           boundary_samples=24, grid_shape=(12, 12), history_len=10, rw=6, max_dynamic=4,
-           max_steps=40)
+# the tuner's relaxed step has the paper's rules only (not issue 15's livelock rules), so its
+# hard mode is the step of Params.paper()
+P = Params.paper(n_beams=91, beam_step_deg=2.0, max_clusters=8, n_arcs_half=4, arc_samples=6,
+                 boundary_samples=24, grid_shape=(12, 12), history_len=10, rw=6, max_dynamic=4,
+                 max_steps=40)
 S, B, SEED = 30, 8, 3
 U0 = T.log_weights(T.PAPER_WEIGHTS)
 UM = jnp.mean(U0)
