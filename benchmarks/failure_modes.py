@@ -190,15 +190,22 @@ def markdown(res: dict) -> str:
         "-" if p["collisions_standing_or_turning_share"] is None
         else f"{100 * p['collisions_standing_or_turning_share']:.0f} %"
         for p in res["presets"].values()) + " |")
-    lines += ["", f"Paired against `{names[0]}` (success; exact McNemar):", ""]
+    lines += ["", "Paired comparisons of success (same worlds and keys; exact McNemar):", ""]
     for name, c in res["paired"].items():
-        lines.append(f"- `{name}`: {c['success_b']} vs {c['success_a']} successes of "
-                     f"{c['paired']}; only `{name}` {c['only_b']}, only `{names[0]}` "
+        b, a = name.split(" vs ")[0], c.get("against", names[0])
+        lines.append(f"- `{b}` against `{a}`: {c['success_b']} vs {c['success_a']} "
+                     f"successes of {c['paired']}; only `{b}` {c['only_b']}, only `{a}` "
                      f"{c['only_a']}; p = {c['mcnemar_p']:.3g}")
     lines += ["", "Presets:", ""]
     for name, d in res["preset_fields"].items():
         lines.append(f"- `{name}`: {d}")
     return "\n".join(lines) + "\n"
+
+
+def write_md(path, res: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, markdown(res).encode())
 
 
 def main(argv=None):
@@ -215,7 +222,12 @@ def main(argv=None):
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "failure_modes.json"))
     ap.add_argument("--md", default=str(ROOT / "docs" / "failure_modes.md"),
                     help="markdown table ('' for none)")
+    ap.add_argument("--render", metavar="JSON", default=None,
+                    help="only write the markdown table of an earlier run's JSON")
     a = ap.parse_args(argv)
+    if a.render:
+        write_md(a.md, json.loads(Path(a.render).read_text()))
+        return
     presets = [parse_preset(t) for t in (a.preset or ["paper", "default"])]
     kw = dict(still_s=a.still_s, still_m=a.still_m, no_approach_s=a.no_approach_s,
               approach_m=a.approach_m)
@@ -230,13 +242,17 @@ def main(argv=None):
         print(name, {k: r[k] for k in ("success", "collision", "timeout", "wall_s")},
               json.dumps(r["classes"]), flush=True)
     first = presets[0][0]
-    for name, _ in presets[1:]:
+    for i, (name, _) in enumerate(presets[1:], 1):
         res["paired"][name] = paired(res["presets"][first], res["presets"][name])
         print(name, "vs", first, res["paired"][name], flush=True)
+        prev = presets[i - 1][0]
+        if prev != first:
+            res["paired"][f"{name} vs {prev}"] = dict(
+                paired(res["presets"][prev], res["presets"][name]), against=prev)
     res["machine"] = machine_info()
     write_json(a.out, res)
     if a.md:
-        atomic_write_bytes(a.md, markdown(res).encode())
+        write_md(a.md, res)
     print(json.dumps({k: v for k, v in res.items() if k != "presets"}, indent=1))
 
 
