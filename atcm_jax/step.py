@@ -278,8 +278,9 @@ def livelock_rules(pose, action, v, omega, blocked_cmd, unsafe, state, params):
       knows the stop;
     * committed turn (``params.turn_commit_deg`` > 0): while a turn is committed, a continue /
       Morphin step that would hardly translate (v below ``turn_commit_creep v_max`` from
-      steering, or stopped by the safety layer) turns the committed way too, so that in-place steps cannot alternate between the two sides.
-      A blocked step with no commitment starts one (its side, here, its pose).
+      steering, or stopped by the safety layer) turns the committed way too, so that
+      in-place steps cannot alternate between the two sides. A blocked step with no
+      commitment starts one (its side, here, its pose).
     `blocked_cmd`: ``(v, omega)`` of the blocked turn of this step.
     """
     committed = state.turn_dir != 0
