@@ -126,7 +126,8 @@ class Params:
     @classmethod
     def paper(cls, **changes: Any) -> "Params":
         """The preset with only the paper's own rules: every rule added beyond it (issue 15's
-        livelock rules: `PAPER_RULES`) off, everything else as `Params()`; `changes` as `replace`."""
+        livelock rules: `PAPER_RULES`) off, everything else as `Params()`; `changes` as
+        `replace`."""
         return cls(**PAPER_RULES).replace(**changes)
 
     # -- conveniences -----------------------------------------------------------------------

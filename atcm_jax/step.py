@@ -54,7 +54,8 @@ class State:
     dynamic), first_detect ``[D]`` (step, -1 never), speed_err_sum, heading_err_sum,
     motion_count (dynamic clusters on moving obstacles); last_action, last_scenario.
     Committed turn (``Params.turn_commit_deg``): turn_dir (-1 / +1, 0 none), turn_acc (rad
-    turned that way since it began), turn_xy ``[2]`` (where it began). Progress monitor (``Params.progress_s``):
+    turned that way since it began), turn_xy ``[2]`` (where it began). Progress monitor
+    (``Params.progress_s``):
     best_goal (m, the nearest the robot came to the goal), progress_step (step of the last
     progress or recovery start), recover_left (recovery steps left), recover_heading (rad).
     """
