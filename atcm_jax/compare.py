@@ -24,31 +24,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import Z95, summarize, wilson
+from .evaluate import Z95, mcnemar_exact, summarize, wilson
 from .store import Store, store_paths
 
-__all__ = ["compare", "mcnemar_exact", "paired_difference_ci", "load_run", "WORLD_COLUMNS"]
+__all__ = ["compare", "paired_difference_ci", "load_run", "WORLD_COLUMNS"]
 
 #: per-episode columns that describe the world itself: equal in two runs of the same worlds
 WORLD_COLUMNS = ("feasible", "shortest_m", "start_goal_m", "density", "n_dynamic",
                  "mean_obstacle_speed")
 #: run fields that must agree
 _SAME = ("world_source", "world_kwargs", "seed", "num_steps")
-
-
-def mcnemar_exact(b: int, c: int) -> float:
-    """Exact two-sided McNemar p-value of `b` and `c` discordant pairs (binomial, p = 1/2)."""
-    b, c = int(b), int(c)
-    n = b + c
-    if n == 0:
-        return 1.0
-    k = min(b, c)
-    # sum_{i<=k} C(n, i) / 2^n, in logs so that large n neither overflows nor underflows
-    logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2)
-            for i in range(k + 1)]
-    m = max(logs)
-    tail = math.exp(m) * sum(math.exp(v - m) for v in logs)
-    return min(1.0, 2.0 * tail)
 
 
 def paired_difference_ci(n11: int, n10: int, n01: int, n00: int, z: float = Z95):

@@ -41,7 +41,8 @@ from . import worldgen
 from .step import check_params_at
 from .store import Store
 
-__all__ = ["evaluate", "summarize", "wilson", "write_plots", "store_path_for", "Z95"]
+__all__ = ["evaluate", "summarize", "wilson", "mcnemar_exact", "write_plots", "store_path_for",
+           "Z95"]
 
 #: the two-sided 95 % normal quantile
 Z95 = 1.959963984540054
@@ -63,6 +64,23 @@ def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     lo = 0.0 if k == 0 else max(0.0, centre - half)
     hi = 1.0 if k == n else min(1.0, centre + half)
     return lo, hi
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Exact two-sided McNemar p of a paired comparison with `b` and `c` discordant pairs
+    (pairs where only the first, only the second succeeded): ``min(1, 2 P[X <= min(b, c)])``
+    for ``X ~ Binomial(b + c, 1/2)``; 1 when there is no discordant pair."""
+    for name, v in (("b", b), ("c", c)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"mcnemar_exact: {name} must be an integer >= 0 (got {v!r})")
+    n, k = int(b) + int(c), min(int(b), int(c))
+    if n == 0:
+        return 1.0
+    # sum_{i<=k} C(n, i) / 2^n in logs: 2^n overflows a float beyond n = 1023
+    logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1) - n * math.log(2)
+            for i in range(k + 1)]
+    m = max(logs)
+    return min(1.0, 2.0 * math.exp(m) * sum(math.exp(v - m) for v in logs))
 
 
 # ============================================================================ sources =======

@@ -9,7 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from atcm_jax.compare import compare, mcnemar_exact, paired_difference_ci
+from atcm_jax.compare import compare, paired_difference_ci
+from atcm_jax.evaluate import mcnemar_exact
 from atcm_jax.store import COLUMN_NAMES, Store
 
 RUN = {"params": {"eps1": 1.0}, "world_source": "random", "world_kwargs": {"density": [0.1, 0.2]},
