@@ -125,11 +125,15 @@ def tune(n_episodes: int = 64, iters: int = 20, params=None, seed: int = 0, out=
     """
     import optax
 
-    from .params import Params
     from .atomic import write_json
+    from .params import PAPER_RULES, Params
     params = Params() if params is None else params
     if not isinstance(params, Params):
         raise ValueError("tune: params must be a Params")
+    # the relaxed step (`relaxed.act`) has the paper's control rules only: tune, evaluate the
+    # held-out worlds and write the result with the livelock rules off, so that the policy
+    # tuned is the policy measured and the one the written parameters run
+    params = params.replace(**PAPER_RULES)
     n_episodes = _check_int("episodes", n_episodes, 1)
     iters = _check_int("iters", iters, 1)
     batch = _check_int("batch", batch, 1)

@@ -101,3 +101,32 @@ def test_dwa_reaches_the_goal_of_the_static_experiment_without_contact():
                                   jax.random.PRNGKey(0), num_steps=300, record=False)
     assert int(final.outcome) == SUCCESS
     assert float(final.metrics.min_clear_static) > 0.1
+
+
+def test_evaluate_runs_a_planner_with_both_engines_and_records_it(tmp_path):
+    """`evaluate(planner=...)`: the same records from both engines, the planner in the run's
+    identity (a resume with another planner is refused), and `compare` pairs the runs."""
+    import json
+    from atcm_jax.compare import compare
+    from atcm_jax.evaluate import evaluate
+    from atcm_jax.store import Store
+    P40 = Params(max_steps=40)
+    gap = "atcm_jax.planners.gap:PLANNER"
+    runs = {}
+    for eng in ("stream", "batch"):
+        s = evaluate(12, P40, batch=4, seed=9, num_steps=40, engine=eng, planner=gap,
+                     out=tmp_path / eng)
+        assert s["planner"] == gap
+        with Store.open(s["store"], readonly=True) as st:
+            runs[eng] = list(st.records())
+            info = st.run_info()
+    assert runs["stream"] == runs["batch"]
+    assert json.loads(info["params"])["planner"] == gap
+    assert sum(r["act_continue"] + r["act_wait"] for r in runs["stream"]) > 0
+    with pytest.raises(ValueError, match="params differ"):
+        evaluate(12, P40, batch=4, seed=9, num_steps=40, planner="dwa", out=tmp_path / "batch",
+                 resume=True)
+    c = compare(tmp_path / "stream", tmp_path / "batch")
+    assert c["paired"] == sum(r["feasible"] for r in runs["stream"])
+    assert c["success_diff"] == 0 and c["mcnemar_p"] == 1.0
+    assert c["a"]["planner"] == gap
