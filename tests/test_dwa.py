@@ -137,7 +137,11 @@ def test_dwa_params_validation_and_pytree():
         D.DWAParams(vx_samples=0)
     with pytest.raises(ValueError, match="DWAParams.occdist_scale"):
         D.DWAParams(occdist_scale=-1.0)
+    with pytest.raises(ValueError, match="DWAParams.inflation_cells"):
+        D.DWAParams(inflation_cells=0)
+    # the obstacle search covers the inflation radius at any resolution
+    assert D.DWAParams().search_cells(0.5) == 2 and D.DWAParams().search_cells(0.05) == 12
     with pytest.raises(ValueError, match="unknown field"):
         D.DWAParams().replace(speed=1.0)
     leaves, tree = jax.tree_util.tree_flatten(D.DWAParams())
-    assert len(leaves) == 10 and jax.tree_util.tree_unflatten(tree, leaves) == D.DWAParams()
+    assert len(leaves) == 9 and jax.tree_util.tree_unflatten(tree, leaves) == D.DWAParams()

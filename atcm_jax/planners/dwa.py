@@ -79,8 +79,10 @@ class DWAParams:
                               "over 1.7 s; ROS's sim_granularity 0.025 m suits its 0.05 m "
                               "costmaps)")
     path_cells: int = _static(128, "longest global path kept (cells)")
-    inflation_cells: int = _static(2, "cells around a point searched for obstacles: exact "
-                                   "while inflation_radius <= (inflation_cells - 0.5) * r")
+    inflation_cells: int | None = _static(None, "cells around a point searched for obstacles "
+                                          "(None: enough for inflation_radius at the map's "
+                                          "resolution, `search_cells`)")
+    inflation_radius: float = _static(0.55, "m (costmap_2d 0.55); static: it sets the search")
     replan_steps: int = _static(5, "global replanning period (steps; 1 s at dt 0.2)")
     acc_lim_x: float = _num(2.5, "m/s^2 (ROS 2.5)")
     acc_lim_theta: float = _num(3.2, "rad/s^2 (ROS 3.2)")
@@ -90,12 +92,19 @@ class DWAParams:
     occdist_scale: float = _num(0.01, "weight of the costmap cost (ROS 0.01)")
     forward_point_distance: float = _num(0.325, "m ahead of the trajectory end (ROS 0.325)")
     oscillation_reset_dist: float = _num(0.05, "m to move before turning back (ROS 0.05)")
-    inflation_radius: float = _num(0.55, "m (costmap_2d 0.55)")
     cost_scaling_factor: float = _num(10.0, "1/m, decay of the inflated cost (costmap_2d 10)")
 
     def __post_init__(self):
-        for n in ("vx_samples", "vth_samples", "sim_points", "path_cells", "inflation_cells",
-                  "replan_steps"):
+        ic = self.inflation_cells
+        if ic is not None and (isinstance(ic, bool) or not isinstance(ic, (int, np.integer))
+                               or ic < 1):
+            raise ValueError(f"DWAParams.inflation_cells: must be None or an integer >= 1 "
+                             f"(got {ic!r})")
+        ir = self.inflation_radius
+        if isinstance(ir, bool) or not isinstance(ir, (int, float)) or not (
+                math.isfinite(ir) and ir >= 0):
+            raise ValueError(f"DWAParams.inflation_radius: must be finite and >= 0 (got {ir!r})")
+        for n in ("vx_samples", "vth_samples", "sim_points", "path_cells", "replan_steps"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"DWAParams.{n}: must be an integer >= 1 (got {v!r})")
@@ -108,6 +117,13 @@ class DWAParams:
                 raise ValueError(f"DWAParams.{n}: must be a number (got {v!r})")
         if isinstance(self.sim_time, (int, float)) and self.sim_time <= 0:
             raise ValueError(f"DWAParams.sim_time: must be > 0 (got {self.sim_time!r})")
+
+    def search_cells(self, resolution: float) -> int:
+        """Cells around a point that the obstacle search covers at `resolution` (static):
+        exact while ``inflation_radius <= (cells - 1/2) r``."""
+        if self.inflation_cells is not None:
+            return int(self.inflation_cells)
+        return max(1, math.ceil(float(self.inflation_radius) / float(resolution) + 0.5 - 1e-9))
 
     def replace(self, **changes) -> "DWAParams":
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
@@ -177,10 +193,10 @@ def _cost_of_distance(d, pp: DWAParams, params):
 
 def point_costs(pts, perceived, origin, r, pp: DWAParams, params):
     """Inflated cost (0..254) of points ``[..., 2]`` from their exact distance to the nearest
-    marked cell (a closed square; outside the map counts as marked) within `inflation_cells`
-    cells: costmap_2d's inflation as if its cells were infinitely fine, so that a coarse map
+    marked cell (a closed square; outside the map counts as marked) within
+    `DWAParams.search_cells`: costmap_2d's inflation as if its cells were infinitely fine, so that a coarse map
     does not hide contacts (a cell-centre distance can be off by half a cell)."""
-    k = pp.inflation_cells
+    k = pp.search_cells(params.resolution)
     g = jnp.arange(-k, k + 1)
     offs = jnp.stack(jnp.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)      # [M, 2]
     cell = _cell(pts, origin, r)

@@ -32,11 +32,11 @@ def cost_of_distance_ref(d, pp, params):
 
 def point_cost_ref(x, y, perceived, origin, r, pp, params):
     """Cost of one point: its exact distance to the nearest marked cell (a closed square;
-    outside the map is marked) among the cells within `inflation_cells` of its own."""
+    outside the map is marked) among the cells within `search_cells` of its own."""
     grid = np.asarray(perceived, bool)
     h, w = grid.shape
     ix, iy = _cell(x, y, origin, r)
-    k = int(pp.inflation_cells)
+    k = pp.search_cells(params.resolution)
     best = math.inf
     for jy in range(iy - k, iy + k + 1):
         for jx in range(ix - k, ix + k + 1):
