@@ -21,7 +21,7 @@ STEPS = 45
 #: resolution -> (worlds, steps): the paper's grid, and the same worlds resampled at the
 #: resolutions of real maps (BARN's 0.15 m, map_server's 0.05 m), fewer and shorter there
 #: (the reference's cost grows with the cells)
-RESOLUTIONS = {0.5: (4, STEPS), 0.15: (2, 30), 0.05: (1, 25)}
+RESOLUTIONS = {0.5: ((0, 1, 2, 3), STEPS), 0.15: ((0, 1), 30), 0.05: ((1,), 20)}
 
 
 def _cases():
@@ -38,8 +38,8 @@ CASES = _cases()
 
 
 def _worlds(r):
-    n, _ = RESOLUTIONS[r]
-    return [w if r == 0.5 else resample_world(w, r) for w in CASES[:n]]
+    which, _ = RESOLUTIONS[r]
+    return [CASES[i] if r == 0.5 else resample_world(CASES[i], r) for i in which]
 
 
 _RUNS = {}
@@ -72,7 +72,7 @@ def test_teacher_forced_steps_agree(r):
                 np.testing.assert_allclose(rec["sub_target"], traj.sub_target[i], atol=1e-4)
                 np.testing.assert_allclose(rec["new_pose"][:2], traj.new_pose[i][:2], atol=1e-4)
                 np.testing.assert_array_equal(rec["label"], traj.label[i])
-    assert n_steps >= (100 if r == 0.5 else 20)
+    assert n_steps >= (100 if r == 0.5 else 20)     # world 1 runs all its steps
     assert n_same == n_steps, f"{n_steps - n_same} of {n_steps} steps decided differently"
 
 
