@@ -15,7 +15,7 @@ from atcm_jax.reference.decision import (crossed_cells_ref, near_occupied_ref,
 from atcm_jax.window import (MARK_NUDGE, fast_atan2, near_occupied, neighbourhood_codes,
                              sub_target, update_perceived, update_window)
 
-from worldgen import random_world
+from worldgen import random_world, resample_world
 
 P = Params()
 ORIGIN = np.array([0.0, 0.0], np.float32)
@@ -296,3 +296,32 @@ def test_no_retrace_across_parameter_values():
 
     f(occ, P)
     f(occ, P.replace(robot_radius=0.25, margin=0.2, goal_tol=0.1, beam_step_deg=0.4))
+
+
+@pytest.mark.parametrize("r,trials", [(0.15, 3), (0.05, 1)])
+def test_update_perceived_and_sub_target_match_reference_on_fine_maps(r, trials):
+    """The window map and the sub-target at the resolutions of real maps (the paper-scale
+    worlds resampled; the sensor range stays 4 m, 27 or 80 cells), against the reference."""
+    rng = np.random.default_rng(11)
+    pr = P.for_resolution(r)
+    for trial in range(trials):
+        world, _, pose, ranges, label = _scan_case(rng)
+        fine = resample_world(world, r)
+        occ = np.asarray(fine.occupancy)
+        ranges = np.asarray(scan(fine, pose, 0.5, P).ranges).copy()   # bound to r inside
+        ranges[rng.random(ranges.shape) < 0.05] = np.nan
+        before = rng.random(occ.shape) < 0.3
+        rr = np.float32(fine.resolution)
+        org = np.asarray(fine.origin, np.float32)
+        got = np.asarray(_update(before, pose, ranges, label, org, rr, pr))
+        sure, maybe = update_perceived_ref(before, pose, ranges, label, org, rr, pr, slack=1e-4)
+        assert np.all(maybe <= got) and np.all(got <= sure), trial
+        assert (before & ~got).any()
+        # the sub-target of a window at the robot on that map (clearance R + margin, 6 cells
+        # at 0.05 m: the row-distance clearance test)
+        goal = pose[:2] + np.array([6.0, 1.0], np.float32)
+        codes = neighbourhood_codes(jnp.asarray(got), pr.clear_cells)
+        t, on = jax.jit(lambda c, g: sub_target(c, g, codes, org, rr, pr))(pose[:2], goal)
+        t_ref, on_ref = sub_target_ref(pose[:2], goal, got, org, rr, pr)
+        assert bool(on) == on_ref
+        np.testing.assert_allclose(np.asarray(t), t_ref, atol=1e-4)
