@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from hypothesis import strategies as st
 
-from .motion import PATCH, dynamic_distance, static_distance
+from .motion import dynamic_distance, static_distance
 from .params import NUMERIC_FIELDS, Params
 from .scan import scan_batch, scan
 from .worldgen import check_kwargs, random_world

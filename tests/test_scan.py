@@ -275,3 +275,29 @@ def test_eq1_and_eq2_match_reference():
     np.testing.assert_array_equal(jc[~edge.any(1)], rc[~edge.any(1)])
     # Eq. 2 on exact cell centres and edges
     assert np.asarray(world_to_cell(jnp.asarray([[0.0, 0.0], [0.25, -0.25], [0.74, 0.76]]), (0, 0), 0.5)).tolist() == [[0, 0], [1, 0], [1, 2]]
+
+
+def test_one_trace_per_resolution_and_mixed_batches_refused():
+    """The cell counts are static per resolution: two maps of one resolution share a trace
+    (the public `scan` binds the Params to the world's resolution); a batch mixing
+    resolutions is refused rather than scanned with the wrong number of crossings."""
+    rng = np.random.default_rng(8)
+    worlds = [random_world(rng, shape=(30, 30), r=0.15, density=0.05) for _ in range(2)]
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def one(w, p):
+        return scan(w, w.start, 0.0, p).ranges
+
+    chex.clear_trace_counter()
+    p15 = P.for_resolution(0.15)
+    a = [np.asarray(one(w, p15)) for w in worlds]
+    for w, ra in zip(worlds, a):
+        np.testing.assert_array_equal(ra, np.asarray(scan(w, w.start, 0.0, P).ranges))
+    # beyond 8 cells (1.2 m): the range is 4 m, not the old 8 cells
+    assert max(np.max(np.where(np.isfinite(ra), ra, 0.0)) for ra in a) > 1.5
+    occ = np.zeros((10, 10), bool)
+    mixed = World.stack([World.from_grid(occ, resolution=r, start=(1.0, 1.0, 0.0),
+                                         goal=(2.0, 2.0)) for r in (0.5, 0.25)])
+    with pytest.raises(ValueError, match="World.resolution"):
+        scan_batch(mixed, jnp.zeros((2, 3)), 0.0, P)
