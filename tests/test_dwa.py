@@ -10,6 +10,7 @@ import pytest
 from atcm_jax import Params
 from atcm_jax.planners import dwa as D
 from atcm_jax.reference import dwa as ref
+from atcm_jax.window import neighbourhood_codes
 
 P = Params()
 PP = D.DWAParams(vx_samples=4, vth_samples=7, sim_points=9)
@@ -79,7 +80,7 @@ def test_global_path_descends_to_the_goal_as_the_reference():
             assert int(n) == 1 and np.allclose(np.asarray(path), np.asarray(goal))
             continue
         found += 1
-        cells = ref.path_ref(np.asarray(nav), np.asarray(cost), sc, PP.path_cells)
+        cells = ref.path_ref(np.asarray(nav), np.asarray(cost), sc, np.asarray(path).shape[0])
         want = np.asarray(cells, float) * 0.5
         np.testing.assert_allclose(np.asarray(path), want, atol=1e-5)
         gc = tuple(int(v) for v in np.floor(np.asarray(goal) / 0.5 + 0.5))
@@ -117,7 +118,8 @@ def test_scores_match_reference():
         nav, path, n = D.global_plan(cost, pose[:2], goal, origin, 0.5, PP)
         vx, vth = D.samples(jnp.asarray(rng.uniform([0, -1], [0.5, 1])), PP, P)
         osc = float(rng.choice([-1.0, 0.0, 1.0]))
-        got = np.asarray(score(pose, vx, vth, jnp.asarray(g), nav, path, n, goal,
+        codes = neighbourhood_codes(jnp.asarray(g), P.clear_cells)
+        got = np.asarray(score(pose, vx, vth, codes, cost, nav, path, n, goal,
                                jnp.asarray(osc)))
         used = [tuple(p) for p in np.asarray(path)[:int(n)]]
         want = np.array([ref.score_ref(np.asarray(pose, float), float(a), float(b), g,

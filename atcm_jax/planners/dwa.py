@@ -25,8 +25,11 @@ Per control step, for one robot, on what it perceived (never the true world):
    ``goal_dist``: the wavefront's value (navfn's potential, read continuously); ``front``: the point
    `forward_point_distance` ahead of the trajectory's end along its heading, ``goal'`` the
    goal moved as far on along the robot-to-goal direction (dwa_planner.cpp's front global
-   plan); the alignment term is dropped within `forward_point_distance` of the goal. A trajectory that touches a cell of
-   cost >= 253 is illegal. The cheapest legal trajectory's velocity is the command.
+   plan); the alignment term is dropped within `forward_point_distance` of the goal.
+   ``costmap(p_k)`` is the inflation layer at the cell of the trajectory's point k. A
+   trajectory on which the robot disc touches a marked cell (exact distance to the cells'
+   squares, `footprint_clear`) is illegal. The cheapest legal trajectory's velocity is the
+   command.
 4. **oscillation suppression** (OscillationCostFunction): after turning in place one way, the
    other way is illegal until the robot has moved `oscillation_reset_dist`.
 5. **recovery** (move_base's rotate recovery): no legal trajectory: turn in place toward the
@@ -48,10 +51,11 @@ import numpy as np
 
 from ..motion import segment_point_distance
 from ..prediction import STATIC
-from ..window import update_perceived
+from ..window import near_occupied, neighbourhood_codes, update_perceived
 from .base import Planner
 
 __all__ = ["DWAParams", "DWAState", "init", "plan", "point_costs", "inflation_costs",
+           "footprint_clear",
            "wavefront", "global_plan", "samples", "trajectories", "score", "PLANNER", "LETHAL",
            "INSCRIBED"]
 
@@ -78,7 +82,8 @@ class DWAParams:
     sim_points: int = _static(17, "points per simulated trajectory (0.05 m apart at 0.5 m/s "
                               "over 1.7 s; ROS's sim_granularity 0.025 m suits its 0.05 m "
                               "costmaps)")
-    path_cells: int = _static(128, "longest global path kept (cells)")
+    path_cells: int | None = _static(None, "longest global path kept (cells); None: H + W of "
+                                     "the map, the 8-connected length of a path across it")
     inflation_cells: int | None = _static(None, "cells around a point searched for obstacles "
                                           "(None: enough for inflation_radius at the map's "
                                           "resolution, `search_cells`)")
@@ -100,11 +105,16 @@ class DWAParams:
                                or ic < 1):
             raise ValueError(f"DWAParams.inflation_cells: must be None or an integer >= 1 "
                              f"(got {ic!r})")
-        ir = self.inflation_radius
-        if isinstance(ir, bool) or not isinstance(ir, (int, float)) or not (
-                math.isfinite(ir) and ir >= 0):
-            raise ValueError(f"DWAParams.inflation_radius: must be finite and >= 0 (got {ir!r})")
-        for n in ("vx_samples", "vth_samples", "sim_points", "path_cells", "replan_steps"):
+        for n in ("inflation_radius",):
+            v = getattr(self, n)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                    math.isfinite(v) and v >= 0):
+                raise ValueError(f"DWAParams.{n}: must be finite and >= 0 (got {v!r})")
+        if self.path_cells is not None and (isinstance(self.path_cells, bool) or not isinstance(
+                self.path_cells, (int, np.integer)) or self.path_cells < 2):
+            raise ValueError(f"DWAParams.path_cells: must be None or an integer >= 2 "
+                             f"(got {self.path_cells!r})")
+        for n in ("vx_samples", "vth_samples", "sim_points", "replan_steps"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"DWAParams.{n}: must be an integer >= 1 (got {v!r})")
@@ -210,11 +220,20 @@ def point_costs(pts, perceived, origin, r, pp: DWAParams, params):
 
 
 def inflation_costs(perceived, origin, r, pp: DWAParams, params):
-    """The inflation layer at the cell centres: float32 ``[H, W]`` (`point_costs`)."""
-    h, w = perceived.shape
-    yy, xx = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
-    centres = origin + jnp.stack([xx, yy], -1).astype(jnp.float32) * r
-    return point_costs(centres, perceived, origin, r, pp, params)
+    """The inflation layer at the cell centres: float32 ``[H, W]``, the `point_costs` of the
+    centres, by shifted copies of the grid (a centre's distance to the square of the cell at
+    offset (dx, dy) is ``r * hypot(max(|dx| - 1/2, 0), max(|dy| - 1/2, 0))``)."""
+    occ = jnp.asarray(perceived, bool)
+    h, w = occ.shape
+    k = pp.search_cells(params.resolution)
+    p = jnp.pad(occ, k, constant_values=True)
+    cost = jnp.zeros((h, w), jnp.float32)
+    for dy in range(-k, k + 1):
+        for dx in range(-k, k + 1):
+            d = r * math.hypot(max(abs(dx) - 0.5, 0.0), max(abs(dy) - 0.5, 0.0))
+            c = _cost_of_distance(jnp.asarray(d, jnp.float32), pp, params)
+            cost = jnp.maximum(cost, jnp.where(p[k + dy:k + dy + h, k + dx:k + dx + w], c, 0.0))
+    return cost
 
 
 def _cell(xy, origin, r):
@@ -281,7 +300,7 @@ def global_plan(cost, xy, goal, origin, r, pp: DWAParams):
     (module docstring, step 2). Returns ``(nav [H, W], path [P, 2], path_n)``; without a path
     (goal or robot cut off) the path is the goal alone."""
     nav = wavefront(cost, _cell(goal, origin, r))
-    P = pp.path_cells
+    P = _path_len(pp, nav.shape)
     pad = jnp.pad(nav, 1, constant_values=jnp.inf)
     offs = jnp.asarray(_NEIGHBOURS, jnp.int32)
     free = jnp.pad(cost < INSCRIBED, 1, constant_values=False)
@@ -342,13 +361,21 @@ def trajectories(pose, vx, vth, pp: DWAParams):
     return pts, pose[2] + vth * h * K
 
 
-def score(pose, vx, vth, perceived, nav, path, path_n, goal, osc_sign, origin, r,
+def footprint_clear(pts, codes, origin, r, params):
+    """Whether the robot disc at each point ``[..., 2]`` is clear of every marked cell (exact
+    distance to the cells' squares; outside the map is marked): the legality test of a
+    trajectory, on the obstacle layer's `window.neighbourhood_codes` (reach
+    ``params.clear_cells``: exact while R <= ``params.clearance_reach``)."""
+    return ~near_occupied(pts, codes, origin, r, params.robot_radius, params.clear_cells)
+
+
+def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin, r,
           pp: DWAParams, params):
     """Costs of the trajectories ``[S]`` (+inf: illegal) by the module docstring's step 3
-    and the oscillation rule (step 4)."""
+    and the oscillation rule (step 4): `cost` is the inflation layer at the cell centres."""
     pts, th_end = trajectories(pose, vx, vth, pp)
-    occ = jnp.max(point_costs(pts, perceived, origin, r, pp, params), -1)     # [S]
-    legal = occ < INSCRIBED
+    occ = jnp.max(_lookup(cost, _cell(pts, origin, r), LETHAL), -1)           # [S]
+    legal = jnp.all(footprint_clear(pts, codes, origin, r, params), -1)
     end = pts[:, -1]
     front = end + pp.forward_point_distance * jnp.stack([jnp.cos(th_end), jnp.sin(th_end)], -1)
 
@@ -404,9 +431,13 @@ def score(pose, vx, vth, perceived, nav, path, path_n, goal, osc_sign, origin, r
 
 
 # ------------------------------------------------------------------------------ planner ----
+def _path_len(pp: DWAParams, grid_shape) -> int:
+    return pp.path_cells if pp.path_cells is not None else int(grid_shape[0] + grid_shape[1])
+
+
 def init(obs, pp: DWAParams, params, grid_shape) -> DWAState:
     """Nothing perceived, no plan yet (the first step plans)."""
-    P = pp.path_cells
+    P = _path_len(pp, grid_shape)
     return DWAState(perceived=jnp.zeros(grid_shape, bool),
                     nav=jnp.full(grid_shape, jnp.inf, jnp.float32),
                     path=jnp.broadcast_to(jnp.asarray(obs.goal, jnp.float32), (P, 2)),
@@ -436,8 +467,9 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     osc = jnp.where(moved, 0.0, st.osc_sign)
 
     vx, vth = samples(obs.velocity, pp, params)
-    total = score(pose, vx, vth, perceived, nav, path, path_n, goal, osc, origin, r, pp,
-                  params)
+    codes = neighbourhood_codes(perceived, params.clear_cells)
+    total = score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc, origin, r,
+                  pp, params)
     best = jnp.argmin(total)
     any_legal = jnp.isfinite(total[best])
     # recovery: turn in place toward the path's next cell (or the goal)

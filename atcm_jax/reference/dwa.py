@@ -166,9 +166,21 @@ def score_ref(pose, vx, vth, perceived, nav, path, goal, osc_sign, origin, r, pp
     nav = np.asarray(nav, float)
     h, w = nav.shape
     pts, th_end = trajectory_ref(pose, vx, vth, pp)
-    occ = max(point_cost_ref(px, py, perceived, origin, r, pp, params) for px, py in pts)
-    if occ >= INSCRIBED:
+    # legal: the robot disc clear of every marked cell at every point (exact)
+    if any(point_cost_ref(px, py, perceived, origin, r, pp, params) >= INSCRIBED
+           for px, py in pts):
         return math.inf
+    # the inflation layer at the cell centre of each point (outside the map lethal)
+    grid = np.asarray(perceived, bool)
+    occ = 0.0
+    for px, py in pts:
+        ix, iy = _cell(px, py, origin, r)
+        if 0 <= ix < w and 0 <= iy < h:
+            c = point_cost_ref(origin[0] + ix * r, origin[1] + iy * r, grid, origin, r, pp,
+                               params)
+        else:
+            c = LETHAL
+        occ = max(occ, c)
     if osc_sign != 0 and np.sign(vth) == -osc_sign:
         return math.inf
     fpd = float(pp.forward_point_distance)
