@@ -27,8 +27,8 @@ Per control step, for one robot, on what it perceived (never the true world):
    goal moved as far on along the robot-to-goal direction (dwa_planner.cpp's front global
    plan); the alignment term is dropped within `forward_point_distance` of the goal.
    ``costmap(p_k)`` is the inflation layer at the cell of the trajectory's point k. A
-   trajectory on which the robot disc touches a marked cell (exact distance to the cells'
-   squares, `footprint_clear`) is illegal. The cheapest legal trajectory's velocity is the
+   trajectory on which the robot disc, grown by half the margin, touches a marked cell
+   (exact distance to the cells' squares, `footprint_clear`) is illegal. The cheapest legal trajectory's velocity is the
    command.
 4. **oscillation suppression** (OscillationCostFunction): after turning in place one way, the
    other way is illegal until the robot has moved `oscillation_reset_dist`.
@@ -366,7 +366,11 @@ def footprint_clear(pts, codes, origin, r, params):
     distance to the cells' squares; outside the map is marked): the legality test of a
     trajectory, on the obstacle layer's `window.neighbourhood_codes` (reach
     ``params.clear_cells``: exact while R <= ``params.clearance_reach``)."""
-    return ~near_occupied(pts, codes, origin, r, params.robot_radius, params.clear_cells)
+    # the robot's radius plus half the margin, as ATCM's safety layer keeps: the simulated
+    # unicycle turns before it drives, the trajectories are Euler steps that turn after, and
+    # a trajectory planned to touch nothing must not graze a wall in the real move
+    clearance = params.robot_radius + 0.5 * params.margin
+    return ~near_occupied(pts, codes, origin, r, clearance, params.clear_cells)
 
 
 def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin, r,

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-__all__ = ["cost_of_distance_ref", "point_cost_ref", "inflation_costs_ref", "wavefront_ref",
+__all__ = ["cost_of_distance_ref", "point_distance_ref", "point_cost_ref", "inflation_costs_ref", "wavefront_ref",
            "path_ref", "samples_ref", "trajectory_ref", "score_ref"]
 
 LETHAL, INSCRIBED = 254.0, 253.0
@@ -28,6 +28,24 @@ def cost_of_distance_ref(d, pp, params):
     if d <= float(pp.inflation_radius):
         return 252.0 * math.exp(-float(pp.cost_scaling_factor) * (d - R))
     return 0.0
+
+
+def point_distance_ref(x, y, perceived, origin, r, params, k=None):
+    """Exact distance from a point to the nearest marked cell's square (outside the map is
+    marked), over the cells within `k` (default: enough for the clearance test)."""
+    grid = np.asarray(perceived, bool)
+    h, w = grid.shape
+    ix, iy = _cell(x, y, origin, r)
+    k = int(params.clear_cells) + 1 if k is None else k
+    best = math.inf
+    for jy in range(iy - k, iy + k + 1):
+        for jx in range(ix - k, ix + k + 1):
+            if (0 <= jx < w and 0 <= jy < h) and not grid[jy, jx]:
+                continue
+            cx, cy = origin[0] + jx * r, origin[1] + jy * r
+            best = min(best, math.hypot(max(abs(x - cx) - r / 2, 0.0),
+                                        max(abs(y - cy) - r / 2, 0.0)))
+    return best
 
 
 def point_cost_ref(x, y, perceived, origin, r, pp, params):
@@ -166,9 +184,10 @@ def score_ref(pose, vx, vth, perceived, nav, path, goal, osc_sign, origin, r, pp
     nav = np.asarray(nav, float)
     h, w = nav.shape
     pts, th_end = trajectory_ref(pose, vx, vth, pp)
-    # legal: the robot disc clear of every marked cell at every point (exact)
-    if any(point_cost_ref(px, py, perceived, origin, r, pp, params) >= INSCRIBED
-           for px, py in pts):
+    # legal: the robot disc grown by half the margin clear of every marked cell at every
+    # point (exact)
+    clear = float(params.robot_radius) + 0.5 * float(params.margin)
+    if any(point_distance_ref(px, py, perceived, origin, r, params) <= clear for px, py in pts):
         return math.inf
     # the inflation layer at the cell centre of each point (outside the map lethal)
     grid = np.asarray(perceived, bool)
