@@ -14,6 +14,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from .association import associate_gated
 from .clustering import Clusters, coincidence_observed, in_view, raster_size, uses_bit_raster
 
 __all__ = ["STATIC", "NEW", "DYNAMIC", "NONE", "Perception", "Snapshot", "History", "snapshot",
@@ -33,7 +34,7 @@ class Snapshot:
 
     pose ``[3]``, resolution ``[]``, mask ``[K]``, center ``[K, 2]``, bbox ``[K, 4]``,
     anchor ``[2]``, raster (as in `Clusters`), velocity ``[K, 2]`` (estimate at that step,
-    zero unless dynamic), dynamic bool ``[K]``.
+    zero unless dynamic), dynamic bool ``[K]``, fit_center ``[K, 2]`` (`Clusters.fit_center`).
     """
 
     pose: chex.Array
@@ -45,6 +46,8 @@ class Snapshot:
     raster: chex.Array
     velocity: chex.Array
     dynamic: chex.Array
+    # issue 17: the centre motion is measured between (`Clusters.fit_center`)
+    fit_center: chex.Array = None
 
 
 @chex.dataclass(frozen=True)
@@ -119,7 +122,8 @@ def snapshot(clusters: Clusters, perception: "Perception | None" = None) -> Snap
         dyn = perception.label == DYNAMIC
     return Snapshot(pose=clusters.pose, resolution=clusters.resolution, mask=clusters.mask,
                     center=clusters.center, bbox=clusters.bbox, anchor=clusters.anchor,
-                    raster=clusters.raster, velocity=vel, dynamic=dyn)
+                    raster=clusters.raster, velocity=vel, dynamic=dyn,
+                    fit_center=_fit_center(clusters))
 
 
 def _empty_snapshot(params) -> Snapshot:
@@ -130,7 +134,13 @@ def _empty_snapshot(params) -> Snapshot:
                     mask=jnp.zeros(K, bool), center=jnp.zeros((K, 2), jnp.float32),
                     bbox=jnp.zeros((K, 4), jnp.int32), anchor=jnp.zeros(2, jnp.int32),
                     raster=raster, velocity=jnp.zeros((K, 2), jnp.float32),
-                    dynamic=jnp.zeros(K, bool))
+                    dynamic=jnp.zeros(K, bool), fit_center=jnp.zeros((K, 2), jnp.float32))
+
+
+def _fit_center(c):
+    """The centre motion is measured between: `fit_center`, Z_k where there is none."""
+    f = getattr(c, "fit_center", None)
+    return c.center if f is None else f
 
 
 def history_init(params) -> History:
@@ -200,7 +210,8 @@ def spatial_correlation(center, bbox, prev_center, prev_bbox, resolution, params
 
 
 def associate(current, previous, prev_valid, params):
-    """Eq. 12: ``(sigma_max [K], assoc [K] int32 (-1: none), delta [K])`` over the used
+    """Eq. 12 (with ``Params.association`` other than 'argmax': `association.associate_gated`
+    instead): ``(sigma_max [K], assoc [K] int32 (-1: none), delta [K])`` over the used
     comparison clusters; sigma_max = 0 and delta = +inf where there is none.
 
     The pair matrix is laid out ``[K2, K]`` and reduced over its leading axis: XLA:CPU
@@ -210,6 +221,9 @@ def associate(current, previous, prev_valid, params):
                          previous.center[:, None, :], previous.bbox[:, None, :],
                          current.resolution, params)                       # [K2, K]
     pmask = previous.mask & jnp.asarray(prev_valid, bool)
+    if params.association != "argmax":                                      # issue 17
+        return associate_gated(sigma, delta, pmask, current.mask, current.resolution, params,
+                               one_to_one=params.association == "gated_one_to_one")
     s = jnp.where(pmask[:, None], sigma, -jnp.inf)
     any_prev = jnp.any(pmask)
     top = jnp.max(s, axis=0)                                               # Eq. 12
@@ -305,6 +319,8 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
 
     T = jnp.asarray(params.T, jnp.float32)
     disp = current.center - partner                                         # Eq. 13 (vector)
+    if params.center_fit != "polar":                                        # issue 17
+        disp = _fit_center(current) - _fit_center(previous)[a]
     v_raw = jnp.where(dyn[:, None], disp / T, 0.0)                          # Eq. 14
     if params.smooth_motion:
         # along the track: average with the comparison cluster's own estimate when it was

@@ -34,6 +34,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from .circlefit import circle_centers
 from .geometry import beam_angles, beam_directions, beam_to_world, world_to_cell
 
 __all__ = ["Clusters", "cluster_scan", "coincidence", "coincidence_observed", "observable",
@@ -81,6 +82,10 @@ class Clusters:
       raster:     the scan's point cells (all valid points, clustered or not), bit-packed:
                   uint32 ``[R]``, bit c of row q (if `uses_bit_raster`), else bool ``[R, R]``
                   indexed ``[q, c]``.
+    Issue 17:
+      fit_center: float32 ``[K, 2]``, the centre Eq. 13 measures motion between: Z_k, or with
+                  ``Params.center_fit = 'circle'`` the circle fit (`circlefit`) where usable.
+                  None (a hand-built `Clusters`) means Z_k.
     """
 
     valid: chex.Array
@@ -97,6 +102,7 @@ class Clusters:
     overflow: chex.Array
     anchor: chex.Array
     raster: chex.Array
+    fit_center: chex.Array = None
 
 
 def _breaks(rho, valid, params):
@@ -237,13 +243,19 @@ def cluster_scan(ranges, pose, origin, resolution, params) -> Clusters:
     else:
         raster = _dense_raster(rel, valid, R)
 
+    if params.center_fit == "circle":                                          # issue 17
+        fit_center, _ = circle_centers(pts, cid, center, mask, pose, params)
+    else:
+        fit_center = center
+
     return Clusters(valid=valid, beam_cluster=cid,
                     points=jnp.where(valid[:, None], pts, 0.0).astype(jnp.float32),
                     point_cell=cells.astype(jnp.int32),
                     mask=mask, center=center.astype(jnp.float32), bbox=bbox,
                     n_points=n_points.astype(jnp.int32), radius=radius.astype(jnp.float32),
                     pose=pose, resolution=r, overflow=overflow,
-                    anchor=anchor.astype(jnp.int32), raster=raster)
+                    anchor=anchor.astype(jnp.int32), raster=raster,
+                    fit_center=fit_center.astype(jnp.float32))
 
 
 # ------------------------------------------------------------------------ coincidence ----

@@ -99,8 +99,36 @@ class Params:
     tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
     inf_penalty: float = _num(1.0e3, "finite stand-in for an infinite arc cost (soft variant)")
 
+    # ------------------------------------- issue 17: motion estimation beyond the paper ----
+    association: str = _static(
+        "argmax", "comparison partner of a cluster: 'argmax' (Eq. 12 over all comparison "
+        "clusters), 'gated' (Eq. 12 over the feasible ones: centre within obstacle_v_max*T + "
+        "assoc_slack), 'gated_one_to_one' (feasible, and each comparison cluster partners at "
+        "most one cluster, assigned greedily by Eq. 10's sigma)")
+    center_fit: str = _static(
+        "polar", "centre the motion (Eq. 13) is measured between: 'polar' (Eq. 6), 'circle' "
+        "(algebraic circle fit to the cluster's points, Eq. 6 where the fit is unusable)")
+    obstacle_v_max: float = _num(1.0, "fastest obstacle speed the gated association allows "
+                                 "(m/s)")
+    assoc_slack: float = _num(0.3, "extra partner distance the gate allows for centre shifts "
+                              "as the view changes (m)")
+    fit_radius_max: float = _num(0.6, "a circle fit with a larger radius (a flat arc: a wall or "
+                                 "a box face) is unusable (m)")
+    fit_min_points: int = _num(5, "a circle fit needs at least this many points")
+
     def __post_init__(self):
         _validate(self)
+
+    # -- the paper's rules only ---------------------------------------------------------------
+    @classmethod
+    def paper(cls, **changes: Any) -> "Params":
+        """The defaults with every rule beyond the paper switched off (the paper's estimator:
+        Eq. 12's arg-max association, Eq. 6 centres, Eqs. 13-15 over one interval T, no track
+        check), then `changes`. theta0 keeps its default (SPEC §3 allows the additive term)."""
+        base = dict(motion_gate=0.0, smooth_motion=False, association="argmax",
+                    center_fit="polar")
+        base.update(changes)
+        return cls(**base)
 
     # -- conveniences -----------------------------------------------------------------------
     def replace(self, **changes: Any) -> "Params":
@@ -249,6 +277,10 @@ def _validate(p: Params) -> None:
         err("grid_shape", "must be a pair of integers >= 2")
     if p.arc_axis not in ("heading", "obstacle"):
         err("arc_axis", "must be 'heading' or 'obstacle'")
+    if p.association not in ("argmax", "gated", "gated_one_to_one"):
+        err("association", "must be 'argmax', 'gated' or 'gated_one_to_one'")
+    if p.center_fit not in ("polar", "circle"):
+        err("center_fit", "must be 'polar' or 'circle'")
     for name in ("clearing", "smooth_motion"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
@@ -276,10 +308,11 @@ def _validate(p: Params) -> None:
     nonneg = lambda v: v >= 0 and math.isfinite(v)  # noqa: E731
     finite = math.isfinite
     for n in ("resolution", "beam_step_deg", "lam", "T", "robot_radius", "v_max", "omega_max",
-              "dt", "goal_tol", "horizon", "kappa_max_factor", "tau"):
+              "dt", "goal_tol", "horizon", "kappa_max_factor", "tau", "obstacle_v_max",
+              "fit_radius_max"):
         check(n, pos, "must be positive and finite")
     for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",
-              "motion_gate", "eps1", "eps2", "eps3", "eps4"):
+              "motion_gate", "eps1", "eps2", "eps3", "eps4", "assoc_slack"):
         check(n, nonneg, "must be >= 0 and finite")
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
@@ -290,6 +323,8 @@ def _validate(p: Params) -> None:
     check("head_on_deg", lambda v: 0 <= v < 90, "must be in [0, 90)")
     check("inf_penalty", pos, "must be positive and finite")
     check("min_points", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
+    check("fit_min_points", lambda v: v >= 3 and float(v).is_integer(),
+          "must be an integer >= 3")
     check("max_steps", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
     for n in ("min_points", "max_steps"):
         check(n, lambda v: v <= _I32_MAX, f"must be <= {_I32_MAX} (int32)")

@@ -135,6 +135,9 @@ class StepRecord:
       done:          bool ``[]``, the episode has ended after this step.
       outcome:       int32 ``[]``, the outcome after this step.
       active:        bool ``[]``, the step ran (the episode was not over before it).
+      assoc:         int32 ``[K]``, slot of each cluster's Eq. 12 partner in the comparison
+                     scan (the record ``round(T / dt)`` steps earlier), -1 none.
+      n_points:      int32 ``[K]``, points per cluster.
     """
 
     t: chex.Array
@@ -162,6 +165,9 @@ class StepRecord:
     done: chex.Array
     outcome: chex.Array
     active: chex.Array
+    # issue 17: what the per-cause perception analysis reads (benchmarks/perception_causes.py)
+    assoc: chex.Array
+    n_points: chex.Array
 
 
 def check_resolution(params, resolution: float) -> None:
@@ -401,7 +407,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         center=clusters.center, velocity=perc.velocity, truth=q.truth, det=det_now,
         det_speed=perc.speed[main], det_heading=perc.heading[main],
         arc=jnp.where(action == MORPHIN, arcs.best, -1).astype(i32),
-        done=new.done, outcome=new.outcome, active=active)
+        done=new.done, outcome=new.outcome, active=active,
+        assoc=perc.assoc, n_points=clusters.n_points)
     return new, rec
 
 

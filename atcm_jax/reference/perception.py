@@ -111,12 +111,47 @@ def cluster_scan_ref(ranges, pose, origin, resolution, params, max_clusters=None
         bbox[k] = (min(xs), max(xs), min(ys), max(ys))                     # Eq. 7
         radius[k] = max(max(math.dist(pts[i], center[k]) for i in members), r / 2)
     points = np.array([p if p is not None else (0.0, 0.0) for p in pts], float)
+    fit_center, fit_tie = center.copy(), np.zeros(K, bool)
+    if getattr(params, "center_fit", "polar") == "circle":                 # issue 17
+        for k, members in enumerate(kept):
+            fit_center[k], fit_tie[k] = circle_fit_ref([pts[i] for i in members], center[k],
+                                                       pose, params)
     return dict(valid=np.array(valid), beam_cluster=beam_cluster, point_cell=point_cell,
-                points=points,
+                points=points, fit_center=fit_center, fit_tie=fit_tie,
                 mask=mask, center=center, bbox=bbox, n_points=n_points, radius=radius,
                 pose=np.array(pose), resolution=r, overflow=overflow,
                 runs=[list(c) for c in kept], n_runs=n_runs,
                 cell_tie=np.array(cell_tie), break_tie=np.array(break_tie))
+
+
+def circle_fit_ref(pts, center, pose, params):
+    """Issue 17: the algebraic (Kasa) circle fit of one cluster's points, or `center` (Eq. 6)
+    where it is unusable (see atcm_jax.circlefit). Returns (centre, near-boundary tie)."""
+    n = len(pts)
+    mx = sum(p[0] for p in pts) / n
+    my = sum(p[1] for p in pts) / n
+    u = [p[0] - mx for p in pts]
+    v = [p[1] - my for p in pts]
+    suu = sum(a * a for a in u)
+    svv = sum(b * b for b in v)
+    suv = sum(a * b for a, b in zip(u, v))
+    ru = 0.5 * (sum(a ** 3 for a in u) + sum(a * b * b for a, b in zip(u, v)))
+    rv = 0.5 * (sum(b ** 3 for b in v) + sum(b * a * a for a, b in zip(u, v)))
+    det = suu * svv - suv * suv
+    tr = suu + svv
+    if n < int(params.fit_min_points) or not det > 1e-6 * tr * tr:
+        return np.asarray(center, float), abs(det - 1e-6 * tr * tr) <= 1e-3 * tr * tr
+    a = (svv * ru - suv * rv) / det
+    b = (suu * rv - suv * ru) / det
+    rad = math.sqrt(a * a + b * b + tr / n)
+    rmax = _f(params.fit_radius_max)
+    beyond = a * (mx - pose[0]) + b * (my - pose[1])
+    # the fit's decision boundaries, reported within a float32-sized margin
+    tie = (abs(rad - rmax) <= 1e-3 * rmax or abs(beyond) <= 1e-4 * (abs(a) + abs(b)) * rmax
+           or abs(det - 1e-6 * tr * tr) <= 1e-3 * tr * tr)
+    if rad > rmax or not beyond > 0:
+        return np.asarray(center, float), tie
+    return np.array([mx + a, my + b]), tie
 
 
 # ----------------------------------------------------------------------- coincidence -----
@@ -227,6 +262,55 @@ def spatial_correlation_ref(c1, b1, c2, b2, resolution, params):
     return sigma, delta
 
 
+def _gated_partners(cur, prev, r, params, one_to_one):
+    """Issue 17 association (see atcm_jax.association): per current slot k,
+    (partner slot or -1, its sigma (0 if none), its delta, the runner-up sigma), and per slot
+    whether a pair of it lies on the feasibility boundary."""
+    K, K2 = len(cur["mask"]), len(prev["mask"])
+    reach = _f(params.obstacle_v_max) * _f(params.T) + _f(params.assoc_slack)
+    pairs = {}
+    gate_tie = np.zeros(K, bool)
+    for k in range(K):
+        if not cur["mask"][k]:
+            continue
+        for k2 in range(K2):
+            if not prev["mask"][k2]:
+                continue
+            s, d = spatial_correlation_ref(cur["center"][k], cur["bbox"][k], prev["center"][k2],
+                                           prev["bbox"][k2], r, params)
+            if abs(d * r - reach) <= TIE_TOL * max(reach, 1e-9):
+                gate_tie[k] = True
+            if d * r <= reach:                                   # feasible within T
+                pairs[(k2, k)] = (s, d)
+    out = {k: (-1, 0.0, 0.0, -math.inf) for k in range(K)}
+    if one_to_one:
+        # greedy by sigma, best first; ties: lowest comparison slot, then lowest current slot
+        order = sorted(pairs, key=lambda jk: (-pairs[jk][0], jk[0], jk[1]))
+        used_j, used_k = set(), set()
+        for j, k in order:
+            if j in used_j or k in used_k:
+                continue
+            used_j.add(j)
+            used_k.add(k)
+            out[k] = (j, pairs[(j, k)][0], pairs[(j, k)][1], -math.inf)
+        # a near-equal competing pair (any pair sharing a row or column) is a tie
+        for j, k in pairs:
+            for k1 in range(K):
+                jj = out[k1][0]
+                if jj >= 0 and (jj == j or k1 == k) and (jj, k1) != (j, k) \
+                        and abs(pairs[(jj, k1)][0] - pairs[(j, k)][0]) < TIE_TOL:
+                    gate_tie[k1] = True
+    else:
+        for k in range(K):
+            cand = sorted(((pairs[(j, kk)][0], -j, j) for (j, kk) in pairs if kk == k),
+                          reverse=True)
+            if cand:
+                j = cand[0][2]
+                out[k] = (j, pairs[(j, k)][0], pairs[(j, k)][1],
+                          cand[1][0] if len(cand) > 1 else -math.inf)
+    return out, gate_tie
+
+
 def robot_motion_ref(pose, prev_pose, T):
     dx, dy = pose[0] - prev_pose[0], pose[1] - prev_pose[1]
     return (dx / T, dy / T), math.hypot(dx, dy) / T, math.atan2(dy, dx)
@@ -251,11 +335,19 @@ def classify_ref(cur, prev, prev_valid, params, mid=None):
         xi, exact, n_obs = coincidence_observed_ref(cur, prev, params)
     else:
         xi, exact, n_obs = np.zeros(K), [Fraction(0)] * K, np.zeros(K, np.int64)
+    mode = getattr(params, "association", "argmax")
+    partners = None
+    if prev_valid and mode != "argmax":
+        partners, gate_tie = _gated_partners(cur, prev, r, params, mode == "gated_one_to_one")
     for k in range(K):
         if not cur["mask"][k]:
             continue
         best, best_k, best_delta, second = 0.0, -1, 0.0, -math.inf
-        if prev_valid:
+        if partners is not None:
+            best_k, best, best_delta, second = partners[k]
+            if gate_tie[k]:
+                second = best            # a near-boundary gate decision counts as a tie
+        elif prev_valid:
             for k2 in range(len(prev["mask"])):
                 if not prev["mask"][k2]:
                     continue
@@ -295,8 +387,12 @@ def classify_ref(cur, prev, prev_valid, params, mid=None):
         out["delta"][k], out["xi"][k], out["tie"][k] = (best_delta if best_k >= 0 else 0.0,
                                                         xi[k], tie)
         if label == DYNAMIC_REF:
-            dx = cur["center"][k][0] - prev["center"][best_k][0]               # Eq. 13
-            dy = cur["center"][k][1] - prev["center"][best_k][1]
+            c1, c0 = cur["center"][k], prev["center"][best_k]
+            if getattr(params, "center_fit", "polar") != "polar":         # issue 17
+                c1, c0 = cur["fit_center"][k], prev["fit_center"][best_k]
+                tie |= bool(cur["fit_tie"][k] or prev["fit_tie"][best_k])
+            dx = c1[0] - c0[0]                                                 # Eq. 13
+            dy = c1[1] - c0[1]
             v = np.array([dx / T, dy / T])                                     # Eq. 14
             out["velocity_raw"][k] = v
             if params.smooth_motion and "dynamic" in prev and prev["dynamic"][best_k]:

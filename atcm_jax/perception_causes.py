@@ -1,0 +1,163 @@
+"""Why a motion estimate is wrong: each dynamic cluster on a moving obstacle attributed to one
+cause (issue 17), from a recorded trajectory and the world's ground truth. Host-side NumPy.
+
+For a cluster k labelled DYNAMIC at step i whose majority truth is moving obstacle o, the
+Eq. 12 partner is slot ``assoc[i, k]`` of the scan ``lag = round(T / dt)`` steps earlier.
+Causes, in this order (the first that applies):
+
+* ``association: other obstacle`` - the partner's truth is another dynamic obstacle;
+* ``association: static`` - the partner's truth is static cells (a wall);
+* ``split / occlusion`` - obstacle o is in more than one cluster in either scan, or the
+  cluster and its partner differ in size by more than `SIZE_RATIO` (part of the obstacle was
+  hidden or out of range in one of them; size is points x range, the visible width);
+* ``centre bias`` - one whole cluster each time on the right partner: what remains is the
+  centre's slide over the obstacle (Eq. 6's polar mean of the visible arc of a disc moves as
+  the bearing changes; a box shows other faces), split by obstacle kind.
+
+For every estimate the velocity error ``e = v_est - v_true`` is also split into the part the
+centres explain, ``((c_i - x_i) - (c_{i-lag} - x_{i-lag})) / T`` (c: the cluster centre,
+x: the true centre; the bias), and lag, ``(x_i - x_{i-lag}) / T - v_true`` (what a
+finite-difference estimate misses when the obstacle's velocity changes; 0 for the constant
+velocities of the built-in worlds).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["CAUSES", "SIZE_RATIO", "attribute", "summarize_causes", "cause_table",
+           "first_detection_latency"]
+
+CAUSES = ("association: other obstacle", "association: static", "split / occlusion",
+          "centre bias (disc)", "centre bias (box)")
+#: cluster / partner point-count ratio beyond which the pair counts as occluded
+SIZE_RATIO = 1.5
+_DYNAMIC = 2
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _range(pose, c):
+    return math.hypot(float(c[0]) - float(pose[0]), float(c[1]) - float(pose[1]))
+
+
+def attribute(rec: dict, world: dict, lag: int, T: float) -> list[dict]:
+    """One episode. `rec`: NumPy arrays with a leading step axis ``[S]``: ``t [S]``,
+    ``active [S]``, ``pose [S, 3]``, ``mask, label, truth, assoc, n_points [S, K]``, ``center, velocity
+    [S, K, 2]``. `world`: ``dyn_mask [D]``, ``dyn_kind [D]``, ``dyn_pos, dyn_vel [D, 2]``,
+    ``dyn_t_on [D]`` (one world). Returns one dict per estimate: step, slot, obstacle, kind,
+    cause, speed_err, heading_err (rad), bias (m/s, |bias part|), lag_err (m/s)."""
+    S, K = rec["mask"].shape
+    vel = np.asarray(world["dyn_vel"], float)
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    moving = np.asarray(world["dyn_mask"], bool) & (speed > 1e-6)
+    out = []
+    for i in range(lag, S):
+        if not rec["active"][i]:
+            continue
+        j = i - lag
+        truth_i, truth_j = rec["truth"][i], rec["truth"][j]
+        for k in range(K):
+            if not rec["mask"][i][k] or rec["label"][i][k] != _DYNAMIC:
+                continue
+            o = int(truth_i[k]) - 1
+            if o < 0 or not moving[o]:
+                continue
+            a = int(rec["assoc"][i][k])
+            if a < 0:
+                continue
+            pt = int(truth_j[a])
+            n_i = int(np.sum(rec["mask"][i] & (truth_i == o + 1)))
+            n_j = int(np.sum(rec["mask"][j] & (truth_j == o + 1)))
+            # visible width ~ points x range (beams are equally spaced in angle)
+            w_i = rec["n_points"][i][k] * _range(rec["pose"][i], rec["center"][i][k])
+            w_j = rec["n_points"][j][a] * _range(rec["pose"][j], rec["center"][j][a])
+            ratio = w_i / max(w_j, 1e-9)
+            kind = "box" if int(world["dyn_kind"][o]) == 1 else "disc"
+            if pt >= 1 and pt != o + 1:
+                cause = CAUSES[0]
+            elif pt == 0 or pt < 0:
+                cause = CAUSES[1]
+            elif n_i > 1 or n_j > 1 or not (1 / SIZE_RATIO <= ratio <= SIZE_RATIO):
+                cause = CAUSES[2]
+            else:
+                cause = CAUSES[3] if kind == "disc" else CAUSES[4]
+            t_i, t_j = float(rec["t"][i]), float(rec["t"][j])
+            x_i = world["dyn_pos"][o] + vel[o] * (t_i - world["dyn_t_on"][o])
+            x_j = world["dyn_pos"][o] + vel[o] * (t_j - world["dyn_t_on"][o])
+            c_i, c_j = rec["center"][i][k], rec["center"][j][a]
+            bias = ((c_i - x_i) - (c_j - x_j)) / T
+            lag_err = (x_i - x_j) / T - vel[o]
+            v = rec["velocity"][i][k]
+            out.append(dict(step=i, slot=k, obstacle=o, kind=kind, cause=cause,
+                            speed_err=abs(math.hypot(v[0], v[1]) - speed[o]),
+                            heading_err=abs(float(_wrap(math.atan2(v[1], v[0])
+                                                        - math.atan2(vel[o, 1], vel[o, 0])))),
+                            bias=float(np.hypot(*bias)), lag_err=float(np.hypot(*lag_err))))
+    return out
+
+
+def summarize_causes(rows: list[dict]) -> dict:
+    """Per cause: n, share of the estimates, mean speed error (m/s), mean heading error (deg),
+    its contribution to the overall mean errors (sum over the cause / all estimates), mean
+    |bias part| and |lag part| (m/s); and the totals."""
+    n = len(rows)
+    out = {"n_estimates": n, "causes": {}}
+    tot_s = sum(r["speed_err"] for r in rows)
+    tot_h = sum(r["heading_err"] for r in rows)
+    out["mean_speed_error_mps"] = tot_s / n if n else None
+    out["mean_heading_error_deg"] = math.degrees(tot_h / n) if n else None
+    for c in CAUSES:
+        rs = [r for r in rows if r["cause"] == c]
+        m = len(rs)
+        s = sum(r["speed_err"] for r in rs)
+        h = sum(r["heading_err"] for r in rs)
+        out["causes"][c] = dict(
+            n=m, share=m / n if n else None,
+            mean_speed_error_mps=s / m if m else None,
+            mean_heading_error_deg=math.degrees(h / m) if m else None,
+            speed_error_contribution_mps=s / n if n else None,
+            heading_error_contribution_deg=math.degrees(h / n) if n else None,
+            mean_bias_mps=sum(r["bias"] for r in rs) / m if m else None,
+            mean_lag_mps=sum(r["lag_err"] for r in rs) / m if m else None)
+    return out
+
+
+def cause_table(summary: dict, title: str = "") -> str:
+    """A markdown table of `summarize_causes`."""
+    def f(v, d):
+        return "-" if v is None else f"{v:.{d}f}"
+    lines = [f"**{title}**" if title else "",
+             "", "| cause | n | share | speed err (m/s) | heading err (deg) | "
+             "contrib. speed (m/s) | contrib. heading (deg) | bias part (m/s) | lag part (m/s) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for c, v in summary["causes"].items():
+        lines.append(f"| {c} | {v['n']} | {f(v['share'], 3)} | {f(v['mean_speed_error_mps'], 3)}"
+                     f" | {f(v['mean_heading_error_deg'], 1)} | "
+                     f"{f(v['speed_error_contribution_mps'], 3)} | "
+                     f"{f(v['heading_error_contribution_deg'], 1)} | {f(v['mean_bias_mps'], 3)}"
+                     f" | {f(v['mean_lag_mps'], 3)} |")
+    lines.append(f"| **all** | {summary['n_estimates']} | 1 | "
+                 f"{f(summary['mean_speed_error_mps'], 3)} | "
+                 f"{f(summary['mean_heading_error_deg'], 1)} | | | | |")
+    return "\n".join(lines)
+
+
+def first_detection_latency(rec: dict, world: dict, dt: float) -> list[float]:
+    """Per moving obstacle that was in some cluster and later classified dynamic (as
+    `State.first_detect`: any of its clusters): seconds from the first step any cluster's truth was it
+    to the first step a DYNAMIC cluster's truth was it."""
+    vel = np.asarray(world["dyn_vel"], float)
+    moving = np.asarray(world["dyn_mask"], bool) & (np.hypot(vel[:, 0], vel[:, 1]) > 1e-6)
+    act = np.asarray(rec["active"], bool)
+    out = []
+    for o in np.flatnonzero(moving):
+        seen = act[:, None] & rec["mask"] & (rec["truth"] == o + 1)
+        steps_seen = np.flatnonzero(seen.any(1))
+        det = np.flatnonzero((seen & (rec["label"] == _DYNAMIC)).any(1))
+        if len(steps_seen) and len(det):
+            out.append(float(det[0] - steps_seen[0]) * dt)
+    return out
