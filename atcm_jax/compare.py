@@ -27,7 +27,7 @@ import numpy as np
 from .evaluate import Z95, summarize, wilson
 from .store import Store, store_paths
 
-__all__ = ["compare", "mcnemar_exact", "paired_difference_ci", "load_run", "WORLD_COLUMNS"]
+__all__ = ["compare", "perception_figures", "mcnemar_exact", "paired_difference_ci", "load_run", "WORLD_COLUMNS"]
 
 #: per-episode columns that describe the world itself: equal in two runs of the same worlds
 WORLD_COLUMNS = ("feasible", "shortest_m", "start_goal_m", "density", "n_dynamic",
@@ -200,12 +200,29 @@ def compare(run_a, run_b, out=None, bins: int = 3, figure: bool = True) -> dict:
         m, ci = _mean_ci(np.subtract(xb, xa))
         solved[f"{col}_diff"], solved[f"{col}_diff_ci95"] = m, ci
     res["both_solved"] = solved
+    res["perception"] = {side: perception_figures(r, eps) for side, r in (("a", ra), ("b", rb))}
     res["by_density"] = _by_difficulty(ra, rb, eps, "density", bins)
     res["by_obstacle_speed"] = _by_difficulty(ra, rb, eps, "mean_obstacle_speed", bins)
     res["figure"] = None
     if out is not None and figure:
         res["figure"] = str(plot_compare(res, Path(out) / "compare.png"))
     return res
+
+
+def perception_figures(records: dict, episodes) -> dict:
+    """Label accuracy, detection rate and the pooled mean speed / heading errors of the
+    motion estimates over `episodes` of one run (as `evaluate.summarize`, on these episodes)."""
+    rs = [records[i] for i in episodes]
+    n_cl = sum(r["n_clusters"] or 0 for r in rs)
+    n_dyn = sum(r["n_dynamic"] or 0 for r in rs)
+    n_mo = sum(r["motion_count"] or 0 for r in rs)
+    se = sum((r["speed_err_mps"] or 0.0) * (r["motion_count"] or 0) for r in rs)
+    he = sum((r["heading_err_deg"] or 0.0) * (r["motion_count"] or 0) for r in rs)
+    return {"label_accuracy": sum(r["n_correct"] or 0 for r in rs) / n_cl if n_cl else None,
+            "detection_rate": sum(r["n_detected"] or 0 for r in rs) / n_dyn if n_dyn else None,
+            "motion_estimates": n_mo,
+            "mean_speed_error_mps": se / n_mo if n_mo else None,
+            "mean_heading_error_deg": he / n_mo if n_mo else None}
 
 
 def plot_compare(res: dict, path) -> Path:

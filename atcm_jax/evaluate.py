@@ -519,6 +519,14 @@ def summarize(store, n_episodes: int | None = None) -> dict:
         out.update(mean_time_s=mean_t, mean_path_ratio=med_ratio, mean_min_clearance_m=mc,
                    detection_rate=det, label_accuracy=acc, overflow_fraction=ovf,
                    mean_wait_s=wait)
+        # perception figures (issue 17): the motion errors of every dynamic-labelled cluster on
+        # a moving obstacle, pooled over episodes (episode means weighted by their count)
+        n_mo, s_err, h_err = q("SELECT SUM(motion_count), SUM(speed_err_mps * motion_count), "
+                               "SUM(heading_err_deg * motion_count) FROM episodes "
+                               "WHERE feasible = 1 AND motion_count > 0")
+        out.update(motion_estimates=int(n_mo or 0),
+                   mean_speed_error_mps=(s_err / n_mo) if n_mo else None,
+                   mean_heading_error_deg=(h_err / n_mo) if n_mo else None)
         return out
     finally:
         if own:

@@ -145,3 +145,36 @@ def test_compare_cli_json_text_and_refusal(tmp_path):
     p = run(ra, rc)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
     assert "seed differs" in p.stderr
+
+
+def test_compare_and_summary_pool_the_perception_figures(tmp_path):
+    """Mean speed / heading errors are pooled over the estimates (episode means weighted by
+    motion_count), label accuracy over the clusters; compare shows both runs, summarize too."""
+    from atcm_jax.evaluate import summarize
+    rng = np.random.default_rng(1)
+    recs = []
+    for i, (mc, se, he, nc, ok) in enumerate([(10, 0.1, 20.0, 100, 90), (30, 0.02, 4.0, 50, 50),
+                                              (0, None, None, 10, 5)]):
+        r = _record(i, "success", rng)
+        r.update(motion_count=mc, speed_err_mps=se, heading_err_deg=he, n_clusters=nc,
+                 n_correct=ok, n_dynamic=2, n_detected=1)
+        recs.append(r)
+    paths = []
+    for name in ("a", "b"):
+        path = tmp_path / f"{name}.sqlite"
+        with Store.create(path, dict(RUN, n_episodes=3)) as st:
+            st.write(recs)
+        paths.append(str(path))
+    r = compare(*paths, figure=False)
+    want = {"label_accuracy": 145 / 160, "detection_rate": 0.5, "motion_estimates": 40,
+            "mean_speed_error_mps": (10 * 0.1 + 30 * 0.02) / 40,
+            "mean_heading_error_deg": (10 * 20.0 + 30 * 4.0) / 40}
+    for side in ("a", "b"):
+        for k, v in want.items():
+            assert r["perception"][side][k] == pytest.approx(v), k
+    s = summarize(paths[0])
+    assert s["motion_estimates"] == 40
+    assert s["mean_speed_error_mps"] == pytest.approx(want["mean_speed_error_mps"])
+    assert s["mean_heading_error_deg"] == pytest.approx(want["mean_heading_error_deg"])
+    from atcm_jax.cli.compare import format_compare
+    assert "mean heading error (deg)" in format_compare(r)

@@ -42,6 +42,18 @@ def format_compare(r: dict) -> str:
                      _num(s[f"{col}_diff"], "{:+.2f}"),
                      "-" if ci is None else f"[{ci[0]:+.2f}, {ci[1]:+.2f}]"])
     lines += table(["", "A", "B", "B - A", "95 % CI"], rows)
+    pa, pb = r["perception"]["a"], r["perception"]["b"]
+    lines += ["", "perception (paired episodes):"]
+    lines += table(["", "A", "B"], [
+        ["label accuracy", _num(pa["label_accuracy"], "{:.4f}"),
+         _num(pb["label_accuracy"], "{:.4f}")],
+        ["detection rate", _num(pa["detection_rate"], "{:.3f}"),
+         _num(pb["detection_rate"], "{:.3f}")],
+        ["motion estimates", pa["motion_estimates"], pb["motion_estimates"]],
+        ["mean speed error (m/s)", _num(pa["mean_speed_error_mps"], "{:.3f}"),
+         _num(pb["mean_speed_error_mps"], "{:.3f}")],
+        ["mean heading error (deg)", _num(pa["mean_heading_error_deg"], "{:.1f}"),
+         _num(pb["mean_heading_error_deg"], "{:.1f}")]])
     for key, name in (("by_density", "static density"),
                       ("by_obstacle_speed", "obstacle speed (m/s)")):
         if r[key]:
