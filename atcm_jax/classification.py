@@ -34,7 +34,8 @@ class Snapshot:
 
     pose ``[3]``, resolution ``[]``, mask ``[K]``, center ``[K, 2]``, bbox ``[K, 4]``,
     anchor ``[2]``, raster (as in `Clusters`), velocity ``[K, 2]`` (estimate at that step,
-    zero unless dynamic), dynamic bool ``[K]``, fit_center ``[K, 2]`` (`Clusters.fit_center`).
+    zero unless dynamic), dynamic bool ``[K]``, fit_center ``[K, 2]`` (`Clusters.fit_center`),
+    static bool ``[K]`` (labelled STATIC at that step).
     """
 
     pose: chex.Array
@@ -46,8 +47,10 @@ class Snapshot:
     raster: chex.Array
     velocity: chex.Array
     dynamic: chex.Array
-    # issue 17: the centre motion is measured between (`Clusters.fit_center`)
+    # issue 17: the centre motion is measured between (`Clusters.fit_center`); the clusters
+    # labelled STATIC at that step (``Params.reject_static_partner``)
     fit_center: chex.Array = None
+    static: chex.Array = None
 
 
 @chex.dataclass(frozen=True)
@@ -117,13 +120,15 @@ def snapshot(clusters: Clusters, perception: "Perception | None" = None) -> Snap
     if perception is None:
         vel = jnp.zeros(clusters.center.shape, jnp.float32)
         dyn = jnp.zeros(clusters.mask.shape, bool)
+        stat = jnp.zeros(clusters.mask.shape, bool)
     else:
         vel = perception.velocity
         dyn = perception.label == DYNAMIC
+        stat = perception.label == STATIC
     return Snapshot(pose=clusters.pose, resolution=clusters.resolution, mask=clusters.mask,
                     center=clusters.center, bbox=clusters.bbox, anchor=clusters.anchor,
                     raster=clusters.raster, velocity=vel, dynamic=dyn,
-                    fit_center=_fit_center(clusters))
+                    fit_center=_fit_center(clusters), static=stat)
 
 
 def _empty_snapshot(params) -> Snapshot:
@@ -134,7 +139,8 @@ def _empty_snapshot(params) -> Snapshot:
                     mask=jnp.zeros(K, bool), center=jnp.zeros((K, 2), jnp.float32),
                     bbox=jnp.zeros((K, 4), jnp.int32), anchor=jnp.zeros(2, jnp.int32),
                     raster=raster, velocity=jnp.zeros((K, 2), jnp.float32),
-                    dynamic=jnp.zeros(K, bool), fit_center=jnp.zeros((K, 2), jnp.float32))
+                    dynamic=jnp.zeros(K, bool), fit_center=jnp.zeros((K, 2), jnp.float32),
+                    static=jnp.zeros(K, bool))
 
 
 def _fit_center(c):
@@ -315,6 +321,10 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     if middle is not None:
         ok = track_supported(current.center, partner, middle, middle_valid, params)
         label = jnp.where((label == DYNAMIC) & ~ok, NEW, label)
+    p_static = getattr(previous, "static", None)
+    if params.reject_static_partner and p_static is not None:              # issue 17
+        # the partner was static structure in its own scan: not this obstacle's past
+        label = jnp.where((label == DYNAMIC) & p_static[a], NEW, label)
     dyn = label == DYNAMIC
 
     T = jnp.asarray(params.T, jnp.float32)

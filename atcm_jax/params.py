@@ -115,6 +115,21 @@ class Params:
     fit_radius_max: float = _num(0.6, "a circle fit with a larger radius (a flat arc: a wall or "
                                  "a box face) is unusable (m)")
     fit_min_points: int = _num(5, "a circle fit needs at least this many points")
+    reject_static_partner: bool = _static(
+        False, "a cluster whose comparison partner was labelled STATIC in its own scan is NEW, "
+        "not DYNAMIC (a wall next to an obstacle that has just come into view is not its past)")
+    tracker: str = _static("none", "velocity of dynamic clusters: 'none' (Eqs. 13-15) or "
+                           "'kalman' (a constant-velocity Kalman filter per track, atcm_jax."
+                           "tracker; Eq. 13 until a track has track_min_updates updates)")
+    max_tracks: int = _static(8, "track slots of the Kalman tracker")
+    track_gate: float = _num(0.5, "a cluster farther than this from a track's predicted "
+                             "position is not its measurement (m)")
+    track_q: float = _num(0.5, "white-acceleration noise of the constant-velocity model "
+                          "(m/s^2 per sqrt(Hz))")
+    track_r: float = _num(0.1, "measurement noise of a cluster centre (m)")
+    track_v0_std: float = _num(0.5, "velocity uncertainty of a new track (m/s)")
+    track_max_misses: int = _num(5, "a track not updated for more steps than this dies")
+    track_min_updates: int = _num(3, "updates before a track's velocity replaces Eq. 13's")
 
     def __post_init__(self):
         _validate(self)
@@ -126,7 +141,7 @@ class Params:
         Eq. 12's arg-max association, Eq. 6 centres, Eqs. 13-15 over one interval T, no track
         check), then `changes`. theta0 keeps its default (SPEC §3 allows the additive term)."""
         base = dict(motion_gate=0.0, smooth_motion=False, association="argmax",
-                    center_fit="polar")
+                    center_fit="polar", tracker="none", reject_static_partner=False)
         base.update(changes)
         return cls(**base)
 
@@ -260,7 +275,7 @@ def _validate(p: Params) -> None:
 
     for name, lo in (("n_beams", 2), ("rw", 1), ("max_clusters", 1), ("max_dynamic", 1),
                      ("n_arcs_half", 1), ("arc_samples", 2), ("boundary_samples", 4),
-                     ("history_len", 1)):
+                     ("history_len", 1), ("max_tracks", 1)):
         v = getattr(p, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
             err(name, "must be an integer")
@@ -281,7 +296,9 @@ def _validate(p: Params) -> None:
         err("association", "must be 'argmax', 'gated' or 'gated_one_to_one'")
     if p.center_fit not in ("polar", "circle"):
         err("center_fit", "must be 'polar' or 'circle'")
-    for name in ("clearing", "smooth_motion"):
+    if p.tracker not in ("none", "kalman"):
+        err("tracker", "must be 'none' or 'kalman'")
+    for name in ("clearing", "smooth_motion", "reject_static_partner"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 
@@ -309,10 +326,10 @@ def _validate(p: Params) -> None:
     finite = math.isfinite
     for n in ("resolution", "beam_step_deg", "lam", "T", "robot_radius", "v_max", "omega_max",
               "dt", "goal_tol", "horizon", "kappa_max_factor", "tau", "obstacle_v_max",
-              "fit_radius_max"):
+              "fit_radius_max", "track_gate", "track_r", "track_v0_std"):
         check(n, pos, "must be positive and finite")
     for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",
-              "motion_gate", "eps1", "eps2", "eps3", "eps4", "assoc_slack"):
+              "motion_gate", "eps1", "eps2", "eps3", "eps4", "assoc_slack", "track_q"):
         check(n, nonneg, "must be >= 0 and finite")
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
@@ -325,6 +342,9 @@ def _validate(p: Params) -> None:
     check("min_points", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
     check("fit_min_points", lambda v: v >= 3 and float(v).is_integer(),
           "must be an integer >= 3")
+    for n in ("track_max_misses", "track_min_updates"):
+        check(n, lambda v: v >= 0 and float(v).is_integer() and v <= _I32_MAX,
+              "must be an integer >= 0")
     check("max_steps", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
     for n in ("min_points", "max_steps"):
         check(n, lambda v: v <= _I32_MAX, f"must be <= {_I32_MAX} (int32)")

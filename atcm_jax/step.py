@@ -26,6 +26,7 @@ from .motion import collision_patch_ok, dynamic_distance, static_distance, steer
 from .perception_quality import perception_quality
 from .prediction import BLOCKED, CONTINUE, MORPHIN, WAIT, predict
 from .scan import scan
+from .tracker import track_step, tracks_init
 from .window import near_occupied, neighbourhood_codes, update_perceived, update_window
 
 __all__ = ["State", "StepRecord", "Perceived", "init_state", "perceive", "step", "command",
@@ -72,6 +73,7 @@ class State:
       motion_count:      int32 ``[]``, how many such clusters were summed.
       last_action:       int32 ``[]``, the previous step's action.
       last_scenario:     int32 ``[]``, the previous step's scenario code.
+      tracks:            `tracker.Tracks` with ``Params.tracker = 'kalman'``, else None.
     """
 
     t: chex.Array
@@ -104,6 +106,8 @@ class State:
     motion_count: chex.Array
     last_action: chex.Array
     last_scenario: chex.Array
+    # issue 17: the Kalman tracker's tracks (None without one)
+    tracks: Any = None
 
 
 @chex.dataclass(frozen=True)
@@ -208,14 +212,16 @@ def init_state(world, params, key) -> State:
         detected=jnp.zeros(D, bool), first_detect=jnp.full(D, -1, i32),
         speed_err_sum=jnp.zeros((), f32), heading_err_sum=jnp.zeros((), f32),
         motion_count=jnp.zeros((), i32),
-        last_action=jnp.asarray(CONTINUE, i32), last_scenario=jnp.zeros((), i32))
+        last_action=jnp.asarray(CONTINUE, i32), last_scenario=jnp.zeros((), i32),
+        tracks=tracks_init(params) if params.tracker != "none" else None)
 
 
 class Perceived(NamedTuple):
     """What `perceive` returns (one robot): the scan, its `Clusters` and `Perception`, the
     pushed ring buffer, the window map and its neighbourhood codes, the window centre,
     sub-target and whether a new window was built, the vector and distance to the sub-target,
-    whether that is the global goal, and the `Prediction`."""
+    whether that is the global goal, and the `Prediction`; `tracks` (issue 17): the tracker's
+    tracks after the step (None without a tracker)."""
     scan: Any
     clusters: Any
     perception: Any
@@ -229,10 +235,11 @@ class Perceived(NamedTuple):
     dist_target: Any
     at_goal: Any
     pred: Any
+    tracks: Any = None
 
 
 def perceive(world, pose, t, key, history, perceived, window_center, sub_target, first, params,
-             active=True) -> Perceived:
+             active=True, tracks=None) -> Perceived:
     """Sense (SPEC §2), perceive (§3-§5), update the window map (§1) and the rolling window
     (§8), and predict collisions (§6): everything of a step before the Morphin arcs and the
     move (shared by `step` and the tuner's relaxed step). `first`: the episode's first step
@@ -241,6 +248,8 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
     s = scan(world, pose, t, params, key=key)
     clusters = cluster_scan(s.ranges, pose, origin, r, params)
     perc, _ = cls.classify_from_history(clusters, history, params)
+    if tracks is not None:                 # issue 17: tracked velocities (Params.tracker)
+        tracks, perc, _ = track_step(tracks, clusters, perc, params)
     history = cls.history_push(history, clusters, perc, active=active)
     K = params.max_clusters
     bc = clusters.beam_cluster
@@ -268,7 +277,7 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
     return Perceived(scan=s, clusters=clusters, perception=perc, history=history,
                      perceived=perceived, codes=codes, window_center=center, sub_target=target,
                      new_window=new_window, to_target=to_target, dist_target=dist_target,
-                     at_goal=at_goal, pred=pred)
+                     at_goal=at_goal, pred=pred, tracks=tracks)
 
 
 def command(pose, heading_target, dist_target, at_goal, action, arc_heading, turn_sign,
@@ -340,7 +349,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
 
     active = ~state.done
     pc = perceive(world, pose, t, k_scan, state.history, state.perceived, state.window_center,
-                  state.sub_target, state.step == 0, params, active=active)
+                  state.sub_target, state.step == 0, params, active=active,
+                  tracks=state.tracks)
     s, clusters, perc, history, perceived, codes = (pc.scan, pc.clusters, pc.perception,
                                                     pc.history, pc.perceived, pc.codes)
     center, target, new_window, pred = pc.window_center, pc.sub_target, pc.new_window, pc.pred
@@ -393,7 +403,7 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         speed_err_sum=state.speed_err_sum + jnp.sum(q.speed_error),
         heading_err_sum=state.heading_err_sum + jnp.sum(q.heading_error),
         motion_count=state.motion_count + jnp.sum(q.motion_mask.astype(i32)),
-        last_action=action, last_scenario=pred.step_scenario.astype(i32))
+        last_action=action, last_scenario=pred.step_scenario.astype(i32), tracks=pc.tracks)
     # a finished episode stays exactly as it ended (the ring buffer, the largest part of the
     # state, was already left alone by history_push: a select over all of it is not free)
     frozen = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b),

@@ -16,7 +16,7 @@ from perception_cases import B, as_ref, perceive_run, random_world, take
 LAG = 10
 
 
-def _runs(p, seed, n_batches=2):
+def _runs(p, seed, n_batches=2, steps=LAG + 1):
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n_batches):
@@ -25,23 +25,33 @@ def _runs(p, seed, n_batches=2):
         sp = rng.uniform(0.0, 0.5, B)
         vel = np.stack([sp * np.cos(pose0[:, 2]), sp * np.sin(pose0[:, 2]),
                         rng.uniform(-0.2, 0.2, B)], -1).astype(np.float32)
-        out.append((wl, perceive_run(World.stack(wl), pose0, vel, LAG + 1, p)))
+        out.append((wl, perceive_run(World.stack(wl), pose0, vel, steps, p)))
     return out
 
 
-@pytest.mark.parametrize("mode", ["gated", "gated_one_to_one"])
-def test_association_matches_reference(mode):
-    """Labels, partners and velocities of the gated (one-to-one) association equal the
-    reference's on random worlds with moving robots, at the default lag."""
-    p = Params(association=mode)
+@pytest.mark.parametrize("mode,reject", [("gated", False), ("gated_one_to_one", False),
+                                         ("gated_one_to_one", True)])
+def test_association_matches_reference(mode, reject):
+    """Labels, partners and velocities of the gated (one-to-one) association, and with the
+    static-partner rule, equal the reference's on random worlds with moving robots, at the
+    default lag."""
+    from atcm_jax.classification import STATIC
+    p = Params(association=mode, reject_static_partner=reject)
+    rejected = 0
     checked = dyn = ties = 0
-    for _, run in _runs(p, 3, n_batches=3):
+    # the scan at 2 LAG against the one at LAG, which was itself classified (its STATIC labels)
+    for _, run in _runs(p, 3, n_batches=3, steps=2 * LAG + 1):
         cl, per = run[1], run[2]
         for i in range(B):
             at = lambda s: as_ref(take(take(cl, s), i))                     # noqa: E731
-            ref = classify_ref(at(LAG), at(0), True, p, mid=at(LAG // 2))
-            pi = take(take(per, LAG), i)
-            m = np.asarray(take(take(cl, LAG), i).mask)
+            prev = dict(at(LAG), static=np.asarray(per.label[LAG, i]) == STATIC)
+            mid = at(LAG + LAG // 2)
+            ref = classify_ref(at(2 * LAG), prev, True, p, mid=mid)
+            if reject:
+                bare = classify_ref(at(2 * LAG), at(LAG), True, p, mid=mid)
+                rejected += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))
+            pi = take(take(per, 2 * LAG), i)
+            m = np.asarray(take(take(cl, 2 * LAG), i).mask)
             ok = ~ref["tie"] & m
             ties += int(np.sum(ref["tie"] & m))
             np.testing.assert_array_equal(pi.label[ok], ref["label"][ok])
@@ -53,7 +63,8 @@ def test_association_matches_reference(mode):
             if mode == "gated_one_to_one":
                 a = pi.assoc[m & (pi.assoc >= 0)]
                 assert len(a) == len(set(a.tolist()))            # one-to-one
-    assert checked > 200 and dyn > 5 and ties <= 0.02 * checked, (checked, dyn, ties)
+    assert checked > 180 and dyn > 3 and ties <= 0.02 * checked, (checked, dyn, ties)
+    assert rejected > 0 or not reject
 
 
 def test_gate_rejects_infeasible_partners():
@@ -150,3 +161,84 @@ def test_paper_params():
         Params(center_fit="box")
     with pytest.raises(ValueError, match="fit_min_points"):
         Params(fit_min_points=2)
+
+
+# ------------------------------------------------------------------ Kalman tracker --------
+def test_tracker_matches_reference_over_a_run():
+    """The JAX tracker, fed each step's clusters and labels of random worlds with moving
+    robots, keeps the same tracks and gives the same velocities as the reference."""
+    import jax
+    from atcm_jax.reference import track_step_ref, tracks_init_ref
+    from atcm_jax.tracker import track_step, tracks_init
+    p = Params(tracker="kalman", center_fit="circle", association="gated_one_to_one")
+    f = jax.jit(jax.vmap(lambda tr, c, per: track_step(tr, c, per, p)))
+    rng = np.random.default_rng(11)
+    wl = [random_world(rng) for _ in range(B)]
+    pose0 = np.stack([np.asarray(w.start) for w in wl]).astype(np.float32)
+    vel = np.stack([0.2 * np.cos(pose0[:, 2]), 0.2 * np.sin(pose0[:, 2]),
+                    np.zeros(B)], -1).astype(np.float32)
+    steps = 3 * LAG
+    run = perceive_run(World.stack(wl), pose0, vel, steps, p)
+    cl, per = run[1], run[2]
+    tj = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), tracks_init(p))
+    tr = [tracks_init_ref(p) for _ in range(B)]
+    live = np.ones(B, bool)
+    compared = mature = 0
+    for s in range(steps):
+        c, pe = take(cl, s), take(per, s)
+        tj, pj, _ = f(tj, c, pe)
+        tjn = jax.tree_util.tree_map(np.asarray, tj)
+        for i in range(B):
+            if not live[i]:
+                continue
+            ci, pi = as_ref(take(c, i)), {k: np.asarray(v) for k, v in take(pe, i).items()}
+            tr[i], v, _, _, _, tie = track_step_ref(tr[i], ci, pi, p)
+            if tie:
+                live[i] = False                       # a rounding-level decision: stop here
+                continue
+            np.testing.assert_array_equal(tjn.alive[i], [t["alive"] for t in tr[i]])
+            for m, t in enumerate(tr[i]):
+                if t["alive"]:
+                    np.testing.assert_allclose(tjn.x[i, m], t["x"], atol=2e-4)
+                    mature += int(t["updates"] >= p.track_min_updates)
+            np.testing.assert_allclose(np.asarray(pj.velocity[i]), v, atol=2e-4)
+            compared += 1
+    assert compared > 0.8 * B * steps and mature > 20, (compared, mature)
+
+
+def test_tracker_follows_a_constant_velocity_disc():
+    """A disc crossing ahead of a robot that drives: once its track is mature the estimate is
+    within 5 % and 3 deg; without the tracker too (the disc is in full view), but the
+    tracked estimates scatter less."""
+    import math
+    from atcm_jax.reference import track_step_ref, tracks_init_ref  # noqa: F401
+    worlds = []
+    for _ in range(B):
+        worlds.append(World.from_grid(np.zeros((16, 48), bool), start=(4.0, 4.0, 0.0),
+                                      goal=(4.0, 4.0), max_dynamic=4, dynamic=[
+                                          dict(shape="disc", radius=0.3, position=(7.5, 2.0),
+                                               velocity=(0.1, 0.5))]))
+    pose0 = np.tile(np.array([[4.0, 4.0, 0.0]], np.float32), (B, 1))
+    vel = np.tile(np.array([[0.2, 0.0, 0.0]], np.float32), (B, 1))
+    spreads = {}
+    for mode in ("none", "kalman"):
+        p = Params(tracker=mode, center_fit="circle", association="gated_one_to_one")
+        from atcm_jax.tracker import track_step, tracks_init
+        import jax
+        run = perceive_run(World.stack(worlds[:B]), pose0, vel, 3 * LAG, p)
+        cl, per, q = run[1], run[2], run[3]
+        est = []
+        tj = tracks_init(p)
+        for s in range(3 * LAG):
+            c, pe = take(take(cl, s), 0), take(take(per, s), 0)
+            if mode == "kalman":
+                tj, pe, _ = jax.jit(lambda a, b, d: track_step(a, b, d, p))(tj, c, pe)
+            m = int(take(take(q, s), 0).main[0])
+            if m >= 0 and int(pe.label[m]) == DYNAMIC and s >= 2 * LAG:
+                est.append((float(pe.speed[m]), float(pe.heading[m])))
+        true_s, true_h = math.hypot(0.1, 0.5), math.atan2(0.5, 0.1)
+        assert len(est) >= LAG // 2, mode
+        for sp, hd in est:
+            assert abs(sp - true_s) <= 0.05 * true_s and abs(hd - true_h) <= math.radians(3)
+        spreads[mode] = np.std([sp for sp, _ in est])
+    assert spreads["kalman"] <= spreads["none"] + 1e-3

@@ -15,3 +15,4 @@ from .decision import (predict_ref, ttc_ref, morphin_ref, arc_ref, near_occupied
                        update_window_ref, crossed_cells_ref)
 from .motion import (steer_ref, unicycle_ref, static_distance_ref, dynamic_distance_ref,
                      point_box_distance_ref)
+from .tracker import tracks_init_ref, track_step_ref  # noqa: E402

@@ -14,8 +14,9 @@ import numpy as np
 from .decision import (morphin_ref, near_occupied_ref, predict_ref, update_perceived_ref,
                        update_window_ref)
 from .motion import dynamic_distance_ref, static_distance_ref, steer_ref, unicycle_ref
-from .perception import DYNAMIC_REF, NEW_REF, classify_ref, cluster_scan_ref
+from .perception import DYNAMIC_REF, NEW_REF, STATIC_REF, classify_ref, cluster_scan_ref
 from .scan import scan_ref
+from .tracker import track_step_ref, tracks_init_ref
 
 CONTINUE, WAIT, MORPHIN, BLOCKED = 0, 1, 2, 3
 RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
@@ -43,7 +44,14 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     prev = hist[-lag] if len(hist) >= lag else None
     mid = hist[-(lag // 2)] if 1 <= lag // 2 <= len(hist) else None
     perc = classify_ref(cur, prev, prev is not None, params, mid=mid)
-    snap = dict(cur, velocity=perc["velocity"], dynamic=perc["label"] == DYNAMIC_REF)
+    tracks = state.get("tracks")
+    if getattr(params, "tracker", "none") != "none":              # issue 17: Kalman tracker
+        if tracks is None:
+            tracks = tracks_init_ref(params)
+        tracks, vel, speed, heading, _, _ = track_step_ref(tracks, cur, perc, params)
+        perc = dict(perc, velocity=vel, speed=speed, heading=heading)
+    snap = dict(cur, velocity=perc["velocity"], dynamic=perc["label"] == DYNAMIC_REF,
+                static=perc["label"] == STATIC_REF)
     history = (hist + [snap])[-params.history_len:]
 
     beam_label = np.where(cur["beam_cluster"] >= 0,
@@ -111,7 +119,7 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     new = dict(t=t + dt, step=state["step"] + 1, pose=new_pose, done=outcome != RUNNING,
                last_action=action, omega=omega,
                outcome=outcome, perceived=perceived, window_center=center, sub_target=target,
-               history=history)
+               history=history, tracks=tracks)
     rec = dict(active=True, t=t, pose=pose, new_pose=new_pose, sub_target=target,
                window_center=center, new_window=bool(new_window),
                scenario=int(pred["step_scenario"]), action=int(action),
