@@ -9,7 +9,9 @@ finite difference misses. Also the first-detection latency and the label accurac
     PYTHONPATH=$PWD python benchmarks/perception_causes.py [--episodes 512] [--steps 400]
         [--seed 0] [--set '{"assoc_one_to_one": true}'] [--tag NAME] [--cases-only]
 
-Writes ``benchmarks/results/perception_causes[_TAG].json`` and prints markdown tables.
+Writes ``benchmarks/results/perception_causes[_TAG].json`` (with every feasible episode's
+outcome, for a paired comparison: ``benchmarks/perception_paired.py``) and prints markdown
+tables.
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ from common import machine_info, write_json        # noqa: E402
 from atcm_jax import Params, World                 # noqa: E402
 from atcm_jax import perception_causes as pc       # noqa: E402
 from atcm_jax.classification import comparison_lag  # noqa: E402
-from atcm_jax.step import init_state, perceive, rollout_batch  # noqa: E402
+from atcm_jax.step import OUTCOME_NAMES, init_state, perceive, rollout_batch  # noqa: E402
 from atcm_jax.perception_quality import perception_quality     # noqa: E402
 from atcm_jax.worldgen import episode_keys, random_world       # noqa: E402
 
@@ -43,7 +45,8 @@ _REC_KEYS = ("t", "active", "pose", "mask", "label", "truth", "assoc", "n_points
 def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64):
     """Closed-loop episodes ``seed, 0 .. episodes-1`` (worlds and keys as `evaluate`): per
     episode the attribution rows, latencies, and the episode's State counters."""
-    rows, lat, n_cl, n_ok, n_mo, s_err, h_err, n_seen, n_det = [], [], 0, 0, 0, 0.0, 0.0, 0, 0
+    rows, lat, n_cl, n_ok, n_mo, s_err, h_err = [], [], 0, 0, 0, 0.0, 0.0
+    outcomes = {}
     lag, T = int(comparison_lag(p)), float(p.T)
     gen = jax.jit(jax.vmap(lambda i: random_world(episode_keys(seed, i)[0], p)))
     for lo in range(0, episodes, chunk):
@@ -64,8 +67,9 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
             n_mo += int(final.motion_count[b])
             s_err += float(final.speed_err_sum[b])
             h_err += float(final.heading_err_sum[b])
+            outcomes[int(idx[b])] = OUTCOME_NAMES[int(final.outcome[b])]
         print(f"  episodes {lo}..{lo + len(idx) - 1} done", file=sys.stderr, flush=True)
-    return dict(rows=rows, latency_s=lat, label_accuracy=n_ok / max(n_cl, 1),
+    return dict(rows=rows, latency_s=lat, outcomes=outcomes, label_accuracy=n_ok / max(n_cl, 1),
                 motion_count=n_mo, mean_speed_error_mps=s_err / max(n_mo, 1),
                 mean_heading_error_deg=math.degrees(h_err / max(n_mo, 1)))
 
@@ -199,7 +203,11 @@ def main(argv=None):
             p90=float(np.percentile(lat, 90)) if lat.size else None,
             mean=float(lat.mean()) if lat.size else None))
         print(pc.cause_table(summ, f"random worlds, seed {a.seed}, {a.episodes} episodes"))
-        print(json.dumps({k: v for k, v in res["random"].items() if k != "causes"}, indent=1))
+        oc = list(res["random"]["outcomes"].values())
+        res["random"]["outcome_counts"] = {o: oc.count(o) for o in sorted(set(oc))}
+        print(json.dumps({k: v for k, v in res["random"].items() if k not in ("causes",
+                                                                              "outcomes")},
+                         indent=1))
     res["wall_s"] = round(time.time() - t0, 1)
     res["machine"] = machine_info()
     name = "perception_causes" + (f"_{a.tag}" if a.tag else "") + ".json"

@@ -242,3 +242,40 @@ def test_tracker_follows_a_constant_velocity_disc():
             assert abs(sp - true_s) <= 0.05 * true_s and abs(hd - true_h) <= math.radians(3)
         spreads[mode] = np.std([sp for sp, _ in est])
     assert spreads["kalman"] <= spreads["none"] + 1e-3
+
+
+def test_cause_attribution_hand_made():
+    """Each estimate goes to the first cause that applies; a clean pair's error is its
+    centres' bias, and lag is 0 for a constant velocity."""
+    from atcm_jax import perception_causes as pc
+    K = 4
+    world = dict(dyn_mask=np.array([True, True, True]), dyn_kind=np.array([0, 0, 1]),
+                 dyn_pos=np.array([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0]]),
+                 dyn_vel=np.array([[1.0, 0.0], [0.0, 1.0], [0.5, 0.0]]),
+                 dyn_t_on=np.zeros(3))
+    mask = np.array([[True, True, True, False], [True, True, True, True]])
+    rec = dict(t=np.array([0.0, 1.0]), active=np.array([True, True]),
+               pose=np.array([[-5.0, 0.0, 0.0]] * 2), mask=mask,
+               label=np.array([[1, 1, 1, -1], [2, 2, 2, 0]]),
+               # step 0: obstacle 0, obstacle 1, static; step 1: three clusters on obstacle 0,
+               # then obstacle 2's box (static-labelled: not an estimate)
+               truth=np.array([[1, 2, 0, -1], [1, 1, 1, 3]]),
+               assoc=np.array([[-1] * K, [0, 1, 2, 0]]),
+               n_points=np.full((2, K), 10),
+               center=np.array([[[0.0, 0.0], [5.0, 0.0], [0.0, 3.0], [0, 0]],
+                                [[1.1, 0.0], [1.0, 0.5], [1.0, -0.5], [0.5, 5.0]]]),
+               velocity=np.array([[[0, 0]] * K,
+                                  [[1.1, 0.0], [-4.0, 0.5], [1.0, -3.5], [0, 0]]], float))
+    rows = pc.attribute(rec, world, lag=1, T=1.0)
+    assert [r["cause"] for r in rows] == ["split / occlusion", "association: other obstacle",
+                                          "association: static"]
+    assert rows[0]["speed_err"] == pytest.approx(0.1) and rows[0]["bias"] == pytest.approx(0.1)
+    assert all(r["lag_err"] == pytest.approx(0.0) for r in rows)
+    # one cluster only: centre bias of a disc
+    rec1 = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in rec.items()}
+    rec1["mask"] = np.array([[True, False, False, False], [True, False, False, False]])
+    rows = pc.attribute(rec1, world, lag=1, T=1.0)
+    assert [r["cause"] for r in rows] == ["centre bias (disc)"]
+    s = pc.summarize_causes(rows)
+    assert s["n_estimates"] == 1 and s["causes"]["centre bias (disc)"]["share"] == 1.0
+    assert "centre bias (disc)" in pc.cause_table(s)

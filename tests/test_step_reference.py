@@ -73,3 +73,25 @@ def test_free_running_episodes_agree(jax_runs):
             assert traj.active[i]
             assert (rec["action"], rec["scenario"]) == (int(traj.action[i]), int(traj.scenario[i]))
             np.testing.assert_allclose(rec["new_pose"][:2], traj.new_pose[i][:2], atol=1e-4)
+
+
+def test_teacher_forced_steps_agree_with_the_issue17_options():
+    """The same with every perception option beyond the paper on (gated one-to-one
+    association, circle-fit centres, the static-partner rule, the Kalman tracker)."""
+    p = P.replace(association="gated_one_to_one", center_fit="circle",
+                  reject_static_partner=True, tracker="kalman")
+    n_steps = n_same = 0
+    for w in CASES[:2]:
+        _, traj = jax.device_get(rollout(w, p, jax.random.PRNGKey(0), num_steps=STEPS))
+        st = init_state_ref(w, p)
+        for i in range(int(np.sum(traj.active))):
+            st["pose"] = np.asarray(traj.pose[i], float)
+            st["t"] = float(traj.t[i])
+            st, rec = step_ref(w, st, p)
+            n_steps += 1
+            if rec["action"] == int(traj.action[i]) and rec["scenario"] == int(traj.scenario[i]):
+                n_same += 1
+                np.testing.assert_allclose(rec["new_pose"][:2], traj.new_pose[i][:2], atol=1e-4)
+                np.testing.assert_array_equal(rec["label"], traj.label[i])
+    assert n_steps >= 40
+    assert n_same == n_steps, f"{n_steps - n_same} of {n_steps} steps decided differently"
