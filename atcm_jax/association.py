@@ -48,13 +48,16 @@ def greedy_one_to_one(s):
     return assoc
 
 
-def associate_gated(sigma, delta, pmask, cmask, resolution, params, one_to_one: bool):
+def associate_gated(sigma, delta, pmask, cmask, resolution, params, one_to_one: bool,
+                    choice=None):
     """As `classification.associate` (``(sigma_max [K], assoc [K], delta [K])``) from the
     Eq. 10-11 pair matrices ``sigma, delta [K2, K]`` and the used slots ``pmask [K2]``
     (comparison, already and-ed with its validity) and ``cmask [K]``: over the feasible
-    comparison clusters only, and one-to-one if asked."""
+    comparison clusters only, and one-to-one if asked. `choice` ``[K2, K]`` (default `sigma`):
+    the score partners are chosen by (``Params.assoc_predict``: sigma against where a moving
+    comparison cluster has moved to); sigma and delta of the chosen pair are returned."""
     ok = pmask[:, None] & cmask[None, :] & feasible(delta, resolution, params)
-    s = jnp.where(ok, sigma, -jnp.inf)
+    s = jnp.where(ok, sigma if choice is None else choice, -jnp.inf)
     if one_to_one:
         assoc = greedy_one_to_one(s)
     else:

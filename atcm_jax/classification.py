@@ -228,8 +228,18 @@ def associate(current, previous, prev_valid, params):
                          current.resolution, params)                       # [K2, K]
     pmask = previous.mask & jnp.asarray(prev_valid, bool)
     if params.association != "argmax":                                      # issue 17
+        choice = sigma
+        p_vel, p_dyn = getattr(previous, "velocity", None), getattr(previous, "dynamic", None)
+        if params.assoc_predict and p_vel is not None and p_dyn is not None:
+            # a comparison cluster that was moving is looked for where it has moved to since
+            ahead = previous.center + jnp.where(p_dyn[:, None], p_vel, 0.0) * \
+                jnp.asarray(params.T, jnp.float32)
+            choice, _ = _pair(current.center[None, :, :], current.bbox[None, :, :],
+                              ahead[:, None, :], previous.bbox[:, None, :],
+                              current.resolution, params)
         return associate_gated(sigma, delta, pmask, current.mask, current.resolution, params,
-                               one_to_one=params.association == "gated_one_to_one")
+                               one_to_one=params.association == "gated_one_to_one",
+                               choice=choice)
     s = jnp.where(pmask[:, None], sigma, -jnp.inf)
     any_prev = jnp.any(pmask)
     top = jnp.max(s, axis=0)                                               # Eq. 12

@@ -115,6 +115,10 @@ class Params:
     fit_radius_max: float = _num(0.6, "a circle fit with a larger radius (a flat arc: a wall or "
                                  "a box face) is unusable (m)")
     fit_min_points: int = _num(5, "a circle fit needs at least this many points")
+    assoc_predict: bool = _static(
+        False, "gated association: a comparison cluster that was DYNAMIC is scored (Eq. 10) at "
+        "its centre moved on by its velocity times T (the raw pair's sigma and delta still "
+        "feed Fig. 4)")
     reject_static_partner: bool = _static(
         False, "a cluster whose comparison partner was labelled STATIC in its own scan is NEW, "
         "not DYNAMIC (a wall next to an obstacle that has just come into view is not its past)")
@@ -141,7 +145,8 @@ class Params:
         Eq. 12's arg-max association, Eq. 6 centres, Eqs. 13-15 over one interval T, no track
         check), then `changes`. theta0 keeps its default (SPEC §3 allows the additive term)."""
         base = dict(motion_gate=0.0, smooth_motion=False, association="argmax",
-                    center_fit="polar", tracker="none", reject_static_partner=False)
+                    center_fit="polar", tracker="none", reject_static_partner=False,
+                    assoc_predict=False)
         base.update(changes)
         return cls(**base)
 
@@ -298,7 +303,7 @@ def _validate(p: Params) -> None:
         err("center_fit", "must be 'polar' or 'circle'")
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
-    for name in ("clearing", "smooth_motion", "reject_static_partner"):
+    for name in ("clearing", "smooth_motion", "reject_static_partner", "assoc_predict"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 

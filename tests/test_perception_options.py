@@ -29,14 +29,15 @@ def _runs(p, seed, n_batches=2, steps=LAG + 1):
     return out
 
 
-@pytest.mark.parametrize("mode,reject", [("gated", False), ("gated_one_to_one", False),
-                                         ("gated_one_to_one", True)])
-def test_association_matches_reference(mode, reject):
+@pytest.mark.parametrize("mode,reject,predict", [
+    ("gated", False, False), ("gated_one_to_one", False, False),
+    ("gated_one_to_one", True, False), ("gated_one_to_one", True, True)])
+def test_association_matches_reference(mode, reject, predict):
     """Labels, partners and velocities of the gated (one-to-one) association, and with the
     static-partner rule, equal the reference's on random worlds with moving robots, at the
     default lag."""
     from atcm_jax.classification import STATIC
-    p = Params(association=mode, reject_static_partner=reject)
+    p = Params(association=mode, reject_static_partner=reject, assoc_predict=predict)
     rejected = 0
     checked = dyn = ties = 0
     # the scan at 2 LAG against the one at LAG, which was itself classified (its STATIC labels)
@@ -44,11 +45,14 @@ def test_association_matches_reference(mode, reject):
         cl, per = run[1], run[2]
         for i in range(B):
             at = lambda s: as_ref(take(take(cl, s), i))                     # noqa: E731
-            prev = dict(at(LAG), static=np.asarray(per.label[LAG, i]) == STATIC)
+            lab = np.asarray(per.label[LAG, i])
+            prev = dict(at(LAG), static=lab == STATIC, dynamic=lab == DYNAMIC,
+                        velocity=np.asarray(per.velocity[LAG, i]))
             mid = at(LAG + LAG // 2)
             ref = classify_ref(at(2 * LAG), prev, True, p, mid=mid)
             if reject:
-                bare = classify_ref(at(2 * LAG), at(LAG), True, p, mid=mid)
+                bare = classify_ref(at(2 * LAG), at(LAG), True,
+                                    p.replace(reject_static_partner=False), mid=mid)
                 rejected += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))
             pi = take(take(per, 2 * LAG), i)
             m = np.asarray(take(take(cl, 2 * LAG), i).mask)

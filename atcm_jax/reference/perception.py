@@ -268,6 +268,7 @@ def _gated_partners(cur, prev, r, params, one_to_one):
     whether a pair of it lies on the feasibility boundary."""
     K, K2 = len(cur["mask"]), len(prev["mask"])
     reach = _f(params.obstacle_v_max) * _f(params.T) + _f(params.assoc_slack)
+    predict = getattr(params, "assoc_predict", False) and "dynamic" in prev and "velocity" in prev
     pairs = {}
     gate_tie = np.zeros(K, bool)
     for k in range(K):
@@ -281,11 +282,17 @@ def _gated_partners(cur, prev, r, params, one_to_one):
             if abs(d * r - reach) <= TIE_TOL * max(reach, 1e-9):
                 gate_tie[k] = True
             if d * r <= reach:                                   # feasible within T
-                pairs[(k2, k)] = (s, d)
+                choice = s
+                if predict and prev["dynamic"][k2]:             # where it has moved to
+                    ahead = [prev["center"][k2][i] + _f(params.T) * float(prev["velocity"][k2][i])
+                             for i in (0, 1)]
+                    choice, _ = spatial_correlation_ref(cur["center"][k], cur["bbox"][k], ahead,
+                                                        prev["bbox"][k2], r, params)
+                pairs[(k2, k)] = (s, d, choice)
     out = {k: (-1, 0.0, 0.0, -math.inf) for k in range(K)}
     if one_to_one:
         # greedy by sigma, best first; ties: lowest comparison slot, then lowest current slot
-        order = sorted(pairs, key=lambda jk: (-pairs[jk][0], jk[0], jk[1]))
+        order = sorted(pairs, key=lambda jk: (-pairs[jk][2], jk[0], jk[1]))
         used_j, used_k = set(), set()
         for j, k in order:
             if j in used_j or k in used_k:
@@ -298,16 +305,17 @@ def _gated_partners(cur, prev, r, params, one_to_one):
             for k1 in range(K):
                 jj = out[k1][0]
                 if jj >= 0 and (jj == j or k1 == k) and (jj, k1) != (j, k) \
-                        and abs(pairs[(jj, k1)][0] - pairs[(j, k)][0]) < TIE_TOL:
+                        and abs(pairs[(jj, k1)][2] - pairs[(j, k)][2]) < TIE_TOL:
                     gate_tie[k1] = True
     else:
         for k in range(K):
-            cand = sorted(((pairs[(j, kk)][0], -j, j) for (j, kk) in pairs if kk == k),
+            cand = sorted(((pairs[(j, kk)][2], -j, j) for (j, kk) in pairs if kk == k),
                           reverse=True)
             if cand:
                 j = cand[0][2]
-                out[k] = (j, pairs[(j, k)][0], pairs[(j, k)][1],
-                          cand[1][0] if len(cand) > 1 else -math.inf)
+                out[k] = (j, pairs[(j, k)][0], pairs[(j, k)][1], -math.inf)
+                if len(cand) > 1 and abs(cand[0][0] - cand[1][0]) < TIE_TOL:
+                    gate_tie[k] = True
     return out, gate_tie
 
 
