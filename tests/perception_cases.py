@@ -17,6 +17,7 @@ from atcm_jax import Params, World, scan
 from atcm_jax.classification import classify_from_history, history_init, history_push
 from atcm_jax.clustering import cluster_scan
 from atcm_jax.perception_quality import perception_quality
+from atcm_jax.tracker import track_step, tracks_init
 
 B = 16          # worlds per batch, everywhere
 D = 4           # dynamic-obstacle slots of every test world
@@ -52,11 +53,18 @@ def random_world(rng, shape=GRID, n_dynamic_max=4):
 
 
 def _one(world, pose, t, hist, key, params):
+    # `hist`: the ring buffer, or (ring buffer, tracks) with Params.tracker on
+    tracks = None
+    if isinstance(hist, tuple):
+        hist, tracks = hist
     s = scan(world, pose, t, params, key)
     c = cluster_scan(s.ranges, pose, world.origin, world.resolution, params)
     per, _ = classify_from_history(c, hist, params)
+    if tracks is not None:
+        tracks, per, _ = track_step(tracks, c, per, params)
     q = perception_quality(c, per, s.hit, world, t)
-    return history_push(hist, c, per), (s, c, per, q)
+    hist = history_push(hist, c, per)
+    return (hist if tracks is None else (hist, tracks)), (s, c, per, q)
 
 
 @functools.lru_cache(maxsize=None)
@@ -71,8 +79,10 @@ def step_fn(params: Params):
 
 
 def empty_history(params, n=B):
-    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape),
-                                  history_init(params))
+    h = history_init(params)
+    if params.tracker != "none":
+        h = (h, tracks_init(params))
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), h)
 
 
 def to_numpy(tree):

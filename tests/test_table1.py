@@ -14,6 +14,7 @@ main cluster with a flank point of the comparison scan: speeds 10-45 % off (see 
 of issue 3 and benchmarks/classification_rate.py).
 """
 import numpy as np
+import pytest
 
 from atcm_jax import Params, World
 from atcm_jax.classification import DYNAMIC
@@ -52,11 +53,11 @@ def _worlds():
     return World.stack(worlds), np.array(poses, np.float32), np.array(vels, np.float32), truth
 
 
-def estimates():
+def estimates(p=P):
     """Per world, the frames where the obstacle's largest cluster is dynamic:
     [(step, speed m/s, heading deg)], and the truth."""
     worlds, poses, vels, truth = _worlds()
-    _, c, per, q = perceive_run(worlds, poses, vels, STEPS, P)
+    _, c, per, q = perceive_run(worlds, poses, vels, STEPS, p)
     out = []
     for b in range(B):
         rows = []
@@ -69,8 +70,10 @@ def estimates():
     return out, truth
 
 
-def test_table1_speeds_and_headings():
-    est, truth = estimates()
+@pytest.mark.parametrize("p", [P, Params.paper()], ids=["defaults", "paper"])
+def test_table1_speeds_and_headings(p):
+    """Both estimators: the defaults' and the paper's (`Params.paper()`)."""
+    est, truth = estimates(p)
     for rows, (speed, head) in zip(est, truth):
         assert len(rows) >= 3, (speed, head, rows)      # detected as dynamic
         for k, s, h in rows:

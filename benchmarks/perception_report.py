@@ -1,0 +1,49 @@
+"""Markdown tables of `perception_causes.py` results (for docs/perception.md).
+
+    PYTHONPATH=$PWD python benchmarks/perception_report.py TAG [TAG ...]
+
+TAG names ``benchmarks/results/perception_causes_TAG.json``.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from atcm_jax.perception_causes import cause_table  # noqa: E402
+
+RES = Path(__file__).resolve().parent / "results"
+
+
+def report(tag: str) -> str:
+    d = json.loads((RES / f"perception_causes_{tag}.json").read_text())
+    head = (f"### `{tag}`: Params{' .paper()' if d.get('paper') else '()'} + "
+            f"`{json.dumps(d['params_set'])}`")
+    out = [head, ""]
+    if "random" in d:
+        r = d["random"]
+        lat = r["latency_s"]
+        out.append(cause_table(r["causes"], f"random worlds, seed {d['seed']}, "
+                                            f"{d['episodes']} episodes x {d['steps']} steps"))
+        out += ["", f"label accuracy {r['label_accuracy']:.4f}; motion estimates "
+                f"{r['motion_count']}; mean speed error {r['mean_speed_error_mps']:.4f} m/s; "
+                f"mean heading error {r['mean_heading_error_deg']:.2f} deg; first-detection "
+                f"latency (s) median {lat['median']}, quartiles {lat['p25']:.2f} / "
+                f"{lat['p75']:.2f}, p90 {lat['p90']:.2f} (n = {lat['n']}); outcomes "
+                f"{r.get('outcome_counts', '-')}", ""]
+    out += ["| named case | obstacle | true speed (m/s) / heading (deg) | frames dynamic | "
+            "mean speed (m/s) | mean rel. speed err | mean heading err (deg) | "
+            "frames within 15 % / 10 deg |", "|---|---|---|---:|---:|---:|---:|---:|"]
+    f = lambda v, n: "-" if v is None else f"{v:.{n}f}"  # noqa: E731
+    for name, c in d["cases"].items():
+        for o in c["obstacles"]:
+            out.append(f"| {name} | {o['kind']} {o['obstacle']} | {o['true_speed']:.2f} / "
+                       f"{o['true_heading_deg']:.0f} | {o['frames_dynamic']} | "
+                       f"{f(o['mean_speed'], 3)} | {f(o['mean_rel_speed_err'], 3)} | "
+                       f"{f(o['mean_heading_err_deg'], 1)} | {f(o['frac_within'], 2)} |")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    print("\n\n".join(report(t) for t in sys.argv[1:]))
