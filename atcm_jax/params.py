@@ -100,13 +100,14 @@ class Params:
     inf_penalty: float = _num(1.0e3, "finite stand-in for an infinite arc cost (soft variant)")
 
     # ------------------------------------- issue 17: motion estimation beyond the paper ----
+    # measured in docs/perception.md; Params.paper() turns them all off
     association: str = _static(
         "argmax", "comparison partner of a cluster: 'argmax' (Eq. 12 over all comparison "
         "clusters), 'gated' (Eq. 12 over the feasible ones: centre within obstacle_v_max*T + "
         "assoc_slack), 'gated_one_to_one' (feasible, and each comparison cluster partners at "
         "most one cluster, assigned greedily by Eq. 10's sigma)")
     center_fit: str = _static(
-        "polar", "centre the motion (Eq. 13) is measured between: 'polar' (Eq. 6), 'circle' "
+        "circle", "centre the motion (Eq. 13) is measured between: 'polar' (Eq. 6), 'circle' "
         "(algebraic circle fit to the cluster's points, Eq. 6 where the fit is unusable)")
     obstacle_v_max: float = _num(1.0, "fastest obstacle speed the gated association allows "
                                  "(m/s)")
