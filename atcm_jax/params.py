@@ -107,7 +107,7 @@ class Params:
         "assoc_slack), 'gated_one_to_one' (feasible, and each comparison cluster partners at "
         "most one cluster, assigned greedily by Eq. 10's sigma)")
     center_fit: str = _static(
-        "circle", "centre the motion (Eq. 13) is measured between: 'polar' (Eq. 6), 'circle' "
+        "polar", "centre the motion (Eq. 13) is measured between: 'polar' (Eq. 6), 'circle' "
         "(algebraic circle fit to the cluster's points, Eq. 6 where the fit is unusable)")
     obstacle_v_max: float = _num(1.0, "fastest obstacle speed the gated association allows "
                                  "(m/s)")

@@ -88,3 +88,16 @@ def test_scenario_cli_writes_figure_animation_and_json(tmp_path):
         assert set(d) >= {"obstacle", "speed_mps", "heading_deg", "first_step"}
     traj = np.load(tmp_path / "mixed_trajectory.npz")
     assert traj["pose"].shape == (res["steps"], 3)
+
+
+def test_mixed_table1_with_the_issue17_estimator():
+    """Table 1 in the mixed experiment with issue 17's association and centre options on
+    (the episode itself may end otherwise: these options are not the defaults)."""
+    p = Params(association="gated_one_to_one", center_fit="circle", reject_static_partner=True,
+               assoc_predict=True)
+    s = run_episode(paper_world("mixed", p), p, jax.random.PRNGKey(0))[2]
+    det = {d["obstacle"]: d for d in s["detections"]}
+    assert set(det) == set(TABLE1)
+    for k, (speed, head) in TABLE1.items():
+        assert abs(det[k]["speed_mps"] - speed) <= 0.10 * speed, det[k]
+        assert abs((det[k]["heading_deg"] - head + 180.0) % 360.0 - 180.0) <= 5.0, det[k]

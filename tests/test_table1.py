@@ -70,9 +70,13 @@ def estimates(p=P):
     return out, truth
 
 
-@pytest.mark.parametrize("p", [P, Params.paper()], ids=["defaults", "paper"])
+OPTIONS = Params(association="gated_one_to_one", center_fit="circle", reject_static_partner=True,
+                 assoc_predict=True, tracker="kalman")     # issue 17's estimator, all on
+
+
+@pytest.mark.parametrize("p", [P, Params.paper(), OPTIONS], ids=["defaults", "paper", "options"])
 def test_table1_speeds_and_headings(p):
-    """Both estimators: the defaults' and the paper's (`Params.paper()`)."""
+    """Every estimator: the defaults', the paper's (`Params.paper()`) and issue 17's."""
     est, truth = estimates(p)
     for rows, (speed, head) in zip(est, truth):
         assert len(rows) >= 3, (speed, head, rows)      # detected as dynamic
