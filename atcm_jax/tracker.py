@@ -90,7 +90,6 @@ def track_step(tracks: Tracks, clusters, perception, params):
     tracks after the step, the perception with the tracked velocities of the DYNAMIC clusters
     that have a mature track, and each cluster's track slot (-1 none)."""
     M = tracks.alive.shape[0]
-    K = clusters.mask.shape[0]
     f32 = jnp.float32
     dt = jnp.asarray(params.dt, f32)
     q = jnp.asarray(params.track_q, f32)

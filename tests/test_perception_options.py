@@ -182,7 +182,8 @@ def test_tracker_matches_reference_over_a_run():
     vel = np.stack([0.2 * np.cos(pose0[:, 2]), 0.2 * np.sin(pose0[:, 2]),
                     np.zeros(B)], -1).astype(np.float32)
     steps = 3 * LAG
-    run = perceive_run(World.stack(wl), pose0, vel, steps, p)
+    # the inputs: each step's clusters and Eq. 13 perception (the helper's own tracker off)
+    run = perceive_run(World.stack(wl), pose0, vel, steps, p.replace(tracker="none"))
     cl, per = run[1], run[2]
     tj = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), tracks_init(p))
     tr = [tracks_init_ref(p) for _ in range(B)]
@@ -212,35 +213,25 @@ def test_tracker_matches_reference_over_a_run():
 
 def test_tracker_follows_a_constant_velocity_disc():
     """A disc crossing ahead of a robot that drives: once its track is mature the estimate is
-    within 5 % and 3 deg; without the tracker too (the disc is in full view), but the
-    tracked estimates scatter less."""
+    within 5 % and 3 deg (the perception helper runs the tracker after the classification, as
+    `step.perceive` does), and it scatters no more than the Eq. 13 estimates."""
     import math
-    from atcm_jax.reference import track_step_ref, tracks_init_ref  # noqa: F401
-    worlds = []
-    for _ in range(B):
-        worlds.append(World.from_grid(np.zeros((16, 48), bool), start=(4.0, 4.0, 0.0),
-                                      goal=(4.0, 4.0), max_dynamic=4, dynamic=[
-                                          dict(shape="disc", radius=0.3, position=(7.5, 2.0),
-                                               velocity=(0.1, 0.5))]))
+    worlds = World.stack([World.from_grid(
+        np.zeros((16, 48), bool), start=(4.0, 4.0, 0.0), goal=(4.0, 4.0), max_dynamic=4,
+        dynamic=[dict(shape="disc", radius=0.3, position=(7.5, 2.0), velocity=(0.1, 0.5))])
+        for _ in range(B)])
     pose0 = np.tile(np.array([[4.0, 4.0, 0.0]], np.float32), (B, 1))
     vel = np.tile(np.array([[0.2, 0.0, 0.0]], np.float32), (B, 1))
+    true_s, true_h = math.hypot(0.1, 0.5), math.atan2(0.5, 0.1)
     spreads = {}
     for mode in ("none", "kalman"):
         p = Params(tracker=mode, center_fit="circle", association="gated_one_to_one")
-        from atcm_jax.tracker import track_step, tracks_init
-        import jax
-        run = perceive_run(World.stack(worlds[:B]), pose0, vel, 3 * LAG, p)
-        cl, per, q = run[1], run[2], run[3]
+        _, _, per, q = perceive_run(worlds, pose0, vel, 3 * LAG, p)
         est = []
-        tj = tracks_init(p)
-        for s in range(3 * LAG):
-            c, pe = take(take(cl, s), 0), take(take(per, s), 0)
-            if mode == "kalman":
-                tj, pe, _ = jax.jit(lambda a, b, d: track_step(a, b, d, p))(tj, c, pe)
-            m = int(take(take(q, s), 0).main[0])
-            if m >= 0 and int(pe.label[m]) == DYNAMIC and s >= 2 * LAG:
-                est.append((float(pe.speed[m]), float(pe.heading[m])))
-        true_s, true_h = math.hypot(0.1, 0.5), math.atan2(0.5, 0.1)
+        for s in range(2 * LAG, 3 * LAG):
+            m = int(q.main[s, 0, 0])
+            if m >= 0 and int(per.label[s, 0, m]) == DYNAMIC:
+                est.append((float(per.speed[s, 0, m]), float(per.heading[s, 0, m])))
         assert len(est) >= LAG // 2, mode
         for sp, hd in est:
             assert abs(sp - true_s) <= 0.05 * true_s and abs(hd - true_h) <= math.radians(3)
