@@ -14,6 +14,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from .association import associate_gated
 from .clustering import Clusters, coincidence_observed, in_view, raster_size, uses_bit_raster
 
 __all__ = ["STATIC", "NEW", "DYNAMIC", "NONE", "Perception", "Snapshot", "History", "snapshot",
@@ -33,7 +34,8 @@ class Snapshot:
 
     pose ``[3]``, resolution ``[]``, mask ``[K]``, center ``[K, 2]``, bbox ``[K, 4]``,
     anchor ``[2]``, raster (as in `Clusters`), velocity ``[K, 2]`` (estimate at that step,
-    zero unless dynamic), dynamic bool ``[K]``.
+    zero unless dynamic), dynamic bool ``[K]``, fit_center ``[K, 2]`` (`Clusters.fit_center`),
+    static bool ``[K]`` (labelled STATIC at that step).
     """
 
     pose: chex.Array
@@ -45,6 +47,10 @@ class Snapshot:
     raster: chex.Array
     velocity: chex.Array
     dynamic: chex.Array
+    # the centre motion is measured between (`Clusters.fit_center`); the clusters
+    # labelled STATIC at that step (``Params.reject_static_partner``)
+    fit_center: chex.Array = None
+    static: chex.Array = None
 
 
 @chex.dataclass(frozen=True)
@@ -114,12 +120,15 @@ def snapshot(clusters: Clusters, perception: "Perception | None" = None) -> Snap
     if perception is None:
         vel = jnp.zeros(clusters.center.shape, jnp.float32)
         dyn = jnp.zeros(clusters.mask.shape, bool)
+        stat = jnp.zeros(clusters.mask.shape, bool)
     else:
         vel = perception.velocity
         dyn = perception.label == DYNAMIC
+        stat = perception.label == STATIC
     return Snapshot(pose=clusters.pose, resolution=clusters.resolution, mask=clusters.mask,
                     center=clusters.center, bbox=clusters.bbox, anchor=clusters.anchor,
-                    raster=clusters.raster, velocity=vel, dynamic=dyn)
+                    raster=clusters.raster, velocity=vel, dynamic=dyn,
+                    fit_center=_fit_center(clusters), static=stat)
 
 
 def _empty_snapshot(params) -> Snapshot:
@@ -130,7 +139,14 @@ def _empty_snapshot(params) -> Snapshot:
                     mask=jnp.zeros(K, bool), center=jnp.zeros((K, 2), jnp.float32),
                     bbox=jnp.zeros((K, 4), jnp.int32), anchor=jnp.zeros(2, jnp.int32),
                     raster=raster, velocity=jnp.zeros((K, 2), jnp.float32),
-                    dynamic=jnp.zeros(K, bool))
+                    dynamic=jnp.zeros(K, bool), fit_center=jnp.zeros((K, 2), jnp.float32),
+                    static=jnp.zeros(K, bool))
+
+
+def _fit_center(c):
+    """The centre motion is measured between: `fit_center`, Z_k where there is none."""
+    f = getattr(c, "fit_center", None)
+    return c.center if f is None else f
 
 
 def history_init(params) -> History:
@@ -200,7 +216,8 @@ def spatial_correlation(center, bbox, prev_center, prev_bbox, resolution, params
 
 
 def associate(current, previous, prev_valid, params):
-    """Eq. 12: ``(sigma_max [K], assoc [K] int32 (-1: none), delta [K])`` over the used
+    """Eq. 12 (with ``Params.association`` other than 'argmax': `association.associate_gated`
+    instead): ``(sigma_max [K], assoc [K] int32 (-1: none), delta [K])`` over the used
     comparison clusters; sigma_max = 0 and delta = +inf where there is none.
 
     The pair matrix is laid out ``[K2, K]`` and reduced over its leading axis: XLA:CPU
@@ -210,6 +227,19 @@ def associate(current, previous, prev_valid, params):
                          previous.center[:, None, :], previous.bbox[:, None, :],
                          current.resolution, params)                       # [K2, K]
     pmask = previous.mask & jnp.asarray(prev_valid, bool)
+    if params.association != "argmax":
+        choice = sigma
+        p_vel, p_dyn = getattr(previous, "velocity", None), getattr(previous, "dynamic", None)
+        if params.assoc_predict and p_vel is not None and p_dyn is not None:
+            # a comparison cluster that was moving is looked for where it has moved to since
+            ahead = previous.center + jnp.where(p_dyn[:, None], p_vel, 0.0) * \
+                jnp.asarray(params.T, jnp.float32)
+            choice, _ = _pair(current.center[None, :, :], current.bbox[None, :, :],
+                              ahead[:, None, :], previous.bbox[:, None, :],
+                              current.resolution, params)
+        return associate_gated(sigma, delta, pmask, current.mask, current.resolution, params,
+                               one_to_one=params.association == "gated_one_to_one",
+                               choice=choice)
     s = jnp.where(pmask[:, None], sigma, -jnp.inf)
     any_prev = jnp.any(pmask)
     top = jnp.max(s, axis=0)                                               # Eq. 12
@@ -302,10 +332,16 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     if middle is not None:
         ok = track_supported(current.center, partner, middle, middle_valid, params)
         label = jnp.where((label == DYNAMIC) & ~ok, NEW, label)
+    p_static = getattr(previous, "static", None)
+    if params.reject_static_partner and p_static is not None:
+        # the partner was static structure in its own scan: not this obstacle's past
+        label = jnp.where((label == DYNAMIC) & p_static[a], NEW, label)
     dyn = label == DYNAMIC
 
     T = jnp.asarray(params.T, jnp.float32)
     disp = current.center - partner                                         # Eq. 13 (vector)
+    if params.center_fit != "polar":
+        disp = _fit_center(current) - _fit_center(previous)[a]
     v_raw = jnp.where(dyn[:, None], disp / T, 0.0)                          # Eq. 14
     if params.smooth_motion:
         # along the track: average with the comparison cluster's own estimate when it was

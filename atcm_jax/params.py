@@ -152,14 +152,53 @@ class Params:
     tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
     inf_penalty: float = _num(1.0e3, "finite stand-in for an infinite arc cost (soft variant)")
 
+    # ------------------------------------------------ motion estimation beyond the paper ----
+    # measured in docs/perception.md; Params.paper() turns them all off
+    association: str = _static(
+        "argmax", "comparison partner of a cluster: 'argmax' (Eq. 12 over all comparison "
+        "clusters), 'gated' (Eq. 12 over the feasible ones: centre within obstacle_v_max*T + "
+        "assoc_slack), 'gated_one_to_one' (feasible, and each comparison cluster partners at "
+        "most one cluster, assigned greedily by Eq. 10's sigma)")
+    center_fit: str = _static(
+        "polar", "centre the motion (Eq. 13) is measured between: 'polar' (Eq. 6), 'circle' "
+        "(algebraic circle fit to the cluster's points, Eq. 6 where the fit is unusable)")
+    obstacle_v_max: float = _num(1.0, "fastest obstacle speed the gated association allows "
+                                 "(m/s)")
+    assoc_slack: float = _num(0.3, "extra partner distance the gate allows for centre shifts "
+                              "as the view changes (m)")
+    fit_radius_max: float = _num(0.6, "a circle fit with a larger radius (a flat arc: a wall or "
+                                 "a box face) is unusable (m)")
+    fit_min_points: int = _num(5, "a circle fit needs at least this many points")
+    assoc_predict: bool = _static(
+        False, "gated association: a comparison cluster that was DYNAMIC is scored (Eq. 10) at "
+        "its centre moved on by its velocity times T (the raw pair's sigma and delta still "
+        "feed Fig. 4)")
+    reject_static_partner: bool = _static(
+        False, "a cluster whose comparison partner was labelled STATIC in its own scan is NEW, "
+        "not DYNAMIC (a wall next to an obstacle that has just come into view is not its past)")
+    tracker: str = _static("none", "velocity of dynamic clusters: 'none' (Eqs. 13-15) or "
+                           "'kalman' (a constant-velocity Kalman filter per track, atcm_jax."
+                           "tracker; Eq. 13 until a track has track_min_updates updates)")
+    max_tracks: int = _static(8, "track slots of the Kalman tracker")
+    track_gate: float = _num(0.5, "a cluster farther than this from a track's predicted "
+                             "position is not its measurement (m)")
+    track_q: float = _num(0.5, "white-acceleration noise of the constant-velocity model "
+                          "(m/s^2 per sqrt(Hz))")
+    track_r: float = _num(0.1, "measurement noise of a cluster centre (m)")
+    track_v0_std: float = _num(0.5, "velocity uncertainty of a new track (m/s)")
+    track_max_misses: int = _num(5, "a track not updated for more steps than this dies")
+    track_min_updates: int = _num(3, "updates before a track's velocity replaces Eq. 13's")
+
     def __post_init__(self):
         _validate(self)
 
     @classmethod
     def paper(cls, **changes: Any) -> "Params":
-        """The preset with only the paper's own rules: every rule added beyond it (the livelock
-        rules: `PAPER_RULES`) off, everything else as `Params()`; `changes` as
-        `replace`."""
+        """The preset with only the paper's own rules: every rule added beyond it off
+        (`PAPER_RULES`: the livelock rules, and the paper's estimator: Eq. 12's arg-max
+        association, Eq. 6 centres, Eqs. 13-15 over one interval T, no track check, no
+        tracker), everything else as `Params()` (theta0 keeps its default: SPEC §3 allows the
+        additive term); `changes` as `replace`."""
         return cls(**PAPER_RULES).replace(**changes)
 
     # -- conveniences -----------------------------------------------------------------------
@@ -314,7 +353,10 @@ _init.__doc__ = _dataclass_init.__doc__
 Params.__init__ = _init
 
 #: the fields that `Params.paper()` sets: the paper's rule for every option added beyond it
-PAPER_RULES = dict(safety_feedback=False, turn_commit_deg=0.0, progress_s=0.0)
+PAPER_RULES = dict(safety_feedback=False, turn_commit_deg=0.0, progress_s=0.0,
+                   motion_gate=0.0, smooth_motion=False, association="argmax",
+                   center_fit="polar", tracker="none", reject_static_partner=False,
+                   assoc_predict=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
@@ -392,7 +434,7 @@ def _validate(p: Params) -> None:
 
     for name, lo in (("n_beams", 2), ("max_clusters", 1), ("max_dynamic", 1),
                      ("n_arcs_half", 1), ("arc_samples", 2), ("boundary_samples", 4),
-                     ("history_len", 1)):
+                     ("history_len", 1), ("max_tracks", 1)):
         v = getattr(p, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
             err(name, "must be an integer")
@@ -422,7 +464,14 @@ def _validate(p: Params) -> None:
         err("grid_shape", "must be a pair of integers >= 2")
     if p.arc_axis not in ("heading", "obstacle"):
         err("arc_axis", "must be 'heading' or 'obstacle'")
-    for name in ("clearing", "smooth_motion", "safety_feedback"):
+    if p.association not in ("argmax", "gated", "gated_one_to_one"):
+        err("association", "must be 'argmax', 'gated' or 'gated_one_to_one'")
+    if p.center_fit not in ("polar", "circle"):
+        err("center_fit", "must be 'polar' or 'circle'")
+    if p.tracker not in ("none", "kalman"):
+        err("tracker", "must be 'none' or 'kalman'")
+    for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
+                 "assoc_predict"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 
@@ -449,10 +498,11 @@ def _validate(p: Params) -> None:
     nonneg = lambda v: v >= 0 and math.isfinite(v)  # noqa: E731
     finite = math.isfinite
     for n in ("beam_step_deg", "lam", "T", "robot_radius", "v_max", "omega_max",
-              "dt", "goal_tol", "horizon", "kappa_max_factor", "tau"):
+              "dt", "goal_tol", "horizon", "kappa_max_factor", "tau", "obstacle_v_max",
+              "fit_radius_max", "track_gate", "track_r", "track_v0_std"):
         check(n, pos, "must be positive and finite")
     for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",
-              "motion_gate", "eps1", "eps2", "eps3", "eps4"):
+              "motion_gate", "eps1", "eps2", "eps3", "eps4", "assoc_slack", "track_q"):
         check(n, nonneg, "must be >= 0 and finite")
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
@@ -469,6 +519,11 @@ def _validate(p: Params) -> None:
     check("head_on_deg", lambda v: 0 <= v < 90, "must be in [0, 90)")
     check("inf_penalty", pos, "must be positive and finite")
     check("min_points", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
+    check("fit_min_points", lambda v: v >= 3 and float(v).is_integer(),
+          "must be an integer >= 3")
+    for n in ("track_max_misses", "track_min_updates"):
+        check(n, lambda v: v >= 0 and float(v).is_integer() and v <= _I32_MAX,
+              "must be an integer >= 0")
     check("max_steps", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
     for n in ("min_points", "max_steps"):
         check(n, lambda v: v <= _I32_MAX, f"must be <= {_I32_MAX} (int32)")

@@ -32,6 +32,7 @@ from .scan import bind_params, scan
 from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, contact_and_end  # noqa: F401
 from .window import (near_occupied, near_occupied_xy, neighbourhood_codes, update_perceived,
                      update_window)
+from .tracker import track_step, tracks_init
 
 __all__ = ["State", "StepRecord", "Perceived", "init_state", "perceive", "step", "command",
            "move", "safety_stop", "blocked_sign", "livelock_rules", "turn_update",
@@ -85,6 +86,7 @@ class State:
       progress_step:     int32 ``[]``, step of the last progress or recovery start.
       recover_left:      int32 ``[]``, recovery steps left.
       recover_heading:   float32 ``[]``, the recovery's heading (rad).
+      tracks:            `tracker.Tracks` with ``Params.tracker = 'kalman'``, else None.
     """
 
     t: chex.Array
@@ -124,6 +126,8 @@ class State:
     progress_step: chex.Array
     recover_left: chex.Array
     recover_heading: chex.Array
+    # the Kalman tracker's tracks (None without one)
+    tracks: Any = None
 
 
 @chex.dataclass(frozen=True)
@@ -155,6 +159,9 @@ class StepRecord:
       done:          bool ``[]``, the episode has ended after this step.
       outcome:       int32 ``[]``, the outcome after this step.
       active:        bool ``[]``, the step ran (the episode was not over before it).
+      assoc:         int32 ``[K]``, slot of each cluster's Eq. 12 partner in the comparison
+                     scan (the record ``round(T / dt)`` steps earlier), -1 none.
+      n_points:      int32 ``[K]``, points per cluster.
     """
 
     t: chex.Array
@@ -182,6 +189,9 @@ class StepRecord:
     done: chex.Array
     outcome: chex.Array
     active: chex.Array
+    # what the per-cause perception analysis reads (benchmarks/perception_causes.py)
+    assoc: chex.Array
+    n_points: chex.Array
 
 
 def check_params_at(params, resolution: float) -> None:
@@ -244,14 +254,16 @@ def init_state(world, params, key) -> State:
         turn_dir=jnp.zeros((), f32), turn_acc=jnp.zeros((), f32), turn_xy=pose[:2],
         best_goal=jnp.sqrt(jnp.sum((pose[:2] - jnp.asarray(world.goal, f32)) ** 2)),
         progress_step=jnp.zeros((), i32), recover_left=jnp.zeros((), i32),
-        recover_heading=jnp.zeros((), f32))
+        recover_heading=jnp.zeros((), f32,
+        tracks=tracks_init(params) if params.tracker != "none" else None)
 
 
 class Perceived(NamedTuple):
     """What `perceive` returns (one robot): the scan, its `Clusters` and `Perception`, the
     pushed ring buffer, the window map and its neighbourhood codes, the window centre,
     sub-target and whether a new window was built, the vector and distance to the sub-target,
-    whether that is the global goal, and the `Prediction`."""
+    whether that is the global goal, and the `Prediction`; `tracks`: the tracker's
+    tracks after the step (None without a tracker)."""
     scan: Any
     clusters: Any
     perception: Any
@@ -265,10 +277,11 @@ class Perceived(NamedTuple):
     dist_target: Any
     at_goal: Any
     pred: Any
+    tracks: Any = None
 
 
 def perceive(world, pose, t, key, history, perceived, window_center, sub_target, first, params,
-             active=True) -> Perceived:
+             active=True, tracks=None) -> Perceived:
     """Sense (SPEC §2), perceive (§3-§5), update the window map (§1) and the rolling window
     (§8), and predict collisions (§6): everything of a step before the Morphin arcs and the
     move (shared by `step` and the tuner's relaxed step). `first`: the episode's first step
@@ -278,6 +291,8 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
     # clusters are described on the reference grid (SPEC §0: the paper's cells, any map)
     clusters = cluster_scan(s.ranges, pose, origin, params.ref_cell, params)
     perc, _ = cls.classify_from_history(clusters, history, params)
+    if tracks is not None:                 # tracked velocities (Params.tracker)
+        tracks, perc, _ = track_step(tracks, clusters, perc, params)
     history = cls.history_push(history, clusters, perc, active=active)
     K = params.max_clusters
     bc = clusters.beam_cluster
@@ -305,7 +320,7 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
     return Perceived(scan=s, clusters=clusters, perception=perc, history=history,
                      perceived=perceived, codes=codes, window_center=center, sub_target=target,
                      new_window=new_window, to_target=to_target, dist_target=dist_target,
-                     at_goal=at_goal, pred=pred)
+                     at_goal=at_goal, pred=pred, tracks=tracks)
 
 
 def blocked_sign(turn_sign, last_action, last_omega, turn_dir=None):
@@ -473,7 +488,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
 
     active = ~state.done
     pc = perceive(world, pose, t, k_scan, state.history, state.perceived, state.window_center,
-                  state.sub_target, state.step == 0, params, active=active)
+                  state.sub_target, state.step == 0, params, active=active,
+                  tracks=state.tracks)
     s, clusters, perc, history, perceived, codes = (pc.scan, pc.clusters, pc.perception,
                                                     pc.history, pc.perceived, pc.codes)
     center, target, new_window, pred = pc.window_center, pc.sub_target, pc.new_window, pc.pred
@@ -551,7 +567,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         motion_count=state.motion_count + jnp.sum(q.motion_mask.astype(i32)),
         last_action=action, last_scenario=pred.step_scenario.astype(i32),
         turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=turn_xy, best_goal=best_goal,
-        progress_step=progress_step, recover_left=rec_left, recover_heading=rec_heading)
+        progress_step=progress_step, recover_left=rec_left, recover_heading=rec_heading,
+        tracks=pc.tracks)
     # a finished episode stays exactly as it ended (the ring buffer, the largest part of the
     # state, was already left alone by history_push: a select over all of it is not free)
     frozen = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b),
@@ -565,7 +582,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         center=clusters.center, velocity=perc.velocity, truth=q.truth, det=det_now,
         det_speed=perc.speed[main], det_heading=perc.heading[main],
         arc=jnp.where(action == MORPHIN, arcs.best, -1).astype(i32),
-        done=new.done, outcome=new.outcome, active=active)
+        done=new.done, outcome=new.outcome, active=active,
+        assoc=perc.assoc, n_points=clusters.n_points)
     return new, rec
 
 

@@ -14,6 +14,7 @@ main cluster with a flank point of the comparison scan: speeds 10-45 % off (see 
 of issue 3 and benchmarks/classification_rate.py).
 """
 import numpy as np
+import pytest
 
 from atcm_jax import Params, World
 from atcm_jax.classification import DYNAMIC
@@ -52,11 +53,11 @@ def _worlds():
     return World.stack(worlds), np.array(poses, np.float32), np.array(vels, np.float32), truth
 
 
-def estimates():
+def estimates(p=P):
     """Per world, the frames where the obstacle's largest cluster is dynamic:
     [(step, speed m/s, heading deg)], and the truth."""
     worlds, poses, vels, truth = _worlds()
-    _, c, per, q = perceive_run(worlds, poses, vels, STEPS, P)
+    _, c, per, q = perceive_run(worlds, poses, vels, STEPS, p)
     out = []
     for b in range(B):
         rows = []
@@ -69,8 +70,14 @@ def estimates():
     return out, truth
 
 
-def test_table1_speeds_and_headings():
-    est, truth = estimates()
+OPTIONS = Params(association="gated_one_to_one", center_fit="circle", reject_static_partner=True,
+                 assoc_predict=True, tracker="kalman")     # issue 17's estimator, all on
+
+
+@pytest.mark.parametrize("p", [P, Params.paper(), OPTIONS], ids=["defaults", "paper", "options"])
+def test_table1_speeds_and_headings(p):
+    """Every estimator: the defaults', the paper's (`Params.paper()`) and issue 17's."""
+    est, truth = estimates(p)
     for rows, (speed, head) in zip(est, truth):
         assert len(rows) >= 3, (speed, head, rows)      # detected as dynamic
         for k, s, h in rows:

@@ -1,0 +1,276 @@
+"""Issue 17's perception options against the NumPy reference and on hand-made cases: the gated
+and one-to-one association (`atcm_jax.association`), the circle-fit centre
+(`atcm_jax.circlefit`), and `Params.paper()`."""
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from atcm_jax import Params, World
+from atcm_jax.association import greedy_one_to_one
+from atcm_jax.circlefit import circle_centers
+from atcm_jax.classification import DYNAMIC
+from atcm_jax.reference import classify_ref, cluster_scan_ref
+
+from perception_cases import B, as_ref, perceive_run, random_world, take
+
+LAG = 10
+
+
+def _runs(p, seed, n_batches=2, steps=LAG + 1):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n_batches):
+        wl = [random_world(rng) for _ in range(B)]
+        pose0 = np.stack([np.asarray(w.start) for w in wl]).astype(np.float32)
+        sp = rng.uniform(0.0, 0.5, B)
+        vel = np.stack([sp * np.cos(pose0[:, 2]), sp * np.sin(pose0[:, 2]),
+                        rng.uniform(-0.2, 0.2, B)], -1).astype(np.float32)
+        out.append((wl, perceive_run(World.stack(wl), pose0, vel, steps, p)))
+    return out
+
+
+@pytest.mark.parametrize("mode,reject,predict", [
+    ("gated", False, False), ("gated_one_to_one", False, False),
+    ("gated_one_to_one", True, False), ("gated_one_to_one", True, True)])
+def test_association_matches_reference(mode, reject, predict):
+    """Labels, partners and velocities of the gated (one-to-one) association, and with the
+    static-partner rule, equal the reference's on random worlds with moving robots, at the
+    default lag."""
+    from atcm_jax.classification import STATIC
+    p = Params(association=mode, reject_static_partner=reject, assoc_predict=predict)
+    rejected = 0
+    checked = dyn = ties = 0
+    # the scan at 2 LAG against the one at LAG, which was itself classified (its STATIC labels)
+    for _, run in _runs(p, 3, n_batches=3, steps=2 * LAG + 1):
+        cl, per = run[1], run[2]
+        for i in range(B):
+            at = lambda s: as_ref(take(take(cl, s), i))                     # noqa: E731
+            lab = np.asarray(per.label[LAG, i])
+            prev = dict(at(LAG), static=lab == STATIC, dynamic=lab == DYNAMIC,
+                        velocity=np.asarray(per.velocity[LAG, i]))
+            mid = at(LAG + LAG // 2)
+            ref = classify_ref(at(2 * LAG), prev, True, p, mid=mid)
+            if reject:
+                bare = classify_ref(at(2 * LAG), at(LAG), True,
+                                    p.replace(reject_static_partner=False), mid=mid)
+                rejected += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))
+            pi = take(take(per, 2 * LAG), i)
+            m = np.asarray(take(take(cl, 2 * LAG), i).mask)
+            ok = ~ref["tie"] & m
+            ties += int(np.sum(ref["tie"] & m))
+            np.testing.assert_array_equal(pi.label[ok], ref["label"][ok])
+            np.testing.assert_array_equal(pi.assoc[ok], ref["assoc"][ok])
+            np.testing.assert_allclose(pi.velocity[ok], ref["velocity"][ok], atol=1e-4)
+            np.testing.assert_allclose(pi.sigma_max[ok], ref["sigma_max"][ok], atol=1e-5)
+            checked += int(ok.sum())
+            dyn += int(np.sum(ok & (ref["label"] == DYNAMIC)))
+            if mode == "gated_one_to_one":
+                a = pi.assoc[m & (pi.assoc >= 0)]
+                assert len(a) == len(set(a.tolist()))            # one-to-one
+    assert checked > 180 and dyn > 3 and ties <= 0.02 * checked, (checked, dyn, ties)
+    assert rejected > 0 or not reject
+
+
+def test_gate_rejects_infeasible_partners():
+    """No association of the gated modes is farther than obstacle_v_max * T + assoc_slack,
+    and the default Eq. 12 does pair clusters farther apart than that on these worlds."""
+    far = 0
+    for mode in ("argmax", "gated"):
+        p = Params(association=mode, obstacle_v_max=0.5, assoc_slack=0.1)
+        reach = p.obstacle_v_max * p.T + p.assoc_slack
+        for _, run in _runs(p, 4, n_batches=1):
+            cl, per = run[1], run[2]
+            c_now, c_then, a = cl.center[LAG], cl.center[0], per.assoc[LAG]
+            m = cl.mask[LAG] & (a >= 0)
+            d = np.linalg.norm(c_now - np.take_along_axis(c_then, np.clip(a, 0, None)[..., None],
+                                                          axis=1), axis=-1)
+            n_far = int(np.sum(m & (d > reach + 1e-4)))
+            if mode == "gated":
+                assert n_far == 0
+            else:
+                far = n_far
+    assert far > 0
+
+
+def test_greedy_one_to_one_hand_made():
+    s = np.array([[0.9, 0.8, -np.inf],
+                  [0.85, 0.1, 0.2],
+                  [-np.inf, -np.inf, -np.inf]], np.float32)        # [K2 = 3, K = 3]
+    got = np.asarray(greedy_one_to_one(jnp.asarray(s)))
+    # (0, 0) first; row 0 and column 0 gone: (1, 2) = 0.2 beats (1, 1) = 0.1; column 1 left
+    np.testing.assert_array_equal(got, [0, -1, 1])
+    tie = np.full((2, 2), 0.5, np.float32)                       # ties: row-major order
+    np.testing.assert_array_equal(np.asarray(greedy_one_to_one(jnp.asarray(tie))), [0, 1])
+
+
+def _arc(cx, cy, rad, a0, a1, n):
+    a = np.linspace(a0, a1, n)
+    return np.stack([cx + rad * np.cos(a), cy + rad * np.sin(a)], -1).astype(np.float32)
+
+
+def test_circle_fit_hand_made():
+    """An arc of a disc fits its centre; a flat run and too few points keep Eq. 6's."""
+    p = Params(center_fit="circle")
+    pose = jnp.asarray([0.0, 0.0, 0.0])
+    arc = _arc(3.0, 0.5, 0.3, np.pi - 1.0, np.pi + 1.0, 20)      # the side facing the robot
+    line = np.stack([np.full(20, 2.0), np.linspace(-0.5, 0.5, 20)], -1).astype(np.float32)
+    few = arc[:3]
+    pts = np.concatenate([arc, line, few])
+    bc = np.concatenate([np.zeros(20), np.ones(20), np.full(3, 2)]).astype(np.int32)
+    K = 4
+    center = np.zeros((K, 2), np.float32)
+    center[:3] = [arc.mean(0), line.mean(0), few.mean(0)]
+    mask = np.array([True, True, True, False])
+    fit, used = circle_centers(jnp.asarray(pts), jnp.asarray(bc), jnp.asarray(center),
+                               jnp.asarray(mask), pose, p)
+    fit, used = np.asarray(fit), np.asarray(used)
+    np.testing.assert_array_equal(used, [True, False, False, False])
+    np.testing.assert_allclose(fit[0], [3.0, 0.5], atol=1e-3)
+    np.testing.assert_allclose(fit[1:3], center[1:3])
+    # the polar mean lies on the robot's side, off the centre by a large part of the radius
+    assert np.linalg.norm(center[0] - [3.0, 0.5]) > 0.1
+
+
+def test_circle_fit_matches_reference():
+    """The JAX fit equals the reference's on random worlds' scans (where the reference sees
+    no decision near its boundaries)."""
+    p = Params(center_fit="circle")
+    used_any = 0
+    for wl, run in _runs(p, 5, n_batches=1):
+        s, cl = run[0], run[1]
+        for i in range(B):
+            for step in (0, LAG):
+                c = take(take(cl, step), i)
+                ref = cluster_scan_ref(np.asarray(take(take(s, step), i).ranges),
+                                       np.asarray(c.pose), np.asarray(wl[i].origin),
+                                       float(wl[i].resolution), p)
+                same = (np.asarray(c.beam_cluster) == ref["beam_cluster"]).all()
+                if not same:
+                    continue                                     # a clustering tie
+                ok = ref["mask"] & ~ref["fit_tie"]
+                np.testing.assert_allclose(np.asarray(c.fit_center)[ok], ref["fit_center"][ok],
+                                           atol=2e-3)
+                used_any += int(np.sum(ok & np.any(np.abs(ref["fit_center"] - ref["center"])
+                                                   > 1e-6, -1)))
+    assert used_any > 10
+
+
+def test_paper_params():
+    p = Params.paper()
+    assert p.association == "argmax" and p.center_fit == "polar" and p.motion_gate == 0
+    assert Params.paper(T=1.0).T == 1.0
+    with pytest.raises(ValueError, match="association"):
+        Params(association="nearest")
+    with pytest.raises(ValueError, match="center_fit"):
+        Params(center_fit="box")
+    with pytest.raises(ValueError, match="fit_min_points"):
+        Params(fit_min_points=2)
+
+
+# ------------------------------------------------------------------ Kalman tracker --------
+def test_tracker_matches_reference_over_a_run():
+    """The JAX tracker, fed each step's clusters and labels of random worlds with moving
+    robots, keeps the same tracks and gives the same velocities as the reference."""
+    import jax
+    from atcm_jax.reference import track_step_ref, tracks_init_ref
+    from atcm_jax.tracker import track_step, tracks_init
+    p = Params(tracker="kalman", center_fit="circle", association="gated_one_to_one")
+    f = jax.jit(jax.vmap(lambda tr, c, per: track_step(tr, c, per, p)))
+    rng = np.random.default_rng(11)
+    wl = [random_world(rng) for _ in range(B)]
+    pose0 = np.stack([np.asarray(w.start) for w in wl]).astype(np.float32)
+    vel = np.stack([0.2 * np.cos(pose0[:, 2]), 0.2 * np.sin(pose0[:, 2]),
+                    np.zeros(B)], -1).astype(np.float32)
+    steps = 3 * LAG
+    # the inputs: each step's clusters and Eq. 13 perception (the helper's own tracker off)
+    run = perceive_run(World.stack(wl), pose0, vel, steps, p.replace(tracker="none"))
+    cl, per = run[1], run[2]
+    tj = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), tracks_init(p))
+    tr = [tracks_init_ref(p) for _ in range(B)]
+    live = np.ones(B, bool)
+    compared = mature = 0
+    for s in range(steps):
+        c, pe = take(cl, s), take(per, s)
+        tj, pj, _ = f(tj, c, pe)
+        tjn = jax.tree_util.tree_map(np.asarray, tj)
+        for i in range(B):
+            if not live[i]:
+                continue
+            ci, pi = as_ref(take(c, i)), {k: np.asarray(v) for k, v in take(pe, i).items()}
+            tr[i], v, _, _, _, tie = track_step_ref(tr[i], ci, pi, p)
+            if tie:
+                live[i] = False                       # a rounding-level decision: stop here
+                continue
+            np.testing.assert_array_equal(tjn.alive[i], [t["alive"] for t in tr[i]])
+            for m, t in enumerate(tr[i]):
+                if t["alive"]:
+                    np.testing.assert_allclose(tjn.x[i, m], t["x"], atol=2e-4)
+                    mature += int(t["updates"] >= p.track_min_updates)
+            np.testing.assert_allclose(np.asarray(pj.velocity[i]), v, atol=2e-4)
+            compared += 1
+    assert compared > 0.8 * B * steps and mature > 20, (compared, mature)
+
+
+def test_tracker_follows_a_constant_velocity_disc():
+    """A disc crossing ahead of a robot that drives: once its track is mature the estimate is
+    within 5 % and 3 deg (the perception helper runs the tracker after the classification, as
+    `step.perceive` does), and it scatters no more than the Eq. 13 estimates."""
+    import math
+    worlds = World.stack([World.from_grid(
+        np.zeros((16, 48), bool), start=(4.0, 4.0, 0.0), goal=(4.0, 4.0), max_dynamic=4,
+        dynamic=[dict(shape="disc", radius=0.3, position=(7.5, 2.0), velocity=(0.1, 0.5))])
+        for _ in range(B)])
+    pose0 = np.tile(np.array([[4.0, 4.0, 0.0]], np.float32), (B, 1))
+    vel = np.tile(np.array([[0.2, 0.0, 0.0]], np.float32), (B, 1))
+    true_s, true_h = math.hypot(0.1, 0.5), math.atan2(0.5, 0.1)
+    spreads = {}
+    for mode in ("none", "kalman"):
+        p = Params(tracker=mode, center_fit="circle", association="gated_one_to_one")
+        _, _, per, q = perceive_run(worlds, pose0, vel, 3 * LAG, p)
+        est = []
+        for s in range(2 * LAG, 3 * LAG):
+            m = int(q.main[s, 0, 0])
+            if m >= 0 and int(per.label[s, 0, m]) == DYNAMIC:
+                est.append((float(per.speed[s, 0, m]), float(per.heading[s, 0, m])))
+        assert len(est) >= LAG // 2, mode
+        for sp, hd in est:
+            assert abs(sp - true_s) <= 0.05 * true_s and abs(hd - true_h) <= math.radians(3)
+        spreads[mode] = np.std([sp for sp, _ in est])
+    assert spreads["kalman"] <= spreads["none"] + 1e-3
+
+
+def test_cause_attribution_hand_made():
+    """Each estimate goes to the first cause that applies; a clean pair's error is its
+    centres' bias, and lag is 0 for a constant velocity."""
+    from atcm_jax import perception_causes as pc
+    K = 4
+    world = dict(dyn_mask=np.array([True, True, True]), dyn_kind=np.array([0, 0, 1]),
+                 dyn_pos=np.array([[0.0, 0.0], [5.0, 0.0], [0.0, 5.0]]),
+                 dyn_vel=np.array([[1.0, 0.0], [0.0, 1.0], [0.5, 0.0]]),
+                 dyn_t_on=np.zeros(3))
+    mask = np.array([[True, True, True, False], [True, True, True, True]])
+    rec = dict(t=np.array([0.0, 1.0]), active=np.array([True, True]),
+               pose=np.array([[-5.0, 0.0, 0.0]] * 2), mask=mask,
+               label=np.array([[1, 1, 1, -1], [2, 2, 2, 0]]),
+               # step 0: obstacle 0, obstacle 1, static; step 1: three clusters on obstacle 0,
+               # then obstacle 2's box (static-labelled: not an estimate)
+               truth=np.array([[1, 2, 0, -1], [1, 1, 1, 3]]),
+               assoc=np.array([[-1] * K, [0, 1, 2, 0]]),
+               n_points=np.full((2, K), 10),
+               center=np.array([[[0.0, 0.0], [5.0, 0.0], [0.0, 3.0], [0, 0]],
+                                [[1.1, 0.0], [1.0, 0.5], [1.0, -0.5], [0.5, 5.0]]]),
+               velocity=np.array([[[0, 0]] * K,
+                                  [[1.1, 0.0], [-4.0, 0.5], [1.0, -3.5], [0, 0]]], float))
+    rows = pc.attribute(rec, world, lag=1, T=1.0)
+    assert [r["cause"] for r in rows] == ["split / occlusion", "association: other obstacle",
+                                          "association: static"]
+    assert rows[0]["speed_err"] == pytest.approx(0.1) and rows[0]["bias"] == pytest.approx(0.1)
+    assert all(r["lag_err"] == pytest.approx(0.0) for r in rows)
+    # one cluster only: centre bias of a disc
+    rec1 = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in rec.items()}
+    rec1["mask"] = np.array([[True, False, False, False], [True, False, False, False]])
+    rows = pc.attribute(rec1, world, lag=1, T=1.0)
+    assert [r["cause"] for r in rows] == ["centre bias (disc)"]
+    s = pc.summarize_causes(rows)
+    assert s["n_estimates"] == 1 and s["causes"]["centre bias (disc)"]["share"] == 1.0
+    assert "centre bias (disc)" in pc.cause_table(s)
