@@ -254,7 +254,7 @@ def init_state(world, params, key) -> State:
         turn_dir=jnp.zeros((), f32), turn_acc=jnp.zeros((), f32), turn_xy=pose[:2],
         best_goal=jnp.sqrt(jnp.sum((pose[:2] - jnp.asarray(world.goal, f32)) ** 2)),
         progress_step=jnp.zeros((), i32), recover_left=jnp.zeros((), i32),
-        recover_heading=jnp.zeros((), f32,
+        recover_heading=jnp.zeros((), f32),
         tracks=tracks_init(params) if params.tracker != "none" else None)
 
 

@@ -391,7 +391,7 @@ def classify_ref(cur, prev, prev_valid, params, mid=None):
                 label = NEW_REF      # the scan T/2 earlier contradicts the track
             elif getattr(params, "reject_static_partner", False) and "static" in prev \
                     and prev["static"][best_k]:
-                label = NEW_REF      # issue 17: the partner was static structure
+                label = NEW_REF      # the partner was static structure
         if best_k >= 0:
             tie |= (abs(best - s2) < TIE_TOL or abs(best - s1) < TIE_TOL
                     or abs(best_delta - t_delta) < TIE_TOL)

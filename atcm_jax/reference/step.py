@@ -48,7 +48,7 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     mid = hist[-(lag // 2)] if 1 <= lag // 2 <= len(hist) else None
     perc = classify_ref(cur, prev, prev is not None, params, mid=mid)
     tracks = state.get("tracks")
-    if getattr(params, "tracker", "none") != "none":              # issue 17: Kalman tracker
+    if getattr(params, "tracker", "none") != "none":              # the Kalman tracker
         if tracks is None:
             tracks = tracks_init_ref(params)
         tracks, vel, speed, heading, _, _ = track_step_ref(tracks, cur, perc, params)

@@ -1,4 +1,4 @@
-"""Reference Kalman tracker (issue 17, see `atcm_jax.tracker`): plain loops over tracks and
+"""Reference Kalman tracker (see `atcm_jax.tracker`): plain loops over tracks and
 clusters, float64. Tracks are a list of dicts (alive, x [4], P [4, 4], updates, misses), one
 per slot."""
 from __future__ import annotations
