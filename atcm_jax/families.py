@@ -87,13 +87,13 @@ def check_family(name, params, **kw) -> dict:
         H0, W0 = params.grid_shape
         size = own.get("map_size", (W0 * float(params.resolution),
                                     H0 * float(params.resolution)))
-        w_m, h_m = worldgen._range(size)
+        w_m, h_m = worldgen.value_range(size)
         if not (w_m > 0 and h_m > 0 and math.isfinite(w_m + h_m)):
             raise ValueError(f"family rectangles.map_size: need (width, height) > 0 m (got {size!r})")
         W, H = int(round(w_m / r)), int(round(h_m / r))
         if W < 2 or H < 2:
             raise ValueError(f"family rectangles.map_size: {size!r} is under two cells at {r} m")
-        lo_m, hi_m = worldgen._range(own.get("rect", (float(params.resolution),
+        lo_m, hi_m = worldgen.value_range(own.get("rect", (float(params.resolution),
                                                       o["max_rect"] * float(params.resolution))))
         if not 0 < lo_m <= hi_m:
             raise ValueError(f"family rectangles.rect: need 0 < lo <= hi m (got {own['rect']!r})")
@@ -116,10 +116,10 @@ def check_family(name, params, **kw) -> dict:
         raise ValueError(f"family clutter.resolution: must be > 0 (got {c['resolution']!r})")
     if not float(c["wall"]) >= 0:
         raise ValueError(f"family clutter.wall: must be >= 0 (got {c['wall']!r})")
-    lo, hi = worldgen._range(c["fill"])
+    lo, hi = worldgen.value_range(c["fill"])
     if not 0 <= lo <= hi <= 1:
         raise ValueError(f"family clutter.fill: need 0 <= lo <= hi <= 1 (got {c['fill']!r})")
-    s_lo, s_hi = worldgen._range(c["smooth"])
+    s_lo, s_hi = worldgen.value_range(c["smooth"])
     if not (s_lo == int(s_lo) and s_hi == int(s_hi) and 0 <= s_lo <= s_hi):
         raise ValueError(f"family clutter.smooth: need integers 0 <= lo <= hi (got {c['smooth']!r})")
     for k, top in (("birth", 9), ("keep", 9)):
@@ -183,7 +183,7 @@ def ca_step(grid, birth: int, keep: int):
     as free): a free cell with >= `birth` occupied neighbours (of 8) becomes occupied, an
     occupied cell with < `keep` occupied neighbours becomes free."""
     g = grid.astype(jnp.int32)
-    n = sum(worldgen._shift(g, dy, dx, 0) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
+    n = sum(worldgen.shift_grid(g, dy, dx, 0) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
             if (dy, dx) != (0, 0))
     return jnp.where(grid, n >= keep, n >= birth)
 
@@ -232,7 +232,7 @@ def _clutter(key, params, o):
         occ = jnp.asarray(walls) | (jnp.asarray(in_field) & field[jyc][:, jxc])
         fine = ~worldgen.inflate(occ, r, clearance, max_cells=o["_max_cells"], sub=sub)
         dist = worldgen.grid_distance(fine, jnp.asarray(sc * sub))
-        dg = worldgen._at(dist, jnp.asarray(gc * sub), jnp.inf) / sub * r
+        dg = worldgen.value_at(dist, jnp.asarray(gc * sub), jnp.inf) / sub * r
         return occ, count.astype(jnp.float32) / n, iters, dg
 
     def cond(c):
@@ -253,7 +253,7 @@ def _clutter(key, params, o):
     world = World(occupancy=occ, origin=origin, resolution=jnp.asarray(r, jnp.float32),
                   start=start, goal=goal.astype(jnp.float32), **dyn)
     sep = jnp.sqrt(jnp.sum((goal - start_xy) ** 2))
-    info = worldgen._facts(world, dg, sep, 0.0)
+    info = worldgen.world_facts(world, dg, sep, 0.0)
     info.update(cross_point=P.astype(jnp.float32), cross_time=t_cross.astype(jnp.float32),
                 fill=fill, smooth_iters=iters, tries=tries)
     return world, info

@@ -36,7 +36,7 @@ SIZE_RATIO = 1.5
 _DYNAMIC = 2
 
 
-def _wrap(a):
+def wrap_angle_np(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
@@ -94,7 +94,7 @@ def attribute(rec: dict, world: dict, lag: int, T: float) -> list[dict]:
             v = rec["velocity"][i][k]
             out.append(dict(step=i, slot=k, obstacle=o, kind=kind, cause=cause,
                             speed_err=abs(math.hypot(v[0], v[1]) - speed[o]),
-                            heading_err=abs(float(_wrap(math.atan2(v[1], v[0])
+                            heading_err=abs(float(wrap_angle_np(math.atan2(v[1], v[0])
                                                         - math.atan2(vel[o, 1], vel[o, 0])))),
                             bias=float(np.hypot(*bias)), lag_err=float(np.hypot(*lag_err))))
     return out

@@ -94,21 +94,21 @@ def components(free):
     Label propagation (largest label over the neighbours) with pointer jumping (a cell takes
     the label of the cell its label names, which lies in the same component), in a
     `lax.while_loop` until nothing changes."""
-    from .worldgen import _shift
+    from .worldgen import shift_grid
     free = jnp.asarray(free, bool)
     h, w = free.shape
     lab0 = jnp.where(free, jnp.arange(h * w, dtype=jnp.int32).reshape(h, w), -1)
     straight = [(0, 1), (0, -1), (1, 0), (-1, 0)]
     diag = [(1, 1), (1, -1), (-1, 1), (-1, -1)]
-    dmask = {(dy, dx): _shift(free, dy, 0, False) & _shift(free, 0, dx, False)
+    dmask = {(dy, dx): shift_grid(free, dy, 0, False) & shift_grid(free, 0, dx, False)
              for dy, dx in diag}
 
     def sweep(lab):
         best = lab
         for dy, dx in straight:
-            best = jnp.maximum(best, _shift(lab, dy, dx, -1))
+            best = jnp.maximum(best, shift_grid(lab, dy, dx, -1))
         for dy, dx in diag:
-            best = jnp.maximum(best, jnp.where(dmask[(dy, dx)], _shift(lab, dy, dx, -1), -1))
+            best = jnp.maximum(best, jnp.where(dmask[(dy, dx)], shift_grid(lab, dy, dx, -1), -1))
         best = jnp.where(free, best, -1)
         flat = best.reshape(-1)
         jump = jnp.where(best >= 0, flat[jnp.maximum(best, 0)], -1)
@@ -137,7 +137,7 @@ def random_pairs(key, occupancy, origin, resolution, n: int, params, min_dist=No
     goal plus a uniform error of at most `heading_noise`. Pure JAX, keyed (pair k from
     ``fold_in(key, k)``); `resolution`, `n`, `tries` and `sub` are concrete (shapes),
     `occupancy` a concrete-shaped ``[H, W]`` grid."""
-    from .worldgen import _pick, inflate
+    from .worldgen import pick_cell, inflate
     occ = jnp.asarray(occupancy, bool)
     H, W = occ.shape
     r = float(resolution)
@@ -157,7 +157,7 @@ def random_pairs(key, occupancy, origin, resolution, n: int, params, min_dist=No
         ks, kg, kh = jax.random.split(k, 3)
 
         def try_start(kt):
-            s_flat, _ = _pick(kt, free)
+            s_flat, _ = pick_cell(kt, free)
             s_xy = cxy.reshape(-1, 2)[s_flat]
             far = jnp.sqrt(jnp.sum((cxy - s_xy) ** 2, -1)) >= min_dist
             pool = free & (lab == lab.reshape(-1)[s_flat]) & far
@@ -165,7 +165,7 @@ def random_pairs(key, occupancy, origin, resolution, n: int, params, min_dist=No
 
         good, s_flat, pools = jax.vmap(try_start)(jax.random.split(ks, tries))
         first = jnp.argmax(good)
-        g_flat, _ = _pick(kg, pools[first])
+        g_flat, _ = pick_cell(kg, pools[first])
         s_xy = cxy.reshape(-1, 2)[s_flat[first]]
         g_xy = cxy.reshape(-1, 2)[g_flat]
         d = g_xy - s_xy

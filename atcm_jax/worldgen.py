@@ -75,7 +75,7 @@ _SQRT2 = math.sqrt(2.0)
 
 
 # ----------------------------------------------------------------------------- grid ------
-def _shift(a, dy: int, dx: int, fill):
+def shift_grid(a, dy: int, dx: int, fill):
     """``out[y, x] = a[y + dy, x + dx]``, `fill` outside. Static offsets (pad + slice)."""
     h, w = a.shape[-2:]
     k = max(abs(dy), abs(dx))
@@ -161,7 +161,7 @@ def grid_distance(free, start_cell, diagonal: bool = True, max_iters: int | None
     straight = [(0, 1), (0, -1), (1, 0), (-1, 0)]
     diag = [(1, 1), (1, -1), (-1, 1), (-1, -1)] if diagonal else []
     # a diagonal move from the neighbour at (dy, dx) needs both cells beside it free
-    dmask = {(dy, dx): _shift(free, dy, 0, False) & _shift(free, 0, dx, False)
+    dmask = {(dy, dx): shift_grid(free, dy, 0, False) & shift_grid(free, 0, dx, False)
              for dy, dx in diag}
     max_iters = h * w if max_iters is None else max_iters
 
@@ -192,7 +192,7 @@ def _cell(xy, origin, r):
     return jnp.floor((xy - origin) / r + 0.5).astype(jnp.int32)
 
 
-def _at(grid, cell, fill):
+def value_at(grid, cell, fill):
     h, w = grid.shape
     ok = (cell[0] >= 0) & (cell[0] < w) & (cell[1] >= 0) & (cell[1] < h)
     v = grid[jnp.clip(cell[1], 0, h - 1), jnp.clip(cell[0], 0, w - 1)]
@@ -219,15 +219,15 @@ def world_info(world: World, params, clearance=None, min_sep=None, diagonal: boo
     sc = _cell(world.start[:2], world.origin, r)
     gc = _cell(world.goal, world.origin, r)
     dist = grid_distance(free, sc * sub, diagonal)
-    dg = _at(dist, gc * sub, jnp.inf) / sub
+    dg = value_at(dist, gc * sub, jnp.inf) / sub
     sep = jnp.sqrt(jnp.sum((world.goal - world.start[:2]) ** 2))
     if min_sep is None:
         h, w = world.occupancy.shape
         min_sep = 0.5 * r * math.sqrt((w - 1) ** 2 + (h - 1) ** 2)
-    return _facts(world, dg * r, sep, min_sep)
+    return world_facts(world, dg * r, sep, min_sep)
 
 
-def _facts(world, shortest_m, sep, min_sep):
+def world_facts(world, shortest_m, sep, min_sep):
     speed = jnp.sqrt(jnp.sum(world.dyn_vel ** 2, -1))
     n = jnp.sum(world.dyn_mask.astype(jnp.int32))
     mean_speed = jnp.where(n > 0, jnp.sum(jnp.where(world.dyn_mask, speed, 0.0))
@@ -240,7 +240,7 @@ def _facts(world, shortest_m, sep, min_sep):
 
 
 # ----------------------------------------------------------------------------- random ----
-def _range(v):
+def value_range(v):
     if isinstance(v, (tuple, list)):
         if len(v) != 2:
             raise ValueError(f"worldgen: expected a number or a (lo, hi) pair (got {v!r})")
@@ -254,23 +254,23 @@ def check_kwargs(params, **kw) -> dict:
     if unknown:
         raise ValueError(f"worldgen: unknown option(s) {unknown}")
     out = dict(DEFAULTS, **kw)
-    lo, hi = _range(out["density"])
+    lo, hi = value_range(out["density"])
     if not 0 <= lo <= hi < 1:
         raise ValueError(f"worldgen.density: need 0 <= lo <= hi < 1 (got {out['density']!r})")
-    lo, hi = _range(out["speed"])
+    lo, hi = value_range(out["speed"])
     if not 0 < lo <= hi or not math.isfinite(hi):
         raise ValueError(f"worldgen.speed: need 0 < lo <= hi (got {out['speed']!r})")
-    lo, hi = _range(out["n_dynamic"])
+    lo, hi = value_range(out["n_dynamic"])
     if not (lo == int(lo) and hi == int(hi) and 0 <= lo <= hi):
         raise ValueError(f"worldgen.n_dynamic: need integers 0 <= lo <= hi "
                          f"(got {out['n_dynamic']!r})")
     if hi > params.max_dynamic:
         raise ValueError(f"worldgen.n_dynamic: {int(hi)} exceeds Params.max_dynamic="
                          f"{params.max_dynamic}")
-    lo, hi = _range(out["size"])
+    lo, hi = value_range(out["size"])
     if not 0 < lo <= hi:
         raise ValueError(f"worldgen.size: need 0 < lo <= hi (got {out['size']!r})")
-    lo, hi = _range(out["lead"])
+    lo, hi = value_range(out["lead"])
     if not 0 <= lo <= hi:
         raise ValueError(f"worldgen.lead: need 0 <= lo <= hi (got {out['lead']!r})")
     if not 0 <= float(out["box_prob"]) <= 1:
@@ -292,11 +292,11 @@ def check_kwargs(params, **kw) -> dict:
 
 
 def _uniform(key, rng, shape=()):
-    lo, hi = _range(rng)
+    lo, hi = value_range(rng)
     return jax.random.uniform(key, shape, jnp.float32, lo, hi)
 
 
-def _pick(key, cand):
+def pick_cell(key, cand):
     """A uniformly random True cell of `cand` [H, W] (flat index), and whether there was one."""
     g = jax.random.gumbel(key, cand.shape, jnp.float32)
     flat = jnp.where(cand, g, -jnp.inf).reshape(-1)
@@ -352,7 +352,7 @@ def rect_world(key, params, o, shape, resolution, side_lo: int, side_hi: int,
     min_sep = _default_min_sep((H, W), resolution) if o["min_sep"] is None else o["min_sep"]
     # up to `start_tries` start cells: keep the first from which a far enough goal exists
     def try_start(kt):
-        s_flat, any_free = _pick(kt, free)
+        s_flat, any_free = pick_cell(kt, free)
         sc = jnp.stack([s_flat % W, s_flat // W]).astype(jnp.int32)
         start_xy = origin + sc.astype(jnp.float32) * r
         dist = grid_distance(fine, sc * sub)[::sub, ::sub] / sub
@@ -363,7 +363,7 @@ def rect_world(key, params, o, shape, resolution, side_lo: int, side_hi: int,
     tries = jax.vmap(try_start)(jax.random.split(k_start, int(o["start_tries"])))
     first = jnp.argmax(tries[0])           # the first try that works (0 if none does)
     _, any_free, sc, start_xy, dist, sep, pool = jax.tree_util.tree_map(lambda a: a[first], tries)
-    g_flat, any_far = _pick(k_goal, pool & (sep >= min_sep))
+    g_flat, any_far = pick_cell(k_goal, pool & (sep >= min_sep))
     far_flat = jnp.argmax(jnp.where(pool, sep, -1.0).reshape(-1))   # fallback: farthest
     g_flat = jnp.where(any_far, g_flat, far_flat)
     gc = jnp.stack([g_flat % W, g_flat // W]).astype(jnp.int32)
@@ -371,9 +371,9 @@ def rect_world(key, params, o, shape, resolution, side_lo: int, side_hi: int,
     start, dyn, P, t_cross = start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal,
                                                      params)
     world = World(occupancy=chosen, origin=origin, resolution=r, start=start, goal=goal, **dyn)
-    dg = jnp.where(any_free, _at(dist, gc, jnp.inf), jnp.inf)
+    dg = jnp.where(any_free, value_at(dist, gc, jnp.inf), jnp.inf)
     sep_g = jnp.sqrt(jnp.sum((goal - start_xy) ** 2))
-    info = _facts(world, dg * r, sep_g, min_sep)
+    info = world_facts(world, dg * r, sep_g, min_sep)
     info["cross_point"] = P.astype(jnp.float32)
     info["cross_time"] = t_cross.astype(jnp.float32)
     return world, info
@@ -395,7 +395,7 @@ def start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal, params):
     start = jnp.concatenate([start_xy, theta[None]])
 
     # dynamic obstacles crossing the nominal path
-    n_lo, n_hi = (int(v) for v in _range(o["n_dynamic"]))
+    n_lo, n_hi = (int(v) for v in value_range(o["n_dynamic"]))
     n_dyn = jax.random.randint(k_ndyn, (), n_lo, n_hi + 1)
     kd = jax.random.split(k_dyn, 8)
     frac = jax.random.uniform(kd[0], (D,), jnp.float32, 0.2, 0.8)

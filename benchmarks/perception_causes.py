@@ -159,7 +159,7 @@ def case_report(name, world, p, steps=40):
         sp, hd = math.hypot(*v), math.degrees(math.atan2(v[1], v[0]))
         est = [(s, h) for (d, s, h) in (m[o] for m in main) if d]
         rel = [abs(s - sp) / sp for s, _ in est]
-        he = [abs(math.degrees(pc._wrap(h - math.radians(hd)))) for _, h in est]
+        he = [abs(math.degrees(pc.wrap_angle_np(h - math.radians(hd)))) for _, h in est]
         per_obs.append(dict(
             obstacle=int(o), kind="box" if int(w["dyn_kind"][o]) == 1 else "disc",
             true_speed=sp, true_heading_deg=hd, frames_dynamic=len(est),

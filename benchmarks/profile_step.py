@@ -146,12 +146,10 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     a = ap.parse_args(argv)
     res = profile(a.batch, a.steps, a.top)
-    os.makedirs(a.out, exist_ok=True)
-    with open(os.path.join(a.out, "profile.json"), "w") as fh:
-        json.dump(res, fh, indent=1)
+    from atcm_jax.atomic import write_json as write_json_atomic, write_text
+    write_json_atomic(os.path.join(a.out, "profile.json"), res)
     md = markdown(res)
-    with open(os.path.join(a.out, "profile.md"), "w") as fh:
-        fh.write(md)
+    write_text(os.path.join(a.out, "profile.md"), md)
     print(md)
 
 

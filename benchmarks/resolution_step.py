@@ -22,7 +22,7 @@ from common import machine_info, time_compiled, write_json  # noqa: E402
 from worldgen import random_world, resample_world  # noqa: E402
 
 from atcm_jax import Params, World  # noqa: E402
-from atcm_jax.step import _rollout_batch  # noqa: E402
+from atcm_jax.step import rollout_batch_bound  # noqa: E402
 
 
 def run(resolutions, batch, steps, out, n_unique=16) -> dict:
@@ -35,7 +35,7 @@ def run(resolutions, batch, steps, out, n_unique=16) -> dict:
         w = jax.tree_util.tree_map(lambda x: x[idx], World.stack(worlds))
         keys = jax.random.split(jax.random.PRNGKey(0), batch)
         p = Params().for_resolution(r)
-        f = jax.jit(lambda ww, kk: _rollout_batch(ww, p, kk, num_steps=steps,
+        f = jax.jit(lambda ww, kk: rollout_batch_bound(ww, p, kk, num_steps=steps,
                                                   record=False)[0].pose)
         t0 = time.perf_counter()
         compiled = f.lower(w, keys).compile()

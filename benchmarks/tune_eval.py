@@ -235,7 +235,8 @@ def main(argv=None):
                                                  "monitor")} for k, r in runs.items()}
     res["wall_s"] = time.perf_counter() - t_start
     write_json(args.out, res)
-    Path(args.out).with_suffix(".md").write_text(report(res))
+    from atcm_jax.atomic import write_text
+    write_text(Path(args.out).with_suffix(".md"), report(res))
     figure(res, args.figure)
     log(f"wrote {args.out}, {Path(args.out).with_suffix('.md')}, {args.figure}")
 

@@ -90,3 +90,15 @@ def test_library_never_imports_the_command_line():
                    if not m.startswith("atcm_jax.cli") and m != "atcm_jax.__main__"
                    and any(d == "atcm_jax.cli" or d.startswith("atcm_jax.cli.") for d in deps))
     assert users == []
+
+
+def test_no_private_name_is_imported_across_modules():
+    """``from .x import _name`` reaches into another module's internals (a layering leak):
+    what modules share is public."""
+    bad = []
+    for f in list(ROOT.rglob("*.py")) + list((ROOT.parent / "benchmarks").glob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module != "__future__":
+                bad += [f"{f.name}: {a.name}" for a in node.names
+                        if a.name.startswith("_") and not a.name.startswith("__")]
+    assert bad == []
