@@ -114,6 +114,18 @@ def _components(occ):
     return lab, n
 
 
+def _draw_tracks(ax, world, ts):
+    """The dynamic obstacles' true tracks at the times `ts` (dashed); returns their centres
+    ``[n, D, 2]``."""
+    cent = np.asarray(jax_centers(world, ts))
+    pres = np.asarray(jax_present(world, ts))
+    for k in range(cent.shape[1]):
+        if pres[:, k].any():
+            ax.plot(cent[pres[:, k], k, 0], cent[pres[:, k], k, 1], "--", color="tab:orange",
+                    lw=0.8, alpha=0.8)
+    return cent
+
+
 def plot_episode(world, traj, summary, params, path, title: str | None = None):
     """Paper-style figure (Figs. 7-9): map, dynamic obstacles' tracks, the windows V1..., the
     trajectory, detected static (S1...) and dynamic (D1...) obstacles with their estimated
@@ -132,14 +144,7 @@ def plot_episode(world, traj, summary, params, path, title: str | None = None):
         c = np.asarray(traj.window_center[i])
         ax.add_patch(plt.Circle(c, rw, fill=False, ls=":", color="tab:green", lw=0.9))
         ax.text(c[0], c[1] + 0.15, f"V{j + 1}", color="tab:green", fontsize=9, ha="center")
-    # dynamic obstacles: their true tracks while the robot drove
-    ts = np.asarray(traj.t[:n])
-    cent = np.asarray(jax_centers(world, ts))                 # [n, D, 2]
-    pres = np.asarray(jax_present(world, ts))                 # [n, D]
-    for k in range(cent.shape[1]):
-        if pres[:, k].any():
-            ax.plot(cent[pres[:, k], k, 0], cent[pres[:, k], k, 1], "--", color="tab:orange",
-                    lw=0.8, alpha=0.8)
+    cent = _draw_tracks(ax, world, np.asarray(traj.t[:n]))    # [n, D, 2]
     # detections
     det = np.asarray(traj.det[:n])
     for d in summary["detections"]:
@@ -209,13 +214,7 @@ def plot_trajectory(world, traj, summary, path, title: str | None = None):
     n = int(np.sum(np.asarray(traj.active)))
     fig, ax = plt.subplots(figsize=(7.2, 7.2))
     draw_world(ax, world, t=-1.0)
-    ts = np.asarray(traj.t[:n])
-    cent = np.asarray(jax_centers(world, ts))
-    pres = np.asarray(jax_present(world, ts))
-    for k in range(cent.shape[1]):
-        if pres[:, k].any():
-            ax.plot(cent[pres[:, k], k, 0], cent[pres[:, k], k, 1], "--", color="tab:orange",
-                    lw=0.8, alpha=0.8)
+    _draw_tracks(ax, world, np.asarray(traj.t[:n]))
     pose = np.asarray(traj.new_pose[:n])
     pose = np.concatenate([np.asarray(traj.pose[:1]), pose]) if n else pose
     ax.plot(pose[:, 0], pose[:, 1], "-", color="tab:blue", lw=1.2, label="path")

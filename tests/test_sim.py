@@ -130,3 +130,26 @@ def test_evaluate_runs_a_planner_with_both_engines_and_records_it(tmp_path):
     assert c["paired"] == sum(r["feasible"] for r in runs["stream"])
     assert c["success_diff"] == 0 and c["mcnemar_p"] == 1.0
     assert c["a"]["planner"] == gap
+
+
+def test_scenario_command_runs_another_planner(tmp_path):
+    """`atcm-jax scenario static --planner MODULE:ATTR --json`: the summary of INTERFACE.md
+    with the planner named, its figure and trajectory written."""
+    import json
+    import subprocess
+    import sys
+    env = dict(__import__("os").environ, MPLBACKEND="Agg", JAX_PLATFORMS="cpu",
+               ATCM_JAX_CACHE="")
+    p = subprocess.run([sys.executable, "-m", "atcm_jax", "scenario", "static", "--planner",
+                        "atcm_jax.planners.gap:PLANNER", "--steps", "40", "--out",
+                        str(tmp_path), "--json"], capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    assert s["planner"] == "atcm_jax.planners.gap:PLANNER" and s["detections"] == []
+    for k in ("scenario", "outcome", "steps", "time_s", "path_length_m", "min_clearance_m",
+              "events"):
+        assert k in s
+    assert s["outcome"] in ("success", "collision", "timeout") and 1 <= s["steps"] <= 40
+    assert all(e["action"] in ("continue", "wait", "morphin", "blocked") for e in s["events"])
+    import os
+    assert os.path.exists(s["files"]["figure"]) and os.path.exists(s["files"]["trajectory"])
