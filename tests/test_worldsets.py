@@ -91,11 +91,22 @@ def _small_map(path, with_start_goal):
     write_ros_map(path, occ, 0.5, **kw)
 
 
-def test_evaluate_over_maps_of_different_sizes_and_resolutions(office, tmp_path):
-    import shutil
-    path, _ = office
-    shutil.copy(path, tmp_path / "a_office.yaml")
-    shutil.copy(path.with_suffix(".pgm"), tmp_path / "office.pgm")
+@pytest.fixture(scope="module", autouse=True)
+def _fresh_compiler_state():
+    # this module compiles engines for fine maps; in a long test session the executables of
+    # every earlier module are still held (jit caches, evaluate's engine cache), and XLA has
+    # aborted for want of memory while compiling here: let them go first
+    import gc
+    ev_mod._ENGINES.clear()
+    jax.clear_caches()
+    gc.collect()
+    yield
+
+
+def test_evaluate_over_maps_of_different_sizes_and_resolutions(tmp_path):
+    # an office at 0.1 m (the 0.05 m one is read and paired above) beside two 0.5 m rooms
+    v = office_grid(seed=3, resolution=0.1)
+    write_ros_map(tmp_path / "a_office.yaml", v, 0.1, origin=(-1.0, -2.0))
     _small_map(tmp_path / "b_room.yaml", True)
     _small_map(tmp_path / "c_room.yaml", False)
     # a robot small and slow enough for the contact test at 0.05 m (until lengths are metres)
