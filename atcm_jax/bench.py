@@ -117,7 +117,7 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
     from .prediction import predict
     from .scan import scan
     from .step import step
-    from .window import neighbourhood_codes, update_perceived, update_window
+    from .window import map_origin, neighbourhood_codes, update_perceived, update_window
     worlds, keys = bench_worlds(params, batch)
     st = warm_states(worlds, keys, params)
     K = params.max_clusters
@@ -139,16 +139,18 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
 
     def window(w, x, rg, c, p):
         bl = jnp.where(c.beam_cluster >= 0, p.label[jnp.clip(c.beam_cluster, 0, K - 1)], -1)
-        pm = update_perceived(x.perceived, x.pose, rg, bl, w.origin, w.resolution, params)
+        org = map_origin(w.origin, x.map_offset, w.resolution)     # the window map's frame
+        pm = update_perceived(x.perceived, x.pose, rg, bl, org, w.resolution, params)
         codes = neighbourhood_codes(pm)
-        ce, tg, _ = update_window(x.window_center, x.sub_target, x.pose, w.goal, pm, w.origin,
+        ce, tg, _ = update_window(x.window_center, x.sub_target, x.pose, w.goal, pm, org,
                                   w.resolution, params, codes=codes)
         return pm, codes, tg
     pm, codes, tg = run("window", window, worlds, st, s.ranges, cl, pc)
     run("prediction", lambda x, c, p, t: predict(x.pose, t, c.center, c.radius, p.velocity,
                                                   p.label, c.mask, params), st, cl, pc, tg)
     run("morphin", lambda w, x, c, p, m, co, t: morphin(
-        x.pose, c.center[0], t, m, w.origin, w.resolution, c.center, c.radius, p.velocity,
+        x.pose, c.center[0], t, m, map_origin(w.origin, x.map_offset, w.resolution),
+        w.resolution, c.center, c.radius, p.velocity,
         c.mask & (p.label == cls.DYNAMIC), params, codes=co, max_dynamic=params.max_dynamic),
         worlds, st, cl, pc, pm, codes, tg)
 

@@ -40,6 +40,7 @@ import numpy as np
 from . import worldgen
 from .step import check_params_at
 from .store import Store
+from .world import World
 
 __all__ = ["evaluate", "summarize", "wilson", "mcnemar_exact", "write_plots", "store_path_for",
            "Z95"]
@@ -142,11 +143,51 @@ def _group_source(group, n, sid, params) -> _Source:
     members = np.asarray(group["members"], np.int64)
     lookup = np.zeros(n, np.int32)
     lookup[members] = np.arange(len(members), dtype=np.int32)
+    grid = None
+    if maps.occupancy.shape[0] == 1:
+        # one map: its grid is shared by every episode of a batch (World.share_grid), and the
+        # episodes' own worlds carry a 1 x 1 stand-in
+        grid = maps.occupancy[0]
+        maps = maps.replace(occupancy=jnp.zeros((1, 1, 1), bool))
     data = dict(maps=maps, start=jnp.asarray(group["start"], jnp.float32),
                 goal=jnp.asarray(group["goal"], jnp.float32),
                 map_of=jnp.asarray(group["map_of"], jnp.int32), lookup=jnp.asarray(lookup),
                 info={k: jnp.asarray(info[k]) for k in _INFO_KEYS})
+    if grid is not None:
+        data["grid"] = grid
     return _Source("worlds", sid, {}, params, n=n, data=data, members=members)
+
+
+#: a world-set group of maps this large (cells) runs one map per source, so that each map's
+#: grid is shared by the episodes of a batch instead of copied into each
+SHARE_GRID_CELLS = 128 * 128
+
+
+def _split_large(group) -> list:
+    """`group` as one group per map when its maps are large (`SHARE_GRID_CELLS`)."""
+    occ = group["maps"].occupancy
+    n_maps = int(np.shape(occ)[0])
+    if n_maps == 1 or int(np.prod(np.shape(occ)[1:])) < SHARE_GRID_CELLS:
+        return [group]
+    map_of = np.asarray(group["map_of"])
+    out = []
+    for m in range(n_maps):
+        sel = np.flatnonzero(map_of == m)
+        if len(sel) == 0:
+            continue
+        out.append(dict(group, maps=jax.tree_util.tree_map(lambda x: x[m:m + 1], group["maps"]),
+                        start=np.asarray(group["start"])[sel],
+                        goal=np.asarray(group["goal"])[sel],
+                        map_of=np.zeros(len(sel), np.int32),
+                        members=np.asarray(group["members"])[sel]))
+    return out
+
+
+def _full_world(world, data):
+    """The episodes' worlds with their map's grid: the shared one where the source has one."""
+    if data is not None and "grid" in data:
+        return World.share_grid(world, data["grid"])
+    return world
 
 
 def _sources(worlds, params, world_kwargs, family, pairs, seed, unknown, min_dist=None):
@@ -197,6 +238,7 @@ def _sources(worlds, params, world_kwargs, family, pairs, seed, unknown, min_dis
         n = int(np.asarray(batch.occupancy).shape[0])
         groups = [dict(maps=batch, start=np.asarray(batch.start), goal=np.asarray(batch.goal),
                        map_of=np.arange(n, dtype=np.int32), members=np.arange(n))]
+    groups = [h for g in groups for h in _split_large(g)]
     return [_group_source(g, n, sid, params) for g in groups], sid, {}
 
 
@@ -285,20 +327,22 @@ class _Engine:
             w, info, key = jax.vmap(lambda i: src.episode(params, seed, i, data))(idx)
             return dict(world=w, info=info, key=key, idx=idx)
 
-        def start(params, pool):
-            st = jax.vmap(init_state, (0, None, 0))(pool["world"], params, pool["key"])
+        def start(params, pool, data):
+            world = _full_world(pool["world"], data)
+            st = jax.vmap(init_state, (World.batch_axes(world), None, 0))(world, params,
+                                                                          pool["key"])
             return dict(world=pool["world"], info=pool["info"], state=st, idx=pool["idx"])
 
-        def refill(params, slots, pool, pos, take):
+        def refill(params, slots, pool, pos, take, data):
             new = jax.tree_util.tree_map(lambda x: x[pos], pool)
-            fresh = start(params, new)
+            fresh = start(params, new, data)
             return jax.tree_util.tree_map(
                 lambda a, b: jnp.where(take.reshape(take.shape + (1,) * (a.ndim - 1)), a, b),
                 fresh, slots)
 
-        def advance(params, slots, limit):
-            world, idx = slots["world"], slots["idx"]
-            vstep = jax.vmap(lambda w, s: step(w, s, params))
+        def advance(params, slots, limit, data):
+            world, idx = _full_world(slots["world"], data), slots["idx"]
+            vstep = jax.vmap(lambda w, s: step(w, s, params), (World.batch_axes(world), 0))
 
             def cond(c):
                 st, i = c
@@ -371,7 +415,7 @@ class _Engine:
                     pool = self.pool(params, seed, pool_idx)
                     pool_next = 0
                 if slots is None:
-                    slots = self.call("start", params, pool)
+                    slots = self.call("start", params, pool, self.data)
                     slot_idx = pool_idx.copy()
                     pool_next = B
                     break
@@ -381,13 +425,14 @@ class _Engine:
                 take = np.zeros(B, bool)
                 pos[empty[:n]] = pool_next + np.arange(n)
                 take[empty[:n]] = True
-                slots = self.call("refill", params, slots, pool, self.put(pos), self.put(take))
+                slots = self.call("refill", params, slots, pool, self.put(pos), self.put(take),
+                                  self.data)
                 slot_idx[empty[:n]] = pool_idx[pool_next:pool_next + n]
                 pool_next += n
                 empty = empty[n:]
             if slots is None or not np.any(slot_idx >= 0):
                 return
-            slots, rec = self.call("advance", params, slots, lim)
+            slots, rec = self.call("advance", params, slots, lim, self.data)
             rec = jax.device_get(rec)
             fin = np.nonzero(np.asarray(rec["finished"]) & (slot_idx >= 0))[0]
             if len(fin):
@@ -405,12 +450,13 @@ class _Engine:
             idx = np.full(B, -1, np.int64)
             idx[:len(block)] = block
             pool = self.pool(params, seed, idx)
+            world = _full_world(pool["world"], self.data)
             if "rollout" not in self._compiled:
                 t0 = time.perf_counter()
                 self._compiled["rollout"] = rollout_batch.lower(
-                    pool["world"], params, pool["key"], num_steps=num_steps).compile()
+                    world, params, pool["key"], num_steps=num_steps).compile()
                 self.compile_s += time.perf_counter() - t0
-            final, _ = self._compiled["rollout"](pool["world"], params, pool["key"])
+            final, _ = self._compiled["rollout"](world, params, pool["key"])
             rec = jax.device_get(self.call("final_records", params, pool, final, lim))
             emit(_host_records(rec, np.arange(len(block)), params))
 

@@ -85,6 +85,11 @@ class Params:
     arc_axis: str = _static("heading", "Morphin fan axis: 'heading' (the robot's heading, which "
                             "is the centre line when the robot faces the obstacle, as the paper "
                             "assumes) or 'obstacle' (SPEC §7's literal centre line)")
+    window_map: str = _static(
+        "auto", "the window map's grid (SPEC §1): 'full', the world's shape; 'local', a "
+        "fixed square around the rolling window's centre (`local_map_cells` a side, memory "
+        "independent of the map's area), shifted when a window is built; 'auto': 'local' "
+        "where it has fewer cells than the world")
     safety_feedback: bool = _static(
         False, "a continue / Morphin step that the safety layer stops turns in place as a "
         "blocked step (and starts a committed turn) instead of standing with its heading "
@@ -234,6 +239,24 @@ class Params:
     def clear_cells(self) -> int:
         """Cells each side that the window-map clearance test examines (``clearance_reach``)."""
         return cells_for(self.clearance_reach, self.resolution)
+
+    @property
+    def local_map_cells(self) -> int:
+        """Side (cells of the map grid) of the local window map (``window_map``): odd, centred
+        on the window centre's cell, half a side of `local_map_half` cells."""
+        return 2 * self.local_map_half + 1
+
+    @property
+    def local_map_half(self) -> int:
+        """Half a side of the local window map in cells: everything the step reads or writes
+        on the window map lies within ``window_radius / 2 + contact_reach`` (the robot, which
+        builds a new window when it is farther than ``window_radius / 2`` from the centre,
+        and its move) plus ``max(window_radius, range)`` (arcs, recovery rays and scan
+        points) plus ``clearance_reach`` of the window centre; one cell more for the points
+        nudged into the cell they hit."""
+        ext = (0.5 * self.window_radius + self.contact_reach
+               + max(self.window_radius, self.range_m) + self.clearance_reach)
+        return cells_for(ext, self.resolution) + 1
 
     @property
     def patch_cells(self) -> int:
@@ -468,6 +491,8 @@ def _validate(p: Params) -> None:
         err("association", "must be 'argmax', 'gated' or 'gated_one_to_one'")
     if p.center_fit not in ("polar", "circle"):
         err("center_fit", "must be 'polar' or 'circle'")
+    if p.window_map not in ("auto", "full", "local"):
+        err("window_map", "must be 'auto', 'full' or 'local'")
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",

@@ -105,6 +105,7 @@ class PercState:
     """What perception carries from step to step (no gradient): window map, rolling window,
     scan ring buffer and PRNG key."""
     perceived: chex.Array
+    map_offset: chex.Array
     window_center: chex.Array
     sub_target: chex.Array
     history: cls.History
@@ -131,6 +132,7 @@ class Percept:
     kappa: chex.Array
     turn_sign: chex.Array
     codes: chex.Array
+    map_origin: chex.Array
     scenario: chex.Array
 
 
@@ -172,7 +174,7 @@ def init(world, params, key):
     ctrl = Ctrl(t=s.t, step=s.step, pose=s.pose, v=s.v, omega=s.omega, done=s.done,
                 outcome=s.outcome, steps_to_end=s.steps_to_end, last_action=s.last_action,
                 clear=jnp.asarray(jnp.inf, jnp.float32))
-    ps = PercState(perceived=s.perceived, window_center=s.window_center,
+    ps = PercState(perceived=s.perceived, map_offset=s.map_offset, window_center=s.window_center,
                    sub_target=s.sub_target, history=s.history, key=s.key)
     return ctrl, ps
 
@@ -185,16 +187,17 @@ def perceive(world, ctrl: Ctrl, ps: PercState, params) -> tuple[PercState, Perce
     params = sg(params)
     key, k_scan = jax.random.split(ps.key)
     p = perceive_step(world, pose, t, k_scan, ps.history, ps.perceived, ps.window_center,
-                      ps.sub_target, ctrl.step == 0, params)
+                      ps.sub_target, ctrl.step == 0, params, map_offset=ps.map_offset)
     clusters, perc, history, perceived, codes = (p.clusters, p.perception, p.history,
                                                  p.perceived, p.codes)
+    origin = p.map_origin                  # the window map's own frame (a local map's)
     center, target, pred = p.window_center, p.sub_target, p.pred
     at_goal, dist_target = p.at_goal, p.dist_target
     K = params.max_clusters
     idx = jnp.clip(pred.step_index, 0, K - 1)
     dynamic = clusters.mask & (perc.label == cls.DYNAMIC)
     (phi0, _, _, length, turning, dist, entries, arc_blocked, offset, kappa,
-     free) = arc_terms(pose, clusters.center[idx], target, perceived, origin, r,
+     free) = arc_terms(pose, clusters.center[idx], target, p.known, origin, r,
                        clusters.center, clusters.radius, perc.velocity, dynamic, params,
                        codes=codes, max_dynamic=params.max_dynamic,
                        check_dist=jnp.where(at_goal, dist_target, jnp.inf))
@@ -203,8 +206,8 @@ def perceive(world, ctrl: Ctrl, ps: PercState, params) -> tuple[PercState, Perce
                  turning=turning, dist=dist, entries=entries, arc_blocked=arc_blocked,
                  offset=offset, kappa=kappa,
                  turn_sign=jnp.where(kappa[jnp.argmax(free)] < 0, -1.0, 1.0),
-                 codes=codes, scenario=pred.step_scenario.astype(jnp.int32))
-    nps = PercState(perceived=perceived, window_center=center, sub_target=target,
+                 codes=codes, map_origin=origin, scenario=pred.step_scenario.astype(jnp.int32))
+    nps = PercState(perceived=perceived, map_offset=p.map_offset, window_center=center, sub_target=target,
                     history=history, key=key)
     return nps, pc
 
@@ -240,7 +243,8 @@ def act(world, ctrl: Ctrl, pc: Percept, params, hard=False, unsafe=None):
     v, omega = command(pose, heading_target, dist_target, pc.at_goal, action, arc_heading,
                        pc.turn_sign, ctrl.last_action, ctrl.omega, params)
     new_pose, v, unsafe, d_static, d_dyn, outcome = move(world, pose, t, ctrl.step, v, omega,
-                                                         pc.codes, params, unsafe=unsafe)
+                                                         pc.codes, params, unsafe=unsafe,
+                                                         map_origin=pc.map_origin)
     t1 = t + params.dt
     R = params.robot_radius
     done = outcome != RUNNING

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from .motion import dynamic_distance, static_distance, unicycle
 from .planners.base import Observation
 from .scan import bind_params, scan
+from .world import World
 
 __all__ = ["SimState", "Metrics", "Episode", "SimRecord", "observe", "contact_and_end",
            "init_episode", "episode_step", "rollout_planner", "rollout_planner_batch",
@@ -270,8 +271,9 @@ def rollout_planner_batch_bound(worlds, planner, pp, params, keys, num_steps: in
                                 record: bool = False):
     """`rollout_planner_batch` for `params` already bound to the worlds' resolution (the
     jitted function itself)."""
-    ep = jax.vmap(init_episode, (0, None, None, None, 0))(worlds, planner, pp, params, keys)
-    vstep = jax.vmap(episode_step, (0, 0, None, None, None))
+    axes = World.batch_axes(worlds)            # a shared grid (World.share_grid) is not copied
+    ep = jax.vmap(init_episode, (axes, None, None, None, 0))(worlds, planner, pp, params, keys)
+    vstep = jax.vmap(episode_step, (axes, 0, None, None, None))
 
     def body(e, _):
         ne, rec = vstep(worlds, e, planner, pp, params)

@@ -30,9 +30,11 @@ from .placement import check_start_goal
 from .prediction import BLOCKED, CONTINUE, CROSS_SAME_TIME, MORPHIN, WAIT, predict
 from .scan import bind_params, scan
 from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, contact_and_end  # noqa: F401
-from .window import (near_occupied, near_occupied_xy, neighbourhood_codes, update_perceived,
-                     update_window)
+from .window import (local_clear_pad, map_offset_at, map_origin, near_occupied, near_occupied_xy,
+                     neighbourhood_codes, outside_world, shift_map, update_perceived,
+                     update_window, window_due, window_map_shape)
 from .tracker import track_step, tracks_init
+from .world import World
 
 __all__ = ["State", "StepRecord", "Perceived", "init_state", "perceive", "step", "command",
            "move", "safety_stop", "blocked_sign", "livelock_rules", "turn_update",
@@ -53,7 +55,9 @@ class State:
       done:              bool ``[]``, the episode has ended.
       outcome:           int32 ``[]``, RUNNING / SUCCESS / COLLISION / TIMEOUT.
       steps_to_end:      int32 ``[]``, steps the episode took (0 while running).
-      perceived:         bool ``[H, W]``, the window map: the only grid the robot plans on.
+      perceived:         bool ``[H_m, W_m]``, the window map: the only grid the robot plans
+                         on (the world's shape, or a local square: `window.window_map_shape`).
+      map_offset:        int32 ``[2]``, the world cell (ix, iy) of its cell (0, 0).
       window_center:     float32 ``[2]``, centre of the current rolling window.
       sub_target:        float32 ``[2]``, the current sub-target.
       n_windows:         int32 ``[]``, windows built.
@@ -98,6 +102,7 @@ class State:
     outcome: chex.Array
     steps_to_end: chex.Array
     perceived: chex.Array
+    map_offset: chex.Array
     window_center: chex.Array
     sub_target: chex.Array
     n_windows: chex.Array
@@ -234,12 +239,14 @@ def init_state(world, params, key) -> State:
     f32, i32 = jnp.float32, jnp.int32
     D = world.dyn_mask.shape[-1]
     pose = jnp.asarray(world.start, f32)
+    shape, local = window_map_shape(params, world.occupancy.shape[-2:])
     return State(
         t=jnp.zeros((), f32), step=jnp.zeros((), i32), pose=pose,
         v=jnp.zeros((), f32), omega=jnp.zeros((), f32),
         done=jnp.zeros((), bool), outcome=jnp.asarray(RUNNING, i32),
         steps_to_end=jnp.zeros((), i32),
-        perceived=jnp.zeros(world.occupancy.shape, bool),
+        perceived=jnp.zeros(shape, bool),
+        map_offset=map_offset_at(pose[:2], world.origin, world.resolution, params, local),
         window_center=pose[:2], sub_target=pose[:2], n_windows=jnp.zeros((), i32),
         history=cls.history_init(params), key=key,
         path_length=jnp.zeros((), f32), min_clear_static=jnp.asarray(jnp.inf, f32),
@@ -263,7 +270,10 @@ class Perceived(NamedTuple):
     pushed ring buffer, the window map and its neighbourhood codes, the window centre,
     sub-target and whether a new window was built, the vector and distance to the sub-target,
     whether that is the global goal, and the `Prediction`; `tracks`: the tracker's
-    tracks after the step (None without a tracker)."""
+    tracks after the step (None without a tracker); `map_offset`: the window map's offset
+    after the step; `map_origin`: the position of its cell (0, 0), the origin for every
+    window-map query (`codes`, `known`); `known`: the map with the world's outside occupied,
+    as the step's queries see it."""
     scan: Any
     clusters: Any
     perception: Any
@@ -278,14 +288,18 @@ class Perceived(NamedTuple):
     at_goal: Any
     pred: Any
     tracks: Any = None
+    map_offset: Any = None
+    map_origin: Any = None
+    known: Any = None
 
 
 def perceive(world, pose, t, key, history, perceived, window_center, sub_target, first, params,
-             active=True, tracks=None) -> Perceived:
+             active=True, tracks=None, map_offset=None) -> Perceived:
     """Sense (SPEC §2), perceive (§3-§5), update the window map (§1) and the rolling window
     (§8), and predict collisions (§6): everything of a step before the Morphin arcs and the
     move (shared by `step` and the tuner's relaxed step). `first`: the episode's first step
-    (always builds a window); `active` False leaves the ring buffer as it was."""
+    (always builds a window); `active` False leaves the ring buffer as it was; `map_offset`:
+    the window map's (`State.map_offset`; None: a full map at offset 0)."""
     origin, r = world.origin, world.resolution
     s = scan(world, pose, t, params, key=key)
     # clusters are described on the reference grid (SPEC §0: the paper's cells, any map)
@@ -302,10 +316,26 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
                            jnp.where(clusters.valid, cls.NEW, -1))
 
     # window map (§1) and rolling window (§8): planning uses only what was perceived
-    perceived = update_perceived(perceived, pose, s.ranges, beam_label, origin, r, params)
-    codes = neighbourhood_codes(perceived, params.clear_cells)
+    world_shape = world.occupancy.shape[-2:]
+    local = window_map_shape(params, world_shape)[1]
+    offset = jnp.zeros(2, jnp.int32) if map_offset is None else map_offset
+    perceived = update_perceived(perceived, pose, s.ranges, beam_label,
+                                 map_origin(origin, offset, r), r, params,
+                                 clear_pad=local_clear_pad(params) if local else None)
+    if local:
+        # the local map follows the window: re-centred on the robot when a window is built
+        outside = outside_world(offset, perceived.shape, world_shape)
+        due = window_due(window_center, sub_target, pose, params, force=first)
+        new_offset = jnp.where(due, map_offset_at(pose[:2], origin, r, params, True), offset)
+        perceived = shift_map(perceived & ~outside, offset, new_offset)
+        offset = new_offset
+        known = perceived | outside_world(offset, perceived.shape, world_shape)
+    else:
+        known = perceived
+    m_origin = map_origin(origin, offset, r)
+    codes = neighbourhood_codes(known, params.clear_cells)
     center, target, new_window = update_window(
-        window_center, sub_target, pose, world.goal, perceived, origin, r, params,
+        window_center, sub_target, pose, world.goal, known, m_origin, r, params,
         force=first, codes=codes, reach=params.clear_cells)
 
     # collision prediction (§6). The robot stops at the global goal, so when the goal is its
@@ -320,7 +350,8 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
     return Perceived(scan=s, clusters=clusters, perception=perc, history=history,
                      perceived=perceived, codes=codes, window_center=center, sub_target=target,
                      new_window=new_window, to_target=to_target, dist_target=dist_target,
-                     at_goal=at_goal, pred=pred, tracks=tracks)
+                     at_goal=at_goal, pred=pred, tracks=tracks, map_offset=offset,
+                     map_origin=m_origin, known=known)
 
 
 def blocked_sign(turn_sign, last_action, last_omega, turn_dir=None):
@@ -450,16 +481,18 @@ def progress_monitor(pose, goal, step_count, state, params):
     return best, jnp.where(trigger, step_count, since), trigger
 
 
-def move(world, pose, t, step_count, v, omega, codes, params, unsafe=None):
+def move(world, pose, t, step_count, v, omega, codes, params, unsafe=None, map_origin=None):
     """The safety layer, the unicycle move, the swept contact test and the episode end (§1).
 
     Returns ``(new_pose, v, unsafe, d_static, d_dyn, outcome)``. `unsafe` (the safety layer
     stopped the translation) is decided on the window map `codes`, or replayed when given; it
-    is a discrete guard and carries no gradient."""
+    is a discrete guard and carries no gradient. `map_origin`: the window map's (`perceive`;
+    default the world's)."""
     # safety layer on the window map: never translate into the robot's own clearance of a cell
     # it has perceived (walls beside or behind it are out of the scanner's view, so prediction,
     # which reads only this scan's clusters, cannot see them)
-    origin, r = world.origin, world.resolution
+    origin = world.origin if map_origin is None else map_origin
+    r = world.resolution
     if unsafe is None:
         unsafe = safety_stop(pose, v, omega, codes, origin, r, params)
     v = jnp.where(unsafe, 0.0, v)
@@ -489,15 +522,17 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     active = ~state.done
     pc = perceive(world, pose, t, k_scan, state.history, state.perceived, state.window_center,
                   state.sub_target, state.step == 0, params, active=active,
-                  tracks=state.tracks)
+                  tracks=state.tracks, map_offset=state.map_offset)
     s, clusters, perc, history, perceived, codes = (pc.scan, pc.clusters, pc.perception,
                                                     pc.history, pc.perceived, pc.codes)
     center, target, new_window, pred = pc.window_center, pc.sub_target, pc.new_window, pc.pred
     to_target, dist_target, at_goal = pc.to_target, pc.dist_target, pc.at_goal
+    # every window-map query below reads the map in its own frame (a local map's origin)
+    origin, known = pc.map_origin, pc.known
     K = params.max_clusters
     idx = jnp.clip(pred.step_index, 0, K - 1)
     dynamic = clusters.mask & (perc.label == cls.DYNAMIC)
-    arcs = morphin(pose, clusters.center[idx], target, perceived, origin, r, clusters.center,
+    arcs = morphin(pose, clusters.center[idx], target, known, origin, r, clusters.center,
                    clusters.radius, perc.velocity, dynamic, params, codes=codes,
                    reach=params.clear_cells, max_dynamic=params.max_dynamic,
                    check_dist=jnp.where(at_goal, dist_target, jnp.inf))
@@ -534,7 +569,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     rec_left = jnp.where(recovering, jnp.where(unsafe_rec, 0, rec_left - 1), rec_left)
     turn_dir = jnp.where(recovering, 0.0, turn_dir)
     new_pose, v, _, d_static, d_dyn, outcome = move(world, pose, t, state.step, v, omega,
-                                                    codes, params, unsafe=unsafe)
+                                                    codes, params, unsafe=unsafe,
+                                                    map_origin=origin)
     turn_dir, turn_acc = turn_update(new_pose, omega, turn_dir, turn_acc, turn_xy, params)
     t1 = t + params.dt
     R = params.robot_radius
@@ -549,7 +585,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     new = State(
         t=t1, step=state.step + 1, pose=new_pose, v=v, omega=omega, done=done,
         outcome=outcome.astype(i32), steps_to_end=jnp.where(done, step_i + 1, 0).astype(i32),
-        perceived=perceived, window_center=center, sub_target=target,
+        perceived=perceived, map_offset=pc.map_offset, window_center=center,
+        sub_target=target,
         n_windows=state.n_windows + new_window.astype(i32), history=history, key=key,
         path_length=state.path_length + jnp.sqrt(jnp.sum((new_pose[:2] - pose[:2]) ** 2)),
         min_clear_static=jnp.minimum(state.min_clear_static, d_static - R),
@@ -621,7 +658,8 @@ def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fal
     """`rollout` of B episodes in lockstep (jitted; one resolution per batch).
 
     Args:
-      worlds: a `World` batch, every leaf with a leading ``[B]`` axis (`World.stack`).
+      worlds: a `World` batch, every leaf with a leading ``[B]`` axis (`World.stack`), or
+        one ``[H, W]`` grid shared by all (`World.share_grid`).
       params: `Params` (numeric fields traced; shape fields static), bound to the worlds'
         resolution (`scan.bind_params`).
       keys: PRNG keys ``[B, 2]``, one per episode.
@@ -644,8 +682,9 @@ def rollout_batch_bound(worlds, params, keys, num_steps: int = 400, record: bool
     function itself (``.lower(...).compile()`` ahead of time, as `evaluate` does)."""
     # vmap of the jitted step: its jaxpr is traced once, unbatched, then batched as a whole
     # (less tracing than batching every nested jnp call as it is traced)
-    vstep = jax.vmap(jax.jit(step), in_axes=(0, 0, None))
-    state = jax.vmap(init_state, in_axes=(0, None, 0))(worlds, params, keys)
+    axes = World.batch_axes(worlds)            # a shared grid (World.share_grid) is not copied
+    vstep = jax.vmap(jax.jit(step), in_axes=(axes, 0, None))
+    state = jax.vmap(init_state, in_axes=(axes, None, 0))(worlds, params, keys)
 
     def body(st, _):
         nst, rec = vstep(worlds, st, params)

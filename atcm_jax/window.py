@@ -36,11 +36,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from .clustering import CELL_NUDGE
+from .params import cells_for
 from .geometry import beam_angles, world_to_cell
 from .prediction import NEW, STATIC
 from .geometry import DIR_EPS, beam_directions, table_dot  # noqa: F401 (re-exported)
 
-__all__ = ["neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2",
+__all__ = ["window_map_shape", "map_offset_at", "map_origin", "shift_map", "outside_world",
+           "window_due", "local_clear_pad", "neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2",
            "beam_directions", "table_dot", "update_perceived", "sub_target", "update_window",
            "MARK_NUDGE", "CLEAR_TOL"]
 
@@ -54,13 +56,92 @@ MARK_NUDGE = CELL_NUDGE
 CLEAR_TOL = 1e-3
 
 
+# ------------------------------------------------------------------ the window map's grid ---
+# The window map is either the world's shape ("full") or a fixed square of
+# ``params.local_map_cells`` cells around the rolling window's centre ("local", SPEC §1: memory
+# independent of the map's area). A local map is a grid like any other, whose cell (0, 0) is
+# world cell `offset` (int32 ``[2]``, (ix, iy)): its origin is ``origin + offset r``
+# (`map_origin`), so every window-map function below takes it unchanged. When a window is
+# built the map moves with it (`shift_map`): cells that leave the square are forgotten, cells
+# that enter it are unknown (free). The step reads the map only within the square (see
+# `Params.local_map_half`), so forgetting changes nothing until the robot comes back to where
+# it was long ago. Cells of the square outside the world count as occupied (`outside_world`),
+# as the outside of a full map does.
+
+
+def window_map_shape(params, world_shape) -> tuple[tuple[int, int], bool]:
+    """``((H_m, W_m), local)``: the window map's shape for a world of `world_shape` (static)
+    under ``params.window_map``; 'auto' is local where the square has fewer cells."""
+    h, w = (int(x) for x in world_shape)
+    m = params.local_map_cells
+    local = params.window_map == "local" or (params.window_map == "auto" and m * m < h * w)
+    return ((m, m), True) if local else ((h, w), False)
+
+
+def map_offset_at(center, origin, r, params, local: bool):
+    """int32 ``[2]``: the world cell (ix, iy) of a local map's cell (0, 0) when the map is
+    centred on the cell of `center` (Eq. 2); zeros for a full map."""
+    if not local:
+        return jnp.zeros(2, jnp.int32)
+    cell = jnp.floor((jnp.asarray(center, jnp.float32) - origin) / r + 0.5).astype(jnp.int32)
+    return cell - params.local_map_half
+
+
+def map_origin(origin, offset, r):
+    """World position of the centre of the window map's cell (0, 0)."""
+    return jnp.asarray(origin, jnp.float32) + offset.astype(jnp.float32) * r
+
+
+def shift_map(grid, offset, new_offset):
+    """The map `grid` (cell (0, 0) = world cell `offset`) moved to `new_offset`: cells kept
+    where the two squares overlap, unknown (False) elsewhere. Two gathers of ``H_m W_m``."""
+    hm, wm = grid.shape
+    d = new_offset - offset
+    rows = jnp.arange(hm, dtype=jnp.int32) + d[1]
+    cols = jnp.arange(wm, dtype=jnp.int32) + d[0]
+    ok_r = (rows >= 0) & (rows < hm)
+    ok_c = (cols >= 0) & (cols < wm)
+    g = jnp.take(grid, jnp.clip(rows, 0, hm - 1), axis=0)
+    g = jnp.take(g, jnp.clip(cols, 0, wm - 1), axis=1)
+    return g & ok_r[:, None] & ok_c[None, :]
+
+
+def outside_world(offset, map_shape, world_shape):
+    """bool ``[H_m, W_m]``: cells of the window map that lie outside the world (occupied)."""
+    hm, wm = map_shape
+    h, w = world_shape
+    iy = offset[1] + jnp.arange(hm, dtype=jnp.int32)
+    ix = offset[0] + jnp.arange(wm, dtype=jnp.int32)
+    return ((iy < 0) | (iy >= h))[:, None] | ((ix < 0) | (ix >= w))[None, :]
+
+
+def local_clear_pad(params) -> int:
+    """Padding (cells) the cleared square of `update_perceived` needs on a local window map:
+    the robot is at most ``window_radius / 2 + contact_reach`` from the window centre, so the
+    square of ``scan_cells`` around its cell stays inside the local square but for this many
+    cells (0 at the defaults; a full map pads by ``scan_cells``)."""
+    robot = cells_for(0.5 * params.window_radius + params.contact_reach, params.resolution) + 1
+    return max(0, robot + params.scan_cells - params.local_map_half)
+
+
+def window_due(center, target, pose, params, force=False):
+    """A new rolling window is due (SPEC §8): `force`, the robot within ``goal_tol`` of its
+    sub-target, or farther than ``window_radius / 2`` from the window centre."""
+    pr = jnp.asarray(pose, jnp.float32)[:2]
+    rho = jnp.asarray(params.window_radius, jnp.float32)
+    reached = jnp.sum((pr - target) ** 2) <= params.goal_tol ** 2
+    left = jnp.sum((pr - center) ** 2) > (rho / 2) ** 2
+    return jnp.asarray(force, bool) | reached | left
+
+
 def _max_reach_check(reach: int) -> None:
     if isinstance(reach, bool) or not isinstance(reach, (int, np.integer)) or reach < 1:
         raise ValueError(f"reach must be an integer >= 1 (cells), got {reach!r}")
 
 
 def _row_distances(grid, reach: int):
-    """Clearance table for ``reach > 2``: int32 ``[2, H + 2p, W + 2p]``, ``p = reach + 1``,
+    """Clearance table for ``reach > 2``: int ``[2, H + 2p, W + 2p]`` (int8 up to reach 125),
+    ``p = reach + 1``,
     the map padded by p occupied cells. Entry ``[0, y, x]``: x minus the column of the nearest
     occupied cell at or left of (x, y) in its row; ``[1, y, x]``: that of the nearest at or
     right of it minus x; both capped at ``reach + 2`` (farther cells are beyond any tested
@@ -74,7 +155,10 @@ def _row_distances(grid, reach: int):
     left = jax.lax.cummax(jnp.where(occ, col, -big), axis=1)
     right = jax.lax.cummin(jnp.where(occ, col, big), axis=1, reverse=True)
     cap = reach + 2
-    return jnp.stack([jnp.minimum(col - left, cap), jnp.minimum(right - col, cap)])
+    # the smallest integer type that holds the cap: this table is the largest array of a
+    # step on a fine map (two entries per cell of the window map)
+    dtype = jnp.int8 if cap <= 127 else jnp.int16 if cap <= 32767 else jnp.int32
+    return jnp.stack([jnp.minimum(col - left, cap), jnp.minimum(right - col, cap)]).astype(dtype)
 
 
 def _near_rows(x, y, table, origin, r, clearance, reach: int):
@@ -231,7 +315,8 @@ def _cleared_square(pose, ranges, origin, r, params, clear_tol):
 
 
 def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
-                     mark_nudge: float = MARK_NUDGE, clear_tol: float = CLEAR_TOL):
+                     mark_nudge: float = MARK_NUDGE, clear_tol: float = CLEAR_TOL,
+                     clear_pad: int | None = None):
     """One step of the window map (SPEC §1).
 
     perceived: bool ``[H, W]``; pose ``[3]``; ranges ``[N]`` (m; +inf no return, NaN dropped);
@@ -245,6 +330,8 @@ def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
       cell); a beam with no return counts up to the sensor range ``range_m``, a NaN
       beam clears nothing. Sound (only crossed cells are cleared); a cell whose centre is
       hidden keeps its mark. See `_cleared_square`. A robot outside the map clears nothing.
+      `clear_pad`: cells the map is padded by for the square (default ``scan_cells``, enough
+      anywhere; less where the square is known to stay inside, `local_clear_pad`).
     * marking: cell (Eq. 2) of the point of every finite beam labelled STATIC or NEW, taken
       `mark_nudge` cells beyond the range (`MARK_NUDGE`); points outside the map mark nothing.
       DYNAMIC points are not marked. All other cells keep their value.
@@ -262,11 +349,15 @@ def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
         L = params.scan_cells
         sq, ic, jc = _cleared_square(pose, ranges, origin, r, params, clear_tol)
         inside = (ic >= 0) & (ic < w) & (jc >= 0) & (jc < h)
-        padded = jnp.pad(grid, L)
-        i0, j0 = jnp.clip(ic, 0, w - 1), jnp.clip(jc, 0, h - 1)
+        pad = L if clear_pad is None else clear_pad
+        padded = jnp.pad(grid, pad) if pad else grid
+        # the square's corner in the padded grid (clipped only where the robot is outside)
+        i0 = jnp.clip(ic, 0, w - 1) + (pad - L)
+        j0 = jnp.clip(jc, 0, h - 1) + (pad - L)
         local = jax.lax.dynamic_slice(padded, (j0, i0), (2 * L + 1, 2 * L + 1))
         local = local & ~(sq & inside)
-        grid = jax.lax.dynamic_update_slice(padded, local, (j0, i0))[L:L + h, L:L + w]
+        grid = jax.lax.dynamic_update_slice(padded, local, (j0, i0))
+        grid = grid[pad:pad + h, pad:pad + w] if pad else grid
 
     # marking (SPEC §1): points of STATIC / NEW clusters, Eq. 1 then Eq. 2
     mark = jnp.isfinite(ranges) & ((label == STATIC) | (label == NEW))
@@ -340,10 +431,7 @@ def update_window(center, target, pose, goal, perceived, origin, r, params, *, f
     reach = params.clear_cells if reach is None else reach
     if codes is None:
         codes = neighbourhood_codes(perceived, reach)
-    rho = jnp.asarray(params.window_radius, f32)
-    reached = jnp.sum((pr - target) ** 2) <= params.goal_tol ** 2
-    left = jnp.sum((pr - center) ** 2) > (rho / 2) ** 2
-    new = jnp.asarray(force, bool) | reached | left
+    new = window_due(center, target, pose, params, force)
     blocked = near_occupied(target, codes, origin, r, params.robot_radius + params.margin, reach)
     new_center = jnp.where(new, pr, center)
     candidate, _ = sub_target(new_center, goal, codes, origin, r, params, reach=reach)

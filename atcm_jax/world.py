@@ -132,6 +132,23 @@ class World:
         """Stack same-shaped worlds along a new leading batch axis."""
         return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *worlds)
 
+    @staticmethod
+    def share_grid(worlds: "World", occupancy) -> "World":
+        """A batch of episodes on ONE map: `worlds` (leading ``[B]``) with the single grid
+        `occupancy` ``[H, W]`` in place of a per-episode copy. The rollouts take it as it is
+        (`batch_axes`): every episode reads the same grid, so a batch costs one grid's
+        memory, not B."""
+        return worlds.replace(occupancy=jnp.asarray(occupancy, bool))
+
+    @staticmethod
+    def batch_axes(worlds: "World") -> "World":
+        """``vmap`` in_axes of a world batch: 0 for every field, None for a shared grid (an
+        ``occupancy`` of rank 2, `share_grid`)."""
+        axes = jax.tree_util.tree_map(lambda _: 0, worlds)
+        if np.ndim(worlds.occupancy) == 2:
+            axes = axes.replace(occupancy=None)
+        return axes
+
     # ------------------------------------------------------------------ files ------------
     @classmethod
     def load(cls, path, start=None, goal=None, max_dynamic: int = 8,

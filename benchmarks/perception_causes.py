@@ -115,8 +115,9 @@ def named_cases():
     return cases
 
 
-def _perceive_one(world, pose, t, key, hist, perceived, wc, st, first, p, tracks):
-    out = perceive(world, pose, t, key, hist, perceived, wc, st, first, p, tracks=tracks)
+def _perceive_one(world, pose, t, key, hist, perceived, wc, st, first, p, tracks, offset):
+    out = perceive(world, pose, t, key, hist, perceived, wc, st, first, p, tracks=tracks,
+                   map_offset=offset)
     q = perception_quality(out.clusters, out.perception, out.scan.hit, world, t)
     return out, q
 
@@ -128,16 +129,16 @@ def run_case(world, p: Params, steps: int = 40, robot_speed: float = ROBOT_SPEED
     st = init_state(world, p, jax.random.PRNGKey(0))
     f = jax.jit(_perceive_one)
     hist, perceived, wc, sub = st.history, st.perceived, st.window_center, st.sub_target
-    tracks = st.tracks
+    tracks, offset = st.tracks, st.map_offset
     recs = {k: [] for k in _REC_KEYS}
     main = []
     for i in range(steps):
         t = i * float(p.dt)
         pose = jnp.asarray([ROBOT[0] + robot_speed * t, ROBOT[1], ROBOT[2]], jnp.float32)
         out, q = f(world, pose, jnp.float32(t), jax.random.PRNGKey(i), hist, perceived, wc, sub,
-                   i == 0, p, tracks)
+                   i == 0, p, tracks, offset)
         hist, perceived, wc, sub = out.history, out.perceived, out.window_center, out.sub_target
-        tracks = out.tracks
+        tracks, offset = out.tracks, out.map_offset
         c, per = out.clusters, out.perception
         for k, v in (("t", t), ("active", True), ("pose", pose), ("mask", c.mask), ("label", per.label),
                      ("truth", q.truth), ("assoc", per.assoc), ("n_points", c.n_points),

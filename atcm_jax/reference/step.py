@@ -22,10 +22,54 @@ CONTINUE, WAIT, MORPHIN, BLOCKED = 0, 1, 2, 3
 RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
 
 
+def window_map_ref(params, world_shape):
+    """((H_m, W_m), local) of the window map (atcm_jax.window.window_map_shape)."""
+    h, w = (int(x) for x in world_shape)
+    m = 2 * params.local_map_half + 1
+    local = params.window_map == "local" or (params.window_map == "auto" and m * m < h * w)
+    return ((m, m), True) if local else ((h, w), False)
+
+
+def map_offset_ref(center, origin, r, params):
+    """World cell (ix, iy) of a local map's cell (0, 0), the map centred on `center`'s cell."""
+    c = np.asarray(center, np.float32)
+    return np.array([math.floor((float(c[k]) - float(origin[k])) / r + 0.5)
+                     - params.local_map_half for k in range(2)], np.int64)
+
+
+def shift_map_ref(grid, offset, new_offset):
+    """A local map moved from `offset` to `new_offset`: overlap kept, the rest unknown."""
+    hm, wm = grid.shape
+    out = np.zeros_like(grid)
+    for iy in range(hm):
+        for ix in range(wm):
+            sx, sy = ix + new_offset[0] - offset[0], iy + new_offset[1] - offset[1]
+            if 0 <= sx < wm and 0 <= sy < hm:
+                out[iy, ix] = grid[sy, sx]
+    return out
+
+
+def outside_ref(offset, map_shape, world_shape):
+    """Cells of a local map outside the world."""
+    hm, wm = map_shape
+    h, w = world_shape
+    out = np.zeros((hm, wm), bool)
+    for iy in range(hm):
+        for ix in range(wm):
+            wx, wy = offset[0] + ix, offset[1] + iy
+            out[iy, ix] = not (0 <= wx < w and 0 <= wy < h)
+    return out
+
+
 def init_state_ref(world, params) -> dict:
     start = np.asarray(world.start, np.float32).astype(float)
+    params = params.for_resolution(float(np.float32(world.resolution)))
+    shape, local = window_map_ref(params, np.asarray(world.occupancy).shape)
+    origin = np.asarray(world.origin, np.float32).astype(float)
+    r = float(np.float32(world.resolution))
+    offset = map_offset_ref(start[:2], origin, r, params) if local else np.zeros(2, np.int64)
     return dict(t=0.0, step=0, pose=start, done=False, outcome=RUNNING,
-                perceived=np.zeros(np.asarray(world.occupancy).shape, bool),
+                perceived=np.zeros(shape, bool), map_offset=offset,
                 window_center=start[:2].copy(), sub_target=start[:2].copy(), history=[],
                 turn_dir=0.0, turn_acc=0.0, turn_xy=start[:2].copy(),
                 best_goal=math.hypot(*(start[:2] - np.asarray(world.goal, np.float32))),
@@ -60,8 +104,34 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     beam_label = np.where(cur["beam_cluster"] >= 0,
                           perc["label"][np.clip(cur["beam_cluster"], 0, None)],
                           np.where(cur["valid"], NEW_REF, -1))
-    perceived = update_perceived_ref(state["perceived"], pose, ranges, beam_label, origin, r,
-                                     params)
+    world_origin = origin
+    world_shape = np.asarray(world.occupancy).shape
+    _, local = window_map_ref(params, world_shape)
+    offset = np.asarray(state.get("map_offset", np.zeros(2)), np.int64)
+    f32 = np.float32
+    frame = lambda off: np.array([float(f32(f32(origin[k]) + f32(f32(off[k]) * f32(r))))  # noqa: E731
+                                  for k in range(2)])
+    perceived = update_perceived_ref(state["perceived"], pose, ranges, beam_label,
+                                     frame(offset), r, params)
+    if local:
+        # the local window map: forget what lies outside the world, then follow the window
+        perceived = perceived & ~outside_ref(offset, perceived.shape, world_shape)
+        c0 = np.asarray(state["window_center"], float)
+        t0 = np.asarray(state["sub_target"], float)
+        rho = float(np.float32(params.window_radius))
+        tol = float(np.float32(params.goal_tol))
+        due = (state["step"] == 0 or math.hypot(*(pose[:2] - t0)) <= tol
+               or math.hypot(*(pose[:2] - c0)) > rho / 2)
+        if due:
+            new_offset = map_offset_ref(pose[:2], origin, r, params)
+            perceived = shift_map_ref(perceived, offset, new_offset)
+            offset = new_offset
+        known = perceived | outside_ref(offset, perceived.shape, world_shape)
+    else:
+        known = perceived
+    state_perceived = perceived
+    # every window-map query below reads the map in its own frame
+    perceived, origin = known, frame(offset)
     center, target, new_window = update_window_ref(
         state["window_center"], state["sub_target"], pose, goal, perceived, origin, r, params,
         force=state["step"] == 0)
@@ -171,7 +241,7 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
         turn_dir, turn_acc = 0.0, 0.0
 
     R = float(params.robot_radius)
-    d_static = static_distance_ref(world.occupancy, origin, r, pose[:2], new_pose[:2],
+    d_static = static_distance_ref(world.occupancy, world_origin, r, pose[:2], new_pose[:2],
                                    samples=contact_samples)
     d_dyn = float(np.min(dynamic_distance_ref(world, pose[:2], new_pose[:2], t, t + dt,
                                               samples=contact_samples)))
@@ -183,13 +253,15 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
                last_action=action, omega=omega, turn_dir=turn_dir, turn_acc=turn_acc,
                turn_xy=turn_xy, best_goal=best, progress_step=since, recover_left=rec_left,
                recover_heading=rec_heading,
-               outcome=outcome, perceived=perceived, window_center=center, sub_target=target,
+               outcome=outcome, perceived=state_perceived, map_offset=offset,
+               window_center=center, sub_target=target,
                history=history, tracks=tracks)
     rec = dict(active=True, t=t, pose=pose, new_pose=new_pose, sub_target=target,
                window_center=center, new_window=bool(new_window),
                scenario=int(pred["step_scenario"]), action=int(action),
                threat=int(pred["step_index"]), arc=int(arc), label=perc["label"],
-               mask=cur["mask"], center=cur["center"], perceived=perceived, outcome=outcome,
+               mask=cur["mask"], center=cur["center"], perceived=state_perceived,
+               map_offset=offset, outcome=outcome,
                d_static=d_static, d_dyn=d_dyn)
     return new, rec
 

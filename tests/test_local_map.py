@@ -1,0 +1,147 @@
+"""The local window map (``Params.window_map``, SPEC §1): a fixed square around the rolling
+window that moves with it, against the NumPy reference and against the full map."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from atcm_jax import Params
+from atcm_jax.reference.step import (init_state_ref, outside_ref, rollout_ref, shift_map_ref,
+                                     step_ref)
+from atcm_jax.step import rollout
+from atcm_jax.window import outside_world, shift_map, window_map_shape
+
+from worldgen import random_world
+
+P = Params.paper(n_beams=91, beam_step_deg=2.0, max_steps=80)
+#: a small window and range on 30 x 30 worlds: a 19-cell local square, so the map forgets
+#: and re-centres within a short episode
+PS = P.replace(window_radius=2.0, window_map="local", grid_shape=(30, 30))
+
+
+def test_window_map_shape_rule():
+    p = Params()
+    m = p.local_map_cells
+    assert m % 2 == 1 and m == 2 * p.local_map_half + 1
+    assert window_map_shape(p, (20, 20)) == ((20, 20), False)     # auto: the world is smaller
+    assert window_map_shape(p, (400, 400)) == ((m, m), True)
+    assert window_map_shape(p.replace(window_map="full"), (400, 400)) == ((400, 400), False)
+    assert window_map_shape(p.replace(window_map="local"), (10, 10)) == ((m, m), True)
+    # the square covers what the step reads: window / 2 + contact + max(window, range) + reach
+    for r in (0.5, 0.15, 0.05, 0.03):
+        q = p.for_resolution(r)
+        need = 0.5 * q.window_radius + q.contact_reach + max(q.window_radius, q.range_m) \
+            + q.clearance_reach
+        assert q.local_map_half * r >= need
+    with pytest.raises(ValueError, match="window_map"):
+        Params(window_map="rolling")
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_shift_and_outside_match_the_reference(seed):
+    rng = np.random.default_rng(seed)
+    hm, wm = 9, 7
+    g = rng.random((hm, wm)) < 0.4
+    off = rng.integers(-5, 5, 2)
+    new = off + rng.integers(-8, 9, 2)
+    got = np.asarray(shift_map(jnp.asarray(g), jnp.asarray(off, jnp.int32),
+                               jnp.asarray(new, jnp.int32)))
+    np.testing.assert_array_equal(got, shift_map_ref(g, off, new))
+    out = np.asarray(outside_world(jnp.asarray(new, jnp.int32), (hm, wm), (6, 8)))
+    np.testing.assert_array_equal(out, outside_ref(new, (hm, wm), (6, 8)))
+
+
+def _worlds():
+    rng = np.random.default_rng(7)
+    out = []
+    while len(out) < 3:
+        w = random_world(rng, shape=(30, 30), density=0.05, n_dyn=int(rng.integers(0, 3)))
+        if np.hypot(*(np.asarray(w.goal) - np.asarray(w.start[:2]))) > 6.0:
+            out.append(w)
+    return out
+
+
+WORLDS = _worlds()
+
+
+def test_local_map_forgets_and_recentres():
+    """The local square is smaller than the world, moves with the windows, and the JAX
+    episode agrees with the reference step for step (teacher-forced poses)."""
+    n_steps = n_same = n_moves = 0
+    for w in WORLDS:
+        final, traj = jax.device_get(rollout(w, PS, jax.random.PRNGKey(0), num_steps=60,
+                                             record=True))
+        assert final.perceived.shape == (PS.local_map_cells,) * 2
+        assert PS.local_map_cells < 30
+        st = init_state_ref(w, PS)
+        offsets = set()
+        for i in range(int(np.sum(traj.active))):
+            st["pose"] = np.asarray(traj.pose[i], float)
+            st["t"] = float(traj.t[i])
+            st, rec = step_ref(w, st, PS)
+            offsets.add(tuple(int(x) for x in rec["map_offset"]))
+            n_steps += 1
+            if rec["action"] == int(traj.action[i]) and rec["scenario"] == int(traj.scenario[i]):
+                n_same += 1
+                np.testing.assert_allclose(rec["sub_target"], traj.sub_target[i], atol=1e-4)
+                np.testing.assert_allclose(rec["new_pose"][:2], traj.new_pose[i][:2], atol=1e-4)
+        n_moves += len(offsets) - 1
+        if not final.done:
+            np.testing.assert_array_equal(st["perceived"], final.perceived)
+            np.testing.assert_array_equal(st["map_offset"], final.map_offset)
+    assert n_steps >= 60 and n_moves >= 3
+    assert n_same == n_steps, f"{n_steps - n_same} of {n_steps} steps decided differently"
+
+
+def test_free_running_local_episodes_agree():
+    w = WORLDS[0]
+    _, traj = jax.device_get(rollout(w, PS, jax.random.PRNGKey(0), num_steps=40))
+    _, recs = rollout_ref(w, PS, 40)
+    for i, rec in enumerate(recs):
+        if not rec["active"]:
+            assert not traj.active[i]
+            continue
+        assert (rec["action"], rec["scenario"]) == (int(traj.action[i]), int(traj.scenario[i]))
+        np.testing.assert_allclose(rec["new_pose"][:2], traj.new_pose[i][:2], atol=1e-4)
+
+
+def test_a_square_that_covers_the_world_is_the_full_map():
+    """A local square at least twice the world's size never forgets: the episode is the
+    full map's, step for step."""
+    p = P.replace(grid_shape=(12, 12))
+    rng = np.random.default_rng(3)
+    for _ in range(2):
+        w = random_world(rng, shape=(12, 12), density=0.08, n_dyn=int(rng.integers(0, 3)))
+        assert p.local_map_cells >= 2 * 12 + 1
+        a = jax.device_get(rollout(w, p.replace(window_map="full"), jax.random.PRNGKey(0),
+                                   num_steps=40)[1])
+        b = jax.device_get(rollout(w, p.replace(window_map="local"), jax.random.PRNGKey(0),
+                                   num_steps=40)[1])
+        np.testing.assert_array_equal(a.action, b.action)
+        np.testing.assert_allclose(a.new_pose, b.new_pose, atol=1e-5)
+
+
+@pytest.mark.parametrize("r", [1.0, 0.5, 0.15, 0.05])
+def test_cleared_square_without_padding_is_the_padded_one(r):
+    """On a local map the robot stays within window_radius / 2 + contact_reach of the centre,
+    so the cleared square fits with `local_clear_pad` cells of padding: the same map as with
+    the default padding, for robots anywhere in that disc (the rim included)."""
+    from atcm_jax.window import local_clear_pad, update_perceived
+    p = Params().for_resolution(r).replace(n_beams=91, beam_step_deg=2.0)
+    m, half = p.local_map_cells, p.local_map_half
+    rng = np.random.default_rng(int(r * 100))
+    grid = jnp.asarray(rng.random((m, m)) < 0.2)
+    origin = jnp.zeros(2, jnp.float32)
+    centre = np.array([half * r, half * r])
+    reach = 0.5 * p.window_radius + p.contact_reach
+    f = jax.jit(lambda pose, rg, pad: update_perceived(grid, pose, rg, jnp.zeros(91, jnp.int32),
+                                                       origin, r, p, clear_pad=pad),
+                static_argnums=2)
+    for k in range(6):
+        a = rng.uniform(0, 2 * np.pi)
+        d = reach * (1.0 if k < 2 else np.sqrt(rng.random()))
+        pose = jnp.asarray([centre[0] + d * np.cos(a), centre[1] + d * np.sin(a),
+                            rng.uniform(-np.pi, np.pi)], jnp.float32)
+        rg = jnp.asarray(rng.uniform(0.2, p.range_m * 1.2, 91), jnp.float32)
+        np.testing.assert_array_equal(np.asarray(f(pose, rg, local_clear_pad(p))),
+                                      np.asarray(f(pose, rg, None)))
