@@ -8,7 +8,11 @@ import numpy as np
 
 from .atomic import atomic_path
 
-__all__ = ["pyplot", "save_figure", "draw_world", "plot_scan", "plot_episode", "plot_trajectory",
+#: a static obstacle (component of the true grid) larger than this is labelled where the robot
+#: first saw it, not at its centre
+STATIC_LABEL_MAX_CELLS = 400
+
+__all__ = ["pyplot", "save_figure", "map_figsize", "draw_world", "plot_scan", "plot_episode", "plot_trajectory",
            "animate_episode"]
 
 
@@ -31,6 +35,21 @@ def save_figure(fig, path) -> Path:
     return path
 
 
+#: maps with more cells a side than this are drawn without the cell grid (a real map's 600
+#: cells would be a black mesh), and their figures follow the map's aspect
+GRID_LINES_MAX_CELLS = 80
+
+
+def map_figsize(world, base: float = 7.2, widest: float = 14.0) -> tuple[float, float]:
+    """Figure size (inches) for a map: square for square maps, up to `widest` across for
+    long ones (a 600 x 300-cell map gets 14 x 7.2 in, over 2 pixels a cell at 120 dpi)."""
+    h, w = np.asarray(world.occupancy).shape[-2:]
+    aspect = w / h
+    if aspect >= 1:
+        return (min(widest, base * aspect), base)
+    return (base, min(widest, base / aspect))
+
+
 def draw_world(ax, world, t: float = 0.0, cmap="Greys"):
     """Occupancy grid (cells centred on origin + i*r) and the dynamic obstacles at time t."""
     import matplotlib.patches as mpatches
@@ -40,9 +59,10 @@ def draw_world(ax, world, t: float = 0.0, cmap="Greys"):
     h, w = occ.shape
     ext = (ox - r / 2, ox + (w - 0.5) * r, oy - r / 2, oy + (h - 0.5) * r)
     ax.imshow(occ, origin="lower", extent=ext, cmap=cmap, vmin=0, vmax=1.4, interpolation="nearest")
-    ax.set_xticks(np.arange(ext[0], ext[1] + 1e-9, r), minor=True)
-    ax.set_yticks(np.arange(ext[2], ext[3] + 1e-9, r), minor=True)
-    ax.grid(which="minor", color="0.85", lw=0.3)
+    if max(h, w) <= GRID_LINES_MAX_CELLS:
+        ax.set_xticks(np.arange(ext[0], ext[1] + 1e-9, r), minor=True)
+        ax.set_yticks(np.arange(ext[2], ext[3] + 1e-9, r), minor=True)
+        ax.grid(which="minor", color="0.85", lw=0.3)
     centers = np.asarray(world.dyn_centers(t))
     present = np.asarray(world.dyn_present(t))
     for k in np.nonzero(present)[0]:
@@ -132,7 +152,7 @@ def plot_episode(world, traj, summary, params, path, title: str | None = None):
     velocities, and predicted collision points O1... (waits and head-on Morphin calls)."""
     plt = pyplot()
     n = int(np.sum(np.asarray(traj.active)))
-    fig, ax = plt.subplots(figsize=(7.2, 7.2))
+    fig, ax = plt.subplots(figsize=map_figsize(world))
     draw_world(ax, world, t=-1.0)           # static map only
     r = float(world.resolution)
     org = np.asarray(world.origin, float)
@@ -178,8 +198,14 @@ def plot_episode(world, traj, summary, params, path, title: str | None = None):
                         first.setdefault(lab[yy, xx], i)
     for j, comp in enumerate(sorted(first, key=first.get)):
         iy, ix = np.nonzero(lab == comp)
-        ax.text(org[0] + ix.mean() * r, org[1] + iy.mean() * r, f"S{j + 1}", color="white",
-                fontsize=9, ha="center", va="center", weight="bold")
+        at = (org[0] + ix.mean() * r, org[1] + iy.mean() * r)
+        if len(ix) > STATIC_LABEL_MAX_CELLS:
+            # a real map's walls are one component: label it where the robot first saw it
+            i = first[comp]
+            sel = mask[i] & (truth[i] == 0) & (labels[i] != 2)
+            at = tuple(centers[i][sel][0])
+        ax.text(*at, f"S{j + 1}", color="white", fontsize=9, ha="center", va="center",
+                weight="bold", bbox=dict(boxstyle="round,pad=0.15", fc="0.3", ec="none"))
     # trajectory, coloured by action
     act = np.asarray(traj.action[:n])
     colours = {0: "tab:blue", 1: "tab:purple", 2: "tab:red", 3: "k"}
@@ -212,7 +238,7 @@ def plot_trajectory(world, traj, summary, path, title: str | None = None):
     obstacles' tracks, the robot's path (dots where it did not translate), start and goal."""
     plt = pyplot()
     n = int(np.sum(np.asarray(traj.active)))
-    fig, ax = plt.subplots(figsize=(7.2, 7.2))
+    fig, ax = plt.subplots(figsize=map_figsize(world))
     draw_world(ax, world, t=-1.0)
     _draw_tracks(ax, world, np.asarray(traj.t[:n]))
     pose = np.asarray(traj.new_pose[:n])

@@ -1,17 +1,18 @@
 """Peak memory of a batch of episodes on one large real-style map (issue 14).
 
 A 30 x 50 m office-like floor plan at 0.03 m (`families.office_grid`: about 1.7 M cells) is
-written as a ROS map; `evaluate` runs `--episodes` episodes of random feasible start/goal pairs
-on it in one batch, for `--steps` control steps each (memory does not grow with the steps).
+written as a ROS map; `step.rollout_batch` runs `--episodes` episodes on it in one batch
+(random start and goal cells free for the inflated robot, the map's grid shared,
+`World.share_grid`), for `--steps` control steps each (memory does not grow with the steps).
 Each configuration runs in a fresh process, which reports its peak resident memory
-(``ru_maxrss``, compilation included) and the time of the run:
+(``ru_maxrss``, compilation included), the state bytes per robot and the time of the run:
 
-* ``local``: today's defaults (the local window map, the map's grid shared by the batch);
+* ``local``: the defaults (``window_map="auto"``: the local window map on such a map);
 * ``full``: ``Params(window_map="full")``, a window map of the whole map per episode (the
   grid still shared);
-* ``baseline``: the process after building the map and its pairs, before any rollout.
+* ``baseline``: the process after reading the map and drawing the pairs, before any rollout.
 
-    python benchmarks/map_memory.py                      # 1024 episodes, about 10 minutes
+    python benchmarks/map_memory.py --modes baseline local   # 1024 episodes
     python benchmarks/map_memory.py --episodes 64 --resolution 0.05
 
 writes ``benchmarks/results/map_memory.json``.
@@ -31,22 +32,50 @@ from common import machine_info, write_json        # noqa: E402
 _CHILD = r"""
 import json, resource, sys, time
 import numpy as np
+import jax, jax.numpy as jnp
 cfg = json.loads(sys.argv[1])
-from atcm_jax import Params
-from atcm_jax.evaluate import evaluate
-from atcm_jax.worldsets import load_map_set
+from atcm_jax import Params, World
+from atcm_jax.step import rollout_batch
+from atcm_jax.worldgen import inflate
 p = Params(max_steps=cfg["steps"], window_map=cfg["window_map"])
 t0 = time.perf_counter()
-groups, n, _ = load_map_set(cfg["map"], p, pairs=cfg["episodes"], seed=1)
-setup = time.perf_counter() - t0
-out = dict(cells=int(np.prod(np.shape(groups[0]["maps"].occupancy)[1:])), setup_s=setup)
+from atcm_jax.mapio import read_world_file
+_, (occ, r, org, _) = read_world_file(cfg["map"])
+occ, r, org = np.asarray(occ, bool), float(r), np.asarray(org, np.float32)
+p = p.for_resolution(r)
+# starts and goals: random cells free for the inflated robot (memory does not depend on
+# whether a path joins them, so the pairs skip evaluate's connectivity and path checks)
+free = ~np.asarray(inflate(jnp.asarray(occ), r, 0.3, max_cells=int(np.ceil(0.3 / r)) + 1,
+                           sub=1))
+ys, xs = np.nonzero(free)
+rng = np.random.default_rng(0)
+B = cfg["episodes"]
+i, j = rng.integers(0, len(xs), B), rng.integers(0, len(xs), B)
+xy = lambda k: org + np.stack([xs[k], ys[k]], -1).astype(np.float32) * r  # noqa: E731
+D = p.max_dynamic
+z = lambda *s: jnp.zeros((B,) + s, jnp.float32)  # noqa: E731
+worlds = World(occupancy=jnp.asarray(occ), origin=jnp.broadcast_to(jnp.asarray(org), (B, 2)),
+               resolution=jnp.full((B,), r, jnp.float32),
+               start=jnp.asarray(np.concatenate([xy(i), rng.uniform(-3, 3, (B, 1))], 1),
+                                 jnp.float32),
+               goal=jnp.asarray(xy(j), jnp.float32), dyn_mask=jnp.zeros((B, D), bool),
+               dyn_kind=jnp.zeros((B, D), jnp.int32), dyn_size=z(D, 2), dyn_pos=z(D, 2),
+               dyn_vel=z(D, 2), dyn_t_on=z(D), dyn_t_off=z(D))
+keys = jax.random.split(jax.random.PRNGKey(0), B)
+out = dict(cells=int(occ.size), setup_s=time.perf_counter() - t0,
+           map_cells=p.local_map_cells, window_map=cfg["window_map"])
+out["setup_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 if cfg["mode"] != "baseline":
     t0 = time.perf_counter()
-    s = evaluate(cfg["episodes"], p, batch=cfg["episodes"], worlds=cfg["map"],
-                 pairs=cfg["episodes"], seed=1, num_steps=cfg["steps"], engine="batch")
-    out.update(wall_s=time.perf_counter() - t0, compile_s=s["compile_s"],
-               episodes=s["episodes_run"],
-               map_cells=p.for_resolution(cfg["resolution"]).local_map_cells)
+    final, _ = rollout_batch(worlds, p, keys, num_steps=cfg["steps"])
+    jax.block_until_ready(final)
+    out["first_call_s"] = time.perf_counter() - t0          # compile + run
+    t0 = time.perf_counter()
+    final, _ = rollout_batch(worlds, p, keys, num_steps=cfg["steps"])
+    jax.block_until_ready(final)
+    out["run_s"] = time.perf_counter() - t0
+    out["robot_steps_per_s"] = B * cfg["steps"] / out["run_s"]
+    out["state_bytes_per_robot"] = sum(x.nbytes for x in jax.tree_util.tree_leaves(final)) / B
 out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print("RESULT " + json.dumps(out))
 """
@@ -71,7 +100,6 @@ def main(argv=None):
         write_ros_map(m, v, a.resolution)
         for mode in a.modes:
             cfg = dict(map=str(m), episodes=a.episodes, steps=a.steps, mode=mode,
-                       resolution=a.resolution,
                        window_map="full" if mode == "full" else "auto")
             r = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(cfg)],
                                capture_output=True, text=True)

@@ -145,3 +145,28 @@ def test_cleared_square_without_padding_is_the_padded_one(r):
         rg = jnp.asarray(rng.uniform(0.2, p.range_m * 1.2, 91), jnp.float32)
         np.testing.assert_array_equal(np.asarray(f(pose, rg, local_clear_pad(p))),
                                       np.asarray(f(pose, rg, None)))
+
+
+def test_a_shared_grid_is_the_stacked_one():
+    """`World.share_grid`: a batch on one map reads the one grid; the rollout is the one of
+    the same worlds each holding a copy, for ATCM and for a planner through the simulator."""
+    from atcm_jax import World
+    from atcm_jax.planners import get_planner
+    from atcm_jax.sim import rollout_planner_batch
+    from atcm_jax.step import rollout_batch
+    p = P.replace(grid_shape=(12, 12))
+    rng = np.random.default_rng(11)
+    base = random_world(rng, shape=(12, 12), density=0.08, n_dyn=1)
+    starts = [(1.0, 1.0, 0.3), (1.5, 4.5, -0.2), (4.0, 1.2, 1.0)]
+    worlds = World.stack([base.replace(start=jnp.asarray(s, jnp.float32)) for s in starts])
+    shared = World.share_grid(worlds, base.occupancy)
+    assert shared.occupancy.shape == (12, 12)
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    a, _ = rollout_batch(worlds, p, keys, num_steps=25)
+    b, _ = rollout_batch(shared, p, keys, num_steps=25)
+    for f in ("pose", "outcome", "step", "perceived", "action_counts"):
+        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
+    dwa = get_planner("dwa")
+    a, _ = rollout_planner_batch(worlds, dwa, dwa.params, p, keys, num_steps=10)
+    b, _ = rollout_planner_batch(shared, dwa, dwa.params, p, keys, num_steps=10)
+    np.testing.assert_array_equal(np.asarray(a.sim.pose), np.asarray(b.sim.pose))
