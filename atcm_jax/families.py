@@ -231,7 +231,8 @@ def _clutter(key, params, o):
                                   field)
         occ = jnp.asarray(walls) | (jnp.asarray(in_field) & field[jyc][:, jxc])
         fine = ~worldgen.inflate(occ, r, clearance, max_cells=o["_max_cells"], sub=sub)
-        dist = worldgen.grid_distance(fine, jnp.asarray(sc * sub))
+        dist = worldgen.grid_distance(fine, jnp.asarray(sc * sub),
+                                      target_cell=jnp.asarray(gc * sub))
         dg = worldgen.value_at(dist, jnp.asarray(gc * sub), jnp.inf) / sub * r
         return occ, count.astype(jnp.float32) / n, iters, dg
 

@@ -207,7 +207,8 @@ def segment_entries(x0, y0, end, grid, origin, r, *, max_lines: int | None = Non
 
     def entry_table(lo, hi):
         # bit 0: free -> occupied moving up the index (lo -> hi), bit 1: moving down
-        return ((~lo & hi).astype(jnp.int32) | ((lo & ~hi).astype(jnp.int32) << 1)).reshape(-1)
+        # int8: two bits per grid line (these tables span the whole window map)
+        return ((~lo & hi).astype(jnp.int8) | ((lo & ~hi).astype(jnp.int8) << 1)).reshape(-1)
 
     tab_u = entry_table(g[:, :-1], g[:, 1:])             # [H+2, W+1]: u-line a, row
     tab_v = entry_table(g[:-1, :], g[1:, :])             # [H+1, W+2]: v-line b, column

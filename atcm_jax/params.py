@@ -90,6 +90,11 @@ class Params:
         "fixed square around the rolling window's centre (`local_map_cells` a side, memory "
         "independent of the map's area), shifted when a window is built; 'auto': 'local' "
         "where it has fewer cells than the world")
+    window_cell: float | None = _static(
+        None, "cell (m) of a local window map: None, the map's own resolution; a coarser cell "
+        "(e.g. 0.1 on a 0.03 m map) makes the window map's cells and its per-step work "
+        "(window_cell / r)^2 times fewer, at the price of marking a perceived obstacle on "
+        "the coarse cells it falls in (a full window map always uses the map's cells)")
     safety_feedback: bool = _static(
         False, "a continue / Morphin step that the safety layer stops turns in place as a "
         "blocked step (and starts a committed turn) instead of standing with its heading "
@@ -239,6 +244,15 @@ class Params:
     def clear_cells(self) -> int:
         """Cells each side that the window-map clearance test examines (``clearance_reach``)."""
         return cells_for(self.clearance_reach, self.resolution)
+
+    @property
+    def window_params(self) -> "Params":
+        """These parameters on the local window map's grid: bound to ``window_cell`` (never
+        finer than the map's resolution); self without one. Their derived counts (rw,
+        scan_cells, clear_cells, local_map_half) are the window map's."""
+        if self.window_cell is None or float(self.window_cell) <= float(self.resolution):
+            return self
+        return self.for_resolution(float(self.window_cell))
 
     @property
     def local_map_cells(self) -> int:
@@ -474,6 +488,7 @@ def _validate(p: Params) -> None:
     for name in ("resolution", "window_radius", "ref_cell", "clearance_reach", "contact_reach"):
         length(name)
     length("sensor_range", none_ok=True)
+    length("window_cell", none_ok=True)
     for name, cell in (("window_radius", p.resolution), ("window_radius", p.ref_cell),
                        ("sensor_range", p.resolution), ("clearance_reach", p.resolution),
                        ("contact_reach", p.resolution)):

@@ -64,6 +64,7 @@ from . import classification as cls
 from .morphin import arc_frame, arc_terms, hard_select, soft_select, wrap_offset
 from .prediction import BLOCKED, MORPHIN
 from .step import RUNNING, SUCCESS, TIMEOUT, command, init_state, move
+from .window import window_frame
 from .step import perceive as perceive_step
 
 __all__ = ["Objective", "Ctrl", "PercState", "Percept", "WEIGHT_NAMES", "PAPER_WEIGHTS",
@@ -191,15 +192,17 @@ def perceive(world, ctrl: Ctrl, ps: PercState, params) -> tuple[PercState, Perce
     clusters, perc, history, perceived, codes = (p.clusters, p.perception, p.history,
                                                  p.perceived, p.codes)
     origin = p.map_origin                  # the window map's own frame (a local map's)
+    _, _, pm, cell = window_frame(params, world.occupancy.shape[-2:])
+    mr = r if cell is None else jnp.float32(cell)
     center, target, pred = p.window_center, p.sub_target, p.pred
     at_goal, dist_target = p.at_goal, p.dist_target
     K = params.max_clusters
     idx = jnp.clip(pred.step_index, 0, K - 1)
     dynamic = clusters.mask & (perc.label == cls.DYNAMIC)
     (phi0, _, _, length, turning, dist, entries, arc_blocked, offset, kappa,
-     free) = arc_terms(pose, clusters.center[idx], target, p.known, origin, r,
-                       clusters.center, clusters.radius, perc.velocity, dynamic, params,
-                       codes=codes, max_dynamic=params.max_dynamic,
+     free) = arc_terms(pose, clusters.center[idx], target, p.known, origin, mr,
+                       clusters.center, clusters.radius, perc.velocity, dynamic, pm,
+                       codes=codes, reach=pm.clear_cells, max_dynamic=params.max_dynamic,
                        check_dist=jnp.where(at_goal, dist_target, jnp.inf))
     pc = Percept(target=target, at_goal=at_goal, action=pred.step_action.astype(jnp.int32),
                  obstacle_center=clusters.center[idx], phi0=phi0, length=length,

@@ -32,7 +32,7 @@ from .scan import bind_params, scan
 from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, contact_and_end  # noqa: F401
 from .window import (local_clear_pad, map_offset_at, map_origin, near_occupied, near_occupied_xy,
                      neighbourhood_codes, outside_world, shift_map, update_perceived,
-                     update_window, window_due, window_map_shape)
+                     update_window, window_due, window_frame)
 from .tracker import track_step, tracks_init
 from .world import World
 
@@ -239,14 +239,15 @@ def init_state(world, params, key) -> State:
     f32, i32 = jnp.float32, jnp.int32
     D = world.dyn_mask.shape[-1]
     pose = jnp.asarray(world.start, f32)
-    shape, local = window_map_shape(params, world.occupancy.shape[-2:])
+    shape, local, pm, cell = window_frame(params, world.occupancy.shape[-2:])
+    mr = world.resolution if cell is None else cell
     return State(
         t=jnp.zeros((), f32), step=jnp.zeros((), i32), pose=pose,
         v=jnp.zeros((), f32), omega=jnp.zeros((), f32),
         done=jnp.zeros((), bool), outcome=jnp.asarray(RUNNING, i32),
         steps_to_end=jnp.zeros((), i32),
         perceived=jnp.zeros(shape, bool),
-        map_offset=map_offset_at(pose[:2], world.origin, world.resolution, params, local),
+        map_offset=map_offset_at(pose[:2], world.origin, mr, pm, local),
         window_center=pose[:2], sub_target=pose[:2], n_windows=jnp.zeros((), i32),
         history=cls.history_init(params), key=key,
         path_length=jnp.zeros((), f32), min_clear_static=jnp.asarray(jnp.inf, f32),
@@ -317,26 +318,29 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
 
     # window map (§1) and rolling window (§8): planning uses only what was perceived
     world_shape = world.occupancy.shape[-2:]
-    local = window_map_shape(params, world_shape)[1]
+    # the window map's grid: the world's, or a local square (of its own cell, `pm` and `mr`)
+    _, local, pm, cell = window_frame(params, world_shape)
+    mr = r if cell is None else jnp.float32(cell)
+    scale = 1.0 if cell is None else cell / float(params.resolution)
     offset = jnp.zeros(2, jnp.int32) if map_offset is None else map_offset
     perceived = update_perceived(perceived, pose, s.ranges, beam_label,
-                                 map_origin(origin, offset, r), r, params,
-                                 clear_pad=local_clear_pad(params) if local else None)
+                                 map_origin(origin, offset, mr), mr, pm,
+                                 clear_pad=local_clear_pad(pm) if local else None)
     if local:
         # the local map follows the window: re-centred on the robot when a window is built
-        outside = outside_world(offset, perceived.shape, world_shape)
+        outside = outside_world(offset, perceived.shape, world_shape, scale)
         due = window_due(window_center, sub_target, pose, params, force=first)
-        new_offset = jnp.where(due, map_offset_at(pose[:2], origin, r, params, True), offset)
+        new_offset = jnp.where(due, map_offset_at(pose[:2], origin, mr, pm, True), offset)
         perceived = shift_map(perceived & ~outside, offset, new_offset)
         offset = new_offset
-        known = perceived | outside_world(offset, perceived.shape, world_shape)
+        known = perceived | outside_world(offset, perceived.shape, world_shape, scale)
     else:
         known = perceived
-    m_origin = map_origin(origin, offset, r)
-    codes = neighbourhood_codes(known, params.clear_cells)
+    m_origin = map_origin(origin, offset, mr)
+    codes = neighbourhood_codes(known, pm.clear_cells)
     center, target, new_window = update_window(
-        window_center, sub_target, pose, world.goal, known, m_origin, r, params,
-        force=first, codes=codes, reach=params.clear_cells)
+        window_center, sub_target, pose, world.goal, known, m_origin, mr, pm,
+        force=first, codes=codes, reach=pm.clear_cells)
 
     # collision prediction (§6). The robot stops at the global goal, so when the goal is its
     # sub-target nothing it would meet only beyond the goal is a threat.
@@ -492,9 +496,10 @@ def move(world, pose, t, step_count, v, omega, codes, params, unsafe=None, map_o
     # it has perceived (walls beside or behind it are out of the scanner's view, so prediction,
     # which reads only this scan's clusters, cannot see them)
     origin = world.origin if map_origin is None else map_origin
-    r = world.resolution
     if unsafe is None:
-        unsafe = safety_stop(pose, v, omega, codes, origin, r, params)
+        _, _, pm, cell = window_frame(params, world.occupancy.shape[-2:])
+        mr = world.resolution if cell is None else jnp.float32(cell)
+        unsafe = safety_stop(pose, v, omega, codes, origin, mr, pm)
     v = jnp.where(unsafe, 0.0, v)
     new_pose = unicycle(pose, v, omega, params.dt)
     # contact during the step (exact swept test) and episode end: the simulator's
@@ -527,14 +532,17 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
                                                     pc.history, pc.perceived, pc.codes)
     center, target, new_window, pred = pc.window_center, pc.sub_target, pc.new_window, pc.pred
     to_target, dist_target, at_goal = pc.to_target, pc.dist_target, pc.at_goal
-    # every window-map query below reads the map in its own frame (a local map's origin)
+    # every window-map query below reads the map in its own frame (a local map's origin,
+    # cell `mr` and parameters `pm`)
     origin, known = pc.map_origin, pc.known
+    _, _, pm, cell = window_frame(params, world.occupancy.shape[-2:])
+    mr = r if cell is None else jnp.float32(cell)
     K = params.max_clusters
     idx = jnp.clip(pred.step_index, 0, K - 1)
     dynamic = clusters.mask & (perc.label == cls.DYNAMIC)
-    arcs = morphin(pose, clusters.center[idx], target, known, origin, r, clusters.center,
-                   clusters.radius, perc.velocity, dynamic, params, codes=codes,
-                   reach=params.clear_cells, max_dynamic=params.max_dynamic,
+    arcs = morphin(pose, clusters.center[idx], target, known, origin, mr, clusters.center,
+                   clusters.radius, perc.velocity, dynamic, pm, codes=codes,
+                   reach=pm.clear_cells, max_dynamic=params.max_dynamic,
                    check_dist=jnp.where(at_goal, dist_target, jnp.inf))
     action = pred.step_action
     action = jnp.where((action == MORPHIN) & arcs.blocked, BLOCKED, action).astype(i32)
@@ -547,7 +555,7 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     cmd = (pose, heading_target, dist_target, at_goal)
     ctx = (arc_heading, arcs.turn_sign, state.last_action, state.omega, params)
     v, omega = command(*cmd, action, *ctx, turn_dir=state.turn_dir)
-    unsafe = safety_stop(pose, v, omega, codes, origin, r, params)
+    unsafe = safety_stop(pose, v, omega, codes, origin, mr, pm)
     blocked_cmd = command(*cmd, BLOCKED, *ctx, turn_dir=state.turn_dir)
     action, v, omega, unsafe, turn_dir, turn_acc, turn_xy = livelock_rules(
         pose, action, v, omega, blocked_cmd, unsafe, state, params)
@@ -557,11 +565,11 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
                                                          params)
     rec_left = jnp.where(trigger, jnp.round(params.recover_s / params.dt).astype(i32),
                          state.recover_left)
-    rec_heading = jnp.where(trigger, freest_heading(pose, world.goal, codes, origin, r,
-                                                    params), state.recover_heading)
+    rec_heading = jnp.where(trigger, freest_heading(pose, world.goal, codes, origin, mr, pm),
+                            state.recover_heading)
     recovering = (rec_left > 0) & (pred.step_scenario < CROSS_SAME_TIME)  # 0 .. 3
     v_rec, omega_rec = steer(pose, rec_heading, params.v_max, params)
-    unsafe_rec = safety_stop(pose, v_rec, omega_rec, codes, origin, r, params)
+    unsafe_rec = safety_stop(pose, v_rec, omega_rec, codes, origin, mr, pm)
     action = jnp.where(recovering, CONTINUE, action).astype(i32)
     v, omega = jnp.where(recovering, v_rec, v), jnp.where(recovering, omega_rec, omega)
     unsafe = jnp.where(recovering, unsafe_rec, unsafe)

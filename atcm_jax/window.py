@@ -41,7 +41,7 @@ from .geometry import beam_angles, world_to_cell
 from .prediction import NEW, STATIC
 from .geometry import DIR_EPS, beam_directions, table_dot  # noqa: F401 (re-exported)
 
-__all__ = ["window_map_shape", "map_offset_at", "map_origin", "shift_map", "outside_world",
+__all__ = ["window_map_shape", "window_frame", "map_offset_at", "map_origin", "shift_map", "outside_world",
            "window_due", "local_clear_pad", "neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2",
            "beam_directions", "table_dot", "update_perceived", "sub_target", "update_window",
            "MARK_NUDGE", "CLEAR_TOL"]
@@ -71,11 +71,24 @@ CLEAR_TOL = 1e-3
 
 def window_map_shape(params, world_shape) -> tuple[tuple[int, int], bool]:
     """``((H_m, W_m), local)``: the window map's shape for a world of `world_shape` (static)
-    under ``params.window_map``; 'auto' is local where the square has fewer cells."""
+    under ``params.window_map``; 'auto' is local where the square covers less area."""
+    return window_frame(params, world_shape)[:2]
+
+
+def window_frame(params, world_shape):
+    """``((H_m, W_m), local, map_params, map_cell)`` of the window map (static): its shape,
+    whether it is local, the parameters bound to its grid (`Params.window_params` for a
+    local map, else `params`) and its cell in metres (None: the map's own resolution)."""
     h, w = (int(x) for x in world_shape)
-    m = params.local_map_cells
-    local = params.window_map == "local" or (params.window_map == "auto" and m * m < h * w)
-    return ((m, m), True) if local else ((h, w), False)
+    wp = params.window_params
+    m = wp.local_map_cells
+    area = (m * float(wp.resolution)) ** 2
+    local = params.window_map == "local" or (
+        params.window_map == "auto" and area < h * w * float(params.resolution) ** 2)
+    if not local:
+        return (h, w), False, params, None
+    cell = None if wp is params else float(wp.resolution)
+    return (m, m), True, wp, cell
 
 
 def map_offset_at(center, origin, r, params, local: bool):
@@ -106,12 +119,17 @@ def shift_map(grid, offset, new_offset):
     return g & ok_r[:, None] & ok_c[None, :]
 
 
-def outside_world(offset, map_shape, world_shape):
-    """bool ``[H_m, W_m]``: cells of the window map that lie outside the world (occupied)."""
+def outside_world(offset, map_shape, world_shape, scale: float = 1.0):
+    """bool ``[H_m, W_m]``: cells of the window map that lie outside the world (occupied):
+    those whose centre is not in a cell of the world. `scale`: the window map's cell over
+    the world's (1: the same grid; the map's cell (0, 0) is then world cell `offset`)."""
     hm, wm = map_shape
     h, w = world_shape
     iy = offset[1] + jnp.arange(hm, dtype=jnp.int32)
     ix = offset[0] + jnp.arange(wm, dtype=jnp.int32)
+    if scale != 1.0:      # the world cell of each centre (world cell centres at integers)
+        iy = jnp.floor(iy.astype(jnp.float32) * scale + 0.5).astype(jnp.int32)
+        ix = jnp.floor(ix.astype(jnp.float32) * scale + 0.5).astype(jnp.int32)
     return ((iy < 0) | (iy >= h))[:, None] | ((ix < 0) | (ix >= w))[None, :]
 
 
@@ -150,8 +168,11 @@ def _row_distances(grid, reach: int):
     pad = reach + 1
     occ = jnp.pad(g, pad, constant_values=True)
     wp = occ.shape[1]
-    col = jnp.arange(wp, dtype=jnp.int32)[None, :]
-    big = jnp.int32(1 << 30)
+    # int16 columns where they fit (a row starts and ends with occupied padding, so the
+    # sentinels never survive the running extrema and nothing overflows)
+    it = jnp.int16 if wp < 32767 else jnp.int32
+    col = jnp.arange(wp, dtype=it)[None, :]
+    big = jnp.asarray(np.iinfo(np.int16).max if it == jnp.int16 else 1 << 30, it)
     left = jax.lax.cummax(jnp.where(occ, col, -big), axis=1)
     right = jax.lax.cummin(jnp.where(occ, col, big), axis=1, reverse=True)
     cap = reach + 2

@@ -144,13 +144,17 @@ def _inflate_conv(p, h, w, k, K, fa, fb, resolution, clearance):
     return out[:, 0, :h, :w].reshape(lead + (h, w)) > 0.5
 
 
-def grid_distance(free, start_cell, diagonal: bool = True, max_iters: int | None = None):
+def grid_distance(free, start_cell, diagonal: bool = True, max_iters: int | None = None,
+                  target_cell=None):
     """Shortest grid distance (in cells) from `start_cell` (ix, iy) to every cell through
     `free` cells ``[H, W]``: 8-connected with sqrt(2) diagonal steps and no corner cutting
     (4-connected with ``diagonal=False``); +inf where unreachable (and everywhere if the start
     cell is not free). A Bellman-Ford relaxation by 8 shifted minima per sweep, in a
     `lax.while_loop` that stops when a sweep changes nothing (at most `max_iters`, default
-    H*W sweeps: enough for any grid)."""
+    H*W sweeps: enough for any grid). With `target_cell`, it stops as soon as that cell's
+    distance is final, and only that value is exact: after i sweeps every path of at most i
+    steps is counted, and any other is longer than i (a step is at least 1), so a distance
+    d <= i can no longer fall."""
     free = jnp.asarray(free, bool)
     h, w = free.shape
     ix, iy = start_cell[0], start_cell[1]
@@ -176,8 +180,11 @@ def grid_distance(free, start_cell, diagonal: bool = True, max_iters: int | None
         return jnp.where(free, best, jnp.inf)
 
     def cond(c):
-        _, changed, i = c
-        return changed & (i < max_iters)
+        d, changed, i = c
+        go = changed & (i < max_iters)
+        if target_cell is not None:
+            go = go & ~(value_at(d, target_cell, jnp.inf) <= i.astype(jnp.float32))
+        return go
 
     def body(c):
         d, _, i = c
@@ -218,7 +225,7 @@ def world_info(world: World, params, clearance=None, min_sep=None, diagonal: boo
     free = ~inflate(world.occupancy, r, clearance, max_cells, sub)
     sc = _cell(world.start[:2], world.origin, r)
     gc = _cell(world.goal, world.origin, r)
-    dist = grid_distance(free, sc * sub, diagonal)
+    dist = grid_distance(free, sc * sub, diagonal, target_cell=gc * sub)
     dg = value_at(dist, gc * sub, jnp.inf) / sub
     sep = jnp.sqrt(jnp.sum((world.goal - world.start[:2]) ** 2))
     if min_sep is None:

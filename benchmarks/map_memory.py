@@ -8,6 +8,7 @@ Each configuration runs in a fresh process, which reports its peak resident memo
 (``ru_maxrss``, compilation included), the state bytes per robot and the time of the run:
 
 * ``local``: the defaults (``window_map="auto"``: the local window map on such a map);
+* ``coarse``: the local window map on cells of ``--window-cell`` m (``Params.window_cell``);
 * ``full``: ``Params(window_map="full")``, a window map of the whole map per episode (the
   grid still shared);
 * ``baseline``: the process after reading the map and drawing the pairs, before any rollout.
@@ -37,7 +38,8 @@ cfg = json.loads(sys.argv[1])
 from atcm_jax import Params, World
 from atcm_jax.step import rollout_batch
 from atcm_jax.worldgen import inflate
-p = Params(max_steps=cfg["steps"], window_map=cfg["window_map"])
+p = Params(max_steps=cfg["steps"], window_map=cfg["window_map"],
+           window_cell=cfg.get("window_cell"))
 t0 = time.perf_counter()
 from atcm_jax.mapio import read_world_file
 _, (occ, r, org, _) = read_world_file(cfg["map"])
@@ -63,7 +65,8 @@ worlds = World(occupancy=jnp.asarray(occ), origin=jnp.broadcast_to(jnp.asarray(o
                dyn_vel=z(D, 2), dyn_t_on=z(D), dyn_t_off=z(D))
 keys = jax.random.split(jax.random.PRNGKey(0), B)
 out = dict(cells=int(occ.size), setup_s=time.perf_counter() - t0,
-           map_cells=p.local_map_cells, window_map=cfg["window_map"])
+           map_cells=p.window_params.local_map_cells, window_map=cfg["window_map"],
+           window_cell=cfg.get("window_cell"))
 out["setup_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 if cfg["mode"] != "baseline":
     t0 = time.perf_counter()
@@ -88,7 +91,9 @@ def main(argv=None):
     ap.add_argument("--resolution", type=float, default=0.03)
     ap.add_argument("--size", type=float, nargs=2, default=(49.0, 29.0),
                     help="building size (m); the map adds a 0.5 m unknown band")
-    ap.add_argument("--modes", nargs="+", default=["baseline", "local", "full"])
+    ap.add_argument("--modes", nargs="+", default=["baseline", "local", "coarse"],
+                    help="of baseline, local, coarse, full")
+    ap.add_argument("--window-cell", type=float, default=0.1)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "map_memory.json"))
     a = ap.parse_args(argv)
     from atcm_jax.families import office_grid
@@ -100,7 +105,8 @@ def main(argv=None):
         write_ros_map(m, v, a.resolution)
         for mode in a.modes:
             cfg = dict(map=str(m), episodes=a.episodes, steps=a.steps, mode=mode,
-                       window_map="full" if mode == "full" else "auto")
+                       window_map="full" if mode == "full" else "auto",
+                       window_cell=a.window_cell if mode == "coarse" else None)
             r = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(cfg)],
                                capture_output=True, text=True)
             line = [x for x in r.stdout.splitlines() if x.startswith("RESULT ")]

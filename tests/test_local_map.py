@@ -64,21 +64,25 @@ def _worlds():
 WORLDS = _worlds()
 
 
-def test_local_map_forgets_and_recentres():
+@pytest.mark.parametrize("cell", [None, 1.0])
+def test_local_map_forgets_and_recentres(cell):
     """The local square is smaller than the world, moves with the windows, and the JAX
-    episode agrees with the reference step for step (teacher-forced poses)."""
+    episode agrees with the reference step for step (teacher-forced poses); also on a
+    coarser grid than the map's (``window_cell``)."""
+    ps = PS.replace(window_cell=cell)
+    m = ps.window_params.local_map_cells
     n_steps = n_same = n_moves = 0
     for w in WORLDS:
-        final, traj = jax.device_get(rollout(w, PS, jax.random.PRNGKey(0), num_steps=60,
+        final, traj = jax.device_get(rollout(w, ps, jax.random.PRNGKey(0), num_steps=60,
                                              record=True))
-        assert final.perceived.shape == (PS.local_map_cells,) * 2
-        assert PS.local_map_cells < 30
-        st = init_state_ref(w, PS)
+        assert final.perceived.shape == (m, m)
+        assert m * (cell or 0.5) < 15.0
+        st = init_state_ref(w, ps)
         offsets = set()
         for i in range(int(np.sum(traj.active))):
             st["pose"] = np.asarray(traj.pose[i], float)
             st["t"] = float(traj.t[i])
-            st, rec = step_ref(w, st, PS)
+            st, rec = step_ref(w, st, ps)
             offsets.add(tuple(int(x) for x in rec["map_offset"]))
             n_steps += 1
             if rec["action"] == int(traj.action[i]) and rec["scenario"] == int(traj.scenario[i]):
@@ -89,7 +93,7 @@ def test_local_map_forgets_and_recentres():
         if not final.done:
             np.testing.assert_array_equal(st["perceived"], final.perceived)
             np.testing.assert_array_equal(st["map_offset"], final.map_offset)
-    assert n_steps >= 60 and n_moves >= 3
+    assert n_steps >= 60 and n_moves >= (3 if cell is None else 1)
     assert n_same == n_steps, f"{n_steps - n_same} of {n_steps} steps decided differently"
 
 

@@ -286,3 +286,18 @@ def test_world_set_errors(tmp_path):
     World.from_grid(np.zeros((10, 10), bool), 0.5, (0, 0), (1, 1, 0), (4, 4)).save(d / "b.yaml")
     with pytest.raises(ValueError, match="different grid shapes"):
         wg.load_worlds(d, P)
+
+
+def test_grid_distance_stops_early_with_the_exact_target_value():
+    """`target_cell`: the sweeps stop once the target's distance is final; its value is the
+    full relaxation's, on random grids (reachable or not)."""
+    import jax.numpy as jnp
+    from atcm_jax.worldgen import grid_distance
+    rng = np.random.default_rng(5)
+    for _ in range(12):
+        free = jnp.asarray(rng.random((23, 31)) > 0.3)
+        s = jnp.asarray(rng.integers(0, (31, 23)), jnp.int32)
+        t = jnp.asarray(rng.integers(0, (31, 23)), jnp.int32)
+        full = np.asarray(grid_distance(free, s))
+        early = np.asarray(grid_distance(free, s, target_cell=t))
+        assert early[int(t[1]), int(t[0])] == full[int(t[1]), int(t[0])]

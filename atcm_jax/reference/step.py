@@ -23,15 +23,25 @@ RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
 
 
 def window_map_ref(params, world_shape):
-    """((H_m, W_m), local) of the window map (atcm_jax.window.window_map_shape)."""
+    """((H_m, W_m), local, map params, map cell or None) of the window map
+    (atcm_jax.window.window_frame): a local square of `local_map_half` cells each side of
+    its centre cell, on cells of ``window_cell`` where that is coarser than the map."""
     h, w = (int(x) for x in world_shape)
-    m = 2 * params.local_map_half + 1
-    local = params.window_map == "local" or (params.window_map == "auto" and m * m < h * w)
-    return ((m, m), True) if local else ((h, w), False)
+    coarse = params.window_cell is not None and float(params.window_cell) > float(
+        params.resolution)
+    pm = params.for_resolution(float(params.window_cell)) if coarse else params
+    m = 2 * pm.local_map_half + 1
+    local = params.window_map == "local" or (
+        params.window_map == "auto"
+        and (m * float(pm.resolution)) ** 2 < h * w * float(params.resolution) ** 2)
+    if not local:
+        return (h, w), False, params, None
+    return (m, m), True, pm, (float(pm.resolution) if coarse else None)
 
 
 def map_offset_ref(center, origin, r, params):
-    """World cell (ix, iy) of a local map's cell (0, 0), the map centred on `center`'s cell."""
+    """Cell (ix, iy), on the window map's grid of cell `r` aligned with the world's origin,
+    of a local map's cell (0, 0), the map centred on `center`'s cell."""
     c = np.asarray(center, np.float32)
     return np.array([math.floor((float(c[k]) - float(origin[k])) / r + 0.5)
                      - params.local_map_half for k in range(2)], np.int64)
@@ -49,14 +59,19 @@ def shift_map_ref(grid, offset, new_offset):
     return out
 
 
-def outside_ref(offset, map_shape, world_shape):
-    """Cells of a local map outside the world."""
+def outside_ref(offset, map_shape, world_shape, scale=1.0):
+    """Cells of a local map whose centre is outside every cell of the world (`scale`: the
+    map's cell over the world's)."""
     hm, wm = map_shape
     h, w = world_shape
     out = np.zeros((hm, wm), bool)
+    f32 = np.float32
     for iy in range(hm):
         for ix in range(wm):
             wx, wy = offset[0] + ix, offset[1] + iy
+            if scale != 1.0:
+                wx = math.floor(float(f32(f32(wx) * f32(scale)) + f32(0.5)))
+                wy = math.floor(float(f32(f32(wy) * f32(scale)) + f32(0.5)))
             out[iy, ix] = not (0 <= wx < w and 0 <= wy < h)
     return out
 
@@ -64,10 +79,10 @@ def outside_ref(offset, map_shape, world_shape):
 def init_state_ref(world, params) -> dict:
     start = np.asarray(world.start, np.float32).astype(float)
     params = params.for_resolution(float(np.float32(world.resolution)))
-    shape, local = window_map_ref(params, np.asarray(world.occupancy).shape)
+    shape, local, pm, cell = window_map_ref(params, np.asarray(world.occupancy).shape)
     origin = np.asarray(world.origin, np.float32).astype(float)
-    r = float(np.float32(world.resolution))
-    offset = map_offset_ref(start[:2], origin, r, params) if local else np.zeros(2, np.int64)
+    r = float(np.float32(world.resolution if cell is None else cell))
+    offset = map_offset_ref(start[:2], origin, r, pm) if local else np.zeros(2, np.int64)
     return dict(t=0.0, step=0, pose=start, done=False, outcome=RUNNING,
                 perceived=np.zeros(shape, bool), map_offset=offset,
                 window_center=start[:2].copy(), sub_target=start[:2].copy(), history=[],
@@ -104,18 +119,21 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     beam_label = np.where(cur["beam_cluster"] >= 0,
                           perc["label"][np.clip(cur["beam_cluster"], 0, None)],
                           np.where(cur["valid"], NEW_REF, -1))
-    world_origin = origin
+    world_origin, world_r, world_params = origin, r, params
     world_shape = np.asarray(world.occupancy).shape
-    _, local = window_map_ref(params, world_shape)
+    _, local, pm, cell = window_map_ref(params, world_shape)
+    # the window map's grid: cell mr, parameters pm (counts on its grid)
+    mr = r if cell is None else float(np.float32(cell))
+    scale = 1.0 if cell is None else cell / float(params.resolution)
     offset = np.asarray(state.get("map_offset", np.zeros(2)), np.int64)
     f32 = np.float32
-    frame = lambda off: np.array([float(f32(f32(origin[k]) + f32(f32(off[k]) * f32(r))))  # noqa: E731
+    frame = lambda off: np.array([float(f32(f32(origin[k]) + f32(f32(off[k]) * f32(mr))))  # noqa: E731
                                   for k in range(2)])
     perceived = update_perceived_ref(state["perceived"], pose, ranges, beam_label,
-                                     frame(offset), r, params)
+                                     frame(offset), mr, pm)
     if local:
         # the local window map: forget what lies outside the world, then follow the window
-        perceived = perceived & ~outside_ref(offset, perceived.shape, world_shape)
+        perceived = perceived & ~outside_ref(offset, perceived.shape, world_shape, scale)
         c0 = np.asarray(state["window_center"], float)
         t0 = np.asarray(state["sub_target"], float)
         rho = float(np.float32(params.window_radius))
@@ -123,15 +141,15 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
         due = (state["step"] == 0 or math.hypot(*(pose[:2] - t0)) <= tol
                or math.hypot(*(pose[:2] - c0)) > rho / 2)
         if due:
-            new_offset = map_offset_ref(pose[:2], origin, r, params)
+            new_offset = map_offset_ref(pose[:2], origin, mr, pm)
             perceived = shift_map_ref(perceived, offset, new_offset)
             offset = new_offset
-        known = perceived | outside_ref(offset, perceived.shape, world_shape)
+        known = perceived | outside_ref(offset, perceived.shape, world_shape, scale)
     else:
         known = perceived
     state_perceived = perceived
     # every window-map query below reads the map in its own frame
-    perceived, origin = known, frame(offset)
+    perceived, origin, r, params = known, frame(offset), mr, pm
     center, target, new_window = update_window_ref(
         state["window_center"], state["sub_target"], pose, goal, perceived, origin, r, params,
         force=state["step"] == 0)
@@ -241,7 +259,8 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
         turn_dir, turn_acc = 0.0, 0.0
 
     R = float(params.robot_radius)
-    d_static = static_distance_ref(world.occupancy, world_origin, r, pose[:2], new_pose[:2],
+    d_static = static_distance_ref(world.occupancy, world_origin, world_r, pose[:2],
+                                   new_pose[:2],
                                    samples=contact_samples)
     d_dyn = float(np.min(dynamic_distance_ref(world, pose[:2], new_pose[:2], t, t + dt,
                                               samples=contact_samples)))
