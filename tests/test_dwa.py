@@ -146,4 +146,67 @@ def test_dwa_params_validation_and_pytree():
     with pytest.raises(ValueError, match="unknown field"):
         D.DWAParams().replace(speed=1.0)
     leaves, tree = jax.tree_util.tree_flatten(D.DWAParams())
-    assert len(leaves) == 9 and jax.tree_util.tree_unflatten(tree, leaves) == D.DWAParams()
+    assert len(leaves) == 12 and jax.tree_util.tree_unflatten(tree, leaves) == D.DWAParams()
+
+
+def test_oscillation_flags_match_reference():
+    """OscillationCostFunction's rotation flags along random command sequences: a slow turn
+    against the last slow turn's direction locks that direction until the robot has moved or
+    turned far enough; JAX and the reference agree step by step."""
+    rng = np.random.default_rng(4)
+    pp = D.DWAParams()
+    upd = jax.jit(lambda *a: D.oscillation_update(*a, pp))
+    n_locked = n_reset = 0
+    for _ in range(6):
+        js = (jnp.zeros(()), jnp.zeros(()), jnp.zeros(3))
+        rs = (0.0, 0.0, (0.0, 0.0, 0.0))
+        pose = np.zeros(3)
+        for _ in range(40):
+            v = float(rng.choice([0.0, 0.05, 0.3]))
+            w = float(rng.choice([-1.0, -0.5, 0.0, 0.5, 1.0]))
+            valid = bool(rng.random() < 0.9)
+            js = upd(*js, jnp.asarray(pose, jnp.float32), jnp.asarray(v), jnp.asarray(w),
+                     jnp.asarray(valid))
+            before = rs[0]
+            rs = ref.oscillation_update_ref(*rs, pose, v, w, valid, pp)
+            assert float(js[0]) == rs[0] and float(js[1]) == rs[1]
+            np.testing.assert_allclose(np.asarray(js[2]), rs[2], atol=1e-6)
+            n_locked += rs[0] != 0
+            n_reset += before != 0 and rs[0] == 0
+            # the move of the step: small steps and turns, so that flags live a while
+            pose = pose + np.array([*rng.normal(0, 0.02, 2), rng.normal(0, 0.1)])
+    assert n_locked > 0 and n_reset > 0
+
+
+def test_no_sample_slower_than_both_minimum_speeds():
+    """ROS's generator: standing still (and creeping while turning slowly) is never a
+    candidate, in an empty map from rest."""
+    g = np.zeros((12, 12), bool)
+    origin = jnp.zeros(2)
+    pose = jnp.asarray([3.0, 3.0, 0.0])
+    goal = jnp.asarray([4.0, 3.0])
+    cost = D.inflation_costs(jnp.asarray(g), origin, 0.5, PP, P)
+    nav, path, n = D.global_plan(cost, pose[:2], goal, origin, 0.5, PP)
+    vx, vth = D.samples(jnp.zeros(2), PP, P)
+    codes = neighbourhood_codes(jnp.asarray(g), P.clear_cells)
+    total = np.asarray(D.score(pose, vx, vth, codes, cost, nav, path, n, goal,
+                               jnp.asarray(0.0), origin, 0.5, PP, P))
+    slow = (np.abs(np.asarray(vx)) < PP.min_vel_trans) & (np.abs(np.asarray(vth))
+                                                          < PP.min_vel_theta)
+    assert slow.any() and np.isinf(total[slow]).all() and np.isfinite(total[~slow]).all()
+
+
+@pytest.mark.parametrize("r, cells, fill, shape", [(0.5, 2, 0.15, (9, 13)),
+                                                   (0.15, 5, 0.04, (24, 30))])
+def test_inflation_layer_matches_reference(r, cells, fill, shape):
+    """The separable inflation layer equals the reference's cell-by-cell window search."""
+    rng = np.random.default_rng(5)
+    pp = PP.replace(inflation_cells=cells)
+    origin = np.array([0.3, -0.2])
+    f = jax.jit(lambda g: D.inflation_costs(g, jnp.asarray(origin), r, pp, P))
+    for _ in range(3):
+        g = _grid(rng, shape, fill)
+        got = np.asarray(f(jnp.asarray(g)))
+        want = ref.inflation_costs_ref(g, origin, r, pp, P)
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-3)
+        assert (got == D.LETHAL).any() and (got == 0).any() and ((got > 0) & (got < D.LETHAL)).any()

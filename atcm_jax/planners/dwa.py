@@ -30,8 +30,11 @@ Per control step, for one robot, on what it perceived (never the true world):
    trajectory on which the robot disc, grown by half the margin, touches a marked cell
    (exact distance to the cells' squares, `footprint_clear`) is illegal. The cheapest legal trajectory's velocity is the
    command.
-4. **oscillation suppression** (OscillationCostFunction): after turning in place one way, the
-   other way is illegal until the robot has moved `oscillation_reset_dist`.
+4. **oscillation suppression** (OscillationCostFunction): a slow turn (``|v| <=
+   min_vel_trans``) against the direction of the last slow turn makes the other direction
+   illegal until the robot has moved `oscillation_reset_dist` or turned
+   `oscillation_reset_angle` from where that happened. As ROS's trajectory generator, no
+   sample is slower than both `min_vel_trans` and `min_vel_theta` (never standing still).
 5. **recovery** (move_base's rotate recovery): no legal trajectory: turn in place toward the
    global path.
 
@@ -55,7 +58,7 @@ from ..window import near_occupied, neighbourhood_codes, update_perceived
 from .base import Planner
 
 __all__ = ["DWAParams", "DWAState", "init", "plan", "point_costs", "inflation_costs",
-           "footprint_clear",
+           "footprint_clear", "oscillation_update",
            "wavefront", "global_plan", "samples", "trajectories", "score", "PLANNER", "LETHAL",
            "INSCRIBED"]
 
@@ -97,6 +100,10 @@ class DWAParams:
     occdist_scale: float = _num(0.01, "weight of the costmap cost (ROS 0.01)")
     forward_point_distance: float = _num(0.325, "m ahead of the trajectory end (ROS 0.325)")
     oscillation_reset_dist: float = _num(0.05, "m to move before turning back (ROS 0.05)")
+    oscillation_reset_angle: float = _num(0.2, "rad to turn before turning back (ROS 0.2)")
+    min_vel_trans: float = _num(0.1, "m/s: a sample slower than this and than min_vel_theta "
+                                "is not generated (ROS min_vel_trans 0.1)")
+    min_vel_theta: float = _num(0.4, "rad/s (ROS min_vel_theta 0.4)")
     cost_scaling_factor: float = _num(10.0, "1/m, decay of the inflated cost (costmap_2d 10)")
 
     def __post_init__(self):
@@ -179,8 +186,10 @@ class DWAState:
       path:      float32 ``[P, 2]``, the global path's cell centres (world), from the robot.
       path_n:    int32 ``[]``, cells of it that are used.
       since:     int32 ``[]``, steps since the last global plan.
-      osc_sign:  float32 ``[]``, the forbidden turning direction's opposite (0: none).
-      osc_xy:    float32 ``[2]``, where the oscillation flag was set.
+      osc_sign:  float32 ``[]``, the only turning direction allowed (OscillationCostFunction's
+                 rot_pos_only +1 / rot_neg_only -1; 0: both).
+      rot_prev:  float32 ``[]``, the sign of the last slow turn (rotating_pos / rotating_neg).
+      osc_xy:    float32 ``[3]``, the pose where a flag was last set (prev_stationary_pos).
     """
 
     perceived: chex.Array
@@ -189,6 +198,7 @@ class DWAState:
     path_n: chex.Array
     since: chex.Array
     osc_sign: chex.Array
+    rot_prev: chex.Array
     osc_xy: chex.Array
 
 
@@ -221,19 +231,23 @@ def point_costs(pts, perceived, origin, r, pp: DWAParams, params):
 
 def inflation_costs(perceived, origin, r, pp: DWAParams, params):
     """The inflation layer at the cell centres: float32 ``[H, W]``, the `point_costs` of the
-    centres, by shifted copies of the grid (a centre's distance to the square of the cell at
-    offset (dx, dy) is ``r * hypot(max(|dx| - 1/2, 0), max(|dy| - 1/2, 0))``)."""
+    centres. A centre's distance to the square of the cell at offset (dx, dy) is
+    ``r * hypot(e(dx), e(dy))``, ``e(t) = max(|t| - 1/2, 0)``, so the nearest marked cell of
+    the ``(2k+1)^2`` window is found in two separable passes: along each row the least
+    ``e(dx)^2`` to a marked cell, then down the columns the least ``that + e(dy)^2`` (2 (2k+1)
+    shifted copies of the grid instead of (2k+1)^2)."""
     occ = jnp.asarray(perceived, bool)
     h, w = occ.shape
     k = pp.search_cells(params.resolution)
-    p = jnp.pad(occ, k, constant_values=True)
-    cost = jnp.zeros((h, w), jnp.float32)
-    for dy in range(-k, k + 1):
-        for dx in range(-k, k + 1):
-            d = r * math.hypot(max(abs(dx) - 0.5, 0.0), max(abs(dy) - 0.5, 0.0))
-            c = _cost_of_distance(jnp.asarray(d, jnp.float32), pp, params)
-            cost = jnp.maximum(cost, jnp.where(p[k + dy:k + dy + h, k + dx:k + dx + w], c, 0.0))
-    return cost
+    e2 = [max(abs(t) - 0.5, 0.0) ** 2 for t in range(-k, k + 1)]   # exact in float32
+    p = jnp.pad(occ, k, constant_values=True)                       # outside: marked
+    rows = jnp.full((h + 2 * k, w), jnp.inf, jnp.float32)
+    for j, dx in enumerate(range(-k, k + 1)):
+        rows = jnp.minimum(rows, jnp.where(p[:, k + dx:k + dx + w], e2[j], jnp.inf))
+    d2 = jnp.full((h, w), jnp.inf, jnp.float32)
+    for j, dy in enumerate(range(-k, k + 1)):
+        d2 = jnp.minimum(d2, rows[k + dy:k + dy + h] + e2[j])
+    return _cost_of_distance(r * jnp.sqrt(d2), pp, params)
 
 
 def _cell(xy, origin, r):
@@ -254,11 +268,8 @@ _NEIGHBOURS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, 
 NAV_COST_FACTOR = 0.8 / 50.0
 
 
-def wavefront(cost, goal_cell, max_iters: int | None = None):
-    """navfn's potential: the cost of the cheapest 8-connected path (no corner cutting) from
-    every cell to `goal_cell` (ix, iy) through the cells below the inscribed cost, a step into
-    a cell costing its length times ``1 + NAV_COST_FACTOR * cost``; +inf where cut off.
-    Bellman-Ford sweeps in a `lax.while_loop` until nothing changes (H*W sweeps at most)."""
+def _wave_setup(cost, goal_cell):
+    """The wavefront's fixed inputs: free cells, step weights, diagonal masks, the seed."""
     free = cost < INSCRIBED
     h, w = cost.shape
     ix, iy = goal_cell[0], goal_cell[1]
@@ -266,30 +277,62 @@ def wavefront(cost, goal_cell, max_iters: int | None = None):
     yy = jnp.arange(h)[:, None]
     xx = jnp.arange(w)[None, :]
     d0 = jnp.where((yy == iy) & (xx == ix) & free & inside, 0.0, jnp.inf).astype(jnp.float32)
-    weight = 1.0 + NAV_COST_FACTOR * jnp.where(free, cost, 0.0)
+    weight = jnp.where(free, 1.0 + NAV_COST_FACTOR * cost, jnp.inf).astype(jnp.float32)
+    return free, weight, d0
+
+
+def _line_relax(d, weight, axis: int, reverse: bool):
+    """``d'[i] = min(d[i], d'[i-1] + weight[i])`` along `axis` (backwards with `reverse`):
+    every straight run of free cells relaxed in one pass, by an associative scan of the maps
+    ``z -> min(z + a, b)`` (composition ``(a1 + a2, min(b1 + a2, b2))``); a blocked cell has
+    ``a = b = inf`` and stops the run."""
+    a, b = weight, d
+    if reverse:
+        a, b = jnp.flip(a, axis), jnp.flip(b, axis)
+
+    def comb(x, y):
+        return x[0] + y[0], jnp.minimum(x[1] + y[0], y[1])
+
+    out = jax.lax.associative_scan(comb, (a, b), axis=axis)[1]
+    return jnp.flip(out, axis) if reverse else out
+
+
+def wave_cycle(d, free, weight):
+    """One relaxation cycle of the wavefront: a Bellman-Ford sweep over the 8 neighbours (the
+    diagonal steps, no corner cutting), then the four straight line passes (`_line_relax`,
+    +x, -x, +y, -y). Every value stays the cost of a real path (an upper bound of the
+    potential) and the cycles converge to it (a fast-sweeping scheme)."""
+    h, w = d.shape
     pf = jnp.pad(free, 1, constant_values=False)
     sh = lambda a, dy, dx: a[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]  # noqa: E731
-    # a diagonal step from the neighbour at (dy, dx) needs both cells beside it free
-    dmask = {(dy, dx): sh(pf, dy, 0) & sh(pf, 0, dx)
-             for dy, dx in ((1, 1), (1, -1), (-1, 1), (-1, -1))}
-    max_iters = h * w if max_iters is None else max_iters
+    p = jnp.pad(d, 1, constant_values=jnp.inf)
+    best = d
+    for dy, dx in _NEIGHBOURS:
+        cand = sh(p, dy, dx) + weight * (math.sqrt(2.0) if dy and dx else 1.0)
+        if dy and dx:
+            # a diagonal step from the neighbour at (dy, dx) needs both cells beside it free
+            cand = jnp.where(sh(pf, dy, 0) & sh(pf, 0, dx), cand, jnp.inf)
+        best = jnp.minimum(best, cand)
+    best = jnp.where(free, best, jnp.inf)
+    for axis, rev in ((1, False), (1, True), (0, False), (0, True)):
+        best = _line_relax(best, weight, axis, rev)
+    return best
 
-    def sweep(d):
-        p = jnp.pad(d, 1, constant_values=jnp.inf)
-        best = d
-        for dy, dx in _NEIGHBOURS:
-            step = weight * (math.sqrt(2.0) if dy and dx else 1.0)
-            cand = sh(p, dy, dx) + step
-            if dy and dx:
-                cand = jnp.where(dmask[(dy, dx)], cand, jnp.inf)
-            best = jnp.minimum(best, cand)
-        return jnp.where(free, best, jnp.inf)
+
+def wavefront(cost, goal_cell, max_iters: int | None = None):
+    """navfn's potential: the cost of the cheapest 8-connected path (no corner cutting) from
+    every cell to `goal_cell` (ix, iy) through the cells below the inscribed cost, a step into
+    a cell costing its length times ``1 + NAV_COST_FACTOR * cost``; +inf where cut off.
+    `wave_cycle` in a `lax.while_loop` until nothing changes (`max_iters` cycles at most)."""
+    free, weight, d0 = _wave_setup(cost, goal_cell)
+    h, w = cost.shape
+    max_iters = h * w if max_iters is None else max_iters
 
     def cond(c):
         return c[1] & (c[2] < max_iters)
 
     def body(c):
-        d = sweep(c[0])
+        d = wave_cycle(c[0], free, weight)
         return d, jnp.any(d != c[0]), c[2] + 1
 
     return jax.lax.while_loop(cond, body, (d0, jnp.asarray(True), jnp.asarray(0)))[0]
@@ -431,6 +474,11 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
              + pp.occdist_scale * occ)
     # oscillation: turning against the flagged direction is illegal
     legal = legal & ~((osc_sign != 0) & (jnp.sign(vth) == -osc_sign))
+    # ROS's trajectory generator makes no sample slower than both minimum speeds (standing
+    # still is never a candidate)
+    eps = 1e-4
+    legal = legal & ~((jnp.abs(vx) + eps < pp.min_vel_trans)
+                      & (jnp.abs(vth) + eps < pp.min_vel_theta))
     return jnp.where(legal, total, jnp.inf)
 
 
@@ -447,7 +495,33 @@ def init(obs, pp: DWAParams, params, grid_shape) -> DWAState:
                     path=jnp.broadcast_to(jnp.asarray(obs.goal, jnp.float32), (P, 2)),
                     path_n=jnp.ones((), jnp.int32),
                     since=jnp.asarray(pp.replan_steps, jnp.int32),
-                    osc_sign=jnp.zeros((), jnp.float32), osc_xy=jnp.zeros(2, jnp.float32))
+                    osc_sign=jnp.zeros((), jnp.float32), rot_prev=jnp.zeros((), jnp.float32),
+                    osc_xy=jnp.zeros(3, jnp.float32))
+
+
+def oscillation_update(osc_sign, rot_prev, osc_pose, pose, v, w, valid, pp: DWAParams):
+    """OscillationCostFunction::updateOscillationFlags after the command (v, w) is chosen at
+    `pose` (module docstring, step 4): a slow turn (``|v| <= min_vel_trans``) against the
+    last slow turn's direction allows only its own direction from now on and notes the pose;
+    any flag is lifted once the robot is `oscillation_reset_dist` or `oscillation_reset_angle`
+    away from that pose. Nothing changes without a valid trajectory."""
+    slow = jnp.abs(v) <= pp.min_vel_trans
+    turn = jnp.where(slow, jnp.sign(w), 0.0)
+    flip = (turn != 0) & (rot_prev == -turn)
+    sign = jnp.where(flip, turn, osc_sign)
+    prev = jnp.where(turn != 0, turn, rot_prev)
+    opose = jnp.where(flip, pose, osc_pose)
+    dth = pose[2] - opose[2]
+    dth = jnp.arctan2(jnp.sin(dth), jnp.cos(dth))
+    far = (jnp.sum((pose[:2] - opose[:2]) ** 2) > pp.oscillation_reset_dist ** 2) | (
+        jnp.abs(dth) > pp.oscillation_reset_angle)
+    reset = (sign != 0) & far
+    sign = jnp.where(reset, 0.0, sign)
+    prev = jnp.where(reset, 0.0, prev)
+    f32 = jnp.float32
+    return (jnp.where(valid, sign, osc_sign).astype(f32),
+            jnp.where(valid, prev, rot_prev).astype(f32),
+            jnp.where(valid, opose, osc_pose).astype(f32))
 
 
 def plan(obs, st: DWAState, pp: DWAParams, params):
@@ -466,13 +540,9 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
         replan, lambda: global_plan(cost, pose[:2], goal, origin, r, pp),
         lambda: (st.nav, st.path, st.path_n))
 
-    # oscillation flag: reset once the robot has moved away from where it was set
-    moved = jnp.sum((pose[:2] - st.osc_xy) ** 2) > pp.oscillation_reset_dist ** 2
-    osc = jnp.where(moved, 0.0, st.osc_sign)
-
     vx, vth = samples(obs.velocity, pp, params)
     codes = neighbourhood_codes(perceived, params.clear_cells)
-    total = score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc, origin, r,
+    total = score(pose, vx, vth, codes, cost, nav, path, path_n, goal, st.osc_sign, origin, r,
                   pp, params)
     best = jnp.argmin(total)
     any_legal = jnp.isfinite(total[best])
@@ -484,13 +554,11 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     rec_w = jnp.where(err >= 0, params.omega_max, -params.omega_max)
     v = jnp.where(any_legal, vx[best], 0.0)
     w = jnp.where(any_legal, vth[best], rec_w)
-    # a turn in place sets the flag against turning back
-    turning = (v <= 1e-6) & (jnp.abs(w) > 1e-6)
-    new_osc = jnp.where(turning & (osc == 0), jnp.sign(w), osc)
-    osc_xy = jnp.where(turning & (osc == 0), pose[:2], st.osc_xy)
+    osc_sign, rot_prev, osc_xy = oscillation_update(st.osc_sign, st.rot_prev, st.osc_xy, pose,
+                                                    v, w, any_legal, pp)
     nst = DWAState(perceived=perceived, nav=nav, path=path, path_n=path_n,
                    since=jnp.where(replan, 0, st.since + 1).astype(jnp.int32),
-                   osc_sign=new_osc.astype(jnp.float32), osc_xy=osc_xy)
+                   osc_sign=osc_sign, rot_prev=rot_prev, osc_xy=osc_xy)
     action = jnp.where(~any_legal, 3, jnp.where(v > 0, 0, 1)).astype(jnp.int32)
     record = {"action": action, "n_legal": jnp.sum(jnp.isfinite(total)).astype(jnp.int32),
               "replanned": replan}

@@ -9,7 +9,8 @@ import math
 import numpy as np
 
 __all__ = ["cost_of_distance_ref", "point_distance_ref", "point_cost_ref", "inflation_costs_ref", "wavefront_ref",
-           "path_ref", "samples_ref", "trajectory_ref", "score_ref"]
+           "path_ref", "samples_ref", "trajectory_ref", "score_ref",
+           "oscillation_update_ref"]
 
 LETHAL, INSCRIBED = 254.0, 253.0
 NAV_COST_FACTOR = 0.8 / 50.0
@@ -202,6 +203,9 @@ def score_ref(pose, vx, vth, perceived, nav, path, goal, osc_sign, origin, r, pp
         occ = max(occ, c)
     if osc_sign != 0 and np.sign(vth) == -osc_sign:
         return math.inf
+    # ROS's generator makes no sample slower than both minimum speeds
+    if abs(vx) + 1e-4 < float(pp.min_vel_trans) and abs(vth) + 1e-4 < float(pp.min_vel_theta):
+        return math.inf
     fpd = float(pp.forward_point_distance)
     end = pts[-1]
     front = (end[0] + fpd * math.cos(th_end), end[1] + fpd * math.sin(th_end))
@@ -242,3 +246,27 @@ def score_ref(pose, vx, vth, perceived, nav, path, goal, osc_sign, origin, r, pp
              + half * float(pp.goal_distance_bias) * front_dist(front)
              + float(pp.occdist_scale) * occ)
     return total
+
+
+def oscillation_update_ref(osc_sign, rot_prev, osc_pose, pose, v, w, valid, pp):
+    """OscillationCostFunction::updateOscillationFlags (rotation only: v >= 0 here):
+    returns the new (osc_sign, rot_prev, osc_pose)."""
+    if not valid:
+        return osc_sign, rot_prev, tuple(osc_pose)
+    osc_pose = tuple(float(x) for x in osc_pose)
+    if abs(v) <= float(pp.min_vel_trans):
+        if w < 0:
+            if rot_prev > 0:                   # rotating_pos_ -> rot_neg_only_
+                osc_sign, osc_pose = -1.0, tuple(float(x) for x in pose)
+            rot_prev = -1.0
+        elif w > 0:
+            if rot_prev < 0:
+                osc_sign, osc_pose = 1.0, tuple(float(x) for x in pose)
+            rot_prev = 1.0
+    if osc_sign != 0:
+        dth = float(pose[2]) - osc_pose[2]
+        dth = math.atan2(math.sin(dth), math.cos(dth))
+        if (math.hypot(pose[0] - osc_pose[0], pose[1] - osc_pose[1])
+                > float(pp.oscillation_reset_dist) or abs(dth) > float(pp.oscillation_reset_angle)):
+            osc_sign, rot_prev = 0.0, 0.0
+    return osc_sign, rot_prev, osc_pose
