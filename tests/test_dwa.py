@@ -210,3 +210,30 @@ def test_inflation_layer_matches_reference(r, cells, fill, shape):
         want = ref.inflation_costs_ref(g, origin, r, pp, P)
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-3)
         assert (got == D.LETHAL).any() and (got == 0).any() and ((got > 0) & (got < D.LETHAL)).any()
+
+
+def test_wave_cycles_match_reference_and_bound_the_potential():
+    """One relaxation cycle equals the reference's loops; from the goal's seed every cycle's
+    values are costs of real paths (never below the Dijkstra potential), never rise, and the
+    cycles reach the potential."""
+    rng = np.random.default_rng(6)
+    cyc = jax.jit(D.wave_cycle)
+    for _ in range(4):
+        g = _grid(rng, (14, 17), 0.2)
+        cost = np.asarray(D.inflation_costs(jnp.asarray(g), jnp.zeros(2), 0.5, PP, P))
+        goal = (int(rng.integers(0, 17)), int(rng.integers(0, 14)))
+        free, weight, d = D._wave_setup(jnp.asarray(cost), jnp.asarray(goal))
+        want = ref.wavefront_ref(cost, goal)
+        dr = np.asarray(d, float)
+        for _ in range(30):
+            nd = cyc(d, free, weight)
+            dr = ref.wave_cycle_ref(dr, cost)
+            assert np.array_equal(np.isinf(np.asarray(nd)), np.isinf(dr))
+            fin = np.isfinite(dr)
+            np.testing.assert_allclose(np.asarray(nd)[fin], dr[fin], rtol=1e-5)
+            assert (np.asarray(nd) <= np.asarray(d)).all()
+            assert (np.asarray(nd)[fin] >= want[fin] * (1 - 1e-5)).all()
+            d = nd
+        fin = np.isfinite(want)
+        assert np.array_equal(np.isinf(np.asarray(d)), ~fin)
+        np.testing.assert_allclose(np.asarray(d)[fin], want[fin], rtol=1e-5)

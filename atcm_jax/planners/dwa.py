@@ -85,13 +85,20 @@ class DWAParams:
     sim_points: int = _static(17, "points per simulated trajectory (0.05 m apart at 0.5 m/s "
                               "over 1.7 s; ROS's sim_granularity 0.025 m suits its 0.05 m "
                               "costmaps)")
-    path_cells: int | None = _static(None, "longest global path kept (cells); None: H + W of "
-                                     "the map, the 8-connected length of a path across it")
+    path_cells: int | None = _static(None, "global path kept (cells from the robot's); None: "
+                                     "the local part that the scoring reads, "
+                                     "`local_cells`")
     inflation_cells: int | None = _static(None, "cells around a point searched for obstacles "
                                           "(None: enough for inflation_radius at the map's "
                                           "resolution, `search_cells`)")
     inflation_radius: float = _static(0.55, "m (costmap_2d 0.55); static: it sets the search")
     replan_steps: int = _static(5, "global replanning period (steps; 1 s at dt 0.2)")
+    wave_cycles: int = _static(1, "relaxation cycles of the next plan's wavefront per step "
+                               "(`wave_cycle`; replan_steps x this per plan)")
+    local_path: float = _static(3.0, "m of the global path that the path distance is taken to "
+                                "(ROS cuts the plan to the local costmap, "
+                                "transformGlobalPlan; 3 m: half a 6 m rolling window); "
+                                "static: it sets a shape")
     acc_lim_x: float = _num(2.5, "m/s^2 (ROS 2.5)")
     acc_lim_theta: float = _num(3.2, "rad/s^2 (ROS 3.2)")
     sim_time: float = _num(1.7, "s simulated per trajectory (ROS 1.7)")
@@ -112,7 +119,7 @@ class DWAParams:
                                or ic < 1):
             raise ValueError(f"DWAParams.inflation_cells: must be None or an integer >= 1 "
                              f"(got {ic!r})")
-        for n in ("inflation_radius",):
+        for n in ("inflation_radius", "local_path"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
                     math.isfinite(v) and v >= 0):
@@ -121,7 +128,7 @@ class DWAParams:
                 self.path_cells, (int, np.integer)) or self.path_cells < 2):
             raise ValueError(f"DWAParams.path_cells: must be None or an integer >= 2 "
                              f"(got {self.path_cells!r})")
-        for n in ("vx_samples", "vth_samples", "sim_points", "replan_steps"):
+        for n in ("vx_samples", "vth_samples", "sim_points", "replan_steps", "wave_cycles"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"DWAParams.{n}: must be an integer >= 1 (got {v!r})")
@@ -141,6 +148,11 @@ class DWAParams:
         if self.inflation_cells is not None:
             return int(self.inflation_cells)
         return max(1, math.ceil(float(self.inflation_radius) / float(resolution) + 0.5 - 1e-9))
+
+    def local_cells(self, resolution) -> int:
+        """Path cells (from the robot's) that the path distance uses: enough for
+        `local_path` metres at `resolution` (consecutive cells are at least one cell apart)."""
+        return max(2, math.ceil(float(self.local_path) / float(resolution) - 1e-9) + 1)
 
     def replace(self, **changes) -> "DWAParams":
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
@@ -182,7 +194,8 @@ class DWAState:
 
     Attributes:
       perceived: bool ``[H, W]``, the obstacle layer (marked returns, cleared beams).
-      nav:       float32 ``[H, W]``, the wavefront: cells to the goal (+inf unreachable).
+      nav:       float32 ``[H, W]``, the plan's wavefront: cells to the goal (+inf unreachable).
+      work:      float32 ``[H, W]``, the next plan's wavefront, being relaxed.
       path:      float32 ``[P, 2]``, the global path's cell centres (world), from the robot.
       path_n:    int32 ``[]``, cells of it that are used.
       since:     int32 ``[]``, steps since the last global plan.
@@ -194,6 +207,7 @@ class DWAState:
 
     perceived: chex.Array
     nav: chex.Array
+    work: chex.Array
     path: chex.Array
     path_n: chex.Array
     since: chex.Array
@@ -338,12 +352,14 @@ def wavefront(cost, goal_cell, max_iters: int | None = None):
     return jax.lax.while_loop(cond, body, (d0, jnp.asarray(True), jnp.asarray(0)))[0]
 
 
-def global_plan(cost, xy, goal, origin, r, pp: DWAParams):
-    """The wavefront from the goal (`wavefront`) and the path that descends it from `xy`
-    (module docstring, step 2). Returns ``(nav [H, W], path [P, 2], path_n)``; without a path
+def global_plan(cost, xy, goal, origin, r, pp: DWAParams, nav=None, n_cells=None):
+    """The wavefront from the goal (`wavefront`; or the given potential `nav`) and the path
+    that descends it from `xy` (module docstring, step 2), `n_cells` cells (default
+    `path_cells`, else H + W). Returns ``(nav [H, W], path [P, 2], path_n)``; without a path
     (goal or robot cut off) the path is the goal alone."""
-    nav = wavefront(cost, _cell(goal, origin, r))
-    P = _path_len(pp, nav.shape)
+    if nav is None:
+        nav = wavefront(cost, _cell(goal, origin, r))
+    P = (_path_len(pp, nav.shape, None) if n_cells is None else int(n_cells))
     pad = jnp.pad(nav, 1, constant_values=jnp.inf)
     offs = jnp.asarray(_NEIGHBOURS, jnp.int32)
     free = jnp.pad(cost < INSCRIBED, 1, constant_values=False)
@@ -396,11 +412,20 @@ def trajectories(pose, vx, vth, pp: DWAParams):
     after each of the K = sim_points steps, and the final headings ``[S]``."""
     K = pp.sim_points
     h = pp.sim_time / K
-    k = jnp.arange(K, dtype=jnp.float32)
-    th = pose[2] + vth[:, None] * h * k[None, :]                   # heading before step k
-    dx = jnp.cumsum(vx[:, None] * jnp.cos(th) * h, -1)
-    dy = jnp.cumsum(vx[:, None] * jnp.sin(th) * h, -1)
-    pts = jnp.stack([pose[0] + dx, pose[1] + dy], -1)
+    # the heading before step k is th0 + k vth h: its cosine and sine by rotating step by
+    # step (one sin/cos per sample rather than per point)
+    cphi, sphi = jnp.cos(vth * h), jnp.sin(vth * h)
+    c = jnp.broadcast_to(jnp.cos(pose[2]), vth.shape)
+    s = jnp.broadcast_to(jnp.sin(pose[2]), vth.shape)
+    x, y = pose[0], pose[1]
+    xs, ys = [], []
+    for _ in range(K):
+        x = x + vx * c * h
+        y = y + vx * s * h
+        xs.append(x)
+        ys.append(y)
+        c, s = c * cphi - s * sphi, s * cphi + c * sphi
+    pts = jnp.stack([jnp.stack(xs, -1), jnp.stack(ys, -1)], -1)
     return pts, pose[2] + vth * h * K
 
 
@@ -426,9 +451,11 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
     end = pts[:, -1]
     front = end + pp.forward_point_distance * jnp.stack([jnp.cos(th_end), jnp.sin(th_end)], -1)
 
-    # the path as a polyline through its cells' centres (a lone cell: that point)
-    a, b = path[:-1], path[1:]
-    seg_used = (jnp.arange(1, path.shape[0]) < path_n) | (jnp.arange(1, path.shape[0]) == 1)
+    # the path as a polyline through its cells' centres (a lone cell: that point), its first
+    # `local_cells` cells (the part in the local costmap)
+    Q = min(path.shape[0], pp.local_cells(params.resolution))
+    a, b = path[:Q - 1], path[1:Q]
+    seg_used = (jnp.arange(1, Q) < path_n) | (jnp.arange(1, Q) == 1)
 
     def path_dist(p):                                               # cells to the path
         d = segment_point_distance(a[None], b[None], p[:, None, :]) / r
@@ -483,15 +510,22 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
 
 
 # ------------------------------------------------------------------------------ planner ----
-def _path_len(pp: DWAParams, grid_shape) -> int:
-    return pp.path_cells if pp.path_cells is not None else int(grid_shape[0] + grid_shape[1])
+def _path_len(pp: DWAParams, grid_shape, resolution) -> int:
+    """Cells of the kept path: `path_cells`, else the local part that the scoring reads
+    (`DWAParams.local_cells`; H + W without a resolution)."""
+    if pp.path_cells is not None:
+        return int(pp.path_cells)
+    if resolution is None:
+        return int(grid_shape[0] + grid_shape[1])
+    return pp.local_cells(resolution)
 
 
 def init(obs, pp: DWAParams, params, grid_shape) -> DWAState:
     """Nothing perceived, no plan yet (the first step plans)."""
-    P = _path_len(pp, grid_shape)
+    P = _path_len(pp, grid_shape, params.resolution)
     return DWAState(perceived=jnp.zeros(grid_shape, bool),
                     nav=jnp.full(grid_shape, jnp.inf, jnp.float32),
+                    work=jnp.full(grid_shape, jnp.inf, jnp.float32),
                     path=jnp.broadcast_to(jnp.asarray(obs.goal, jnp.float32), (P, 2)),
                     path_n=jnp.ones((), jnp.int32),
                     since=jnp.asarray(pp.replan_steps, jnp.int32),
@@ -531,14 +565,28 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     perceived = update_perceived(st.perceived, pose, obs.ranges, labels, origin, r, params)
     cost = inflation_costs(perceived, origin, r, pp, params)
 
-    # global plan: at its period, or when the kept path now runs through an inscribed cell
+    # global plan (amortised): the potential `work` is relaxed `wave_cycles` cycles a step on
+    # the current costmap from the goal's seed; once it reaches the robot's cell, at the
+    # plan's period or when the kept path now runs through an inscribed cell, it becomes the
+    # plan and a fresh relaxation starts. Under vmap a full plan (a lax.cond is a select
+    # there) would cost every robot every step.
+    free, weight, d0 = _wave_setup(cost, _cell(goal, origin, r))
+    work = jnp.minimum(jnp.where(free, st.work, jnp.inf), d0)
+    for _ in range(pp.wave_cycles):
+        work = wave_cycle(work, free, weight)
     used = jnp.arange(st.path.shape[0]) < st.path_n
     blocked_path = jnp.any(used & (_lookup(cost, _cell(st.path, origin, r), LETHAL)
                                    >= INSCRIBED))
-    replan = (st.since + 1 >= pp.replan_steps) | blocked_path
-    nav, path, path_n = jax.lax.cond(
-        replan, lambda: global_plan(cost, pose[:2], goal, origin, r, pp),
-        lambda: (st.nav, st.path, st.path_n))
+    reaches = jnp.isfinite(_lookup(work, _cell(pose[:2], origin, r), jnp.inf))
+    # due and reaching the robot (or twice overdue: the robot may be cut off from the goal)
+    replan = (((st.since + 1 >= pp.replan_steps) | blocked_path) & reaches) | (
+        st.since + 1 >= 2 * pp.replan_steps)
+    new_nav, new_path, new_n = global_plan(cost, pose[:2], goal, origin, r, pp, nav=work,
+                                           n_cells=st.path.shape[0])
+    nav = jnp.where(replan, new_nav, st.nav)
+    path = jnp.where(replan, new_path, st.path)
+    path_n = jnp.where(replan, new_n, st.path_n)
+    work = jnp.where(replan, d0, work)
 
     vx, vth = samples(obs.velocity, pp, params)
     codes = neighbourhood_codes(perceived, params.clear_cells)
@@ -556,7 +604,7 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     w = jnp.where(any_legal, vth[best], rec_w)
     osc_sign, rot_prev, osc_xy = oscillation_update(st.osc_sign, st.rot_prev, st.osc_xy, pose,
                                                     v, w, any_legal, pp)
-    nst = DWAState(perceived=perceived, nav=nav, path=path, path_n=path_n,
+    nst = DWAState(perceived=perceived, nav=nav, work=work, path=path, path_n=path_n,
                    since=jnp.where(replan, 0, st.since + 1).astype(jnp.int32),
                    osc_sign=osc_sign, rot_prev=rot_prev, osc_xy=osc_xy)
     action = jnp.where(~any_legal, 3, jnp.where(v > 0, 0, 1)).astype(jnp.int32)

@@ -10,7 +10,7 @@ import numpy as np
 
 __all__ = ["cost_of_distance_ref", "point_distance_ref", "point_cost_ref", "inflation_costs_ref", "wavefront_ref",
            "path_ref", "samples_ref", "trajectory_ref", "score_ref",
-           "oscillation_update_ref"]
+           "oscillation_update_ref", "wave_cycle_ref"]
 
 LETHAL, INSCRIBED = 254.0, 253.0
 NAV_COST_FACTOR = 0.8 / 50.0
@@ -209,6 +209,7 @@ def score_ref(pose, vx, vth, perceived, nav, path, goal, osc_sign, origin, r, pp
     fpd = float(pp.forward_point_distance)
     end = pts[-1]
     front = (end[0] + fpd * math.cos(th_end), end[1] + fpd * math.sin(th_end))
+    path = list(path)[:pp.local_cells(params.resolution)]       # the local part of the plan
     segs = list(zip(path[:-1], path[1:])) if len(path) > 1 else [(path[0], path[0])]
 
     def path_dist(p):
@@ -270,3 +271,39 @@ def oscillation_update_ref(osc_sign, rot_prev, osc_pose, pose, v, w, valid, pp):
                 > float(pp.oscillation_reset_dist) or abs(dth) > float(pp.oscillation_reset_angle)):
             osc_sign, rot_prev = 0.0, 0.0
     return osc_sign, rot_prev, osc_pose
+
+
+def wave_cycle_ref(d, cost):
+    """One relaxation cycle of the wavefront (`dwa.wave_cycle`), loop by loop: a Jacobi
+    Bellman-Ford sweep over the 8 neighbours (diagonals without corner cutting), then the
+    Gauss-Seidel line passes +x, -x, +y, -y (each cell from its predecessor on the line)."""
+    cost = np.asarray(cost, float)
+    d = np.asarray(d, float)
+    h, w = d.shape
+    free = cost < INSCRIBED
+    wt = np.where(free, 1.0 + NAV_COST_FACTOR * cost, math.inf)
+    out = d.copy()
+    for y in range(h):
+        for x in range(w):
+            if not free[y, x]:
+                out[y, x] = math.inf
+                continue
+            for dy in (-1, 0, 1):
+                for dx in (-1, 0, 1):
+                    ny, nx = y + dy, x + dx
+                    if (dx == 0 and dy == 0) or not (0 <= nx < w and 0 <= ny < h):
+                        continue
+                    if dx and dy and not (free[ny, x] and free[y, nx]):
+                        continue
+                    out[y, x] = min(out[y, x], d[ny, nx] + wt[y, x] * math.hypot(dx, dy))
+    for y in range(h):
+        for x in range(1, w):
+            out[y, x] = min(out[y, x], out[y, x - 1] + wt[y, x])
+        for x in range(w - 2, -1, -1):
+            out[y, x] = min(out[y, x], out[y, x + 1] + wt[y, x])
+    for x in range(w):
+        for y in range(1, h):
+            out[y, x] = min(out[y, x], out[y - 1, x] + wt[y, x])
+        for y in range(h - 2, -1, -1):
+            out[y, x] = min(out[y, x], out[y + 1, x] + wt[y, x])
+    return out
