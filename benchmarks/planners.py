@@ -4,9 +4,11 @@ For each planner (ATCM's own step, DWA and follow-the-gap through `atcm_jax.sim`
 size: the median wall time of a jitted, vmapped rollout chunk of `--steps` lockstep steps
 (compiled first, `block_until_ready`), as robot-steps per second, and the bytes of one
 robot's episode state (the scan is recomputed each step, so the state is what a batch keeps).
-Writes ``benchmarks/results/planners.json``.
+With ``--office``, the same on a 0.05 m office floor plan (`families.office_grid`, 16 x 11 m,
+320 x 220 cells) with random start/goal pairs, instead of the default random worlds.
+Writes ``benchmarks/results/planners.json`` (``planners_office.json`` with ``--office``).
 
-    python benchmarks/planners.py [--batch 256 1024] [--steps 20] [--repeats 5]
+    python benchmarks/planners.py [--batch 256 1024] [--steps 20] [--repeats 5] [--office]
 """
 from __future__ import annotations
 
@@ -35,11 +37,32 @@ def _state_bytes(state, batch: int) -> int:
     return int(sum(np.asarray(x).nbytes for x in leaves) // batch)
 
 
-def run(batches, steps: int, repeats: int) -> dict:
+def office_worlds(params, batch: int, seed: int = 0):
+    """`batch` episodes on one 0.05 m office map (`families.office_grid`), start/goal pairs
+    from `placement.random_pairs`, and rollout keys; params bound to 0.05 m."""
+    import jax.numpy as jnp
+    from atcm_jax.families import office_grid
+    from atcm_jax.placement import random_pairs
+    from atcm_jax.world import World
+    r = 0.05
+    params = params.for_resolution(r)
+    occ = office_grid(seed=3, resolution=r) != 0          # walls and unknown: occupied
+    starts, goals, ok = random_pairs(jax.random.PRNGKey(seed), occ, (0.0, 0.0), r, batch, params)
+    base = World.from_grid(occ, resolution=r, max_dynamic=params.max_dynamic)
+    worlds = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), base)
+    worlds = worlds.replace(start=starts.astype(jnp.float32), goal=goals.astype(jnp.float32))
+    keys = jax.random.split(jax.random.PRNGKey(seed + 1), batch)
+    return worlds, keys, params
+
+
+def run(batches, steps: int, repeats: int, office: bool = False) -> dict:
     params = Params()
     rows = []
     for B in batches:
-        worlds, keys = bench_worlds(params, B)
+        if office:
+            worlds, keys, params = office_worlds(Params(), B)
+        else:
+            worlds, keys = bench_worlds(params, B)
         for name in ("atcm", "dwa", "atcm_jax.planners.gap:PLANNER"):
             pl = get_planner(name)
             if pl is None:
@@ -81,9 +104,12 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, nargs="+", default=[256, 1024])
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--office", action="store_true", help="a 0.05 m office map instead")
     a = ap.parse_args(argv)
-    res = run(a.batch, a.steps, a.repeats)
-    out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "planners.json")
+    res = run(a.batch, a.steps, a.repeats, a.office)
+    res["worlds"] = "office 0.05 m" if a.office else "default random"
+    out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
+                       "planners_office.json" if a.office else "planners.json")
     write_json(out, res)
     print(f"wrote {out}")
 

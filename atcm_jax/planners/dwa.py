@@ -8,9 +8,12 @@ Per control step, for one robot, on what it perceived (never the true world):
    (centre to centre): 254 on it, 253 within the inscribed radius R, ``252 exp(-k (d - R))``
    up to `inflation_radius`, else 0. Outside the map is lethal.
 2. **global plan** (navfn-like, every `replan_steps` steps or when the plan runs into an
-   inscribed cell): a wavefront (Dijkstra, 8-connected, no corner cutting) from the goal over
-   the cells below the inscribed cost, unknown space counted free (`worldgen.grid_distance`);
-   the path descends it from the robot's cell (`path_cells` cells at most).
+   inscribed cell): a wavefront (Dijkstra's potential, 8-connected, no corner cutting) from
+   the goal over the cells below the inscribed cost, unknown space counted free; the path
+   descends it from the robot's cell (its local part, `local_path` metres of cells). The
+   potential is amortised: the next plan's is relaxed `wave_cycles` cycles a step
+   (`wave_cycle`, converging to Dijkstra's) and becomes the plan once due and reaching the
+   robot.
 3. **local plan**: velocity samples ``vx_samples x vth_samples`` in the dynamic window
    ``[v - a dt, v + a dt]`` (acceleration limits, the robot's speed limits), each simulated
    at constant velocity over `sim_time` (`sim_points` Euler steps, as ROS's trajectory
@@ -40,7 +43,8 @@ Per control step, for one robot, on what it perceived (never the true world):
 
 Deviations from ROS, for a fixed-shape batch: the path and goal distances of step 3 are
 Euclidean to the path's cells and the wavefront's values (ROS runs two more grid searches per
-step); the costmap is the map's grid (ROS's local costmap is a rolling window of its own).
+step); the costmap is the map's grid (ROS's local costmap is a rolling window of its own); the
+plan is amortised (step 2: at most 2 `replan_steps` old).
 """
 from __future__ import annotations
 
@@ -54,7 +58,8 @@ import numpy as np
 
 from ..motion import segment_point_distance
 from ..prediction import STATIC
-from ..window import near_occupied, neighbourhood_codes, update_perceived
+from ..window import (near_occupied, near_occupied_xy, neighbourhood_codes,
+                      update_perceived)
 from .base import Planner
 
 __all__ = ["DWAParams", "DWAState", "init", "plan", "point_costs", "inflation_costs",
@@ -410,6 +415,13 @@ def samples(velocity, pp: DWAParams, params):
 def trajectories(pose, vx, vth, pp: DWAParams):
     """Constant-velocity Euler rollouts (ROS's trajectory generator): points ``[S, K, 2]``
     after each of the K = sim_points steps, and the final headings ``[S]``."""
+    xs, ys, th = _trajectories_xy(pose, vx, vth, pp)
+    return jnp.stack([xs, ys], -1), th
+
+
+def _trajectories_xy(pose, vx, vth, pp: DWAParams):
+    """`trajectories` as separate coordinates ``xs, ys [S, K]`` (no trailing axis of 2, which
+    vectorises poorly) and the final headings."""
     K = pp.sim_points
     h = pp.sim_time / K
     # the heading before step k is th0 + k vth h: its cosine and sine by rotating step by
@@ -425,8 +437,7 @@ def trajectories(pose, vx, vth, pp: DWAParams):
         xs.append(x)
         ys.append(y)
         c, s = c * cphi - s * sphi, s * cphi + c * sphi
-    pts = jnp.stack([jnp.stack(xs, -1), jnp.stack(ys, -1)], -1)
-    return pts, pose[2] + vth * h * K
+    return jnp.stack(xs, -1), jnp.stack(ys, -1), pose[2] + vth * h * K
 
 
 def footprint_clear(pts, codes, origin, r, params):
@@ -445,10 +456,17 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
           pp: DWAParams, params):
     """Costs of the trajectories ``[S]`` (+inf: illegal) by the module docstring's step 3
     and the oscillation rule (step 4): `cost` is the inflation layer at the cell centres."""
-    pts, th_end = trajectories(pose, vx, vth, pp)
-    occ = jnp.max(_lookup(cost, _cell(pts, origin, r), LETHAL), -1)           # [S]
-    legal = jnp.all(footprint_clear(pts, codes, origin, r, params), -1)
-    end = pts[:, -1]
+    xs, ys, th_end = _trajectories_xy(pose, vx, vth, pp)
+    h, w = cost.shape
+    ix = jnp.floor((xs - origin[0]) / r + 0.5).astype(jnp.int32)             # as `_cell`
+    iy = jnp.floor((ys - origin[1]) / r + 0.5).astype(jnp.int32)
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    flat = jnp.clip(iy, 0, h - 1) * w + jnp.clip(ix, 0, w - 1)
+    occ = jnp.max(jnp.where(inside, cost.reshape(-1)[flat], LETHAL), -1)       # [S]
+    clearance = params.robot_radius + 0.5 * params.margin       # as `footprint_clear`
+    legal = ~jnp.any(near_occupied_xy(xs, ys, codes, origin, r, clearance, params.clear_cells),
+                     -1)
+    end = jnp.stack([xs[:, -1], ys[:, -1]], -1)
     front = end + pp.forward_point_distance * jnp.stack([jnp.cos(th_end), jnp.sin(th_end)], -1)
 
     # the path as a polyline through its cells' centres (a lone cell: that point), its first
