@@ -456,7 +456,8 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
           pp: DWAParams, params):
     """Costs of the trajectories ``[S]`` (+inf: illegal) by the module docstring's step 3
     and the oscillation rule (step 4): `cost` is the inflation layer at the cell centres."""
-    xs, ys, th_end = _trajectories_xy(pose, vx, vth, pp)
+    # materialised once: otherwise XLA fuses the unrolled rollout into each of its consumers
+    xs, ys, th_end = jax.lax.optimization_barrier(_trajectories_xy(pose, vx, vth, pp))
     h, w = cost.shape
     ix = jnp.floor((xs - origin[0]) / r + 0.5).astype(jnp.int32)             # as `_cell`
     iy = jnp.floor((ys - origin[1]) / r + 0.5).astype(jnp.int32)
@@ -466,56 +467,79 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
     clearance = params.robot_radius + 0.5 * params.margin       # as `footprint_clear`
     legal = ~jnp.any(near_occupied_xy(xs, ys, codes, origin, r, clearance, params.clear_cells),
                      -1)
-    end = jnp.stack([xs[:, -1], ys[:, -1]], -1)
-    front = end + pp.forward_point_distance * jnp.stack([jnp.cos(th_end), jnp.sin(th_end)], -1)
+    # (coordinates kept as separate x, y arrays throughout: a trailing axis of 2 vectorises
+    # poorly on CPU)
+    fpd = pp.forward_point_distance
+    ex, ey = xs[:, -1], ys[:, -1]
+    fx, fy = ex + fpd * jnp.cos(th_end), ey + fpd * jnp.sin(th_end)
 
     # the path as a polyline through its cells' centres (a lone cell: that point), its first
     # `local_cells` cells (the part in the local costmap)
     Q = min(path.shape[0], pp.local_cells(params.resolution))
-    a, b = path[:Q - 1], path[1:Q]
+    ax, ay, bx, by = path[:Q - 1, 0], path[:Q - 1, 1], path[1:Q, 0], path[1:Q, 1]
+    abx, aby = bx - ax, by - ay
+    L2 = abx * abx + aby * aby
+    inv = jnp.where(L2 > 0, 1.0 / jnp.where(L2 > 0, L2, 1.0), 0.0)
     seg_used = (jnp.arange(1, Q) < path_n) | (jnp.arange(1, Q) == 1)
 
-    def path_dist(p):                                               # cells to the path
-        d = segment_point_distance(a[None], b[None], p[:, None, :]) / r
+    def path_dist(px, py):                                          # cells to the path
+        qx, qy = px[:, None] - ax, py[:, None] - ay
+        t = jnp.clip((qx * abx + qy * aby) * inv, 0.0, 1.0)
+        dx, dy = t * abx - qx, t * aby - qy
+        d = jnp.sqrt(dx * dx + dy * dy) / r
         return jnp.min(jnp.where(seg_used[None, :], d, jnp.inf), -1)
 
-    g3 = jnp.arange(-1, 2)
-    offs3 = jnp.stack(jnp.meshgrid(g3, g3, indexing="xy"), -1).reshape(-1, 2)     # [9, 2]
+    h_, w_ = nav.shape
+    nav_flat = nav.reshape(-1)
+    gcx = jnp.floor((goal[0] - origin[0]) / r + 0.5).astype(jnp.int32)
+    gcy = jnp.floor((goal[1] - origin[1]) / r + 0.5).astype(jnp.int32)
 
-    def goal_dist(p):
+    def cells(px, py):
+        return (jnp.floor((px - origin[0]) / r + 0.5).astype(jnp.int32),
+                jnp.floor((py - origin[1]) / r + 0.5).astype(jnp.int32))
+
+    def goal_dist(px, py):
         # the wavefront read continuously: through the cheapest of the 9 cells around p
         # (its potential plus the straight distance to its centre), and straight to the goal
         # from next to the goal's cell (a cell-wise constant would not tell the points of one
         # cell apart, and a robot inside the goal's cell would see no gain in moving)
-        c = _cell(p, origin, r)[..., None, :] + offs3                           # [..., 9, 2]
-        centre = origin + c.astype(jnp.float32) * r
-        via = _lookup(nav, c, jnp.inf) + jnp.sqrt(
-            jnp.sum((p[..., None, :] - centre) ** 2, -1)) / r
-        g = jnp.min(via, -1)
-        straight = jnp.sqrt(jnp.sum((p - goal) ** 2, -1)) / r
-        beside = jnp.max(jnp.abs(_cell(p, origin, r) - _cell(goal, origin, r)), -1) <= 1
+        cx, cy = cells(px, py)
+        g = jnp.full(px.shape, jnp.inf, jnp.float32)
+        for oy in (-1, 0, 1):
+            for ox in (-1, 0, 1):
+                jx, jy = cx + ox, cy + oy
+                inside = (jx >= 0) & (jx < w_) & (jy >= 0) & (jy < h_)
+                val = jnp.where(inside, nav_flat[jnp.clip(jy, 0, h_ - 1) * w_
+                                                 + jnp.clip(jx, 0, w_ - 1)], jnp.inf)
+                dx = px - (origin[0] + jx.astype(jnp.float32) * r)
+                dy = py - (origin[1] + jy.astype(jnp.float32) * r)
+                g = jnp.minimum(g, val + jnp.sqrt(dx * dx + dy * dy) / r)
+        straight = jnp.sqrt((px - goal[0]) ** 2 + (py - goal[1]) ** 2) / r
+        beside = jnp.maximum(jnp.abs(cx - gcx), jnp.abs(cy - gcy)) <= 1
         g = jnp.where(beside, jnp.minimum(g, straight), g)
         # off the wavefront (unreachable or outside the map): the straight distance
         return jnp.where(jnp.isfinite(g), g, straight)
 
-    near_goal = jnp.sum((pose[:2] - goal) ** 2) <= pp.forward_point_distance ** 2
+    near_goal = jnp.sum((pose[:2] - goal) ** 2) <= fpd ** 2
     # the nose is drawn to the goal moved forward_point_distance on along the robot -> goal
     # direction (so that it is drawn to where it will be, not held short of the goal)
     to_goal = goal - pose[:2]
     ang = jnp.arctan2(to_goal[1], to_goal[0])
-    goal_front = goal + pp.forward_point_distance * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
-    def front_dist(p):
+    gfx, gfy = goal[0] + fpd * jnp.cos(ang), goal[1] + fpd * jnp.sin(ang)
+
+    def front_dist(px, py):
         # beside the goal straight to the moved goal; farther off, the wavefront (the moved
         # goal lies forward_point_distance beyond the goal on the way in)
-        beside = jnp.max(jnp.abs(_cell(p, origin, r) - _cell(goal, origin, r)), -1) <= 1
-        return jnp.where(beside, jnp.sqrt(jnp.sum((p - goal_front) ** 2, -1)) / r,
-                         goal_dist(p) + pp.forward_point_distance / r)
+        cx, cy = cells(px, py)
+        beside = jnp.maximum(jnp.abs(cx - gcx), jnp.abs(cy - gcy)) <= 1
+        return jnp.where(beside, jnp.sqrt((px - gfx) ** 2 + (py - gfy) ** 2) / r,
+                         goal_dist(px, py) + fpd / r)
 
     half = 0.5 * r
-    total = (half * pp.path_distance_bias * path_dist(end)
-             + half * pp.goal_distance_bias * goal_dist(end)
-             + jnp.where(near_goal, 0.0, half * pp.path_distance_bias * path_dist(front))
-             + half * pp.goal_distance_bias * front_dist(front)
+    total = (half * pp.path_distance_bias * path_dist(ex, ey)
+             + half * pp.goal_distance_bias * goal_dist(ex, ey)
+             + jnp.where(near_goal, 0.0, half * pp.path_distance_bias * path_dist(fx, fy))
+             + half * pp.goal_distance_bias * front_dist(fx, fy)
              + pp.occdist_scale * occ)
     # oscillation: turning against the flagged direction is illegal
     legal = legal & ~((osc_sign != 0) & (jnp.sign(vth) == -osc_sign))
@@ -581,7 +605,9 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     origin, r, pose, goal = obs.origin, obs.resolution, obs.pose, obs.goal
     labels = jnp.where(jnp.isfinite(obs.ranges), STATIC, -1)
     perceived = update_perceived(st.perceived, pose, obs.ranges, labels, origin, r, params)
-    cost = inflation_costs(perceived, origin, r, pp, params)
+    # the maps are materialised once each (XLA would otherwise fuse them into every consumer)
+    perceived = jax.lax.optimization_barrier(perceived)
+    cost = jax.lax.optimization_barrier(inflation_costs(perceived, origin, r, pp, params))
 
     # global plan (amortised): the potential `work` is relaxed `wave_cycles` cycles a step on
     # the current costmap from the goal's seed; once it reaches the robot's cell, at the
@@ -591,7 +617,7 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     free, weight, d0 = _wave_setup(cost, _cell(goal, origin, r))
     work = jnp.minimum(jnp.where(free, st.work, jnp.inf), d0)
     for _ in range(pp.wave_cycles):
-        work = wave_cycle(work, free, weight)
+        work = jax.lax.optimization_barrier(wave_cycle(work, free, weight))
     used = jnp.arange(st.path.shape[0]) < st.path_n
     blocked_path = jnp.any(used & (_lookup(cost, _cell(st.path, origin, r), LETHAL)
                                    >= INSCRIBED))
