@@ -48,7 +48,9 @@ def office_worlds(params, batch: int, seed: int = 0):
     params = params.for_resolution(r)
     occ = office_grid(seed=3, resolution=r) != 0          # walls and unknown: occupied
     starts, goals, ok = random_pairs(jax.random.PRNGKey(seed), occ, (0.0, 0.0), r, batch, params)
-    base = World.from_grid(occ, resolution=r, max_dynamic=params.max_dynamic)
+    s0, g0 = np.asarray(starts[0], float), np.asarray(goals[0], float)
+    base = World.from_grid(occ, resolution=r, start=tuple(s0), goal=tuple(g0),
+                           max_dynamic=params.max_dynamic)
     worlds = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), base)
     worlds = worlds.replace(start=starts.astype(jnp.float32), goal=goals.astype(jnp.float32))
     keys = jax.random.split(jax.random.PRNGKey(seed + 1), batch)
