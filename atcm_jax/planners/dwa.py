@@ -8,9 +8,12 @@ Per control step, for one robot, on what it perceived (never the true world):
    (centre to centre): 254 on it, 253 within the inscribed radius R, ``252 exp(-k (d - R))``
    up to `inflation_radius`, else 0. Outside the map is lethal.
 2. **global plan** (navfn-like, every `replan_steps` steps or when the plan runs into an
-   inscribed cell): a wavefront (Dijkstra, 8-connected, no corner cutting) from the goal over
-   the cells below the inscribed cost, unknown space counted free (`worldgen.grid_distance`);
-   the path descends it from the robot's cell (`path_cells` cells at most).
+   inscribed cell): a wavefront (Dijkstra's potential, 8-connected, no corner cutting) from
+   the goal over the cells below the inscribed cost, unknown space counted free; the path
+   descends it from the robot's cell (its local part, `local_path` metres of cells). The
+   potential is amortised: the next plan's is relaxed `wave_cycles` cycles a step
+   (`wave_cycle`, converging to Dijkstra's) and becomes the plan once due and reaching the
+   robot.
 3. **local plan**: velocity samples ``vx_samples x vth_samples`` in the dynamic window
    ``[v - a dt, v + a dt]`` (acceleration limits, the robot's speed limits), each simulated
    at constant velocity over `sim_time` (`sim_points` Euler steps, as ROS's trajectory
@@ -30,14 +33,18 @@ Per control step, for one robot, on what it perceived (never the true world):
    trajectory on which the robot disc, grown by half the margin, touches a marked cell
    (exact distance to the cells' squares, `footprint_clear`) is illegal. The cheapest legal trajectory's velocity is the
    command.
-4. **oscillation suppression** (OscillationCostFunction): after turning in place one way, the
-   other way is illegal until the robot has moved `oscillation_reset_dist`.
+4. **oscillation suppression** (OscillationCostFunction): a slow turn (``|v| <=
+   min_vel_trans``) against the direction of the last slow turn makes the other direction
+   illegal until the robot has moved `oscillation_reset_dist` or turned
+   `oscillation_reset_angle` from where that happened. As ROS's trajectory generator, no
+   sample is slower than both `min_vel_trans` and `min_vel_theta` (never standing still).
 5. **recovery** (move_base's rotate recovery): no legal trajectory: turn in place toward the
    global path.
 
 Deviations from ROS, for a fixed-shape batch: the path and goal distances of step 3 are
 Euclidean to the path's cells and the wavefront's values (ROS runs two more grid searches per
-step); the costmap is the map's grid (ROS's local costmap is a rolling window of its own).
+step); the costmap is the map's grid (ROS's local costmap is a rolling window of its own); the
+plan is amortised (step 2: at most 2 `replan_steps` old).
 """
 from __future__ import annotations
 
@@ -51,11 +58,12 @@ import numpy as np
 
 from ..motion import segment_point_distance
 from ..prediction import STATIC
-from ..window import near_occupied, neighbourhood_codes, update_perceived
+from ..window import (near_occupied, near_occupied_xy, neighbourhood_codes,
+                      update_perceived)
 from .base import Planner
 
 __all__ = ["DWAParams", "DWAState", "init", "plan", "point_costs", "inflation_costs",
-           "footprint_clear",
+           "footprint_clear", "oscillation_update",
            "wavefront", "global_plan", "samples", "trajectories", "score", "PLANNER", "LETHAL",
            "INSCRIBED"]
 
@@ -82,13 +90,20 @@ class DWAParams:
     sim_points: int = _static(17, "points per simulated trajectory (0.05 m apart at 0.5 m/s "
                               "over 1.7 s; ROS's sim_granularity 0.025 m suits its 0.05 m "
                               "costmaps)")
-    path_cells: int | None = _static(None, "longest global path kept (cells); None: H + W of "
-                                     "the map, the 8-connected length of a path across it")
+    path_cells: int | None = _static(None, "global path kept (cells from the robot's); None: "
+                                     "the local part that the scoring reads, "
+                                     "`local_cells`")
     inflation_cells: int | None = _static(None, "cells around a point searched for obstacles "
                                           "(None: enough for inflation_radius at the map's "
                                           "resolution, `search_cells`)")
     inflation_radius: float = _static(0.55, "m (costmap_2d 0.55); static: it sets the search")
     replan_steps: int = _static(5, "global replanning period (steps; 1 s at dt 0.2)")
+    wave_cycles: int = _static(1, "relaxation cycles of the next plan's wavefront per step "
+                               "(`wave_cycle`; replan_steps x this per plan)")
+    local_path: float = _static(3.0, "m of the global path that the path distance is taken to "
+                                "(ROS cuts the plan to the local costmap, "
+                                "transformGlobalPlan; 3 m: half a 6 m rolling window); "
+                                "static: it sets a shape")
     acc_lim_x: float = _num(2.5, "m/s^2 (ROS 2.5)")
     acc_lim_theta: float = _num(3.2, "rad/s^2 (ROS 3.2)")
     sim_time: float = _num(1.7, "s simulated per trajectory (ROS 1.7)")
@@ -97,6 +112,10 @@ class DWAParams:
     occdist_scale: float = _num(0.01, "weight of the costmap cost (ROS 0.01)")
     forward_point_distance: float = _num(0.325, "m ahead of the trajectory end (ROS 0.325)")
     oscillation_reset_dist: float = _num(0.05, "m to move before turning back (ROS 0.05)")
+    oscillation_reset_angle: float = _num(0.2, "rad to turn before turning back (ROS 0.2)")
+    min_vel_trans: float = _num(0.1, "m/s: a sample slower than this and than min_vel_theta "
+                                "is not generated (ROS min_vel_trans 0.1)")
+    min_vel_theta: float = _num(0.4, "rad/s (ROS min_vel_theta 0.4)")
     cost_scaling_factor: float = _num(10.0, "1/m, decay of the inflated cost (costmap_2d 10)")
 
     def __post_init__(self):
@@ -105,7 +124,7 @@ class DWAParams:
                                or ic < 1):
             raise ValueError(f"DWAParams.inflation_cells: must be None or an integer >= 1 "
                              f"(got {ic!r})")
-        for n in ("inflation_radius",):
+        for n in ("inflation_radius", "local_path"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
                     math.isfinite(v) and v >= 0):
@@ -114,7 +133,7 @@ class DWAParams:
                 self.path_cells, (int, np.integer)) or self.path_cells < 2):
             raise ValueError(f"DWAParams.path_cells: must be None or an integer >= 2 "
                              f"(got {self.path_cells!r})")
-        for n in ("vx_samples", "vth_samples", "sim_points", "replan_steps"):
+        for n in ("vx_samples", "vth_samples", "sim_points", "replan_steps", "wave_cycles"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"DWAParams.{n}: must be an integer >= 1 (got {v!r})")
@@ -134,6 +153,11 @@ class DWAParams:
         if self.inflation_cells is not None:
             return int(self.inflation_cells)
         return max(1, math.ceil(float(self.inflation_radius) / float(resolution) + 0.5 - 1e-9))
+
+    def local_cells(self, resolution) -> int:
+        """Path cells (from the robot's) that the path distance uses: enough for
+        `local_path` metres at `resolution` (consecutive cells are at least one cell apart)."""
+        return max(2, math.ceil(float(self.local_path) / float(resolution) - 1e-9) + 1)
 
     def replace(self, **changes) -> "DWAParams":
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
@@ -175,20 +199,25 @@ class DWAState:
 
     Attributes:
       perceived: bool ``[H, W]``, the obstacle layer (marked returns, cleared beams).
-      nav:       float32 ``[H, W]``, the wavefront: cells to the goal (+inf unreachable).
+      nav:       float32 ``[H, W]``, the plan's wavefront: cells to the goal (+inf unreachable).
+      work:      float32 ``[H, W]``, the next plan's wavefront, being relaxed.
       path:      float32 ``[P, 2]``, the global path's cell centres (world), from the robot.
       path_n:    int32 ``[]``, cells of it that are used.
       since:     int32 ``[]``, steps since the last global plan.
-      osc_sign:  float32 ``[]``, the forbidden turning direction's opposite (0: none).
-      osc_xy:    float32 ``[2]``, where the oscillation flag was set.
+      osc_sign:  float32 ``[]``, the only turning direction allowed (OscillationCostFunction's
+                 rot_pos_only +1 / rot_neg_only -1; 0: both).
+      rot_prev:  float32 ``[]``, the sign of the last slow turn (rotating_pos / rotating_neg).
+      osc_xy:    float32 ``[3]``, the pose where a flag was last set (prev_stationary_pos).
     """
 
     perceived: chex.Array
     nav: chex.Array
+    work: chex.Array
     path: chex.Array
     path_n: chex.Array
     since: chex.Array
     osc_sign: chex.Array
+    rot_prev: chex.Array
     osc_xy: chex.Array
 
 
@@ -221,19 +250,23 @@ def point_costs(pts, perceived, origin, r, pp: DWAParams, params):
 
 def inflation_costs(perceived, origin, r, pp: DWAParams, params):
     """The inflation layer at the cell centres: float32 ``[H, W]``, the `point_costs` of the
-    centres, by shifted copies of the grid (a centre's distance to the square of the cell at
-    offset (dx, dy) is ``r * hypot(max(|dx| - 1/2, 0), max(|dy| - 1/2, 0))``)."""
+    centres. A centre's distance to the square of the cell at offset (dx, dy) is
+    ``r * hypot(e(dx), e(dy))``, ``e(t) = max(|t| - 1/2, 0)``, so the nearest marked cell of
+    the ``(2k+1)^2`` window is found in two separable passes: along each row the least
+    ``e(dx)^2`` to a marked cell, then down the columns the least ``that + e(dy)^2`` (2 (2k+1)
+    shifted copies of the grid instead of (2k+1)^2)."""
     occ = jnp.asarray(perceived, bool)
     h, w = occ.shape
     k = pp.search_cells(params.resolution)
-    p = jnp.pad(occ, k, constant_values=True)
-    cost = jnp.zeros((h, w), jnp.float32)
-    for dy in range(-k, k + 1):
-        for dx in range(-k, k + 1):
-            d = r * math.hypot(max(abs(dx) - 0.5, 0.0), max(abs(dy) - 0.5, 0.0))
-            c = _cost_of_distance(jnp.asarray(d, jnp.float32), pp, params)
-            cost = jnp.maximum(cost, jnp.where(p[k + dy:k + dy + h, k + dx:k + dx + w], c, 0.0))
-    return cost
+    e2 = [max(abs(t) - 0.5, 0.0) ** 2 for t in range(-k, k + 1)]   # exact in float32
+    p = jnp.pad(occ, k, constant_values=True)                       # outside: marked
+    rows = jnp.full((h + 2 * k, w), jnp.inf, jnp.float32)
+    for j, dx in enumerate(range(-k, k + 1)):
+        rows = jnp.minimum(rows, jnp.where(p[:, k + dx:k + dx + w], e2[j], jnp.inf))
+    d2 = jnp.full((h, w), jnp.inf, jnp.float32)
+    for j, dy in enumerate(range(-k, k + 1)):
+        d2 = jnp.minimum(d2, rows[k + dy:k + dy + h] + e2[j])
+    return _cost_of_distance(r * jnp.sqrt(d2), pp, params)
 
 
 def _cell(xy, origin, r):
@@ -254,11 +287,8 @@ _NEIGHBOURS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, 
 NAV_COST_FACTOR = 0.8 / 50.0
 
 
-def wavefront(cost, goal_cell, max_iters: int | None = None):
-    """navfn's potential: the cost of the cheapest 8-connected path (no corner cutting) from
-    every cell to `goal_cell` (ix, iy) through the cells below the inscribed cost, a step into
-    a cell costing its length times ``1 + NAV_COST_FACTOR * cost``; +inf where cut off.
-    Bellman-Ford sweeps in a `lax.while_loop` until nothing changes (H*W sweeps at most)."""
+def _wave_setup(cost, goal_cell):
+    """The wavefront's fixed inputs: free cells, step weights, diagonal masks, the seed."""
     free = cost < INSCRIBED
     h, w = cost.shape
     ix, iy = goal_cell[0], goal_cell[1]
@@ -266,41 +296,75 @@ def wavefront(cost, goal_cell, max_iters: int | None = None):
     yy = jnp.arange(h)[:, None]
     xx = jnp.arange(w)[None, :]
     d0 = jnp.where((yy == iy) & (xx == ix) & free & inside, 0.0, jnp.inf).astype(jnp.float32)
-    weight = 1.0 + NAV_COST_FACTOR * jnp.where(free, cost, 0.0)
+    weight = jnp.where(free, 1.0 + NAV_COST_FACTOR * cost, jnp.inf).astype(jnp.float32)
+    return free, weight, d0
+
+
+def _line_relax(d, weight, axis: int, reverse: bool):
+    """``d'[i] = min(d[i], d'[i-1] + weight[i])`` along `axis` (backwards with `reverse`):
+    every straight run of free cells relaxed in one pass, by an associative scan of the maps
+    ``z -> min(z + a, b)`` (composition ``(a1 + a2, min(b1 + a2, b2))``); a blocked cell has
+    ``a = b = inf`` and stops the run."""
+    a, b = weight, d
+    if reverse:
+        a, b = jnp.flip(a, axis), jnp.flip(b, axis)
+
+    def comb(x, y):
+        return x[0] + y[0], jnp.minimum(x[1] + y[0], y[1])
+
+    out = jax.lax.associative_scan(comb, (a, b), axis=axis)[1]
+    return jnp.flip(out, axis) if reverse else out
+
+
+def wave_cycle(d, free, weight):
+    """One relaxation cycle of the wavefront: a Bellman-Ford sweep over the 8 neighbours (the
+    diagonal steps, no corner cutting), then the four straight line passes (`_line_relax`,
+    +x, -x, +y, -y). Every value stays the cost of a real path (an upper bound of the
+    potential) and the cycles converge to it (a fast-sweeping scheme)."""
+    h, w = d.shape
     pf = jnp.pad(free, 1, constant_values=False)
     sh = lambda a, dy, dx: a[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]  # noqa: E731
-    # a diagonal step from the neighbour at (dy, dx) needs both cells beside it free
-    dmask = {(dy, dx): sh(pf, dy, 0) & sh(pf, 0, dx)
-             for dy, dx in ((1, 1), (1, -1), (-1, 1), (-1, -1))}
-    max_iters = h * w if max_iters is None else max_iters
+    p = jnp.pad(d, 1, constant_values=jnp.inf)
+    best = d
+    for dy, dx in _NEIGHBOURS:
+        cand = sh(p, dy, dx) + weight * (math.sqrt(2.0) if dy and dx else 1.0)
+        if dy and dx:
+            # a diagonal step from the neighbour at (dy, dx) needs both cells beside it free
+            cand = jnp.where(sh(pf, dy, 0) & sh(pf, 0, dx), cand, jnp.inf)
+        best = jnp.minimum(best, cand)
+    best = jnp.where(free, best, jnp.inf)
+    for axis, rev in ((1, False), (1, True), (0, False), (0, True)):
+        best = _line_relax(best, weight, axis, rev)
+    return best
 
-    def sweep(d):
-        p = jnp.pad(d, 1, constant_values=jnp.inf)
-        best = d
-        for dy, dx in _NEIGHBOURS:
-            step = weight * (math.sqrt(2.0) if dy and dx else 1.0)
-            cand = sh(p, dy, dx) + step
-            if dy and dx:
-                cand = jnp.where(dmask[(dy, dx)], cand, jnp.inf)
-            best = jnp.minimum(best, cand)
-        return jnp.where(free, best, jnp.inf)
+
+def wavefront(cost, goal_cell, max_iters: int | None = None):
+    """navfn's potential: the cost of the cheapest 8-connected path (no corner cutting) from
+    every cell to `goal_cell` (ix, iy) through the cells below the inscribed cost, a step into
+    a cell costing its length times ``1 + NAV_COST_FACTOR * cost``; +inf where cut off.
+    `wave_cycle` in a `lax.while_loop` until nothing changes (`max_iters` cycles at most)."""
+    free, weight, d0 = _wave_setup(cost, goal_cell)
+    h, w = cost.shape
+    max_iters = h * w if max_iters is None else max_iters
 
     def cond(c):
         return c[1] & (c[2] < max_iters)
 
     def body(c):
-        d = sweep(c[0])
+        d = wave_cycle(c[0], free, weight)
         return d, jnp.any(d != c[0]), c[2] + 1
 
     return jax.lax.while_loop(cond, body, (d0, jnp.asarray(True), jnp.asarray(0)))[0]
 
 
-def global_plan(cost, xy, goal, origin, r, pp: DWAParams):
-    """The wavefront from the goal (`wavefront`) and the path that descends it from `xy`
-    (module docstring, step 2). Returns ``(nav [H, W], path [P, 2], path_n)``; without a path
+def global_plan(cost, xy, goal, origin, r, pp: DWAParams, nav=None, n_cells=None):
+    """The wavefront from the goal (`wavefront`; or the given potential `nav`) and the path
+    that descends it from `xy` (module docstring, step 2), `n_cells` cells (default
+    `path_cells`, else H + W). Returns ``(nav [H, W], path [P, 2], path_n)``; without a path
     (goal or robot cut off) the path is the goal alone."""
-    nav = wavefront(cost, _cell(goal, origin, r))
-    P = _path_len(pp, nav.shape)
+    if nav is None:
+        nav = wavefront(cost, _cell(goal, origin, r))
+    P = (_path_len(pp, nav.shape, None) if n_cells is None else int(n_cells))
     pad = jnp.pad(nav, 1, constant_values=jnp.inf)
     offs = jnp.asarray(_NEIGHBOURS, jnp.int32)
     free = jnp.pad(cost < INSCRIBED, 1, constant_values=False)
@@ -351,14 +415,29 @@ def samples(velocity, pp: DWAParams, params):
 def trajectories(pose, vx, vth, pp: DWAParams):
     """Constant-velocity Euler rollouts (ROS's trajectory generator): points ``[S, K, 2]``
     after each of the K = sim_points steps, and the final headings ``[S]``."""
+    xs, ys, th = _trajectories_xy(pose, vx, vth, pp)
+    return jnp.stack([xs, ys], -1), th
+
+
+def _trajectories_xy(pose, vx, vth, pp: DWAParams):
+    """`trajectories` as separate coordinates ``xs, ys [S, K]`` (no trailing axis of 2, which
+    vectorises poorly) and the final headings."""
     K = pp.sim_points
     h = pp.sim_time / K
-    k = jnp.arange(K, dtype=jnp.float32)
-    th = pose[2] + vth[:, None] * h * k[None, :]                   # heading before step k
-    dx = jnp.cumsum(vx[:, None] * jnp.cos(th) * h, -1)
-    dy = jnp.cumsum(vx[:, None] * jnp.sin(th) * h, -1)
-    pts = jnp.stack([pose[0] + dx, pose[1] + dy], -1)
-    return pts, pose[2] + vth * h * K
+    # the heading before step k is th0 + k vth h: its cosine and sine by rotating step by
+    # step (one sin/cos per sample rather than per point)
+    cphi, sphi = jnp.cos(vth * h), jnp.sin(vth * h)
+    c = jnp.broadcast_to(jnp.cos(pose[2]), vth.shape)
+    s = jnp.broadcast_to(jnp.sin(pose[2]), vth.shape)
+    x, y = pose[0], pose[1]
+    xs, ys = [], []
+    for _ in range(K):
+        x = x + vx * c * h
+        y = y + vx * s * h
+        xs.append(x)
+        ys.append(y)
+        c, s = c * cphi - s * sphi, s * cphi + c * sphi
+    return jnp.stack(xs, -1), jnp.stack(ys, -1), pose[2] + vth * h * K
 
 
 def footprint_clear(pts, codes, origin, r, params):
@@ -377,77 +456,148 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
           pp: DWAParams, params):
     """Costs of the trajectories ``[S]`` (+inf: illegal) by the module docstring's step 3
     and the oscillation rule (step 4): `cost` is the inflation layer at the cell centres."""
-    pts, th_end = trajectories(pose, vx, vth, pp)
-    occ = jnp.max(_lookup(cost, _cell(pts, origin, r), LETHAL), -1)           # [S]
-    legal = jnp.all(footprint_clear(pts, codes, origin, r, params), -1)
-    end = pts[:, -1]
-    front = end + pp.forward_point_distance * jnp.stack([jnp.cos(th_end), jnp.sin(th_end)], -1)
+    # materialised once: otherwise XLA fuses the unrolled rollout into each of its consumers
+    xs, ys, th_end = jax.lax.optimization_barrier(_trajectories_xy(pose, vx, vth, pp))
+    h, w = cost.shape
+    ix = jnp.floor((xs - origin[0]) / r + 0.5).astype(jnp.int32)             # as `_cell`
+    iy = jnp.floor((ys - origin[1]) / r + 0.5).astype(jnp.int32)
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    flat = jnp.clip(iy, 0, h - 1) * w + jnp.clip(ix, 0, w - 1)
+    occ = jnp.max(jnp.where(inside, cost.reshape(-1)[flat], LETHAL), -1)       # [S]
+    clearance = params.robot_radius + 0.5 * params.margin       # as `footprint_clear`
+    legal = ~jnp.any(near_occupied_xy(xs, ys, codes, origin, r, clearance, params.clear_cells),
+                     -1)
+    # (coordinates kept as separate x, y arrays throughout: a trailing axis of 2 vectorises
+    # poorly on CPU)
+    fpd = pp.forward_point_distance
+    ex, ey = xs[:, -1], ys[:, -1]
+    fx, fy = ex + fpd * jnp.cos(th_end), ey + fpd * jnp.sin(th_end)
 
-    # the path as a polyline through its cells' centres (a lone cell: that point)
-    a, b = path[:-1], path[1:]
-    seg_used = (jnp.arange(1, path.shape[0]) < path_n) | (jnp.arange(1, path.shape[0]) == 1)
+    # the path as a polyline through its cells' centres (a lone cell: that point), its first
+    # `local_cells` cells (the part in the local costmap)
+    Q = min(path.shape[0], pp.local_cells(params.resolution))
+    ax, ay, bx, by = path[:Q - 1, 0], path[:Q - 1, 1], path[1:Q, 0], path[1:Q, 1]
+    abx, aby = bx - ax, by - ay
+    L2 = abx * abx + aby * aby
+    inv = jnp.where(L2 > 0, 1.0 / jnp.where(L2 > 0, L2, 1.0), 0.0)
+    seg_used = (jnp.arange(1, Q) < path_n) | (jnp.arange(1, Q) == 1)
 
-    def path_dist(p):                                               # cells to the path
-        d = segment_point_distance(a[None], b[None], p[:, None, :]) / r
+    def path_dist(px, py):                                          # cells to the path
+        qx, qy = px[:, None] - ax, py[:, None] - ay
+        t = jnp.clip((qx * abx + qy * aby) * inv, 0.0, 1.0)
+        dx, dy = t * abx - qx, t * aby - qy
+        d = jnp.sqrt(dx * dx + dy * dy) / r
         return jnp.min(jnp.where(seg_used[None, :], d, jnp.inf), -1)
 
-    g3 = jnp.arange(-1, 2)
-    offs3 = jnp.stack(jnp.meshgrid(g3, g3, indexing="xy"), -1).reshape(-1, 2)     # [9, 2]
+    h_, w_ = nav.shape
+    nav_flat = nav.reshape(-1)
+    gcx = jnp.floor((goal[0] - origin[0]) / r + 0.5).astype(jnp.int32)
+    gcy = jnp.floor((goal[1] - origin[1]) / r + 0.5).astype(jnp.int32)
 
-    def goal_dist(p):
+    def cells(px, py):
+        return (jnp.floor((px - origin[0]) / r + 0.5).astype(jnp.int32),
+                jnp.floor((py - origin[1]) / r + 0.5).astype(jnp.int32))
+
+    def goal_dist(px, py):
         # the wavefront read continuously: through the cheapest of the 9 cells around p
         # (its potential plus the straight distance to its centre), and straight to the goal
         # from next to the goal's cell (a cell-wise constant would not tell the points of one
         # cell apart, and a robot inside the goal's cell would see no gain in moving)
-        c = _cell(p, origin, r)[..., None, :] + offs3                           # [..., 9, 2]
-        centre = origin + c.astype(jnp.float32) * r
-        via = _lookup(nav, c, jnp.inf) + jnp.sqrt(
-            jnp.sum((p[..., None, :] - centre) ** 2, -1)) / r
-        g = jnp.min(via, -1)
-        straight = jnp.sqrt(jnp.sum((p - goal) ** 2, -1)) / r
-        beside = jnp.max(jnp.abs(_cell(p, origin, r) - _cell(goal, origin, r)), -1) <= 1
+        cx, cy = cells(px, py)
+        g = jnp.full(px.shape, jnp.inf, jnp.float32)
+        for oy in (-1, 0, 1):
+            for ox in (-1, 0, 1):
+                jx, jy = cx + ox, cy + oy
+                inside = (jx >= 0) & (jx < w_) & (jy >= 0) & (jy < h_)
+                val = jnp.where(inside, nav_flat[jnp.clip(jy, 0, h_ - 1) * w_
+                                                 + jnp.clip(jx, 0, w_ - 1)], jnp.inf)
+                dx = px - (origin[0] + jx.astype(jnp.float32) * r)
+                dy = py - (origin[1] + jy.astype(jnp.float32) * r)
+                g = jnp.minimum(g, val + jnp.sqrt(dx * dx + dy * dy) / r)
+        straight = jnp.sqrt((px - goal[0]) ** 2 + (py - goal[1]) ** 2) / r
+        beside = jnp.maximum(jnp.abs(cx - gcx), jnp.abs(cy - gcy)) <= 1
         g = jnp.where(beside, jnp.minimum(g, straight), g)
         # off the wavefront (unreachable or outside the map): the straight distance
         return jnp.where(jnp.isfinite(g), g, straight)
 
-    near_goal = jnp.sum((pose[:2] - goal) ** 2) <= pp.forward_point_distance ** 2
+    near_goal = jnp.sum((pose[:2] - goal) ** 2) <= fpd ** 2
     # the nose is drawn to the goal moved forward_point_distance on along the robot -> goal
     # direction (so that it is drawn to where it will be, not held short of the goal)
     to_goal = goal - pose[:2]
     ang = jnp.arctan2(to_goal[1], to_goal[0])
-    goal_front = goal + pp.forward_point_distance * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
-    def front_dist(p):
+    gfx, gfy = goal[0] + fpd * jnp.cos(ang), goal[1] + fpd * jnp.sin(ang)
+
+    def front_dist(px, py):
         # beside the goal straight to the moved goal; farther off, the wavefront (the moved
         # goal lies forward_point_distance beyond the goal on the way in)
-        beside = jnp.max(jnp.abs(_cell(p, origin, r) - _cell(goal, origin, r)), -1) <= 1
-        return jnp.where(beside, jnp.sqrt(jnp.sum((p - goal_front) ** 2, -1)) / r,
-                         goal_dist(p) + pp.forward_point_distance / r)
+        cx, cy = cells(px, py)
+        beside = jnp.maximum(jnp.abs(cx - gcx), jnp.abs(cy - gcy)) <= 1
+        return jnp.where(beside, jnp.sqrt((px - gfx) ** 2 + (py - gfy) ** 2) / r,
+                         goal_dist(px, py) + fpd / r)
 
     half = 0.5 * r
-    total = (half * pp.path_distance_bias * path_dist(end)
-             + half * pp.goal_distance_bias * goal_dist(end)
-             + jnp.where(near_goal, 0.0, half * pp.path_distance_bias * path_dist(front))
-             + half * pp.goal_distance_bias * front_dist(front)
+    total = (half * pp.path_distance_bias * path_dist(ex, ey)
+             + half * pp.goal_distance_bias * goal_dist(ex, ey)
+             + jnp.where(near_goal, 0.0, half * pp.path_distance_bias * path_dist(fx, fy))
+             + half * pp.goal_distance_bias * front_dist(fx, fy)
              + pp.occdist_scale * occ)
     # oscillation: turning against the flagged direction is illegal
     legal = legal & ~((osc_sign != 0) & (jnp.sign(vth) == -osc_sign))
+    # ROS's trajectory generator makes no sample slower than both minimum speeds (standing
+    # still is never a candidate)
+    eps = 1e-4
+    legal = legal & ~((jnp.abs(vx) + eps < pp.min_vel_trans)
+                      & (jnp.abs(vth) + eps < pp.min_vel_theta))
     return jnp.where(legal, total, jnp.inf)
 
 
 # ------------------------------------------------------------------------------ planner ----
-def _path_len(pp: DWAParams, grid_shape) -> int:
-    return pp.path_cells if pp.path_cells is not None else int(grid_shape[0] + grid_shape[1])
+def _path_len(pp: DWAParams, grid_shape, resolution) -> int:
+    """Cells of the kept path: `path_cells`, else the local part that the scoring reads
+    (`DWAParams.local_cells`; H + W without a resolution)."""
+    if pp.path_cells is not None:
+        return int(pp.path_cells)
+    if resolution is None:
+        return int(grid_shape[0] + grid_shape[1])
+    return pp.local_cells(resolution)
 
 
 def init(obs, pp: DWAParams, params, grid_shape) -> DWAState:
     """Nothing perceived, no plan yet (the first step plans)."""
-    P = _path_len(pp, grid_shape)
+    P = _path_len(pp, grid_shape, params.resolution)
     return DWAState(perceived=jnp.zeros(grid_shape, bool),
                     nav=jnp.full(grid_shape, jnp.inf, jnp.float32),
+                    work=jnp.full(grid_shape, jnp.inf, jnp.float32),
                     path=jnp.broadcast_to(jnp.asarray(obs.goal, jnp.float32), (P, 2)),
                     path_n=jnp.ones((), jnp.int32),
                     since=jnp.asarray(pp.replan_steps, jnp.int32),
-                    osc_sign=jnp.zeros((), jnp.float32), osc_xy=jnp.zeros(2, jnp.float32))
+                    osc_sign=jnp.zeros((), jnp.float32), rot_prev=jnp.zeros((), jnp.float32),
+                    osc_xy=jnp.zeros(3, jnp.float32))
+
+
+def oscillation_update(osc_sign, rot_prev, osc_pose, pose, v, w, valid, pp: DWAParams):
+    """OscillationCostFunction::updateOscillationFlags after the command (v, w) is chosen at
+    `pose` (module docstring, step 4): a slow turn (``|v| <= min_vel_trans``) against the
+    last slow turn's direction allows only its own direction from now on and notes the pose;
+    any flag is lifted once the robot is `oscillation_reset_dist` or `oscillation_reset_angle`
+    away from that pose. Nothing changes without a valid trajectory."""
+    slow = jnp.abs(v) <= pp.min_vel_trans
+    turn = jnp.where(slow, jnp.sign(w), 0.0)
+    flip = (turn != 0) & (rot_prev == -turn)
+    sign = jnp.where(flip, turn, osc_sign)
+    prev = jnp.where(turn != 0, turn, rot_prev)
+    opose = jnp.where(flip, pose, osc_pose)
+    dth = pose[2] - opose[2]
+    dth = jnp.arctan2(jnp.sin(dth), jnp.cos(dth))
+    far = (jnp.sum((pose[:2] - opose[:2]) ** 2) > pp.oscillation_reset_dist ** 2) | (
+        jnp.abs(dth) > pp.oscillation_reset_angle)
+    reset = (sign != 0) & far
+    sign = jnp.where(reset, 0.0, sign)
+    prev = jnp.where(reset, 0.0, prev)
+    f32 = jnp.float32
+    return (jnp.where(valid, sign, osc_sign).astype(f32),
+            jnp.where(valid, prev, rot_prev).astype(f32),
+            jnp.where(valid, opose, osc_pose).astype(f32))
 
 
 def plan(obs, st: DWAState, pp: DWAParams, params):
@@ -455,24 +605,36 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     origin, r, pose, goal = obs.origin, obs.resolution, obs.pose, obs.goal
     labels = jnp.where(jnp.isfinite(obs.ranges), STATIC, -1)
     perceived = update_perceived(st.perceived, pose, obs.ranges, labels, origin, r, params)
-    cost = inflation_costs(perceived, origin, r, pp, params)
+    # the maps are materialised once each (XLA would otherwise fuse them into every consumer)
+    perceived = jax.lax.optimization_barrier(perceived)
+    cost = jax.lax.optimization_barrier(inflation_costs(perceived, origin, r, pp, params))
 
-    # global plan: at its period, or when the kept path now runs through an inscribed cell
+    # global plan (amortised): the potential `work` is relaxed `wave_cycles` cycles a step on
+    # the current costmap from the goal's seed; once it reaches the robot's cell, at the
+    # plan's period or when the kept path now runs through an inscribed cell, it becomes the
+    # plan and a fresh relaxation starts. Under vmap a full plan (a lax.cond is a select
+    # there) would cost every robot every step.
+    free, weight, d0 = _wave_setup(cost, _cell(goal, origin, r))
+    work = jnp.minimum(jnp.where(free, st.work, jnp.inf), d0)
+    for _ in range(pp.wave_cycles):
+        work = jax.lax.optimization_barrier(wave_cycle(work, free, weight))
     used = jnp.arange(st.path.shape[0]) < st.path_n
     blocked_path = jnp.any(used & (_lookup(cost, _cell(st.path, origin, r), LETHAL)
                                    >= INSCRIBED))
-    replan = (st.since + 1 >= pp.replan_steps) | blocked_path
-    nav, path, path_n = jax.lax.cond(
-        replan, lambda: global_plan(cost, pose[:2], goal, origin, r, pp),
-        lambda: (st.nav, st.path, st.path_n))
-
-    # oscillation flag: reset once the robot has moved away from where it was set
-    moved = jnp.sum((pose[:2] - st.osc_xy) ** 2) > pp.oscillation_reset_dist ** 2
-    osc = jnp.where(moved, 0.0, st.osc_sign)
+    reaches = jnp.isfinite(_lookup(work, _cell(pose[:2], origin, r), jnp.inf))
+    # due and reaching the robot (or twice overdue: the robot may be cut off from the goal)
+    replan = (((st.since + 1 >= pp.replan_steps) | blocked_path) & reaches) | (
+        st.since + 1 >= 2 * pp.replan_steps)
+    new_nav, new_path, new_n = global_plan(cost, pose[:2], goal, origin, r, pp, nav=work,
+                                           n_cells=st.path.shape[0])
+    nav = jnp.where(replan, new_nav, st.nav)
+    path = jnp.where(replan, new_path, st.path)
+    path_n = jnp.where(replan, new_n, st.path_n)
+    work = jnp.where(replan, d0, work)
 
     vx, vth = samples(obs.velocity, pp, params)
     codes = neighbourhood_codes(perceived, params.clear_cells)
-    total = score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc, origin, r,
+    total = score(pose, vx, vth, codes, cost, nav, path, path_n, goal, st.osc_sign, origin, r,
                   pp, params)
     best = jnp.argmin(total)
     any_legal = jnp.isfinite(total[best])
@@ -484,13 +646,11 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     rec_w = jnp.where(err >= 0, params.omega_max, -params.omega_max)
     v = jnp.where(any_legal, vx[best], 0.0)
     w = jnp.where(any_legal, vth[best], rec_w)
-    # a turn in place sets the flag against turning back
-    turning = (v <= 1e-6) & (jnp.abs(w) > 1e-6)
-    new_osc = jnp.where(turning & (osc == 0), jnp.sign(w), osc)
-    osc_xy = jnp.where(turning & (osc == 0), pose[:2], st.osc_xy)
-    nst = DWAState(perceived=perceived, nav=nav, path=path, path_n=path_n,
+    osc_sign, rot_prev, osc_xy = oscillation_update(st.osc_sign, st.rot_prev, st.osc_xy, pose,
+                                                    v, w, any_legal, pp)
+    nst = DWAState(perceived=perceived, nav=nav, work=work, path=path, path_n=path_n,
                    since=jnp.where(replan, 0, st.since + 1).astype(jnp.int32),
-                   osc_sign=new_osc.astype(jnp.float32), osc_xy=osc_xy)
+                   osc_sign=osc_sign, rot_prev=rot_prev, osc_xy=osc_xy)
     action = jnp.where(~any_legal, 3, jnp.where(v > 0, 0, 1)).astype(jnp.int32)
     record = {"action": action, "n_legal": jnp.sum(jnp.isfinite(total)).astype(jnp.int32),
               "replanned": replan}
