@@ -65,6 +65,11 @@ def grid_tables(occupancy) -> jnp.ndarray:
     return jnp.stack([occ, occ | below, occ | left])
 
 
+#: up to this many crossings per axis the scanner's loop is unrolled (the paper's 0.5 m map
+#: has 9), beyond it a `fori_loop` (a 0.05 m map has 81)
+UNROLL_CROSSINGS = 32
+
+
 def _grid_ray_cells(tables, u0, v0, c, s, n_cross):
     """Distance in cells to the first occupied (closed) cell along each beam, or +inf.
 
@@ -93,15 +98,24 @@ def _grid_ray_cells(tables, u0, v0, c, s, n_cross):
         b_first = b0 + t0 * db
         db_step = dt * db
         layer_off = (1 if along_x else 2) * plane     # OR-table when exactly on a b-line
-        best = jnp.full(da.shape, jnp.inf, jnp.float32)
-        for k in range(n_cross):                      # static, small: unrolled
+        def crossing(k, best):
             b = b_first + k * db_step
             fb = jnp.floor(b)
             ca = (cell0 + k * step).astype(jnp.int32)
             cb = jnp.where(jnp.isfinite(fb), fb, 0.0).astype(jnp.int32)
             off = jnp.where(b == fb, layer_off, 0)
             occ = lookup(off, ca, cb) if along_x else lookup(off, cb, ca)
-            best = jnp.minimum(best, jnp.where(occ, t0 + k * dt, jnp.inf))
+            return jnp.minimum(best, jnp.where(occ, t0 + k * dt, jnp.inf))
+
+        best = jnp.full(da.shape, jnp.inf, jnp.float32)
+        if n_cross <= UNROLL_CROSSINGS:                # static, small: unrolled
+            for k in range(n_cross):
+                best = crossing(k, best)
+        else:
+            # a fine map's hundreds of crossings as a loop: the unrolled program's compile
+            # time and memory grow with them (the same operations, k as a float)
+            best = jax.lax.fori_loop(0, n_cross, lambda k, b: crossing(
+                k.astype(jnp.float32), b), best)
         return jnp.where(da == 0, jnp.inf, best)
 
     t_hit = jnp.minimum(first_hit(u0, v0, c, s, True), first_hit(v0, u0, s, c, False))

@@ -36,7 +36,6 @@ import numpy as np
 import jax, jax.numpy as jnp
 cfg = json.loads(sys.argv[1])
 from atcm_jax import Params, World
-from atcm_jax.step import rollout_batch
 from atcm_jax.worldgen import inflate
 p = Params(max_steps=cfg["steps"], window_map=cfg["window_map"],
            window_cell=cfg.get("window_cell"))
@@ -69,16 +68,22 @@ out = dict(cells=int(occ.size), setup_s=time.perf_counter() - t0,
            window_cell=cfg.get("window_cell"))
 out["setup_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 if cfg["mode"] != "baseline":
+    from atcm_jax.step import rollout_batch_bound
     t0 = time.perf_counter()
-    final, _ = rollout_batch(worlds, p, keys, num_steps=cfg["steps"])
+    run = rollout_batch_bound.lower(worlds, p, keys, num_steps=cfg["steps"]).compile()
+    out["compile_s"] = time.perf_counter() - t0
+    out["compile_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    final, _ = run(worlds, p, keys)
     jax.block_until_ready(final)
-    out["first_call_s"] = time.perf_counter() - t0          # compile + run
     t0 = time.perf_counter()
-    final, _ = rollout_batch(worlds, p, keys, num_steps=cfg["steps"])
+    final, _ = run(worlds, p, keys)
     jax.block_until_ready(final)
     out["run_s"] = time.perf_counter() - t0
     out["robot_steps_per_s"] = B * cfg["steps"] / out["run_s"]
     out["state_bytes_per_robot"] = sum(x.nbytes for x in jax.tree_util.tree_leaves(final)) / B
+    stats = run.memory_analysis()
+    if stats is not None:
+        out["xla_temp_mib"] = stats.temp_size_in_bytes / 2 ** 20
 out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print("RESULT " + json.dumps(out))
 """
