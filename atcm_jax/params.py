@@ -85,6 +85,11 @@ class Params:
     arc_axis: str = _static("heading", "Morphin fan axis: 'heading' (the robot's heading, which "
                             "is the centre line when the robot faces the obstacle, as the paper "
                             "assumes) or 'obstacle' (SPEC §7's literal centre line)")
+    subtarget: str = _static(
+        "euclid", "sub-target rule: 'euclid' (SPEC §8: the free window-boundary point nearest "
+        "the goal) or 'wavefront' (the free boundary point on the shortest path from the "
+        "window centre to the goal over the perceived map, unknown counted free, occupied "
+        "cells inflated by R + margin: window.wavefront_sub_target)")
     safety_feedback: bool = _static(
         False, "a continue / Morphin step that the safety layer stops turns in place as a "
         "blocked step (and starts a committed turn) instead of standing with its heading "
@@ -353,7 +358,7 @@ _init.__doc__ = _dataclass_init.__doc__
 Params.__init__ = _init
 
 #: the fields that `Params.paper()` sets: the paper's rule for every option added beyond it
-PAPER_RULES = dict(safety_feedback=False, turn_commit_deg=0.0, progress_s=0.0,
+PAPER_RULES = dict(subtarget="euclid", safety_feedback=False, turn_commit_deg=0.0, progress_s=0.0,
                    motion_gate=0.0, smooth_motion=False, association="argmax",
                    center_fit="polar", tracker="none", reject_static_partner=False,
                    assoc_predict=False)
@@ -468,6 +473,8 @@ def _validate(p: Params) -> None:
         err("association", "must be 'argmax', 'gated' or 'gated_one_to_one'")
     if p.center_fit not in ("polar", "circle"):
         err("center_fit", "must be 'polar' or 'circle'")
+    if p.subtarget not in ("euclid", "wavefront"):
+        err("subtarget", "must be 'euclid' or 'wavefront'")
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",

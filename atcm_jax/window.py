@@ -42,7 +42,8 @@ from .geometry import DIR_EPS, beam_directions, table_dot  # noqa: F401 (re-expo
 
 __all__ = ["neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2",
            "beam_directions", "table_dot", "update_perceived", "sub_target", "update_window",
-           "MARK_NUDGE", "CLEAR_TOL"]
+           "MARK_NUDGE", "CLEAR_TOL", "free_cells", "wavefront", "goal_seed",
+           "wavefront_sub_target", "DESCENT_MOVES", "descent_steps"]
 
 #: a beam's point is taken this many cells beyond its range before Eq. 2, so that a point on
 #: the face of the cell it hit falls in that cell (the scanner returns the exact entry point
@@ -318,6 +319,182 @@ def sub_target(center, goal, codes, origin, r, params, *, reach: int | None = No
     return target, ~inside
 
 
+_SQRT2 = np.float32(np.sqrt(2.0))
+
+
+def free_cells(codes, shape, origin, r, clearance, reach: int):
+    """Cells of the wavefront: bool ``[H, W]``, True where the cell's centre is farther than
+    `clearance` from every occupied closed cell and from the outside of the map (the clearance
+    test of `near_occupied` on `codes`, at the centres ``origin + (ix, iy) r``). Unknown cells
+    are not occupied, so they count free."""
+    h, w = shape
+    xs = origin[0] + jnp.arange(w, dtype=jnp.float32) * r
+    ys = origin[1] + jnp.arange(h, dtype=jnp.float32) * r
+    x = jnp.broadcast_to(xs[None, :], (h, w))
+    y = jnp.broadcast_to(ys[:, None], (h, w))
+    return ~near_occupied_xy(x, y, codes, origin, r, clearance, reach)
+
+
+def wavefront(free, seed, max_iters: int | None = None):
+    """Shortest 8-connected path length (cells) from the seeds over the free cells.
+
+    free: bool ``[H, W]``; seed: float32 ``[H, W]``, a cell's start distance (+inf: not a
+    seed; a seed need not be free). Returns float32 ``[H, W]``: a seed keeps its value unless
+    a shorter path reaches it through free cells; a free cell gets the least ``d(u) + 1``
+    (straight neighbour u) or ``d(u) + sqrt 2`` (diagonal neighbour, both cells beside the
+    move free: no corner cutting); non-free, non-seed cells stay +inf. Jacobi relaxation of
+    all cells at once until nothing changes (at most `max_iters` sweeps, default H W: the
+    fixed point, which is Dijkstra's result also in float32, since ``fl(d + w)`` is monotone
+    in d; `reference` computes it by Dijkstra)."""
+    free = jnp.asarray(free, bool)
+    d0 = jnp.asarray(seed, jnp.float32)
+    h, w = free.shape
+    fp = jnp.pad(free, 1, constant_values=False)
+    side = lambda dy, dx: fp[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]  # noqa: E731
+    diag = [(1, 1), (1, -1), (-1, 1), (-1, -1)]
+    # a diagonal move from the neighbour at (dy, dx) passes the cells (dy, 0) and (0, dx)
+    dmask = {(dy, dx): side(dy, 0) & side(0, dx) for dy, dx in diag}
+    max_iters = h * w if max_iters is None else max_iters
+
+    def sweep(d):
+        p = jnp.pad(d, 1, constant_values=jnp.inf)
+        nb = lambda dy, dx: p[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]  # noqa: E731
+        best = d
+        for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+            best = jnp.minimum(best, nb(dy, dx) + 1.0)
+        for dy, dx in diag:
+            best = jnp.minimum(best, jnp.where(dmask[(dy, dx)], nb(dy, dx) + _SQRT2, jnp.inf))
+        return jnp.where(free, best, d0)
+
+    def cond(c):
+        return c[1] & (c[2] < max_iters)
+
+    def body(c):
+        d, _, i = c
+        nd = sweep(d)
+        return nd, jnp.any(nd != d), i + 1
+
+    d, _, _ = jax.lax.while_loop(cond, body, (d0, jnp.asarray(True), jnp.asarray(0)))
+    return d
+
+
+def _seed_at(points, shape, origin, r):
+    """Seed grid of points ``[P, 2]``: each point's own cell (Eq. 2) gets the distance (cells)
+    from the point to the cell's centre; cells of no point +inf. Points outside the grid seed
+    nothing."""
+    h, w = shape
+    u = (points[:, 0] - origin[0]) / r + 0.5
+    v = (points[:, 1] - origin[1]) / r + 0.5
+    ix, iy = jnp.floor(u).astype(jnp.int32), jnp.floor(v).astype(jnp.int32)
+    ex, ey = u - (ix + 0.5), v - (iy + 0.5)
+    dist = jnp.sqrt(ex * ex + ey * ey)
+    ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    at = jnp.where(ok, iy * w + ix, h * w)
+    return jnp.full(h * w + 1, jnp.inf, jnp.float32).at[at].min(dist)[:h * w].reshape(h, w)
+
+
+def goal_seed(goal, shape, origin, r):
+    """Seeds of the wavefront to `goal` ``[2]`` on a grid of `shape` (cells, float32 ``[H, W]``):
+    the goal's own cell (distance from the goal to its centre) if the goal lies in the grid;
+    otherwise every border cell, with the straight-line distance from its centre to the goal
+    (the grid's outside counted free and open: a local grid that does not hold the goal)."""
+    h, w = shape
+    inside_seed = _seed_at(jnp.asarray(goal, jnp.float32)[None], shape, origin, r)
+    gu = (goal[0] - origin[0]) / r
+    gv = (goal[1] - origin[1]) / r
+    ex = jnp.arange(w, dtype=jnp.float32)[None, :] - gu
+    ey = jnp.arange(h, dtype=jnp.float32)[:, None] - gv
+    eucl = jnp.sqrt(ex * ex + ey * ey)
+    yy, xx = jnp.arange(h)[:, None], jnp.arange(w)[None, :]
+    border = (yy == 0) | (yy == h - 1) | (xx == 0) | (xx == w - 1)
+    outside = jnp.all(jnp.isinf(inside_seed))
+    return jnp.where(outside, jnp.where(border, eucl, jnp.inf), inside_seed)
+
+
+#: the 8 moves (dx, dy) of the path descent, in the order that breaks ties
+DESCENT_MOVES = ((1, 0), (0, 1), (-1, 0), (0, -1), (1, 1), (-1, 1), (-1, -1), (1, -1))
+
+
+def descent_steps(params) -> int:
+    """Steps the path descent of `wavefront_sub_target` takes at most (static): four window
+    radii in cells, plus a few."""
+    return 4 * params.rw + 8
+
+
+def wavefront_sub_target(center, goal, codes, shape, origin, r, params, *,
+                         reach: int | None = None):
+    """Sub-target on the shortest perceived path to the goal (``Params.subtarget =
+    'wavefront'``; a rule beyond the paper, issue 15): ``(sub_target [2], on_boundary bool)``.
+
+    A wavefront (`wavefront`) from the goal (`goal_seed`: its cell, or the grid's border when
+    the grid does not hold the goal) over the free cells (`free_cells`: clearance
+    ``R + margin``, unknown counted free) gives every cell its path length to the goal; the
+    path is then followed down from the window centre's cell: each step moves to the allowed
+    neighbour (free; a diagonal only with both cells beside it free) of least ``d + step``
+    (first of `DESCENT_MOVES` on a tie) while that neighbour's ``d`` is below the current
+    cell's, for at most `descent_steps` steps. The sub-target is the centre of the first path
+    cell farther than ``window_radius`` from the window centre (where the path leaves the
+    window: not the boundary point nearest the goal, which in a U-shaped trap lies behind
+    its wall). If the path ends first: at the goal's cell, the goal; elsewhere (a border seed
+    of a grid without the goal, or the step cap), the last cell's centre. If the window
+    centre's cell and all its neighbours are unreachable, the paper's rule (`sub_target`).
+    """
+    f32 = jnp.float32
+    reach = params.clear_cells if reach is None else reach
+    center = jnp.asarray(center, f32)
+    goal = jnp.asarray(goal, f32)
+    origin = jnp.asarray(origin, f32)
+    r = jnp.asarray(r, f32)
+    h, w = shape
+    clearance = params.robot_radius + params.margin
+    free = free_cells(codes, shape, origin, r, clearance, reach)
+    d = wavefront(free, goal_seed(goal, shape, origin, r))
+    rho_c = jnp.asarray(params.window_radius, f32) / r          # window radius in cells
+    cu = (center[0] - origin[0]) / r                              # centre, in cell-centre units
+    cv = (center[1] - origin[1]) / r
+    dp = jnp.pad(d, 1, constant_values=jnp.inf)
+    fp = jnp.pad(free, 1, constant_values=False)
+    mv = np.asarray(DESCENT_MOVES, np.int32)
+    step_w = np.where(np.abs(mv).sum(1) == 2, _SQRT2, np.float32(1.0)).astype(np.float32)
+
+    def value(ix, iy):                  # d at a cell, +inf outside the grid
+        return dp[jnp.clip(iy + 1, 0, h + 1), jnp.clip(ix + 1, 0, w + 1)]
+
+    def isfree(ix, iy):
+        return fp[jnp.clip(iy + 1, 0, h + 1), jnp.clip(ix + 1, 0, w + 1)]
+
+    def body(_, c):
+        ix, iy, done, out = c
+        nx, ny = ix + mv[:, 0], iy + mv[:, 1]
+        ok = isfree(nx, ny)
+        ok = ok & jnp.where(mv[:, 0] * mv[:, 1] != 0,
+                            isfree(nx, iy) & isfree(ix, ny), True)
+        dn = value(nx, ny)
+        cand = jnp.where(ok, dn + step_w, jnp.inf)
+        j = jnp.argmin(cand)
+        move = ~done & ok[j] & (dn[j] < value(ix, iy))
+        ix, iy = jnp.where(move, nx[j], ix), jnp.where(move, ny[j], iy)
+        ex, ey = ix.astype(f32) - cu, iy.astype(f32) - cv
+        left = move & (ex * ex + ey * ey > rho_c * rho_c)
+        return ix, iy, done | ~move | left, out | left
+
+    u0 = jnp.floor(cu + 0.5).astype(jnp.int32)
+    v0 = jnp.floor(cv + 0.5).astype(jnp.int32)
+    ix, iy, _, out = jax.lax.fori_loop(0, descent_steps(params), body,
+                                       (u0, v0, jnp.asarray(False), jnp.asarray(False)))
+    cell_xy = origin + jnp.stack([ix, iy]).astype(f32) * r
+    gu = jnp.floor((goal[0] - origin[0]) / r + 0.5).astype(jnp.int32)
+    gv = jnp.floor((goal[1] - origin[1]) / r + 0.5).astype(jnp.int32)
+    at_goal = ~out & (ix == gu) & (iy == gv)
+    moved = (ix != u0) | (iy != v0)
+    reached = moved | jnp.isfinite(value(u0, v0))
+    paper, _ = sub_target(center, goal, codes, origin, r, params, reach=reach)
+    target = jnp.where(at_goal, goal, jnp.where(reached, cell_xy, paper))
+    on_boundary = jnp.where(reached, ~at_goal, jnp.sum((goal - center) ** 2)
+                            > jnp.asarray(params.window_radius, f32) ** 2)
+    return target, on_boundary
+
+
 def update_window(center, target, pose, goal, perceived, origin, r, params, *, force=False,
                   codes=None, reach: int | None = None):
     """Rolling window (SPEC §8). Returns ``(center [2], sub_target [2], new_window bool)``.
@@ -346,6 +523,10 @@ def update_window(center, target, pose, goal, perceived, origin, r, params, *, f
     new = jnp.asarray(force, bool) | reached | left
     blocked = near_occupied(target, codes, origin, r, params.robot_radius + params.margin, reach)
     new_center = jnp.where(new, pr, center)
-    candidate, _ = sub_target(new_center, goal, codes, origin, r, params, reach=reach)
+    if params.subtarget == "wavefront":     # path length over the perceived map (issue 15)
+        candidate, _ = wavefront_sub_target(new_center, goal, codes, jnp.shape(perceived),
+                                            origin, r, params, reach=reach)
+    else:                                   # SPEC §8: the free boundary point nearest the goal
+        candidate, _ = sub_target(new_center, goal, codes, origin, r, params, reach=reach)
     new_target = jnp.where(new | blocked, candidate, target)
     return new_center, new_target, new

@@ -47,18 +47,29 @@ from atcm_jax import Params                        # noqa: E402
 from atcm_jax.evaluate import mcnemar_exact, wilson  # noqa: E402
 from atcm_jax.prediction import ACTION_NAMES       # noqa: E402
 from atcm_jax.step import COLLISION, SUCCESS, init_state, step  # noqa: E402
-from atcm_jax.world import atomic_write_bytes      # noqa: E402
+from atcm_jax.atomic import write_bytes as atomic_write_bytes  # noqa: E402
 from atcm_jax import worldgen                      # noqa: E402
+from atcm_jax import families                      # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@functools.partial(jax.jit, static_argnames=("num_steps",))
-def _rollout_slim(seed, idx, params, num_steps):
+_FAMILY_OPTS = {}     # family name -> its checked default options (concrete; set by run_preset)
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps", "family"))
+def _rollout_slim(seed, idx, params, num_steps, family=None):
     """The episodes ``idx`` of seed `seed` (as `evaluate` builds them): final state, feasibility
-    and the slim trace ``xy [B, T, 2], action [B, T], v [B, T], omega [B, T], active [B, T]``."""
+    and the slim trace ``xy [B, T, 2], action [B, T], v [B, T], omega [B, T], active [B, T]``.
+    `family`: None (`worldgen.random_world`) or a `families.FAMILIES` name with its default
+    options (as ``atcm-jax evaluate --family NAME``)."""
     kw, kr = jax.vmap(lambda i: worldgen.episode_keys(seed, i))(idx)
-    worlds, info = jax.vmap(lambda k: worldgen.random_world(k, params))(kw)
+    if family is None:
+        worlds, info = jax.vmap(lambda k: worldgen.random_world(k, params))(kw)
+    else:
+        o = _FAMILY_OPTS[family]
+        worlds, info = jax.vmap(lambda k: families.family_world_checked(family, k, params,
+                                                                        o))(kw)
     vstep = jax.vmap(step, in_axes=(0, 0, None))
     state = jax.vmap(init_state, in_axes=(0, None, 0))(worlds, params, kr)
 
@@ -101,7 +112,18 @@ def classify(outcome, min_clear_dynamic, goal, xy, action, v, omega, active, dt,
     return "slow"
 
 
-def run_preset(params, seed, episodes, batch, **kw) -> dict:
+def family_params(params, family):
+    """`params` bound to the resolution of `family`'s worlds (as `evaluate` binds them)."""
+    if family is None:
+        return params
+    o = families.check_family(family, params)
+    return params.for_resolution(o["resolution"]) if o.get("resolution") else params
+
+
+def run_preset(params, seed, episodes, batch, family=None, **kw) -> dict:
+    params = family_params(params, family)
+    if family is not None:
+        _FAMILY_OPTS[family] = families.check_family(family, params)
     idx_all = np.arange(episodes, dtype=np.int32)
     rows = []
     t0 = time.perf_counter()
@@ -111,7 +133,7 @@ def run_preset(params, seed, episodes, batch, **kw) -> dict:
         idx_p = np.concatenate([idx, np.full(pad, idx[-1], np.int32)])
         final, feas, goal, tr = jax.device_get(
             _rollout_slim(jnp.asarray(seed, jnp.uint32), jnp.asarray(idx_p), params,
-                          int(params.max_steps)))
+                          int(params.max_steps), family=family))
         xy, action, v, omega, active = tr
         for j in range(len(idx)):
             cls = classify(int(final.outcome[j]), float(final.min_clear_dynamic[j]), goal[j],
@@ -165,10 +187,13 @@ def markdown(res: dict) -> str:
     classes = sorted({c for p in res["presets"].values() for c in p["classes"]}
                      - {"success"})
     lines = [
-        "# Failure modes on the default random worlds",
+        "# Failure modes on the " + (f"`{res['family']}` worlds" if res.get("family")
+                                     else "default random worlds"),
         "",
         f"`{res['command']}`: {res['episodes']} episodes of seed {res['seed']} "
-        "(the worlds of `atcm-jax evaluate --seed` with the same seed), each preset on the "
+        "(the worlds of `atcm-jax evaluate --seed` with the same seed"
+        + (f" and `--family {res['family']}`" if res.get("family") else "")
+        + "), each preset on the "
         "same worlds and keys; rates over the feasible episodes. Classes: "
         "benchmarks/failure_modes.py.",
         "",
@@ -215,6 +240,8 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--preset", action="append", default=None,
                     help="paper, default or NAME:field=value,... (repeatable)")
+    ap.add_argument("--family", default=None,
+                    help="world family (atcm_jax.families.FAMILIES; default the random worlds)")
     ap.add_argument("--still-s", type=float, default=10.0)
     ap.add_argument("--still-m", type=float, default=0.1)
     ap.add_argument("--no-approach-s", type=float, default=20.0)
@@ -234,9 +261,9 @@ def main(argv=None):
     base = Params().to_dict()
     res = dict(command="python benchmarks/failure_modes.py " + " ".join(
         argv if argv is not None else sys.argv[1:]), episodes=a.episodes, seed=a.seed,
-        thresholds=kw, presets={}, preset_fields={}, paired={})
+        family=a.family, thresholds=kw, presets={}, preset_fields={}, paired={})
     for name, p in presets:
-        r = run_preset(p, a.seed, a.episodes, a.batch, **kw)
+        r = run_preset(p, a.seed, a.episodes, a.batch, family=a.family, **kw)
         res["presets"][name] = r
         res["preset_fields"][name] = {k: v for k, v in p.to_dict().items() if base[k] != v}
         print(name, {k: r[k] for k in ("success", "collision", "timeout", "wall_s")},

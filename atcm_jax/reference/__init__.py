@@ -12,7 +12,8 @@ from .perception import (cluster_scan_ref, coincidence_tau_ref, coincidence_ref,
                          cluster_truth_ref, perception_quality_ref)
 from .decision import (predict_ref, ttc_ref, morphin_ref, arc_ref, near_occupied_ref,  # noqa: E402
                        segment_entries_ref, update_perceived_ref, sub_target_ref,
-                       update_window_ref, crossed_cells_ref)
+                       update_window_ref, crossed_cells_ref, wavefront_ref,
+                       wavefront_sub_target_ref, free_cells_ref, goal_seed_ref)
 from .motion import (steer_ref, unicycle_ref, static_distance_ref, dynamic_distance_ref,
                      point_box_distance_ref)
 from .tracker import tracks_init_ref, track_step_ref  # noqa: E402

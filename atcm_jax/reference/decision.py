@@ -8,6 +8,7 @@ cell), so that agreement is evidence for both. Inputs are read as float32, compu
 """
 from __future__ import annotations
 
+import heapq
 import math
 
 import numpy as np
@@ -463,6 +464,159 @@ def sub_target_ref(center, goal, perceived, origin, r, params):
     return pts[0], True
 
 
+# -------------------------------------------- wavefront sub-target (issue 15) -----------
+# float32 arithmetic on purpose: the sub-target is an arg-min of sums of path lengths, so the
+# reference reproduces JAX's rounding (Dijkstra instead of JAX's Jacobi sweeps: both give
+# the least fl32 path sum, fl(d + w) being monotone in d).
+_F = np.float32
+_SQRT2_32 = np.float32(np.sqrt(2.0))
+
+
+def free_cells_ref(grid, origin, r, clearance):
+    """Cells whose centre ``origin + (ix, iy) r`` is farther than `clearance` from every
+    occupied cell and the map's outside (unknown cells count free)."""
+    grid = np.asarray(grid, bool)
+    h, w = grid.shape
+    org = _vec(origin)
+    r32 = _f(r)
+    occupied = [(ix, iy) for iy in range(h) for ix in range(w) if grid[iy, ix]]
+    out = np.zeros((h, w), bool)
+    for iy in range(h):
+        for ix in range(w):
+            c = (_f(org[0] + _F(ix) * _F(r32)), _f(org[1] + _F(iy) * _F(r32)))
+            out[iy, ix] = not near_occupied_ref(c, grid, org, r32, clearance, occupied)
+    return out
+
+
+def wavefront_ref(free, seed):
+    """Dijkstra over 8 neighbours (diagonal only with both side cells free), float32 sums;
+    seeds keep their value unless a shorter path reaches them; only free cells are
+    relaxed (`atcm_jax.window.wavefront`)."""
+    free = np.asarray(free, bool)
+    h, w = free.shape
+    d = np.asarray(seed, np.float32).copy()
+    heap = [(float(d[iy, ix]), iy, ix) for iy in range(h) for ix in range(w)
+            if np.isfinite(d[iy, ix])]
+    heapq.heapify(heap)
+    done = np.zeros((h, w), bool)
+
+    def isfree(iy, ix):
+        return 0 <= iy < h and 0 <= ix < w and free[iy, ix]
+    while heap:
+        _, iy, ix = heapq.heappop(heap)
+        if done[iy, ix]:
+            continue
+        done[iy, ix] = True
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dy == 0 and dx == 0:
+                    continue
+                jy, jx = iy + dy, ix + dx
+                if not isfree(jy, jx) or done[jy, jx]:
+                    continue
+                if dy != 0 and dx != 0:
+                    # the move from (iy, ix) to (jy, jx) passes (iy, jx) and (jy, ix)
+                    if not (isfree(iy, jx) and isfree(jy, ix)):
+                        continue
+                    nd = np.float32(d[iy, ix] + _SQRT2_32)
+                else:
+                    nd = np.float32(d[iy, ix] + np.float32(1.0))
+                if nd < d[jy, jx]:
+                    d[jy, jx] = nd
+                    heapq.heappush(heap, (float(nd), jy, jx))
+    return d
+
+
+def _cell_offset32(xy, origin, r):
+    """(ix, iy, distance from the point to its cell's centre in cells), float32."""
+    r32 = _F(r)
+    u = _F(_F(_F(xy[0]) - _F(origin[0])) / r32) + _F(0.5)
+    v = _F(_F(_F(xy[1]) - _F(origin[1])) / r32) + _F(0.5)
+    ix, iy = int(math.floor(u)), int(math.floor(v))
+    ex, ey = _F(u - _F(ix + 0.5)), _F(v - _F(iy + 0.5))
+    return ix, iy, np.sqrt(_F(ex * ex + ey * ey))
+
+
+def seed_at_ref(xy, shape, origin, r):
+    h, w = shape
+    s = np.full((h, w), np.inf, np.float32)
+    ix, iy, e = _cell_offset32(xy, origin, r)
+    if 0 <= ix < w and 0 <= iy < h:
+        s[iy, ix] = e
+    return s
+
+
+def goal_seed_ref(goal, shape, origin, r):
+    """The goal's cell, or (goal outside the grid) every border cell at its straight-line
+    distance to the goal (`atcm_jax.window.goal_seed`)."""
+    h, w = shape
+    s = seed_at_ref(goal, shape, origin, r)
+    if np.isfinite(s).any():
+        return s
+    r32 = _F(r)
+    gu = _F(_F(_F(goal[0]) - _F(origin[0])) / r32)
+    gv = _F(_F(_F(goal[1]) - _F(origin[1])) / r32)
+    for iy in range(h):
+        for ix in range(w):
+            if iy in (0, h - 1) or ix in (0, w - 1):
+                ex, ey = _F(_F(ix) - gu), _F(_F(iy) - gv)
+                s[iy, ix] = np.sqrt(_F(ex * ex + ey * ey))
+    return s
+
+
+_MOVES = ((1, 0), (0, 1), (-1, 0), (0, -1), (1, 1), (-1, 1), (-1, -1), (1, -1))
+
+
+def wavefront_sub_target_ref(center, goal, perceived, origin, r, params):
+    """(sub-target, on_boundary): the path descent of `atcm_jax.window.wavefront_sub_target`
+    on a Dijkstra wavefront from the goal."""
+    grid = np.asarray(perceived, bool)
+    h, w = grid.shape
+    cx, cy = _vec(center)
+    gx, gy = _vec(goal)
+    org = _vec(origin)
+    r32 = _F(_f(r))
+    clear = _f(params.robot_radius) + _f(params.margin)
+    free = free_cells_ref(grid, org, float(r32), clear)
+    d = wavefront_ref(free, goal_seed_ref((gx, gy), grid.shape, org, float(r32)))
+
+    def val(ix, iy):
+        return d[iy, ix] if (0 <= ix < w and 0 <= iy < h) else np.float32(np.inf)
+
+    def isfree(ix, iy):
+        return 0 <= ix < w and 0 <= iy < h and bool(free[iy, ix])
+    rho_c = _F(_F(params.window_radius) / r32)
+    cu = _F(_F(_F(cx) - _F(org[0])) / r32)
+    cv = _F(_F(_F(cy) - _F(org[1])) / r32)
+    ix0, iy0 = int(math.floor(cu + _F(0.5))), int(math.floor(cv + _F(0.5)))
+    ix, iy, out = ix0, iy0, False
+    for _ in range(4 * params.rw + 8):
+        best, bval = None, np.float32(np.inf)
+        for dx, dy in _MOVES:
+            nx, ny = ix + dx, iy + dy
+            if not isfree(nx, ny):
+                continue
+            if dx and dy and not (isfree(nx, iy) and isfree(ix, ny)):
+                continue
+            c = np.float32(val(nx, ny) + (_SQRT2_32 if dx and dy else np.float32(1.0)))
+            if c < bval:
+                best, bval = (nx, ny), c
+        if best is None or not val(*best) < val(ix, iy):
+            break
+        ix, iy = best
+        ex, ey = _F(_F(ix) - cu), _F(_F(iy) - cv)
+        if _F(ex * ex + ey * ey) > _F(rho_c * rho_c):
+            out = True
+            break
+    gu = int(math.floor(_F(_F(_F(gx) - _F(org[0])) / r32) + _F(0.5)))
+    gv = int(math.floor(_F(_F(_F(gy) - _F(org[1])) / r32) + _F(0.5)))
+    if not out and (ix, iy) == (gu, gv):
+        return (gx, gy), False
+    if (ix, iy) != (ix0, iy0) or np.isfinite(val(ix0, iy0)):
+        return (_f(org[0] + _F(ix) * r32), _f(org[1] + _F(iy) * r32)), True
+    return sub_target_ref(center, goal, perceived, origin, r, params)
+
+
 def update_window_ref(center, target, pose, goal, perceived, origin, r, params, force=False):
     """(center, sub_target, new_window) (SPEC §8, rules of atcm_jax.window.update_window)."""
     grid = np.asarray(perceived, bool)
@@ -478,5 +632,6 @@ def update_window_ref(center, target, pose, goal, perceived, origin, r, params, 
     blocked = near_occupied_ref(t, grid, _vec(origin), r32,
                                 _f(params.robot_radius) + _f(params.margin))
     if new or blocked:
-        t, _ = sub_target_ref(c, goal, grid, origin, r, params)
+        rule = wavefront_sub_target_ref if params.subtarget == "wavefront" else sub_target_ref
+        t, _ = rule(c, goal, grid, origin, r, params)
     return tuple(c), tuple(t), new
