@@ -32,7 +32,10 @@ at any map resolution; the infinities and W read the window map at its own resol
   occupied), or within ``R_s`` of a dynamic obstacle's predicted position ``Z + v t_i`` at
   ``t_i = s_i / v_max``; only the `max_dynamic` dynamic obstacles nearest the robot (by
   ``|Z - p_R| - R_s``) are checked, all of them when there are no more; only the samples with
-  ``s_i <= arc_check_frac s_end`` are tested (default 1: the whole arc, as SPEC);
+  ``s_i <= arc_check_frac s_end`` are tested (default 1: the whole arc, as SPEC), and only
+  those with ``s_i <= arc_check_m`` (a clearance horizon, 0: off); with
+  ``horizon_static_only`` both limits apply to the window map only, and a dynamic obstacle
+  blocks an arc anywhere along it (rules beyond the paper, issue 15);
 * else ``y_j = eps1 P + eps2 M + eps3 dL + eps4 W`` with ``P = s_end / c``, ``M = |kappa| s_end``
   (radians), ``dL`` = mean over samples of the distance (reference cells) from the sample's
   reference cell centre (Eq. 2 with c) to the sub-target, and ``W`` = number of free ->
@@ -284,16 +287,30 @@ def arc_terms(pose, obstacle_center, sub_target, perceived, origin, r, obs_cente
         gap = jnp.sqrt(jnp.sum((oc - pose[:2]) ** 2, -1)) - safety
         _, sel = jax.lax.top_k(jnp.where(dyn, -gap, -jnp.inf), max_dynamic)
         oc, ov, safety, dyn = oc[sel], ov[sel], safety[sel], dyn[sel]
+    hit_static = hit
+    hit_dyn = jnp.zeros_like(hit)
     for j in range(oc.shape[0]):
         qx = sx - (oc[j, 0] + ov[j, 0] * t_i)
         qy = sy - (oc[j, 1] + ov[j, 1] * t_i)
-        hit = hit | (dyn[j] & (qx * qx + qy * qy <= safety[j] * safety[j]))
+        hit_dyn = hit_dyn | (dyn[j] & (qx * qx + qy * qy <= safety[j] * safety[j]))
+    hit = hit_static | hit_dyn
     # only the first arc_check_frac of each arc (from the robot) must be free (default: all)
     frac = jnp.asarray(np.arange(1, params.arc_samples + 1) / params.arc_samples, f32)
     checked = (frac <= params.arc_check_frac + 1e-6)[:, None]
-    if check_dist is not None:
-        checked = checked & (t_i * params.v_max <= check_dist)
-    blocked = jnp.any(hit & checked, 0)
+    # ... and only to a clearance horizon of arc_check_m metres of arc (default 0: off)
+    checked = checked & ((params.arc_check_m <= 0) | (t_i * params.v_max <= params.arc_check_m))
+    if params.horizon_static_only:
+        # the horizon shortens the check against the window map only: a dynamic obstacle's
+        # predicted path blocks the arc wherever along it the robot would meet it
+        full = jnp.ones_like(checked) if check_dist is None else \
+            jnp.broadcast_to(t_i * params.v_max <= check_dist, hit.shape)
+        if check_dist is not None:
+            checked = checked & (t_i * params.v_max <= check_dist)
+        blocked = jnp.any((hit_static & checked) | (hit_dyn & full), 0)
+    else:
+        if check_dist is not None:
+            checked = checked & (t_i * params.v_max <= check_dist)
+        blocked = jnp.any(hit & checked, 0)
     # leading free samples of each arc: where to turn when every arc is blocked
     free = jnp.argmax(jnp.concatenate([hit, jnp.ones_like(hit[:1])], 0), 0).astype(jnp.int32)
     return phi0, sx, sy, length, turning, dist, entries, blocked, offset, kappa, free

@@ -90,6 +90,10 @@ class Params:
         "the goal) or 'wavefront' (the free boundary point on the shortest path from the "
         "window centre to the goal over the perceived map, unknown counted free, occupied "
         "cells inflated by R + margin: window.wavefront_sub_target)")
+    horizon_static_only: bool = _static(
+        False, "arc_check_frac / arc_check_m shorten only the arcs' check against the window "
+        "map; a dynamic obstacle's predicted position blocks an arc anywhere along it "
+        "(False: the horizon applies to both, as before)")
     safety_feedback: bool = _static(
         False, "a continue / Morphin step that the safety layer stops turns in place as a "
         "blocked step (and starts a committed turn) instead of standing with its heading "
@@ -154,6 +158,9 @@ class Params:
     recover_s: float = _num(4.0, "duration of a recovery drive (s)")
     arc_check_frac: float = _num(1.0, "fraction of each arc, from the robot, that must be free "
                                  "(SPEC §7: the whole arc to the window boundary)")
+    arc_check_m: float = _num(0.0, "clearance horizon: only arc samples within this arc "
+                              "length (m) of the robot must be free (0: off, SPEC §7's whole "
+                              "arc)")
     tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
     inf_penalty: float = _num(1.0e3, "finite stand-in for an infinite arc cost (soft variant)")
 
@@ -358,10 +365,11 @@ _init.__doc__ = _dataclass_init.__doc__
 Params.__init__ = _init
 
 #: the fields that `Params.paper()` sets: the paper's rule for every option added beyond it
-PAPER_RULES = dict(subtarget="euclid", safety_feedback=False, turn_commit_deg=0.0, progress_s=0.0,
-                   motion_gate=0.0, smooth_motion=False, association="argmax",
-                   center_fit="polar", tracker="none", reject_static_partner=False,
-                   assoc_predict=False)
+PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
+                   arc_check_m=0.0, horizon_static_only=False, safety_feedback=False,
+                   turn_commit_deg=0.0, progress_s=0.0, motion_gate=0.0, smooth_motion=False,
+                   association="argmax", center_fit="polar", tracker="none",
+                   reject_static_partner=False, assoc_predict=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
@@ -514,6 +522,7 @@ def _validate(p: Params) -> None:
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
     check("arc_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")
+    check("arc_check_m", nonneg, "must be >= 0 and finite (0: off)")
     check("turn_commit_deg", lambda v: 0 <= v <= 720, "must be in [0, 720]")
     check("turn_commit_m", pos, "must be positive and finite")
     check("turn_commit_creep", lambda v: 0 <= v <= 1, "must be in [0, 1]")

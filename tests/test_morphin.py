@@ -165,6 +165,30 @@ def test_arc_check_fraction():
     assert half.entries[m] == out.entries[m] and half.length[m] == out.length[m]
 
 
+def test_arc_check_horizon():
+    grid = _free_grid()
+    grid[8:12, 16] = True                     # a wall 2.75 m ahead
+    m = P.n_arcs_half
+    out = _run((5.0, 5.0, 0.0), (7.0, 5.0), (9.0, 5.0), grid)
+    assert out.arc_blocked[m]
+    near = _run((5.0, 5.0, 0.0), (7.0, 5.0), (9.0, 5.0), grid, params=P.replace(arc_check_m=2.0))
+    assert not near.arc_blocked[m]
+    assert near.entries[m] == out.entries[m] and near.length[m] == out.length[m]
+    far = _run((5.0, 5.0, 0.0), (7.0, 5.0), (9.0, 5.0), grid, params=P.replace(arc_check_m=3.0))
+    assert far.arc_blocked[m]
+    # a dynamic obstacle 3 m ahead: beyond the horizon it blocks only with horizon_static_only
+    free = _free_grid()
+    mover = [((8.0, 5.0), 0.3, (0.0, 0.0))]
+    h = P.replace(arc_check_m=2.0)
+    assert not _run((5.0, 5.0, 0.0), (7.0, 5.0), (9.5, 5.0), free, dyn=mover,
+                    params=h).arc_blocked[m]
+    assert _run((5.0, 5.0, 0.0), (7.0, 5.0), (9.5, 5.0), free, dyn=mover,
+                params=h.replace(horizon_static_only=True)).arc_blocked[m]
+    # ... while a wall beyond the horizon still does not
+    assert not _run((5.0, 5.0, 0.0), (7.0, 5.0), (9.0, 5.0), grid,
+                    params=h.replace(horizon_static_only=True)).arc_blocked[m]
+
+
 def test_outside_the_map_is_occupied():
     grid = _free_grid()
     out = _run((2.5, 5.0, math.pi), (1.5, 5.0), (5.0, 5.0), grid)   # facing the west border
@@ -328,7 +352,7 @@ def _arc_margins(out_i, case, params):
     return ok
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, 1, 2])
 def test_morphin_matches_reference_on_random_cases(seed):
     rng = np.random.default_rng(seed)
     n = 16
@@ -337,6 +361,9 @@ def test_morphin_matches_reference_on_random_cases(seed):
     if seed == 1:                           # numeric fields only: the same compiled function
         params = params.replace(eps1=0.7, eps3=2.0, eps4=1.5, margin=0.05,
                                 kappa_max_factor=1.5, v_max=0.8, arc_check_frac=0.6)
+    if seed == 2:                           # arcs of omega_max / v_max and a 1.3 m horizon
+        params = params.replace(kappa_max_factor=12.566, arc_check_m=1.3, arc_check_frac=0.8,
+                                horizon_static_only=True)
     case = _random_cases(rng, n)
     out = jax.tree_util.tree_map(np.asarray, _morphin_batch(*case, params))
     n_finite = n_blocked_arcs = n_best = 0

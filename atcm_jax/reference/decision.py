@@ -289,15 +289,21 @@ def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_cen
         free = None                            # leading free samples, over the whole arc
         for i, ((px, py), s) in enumerate(zip(pts, ss)):
             hit = near_occupied_ref((px, py), grid, org, r, R + margin, occupied)
+            hit_dyn = False
             t = s / v_max
             for _, cx, cy, vo, rs in dyn:
                 if math.hypot(px - (cx + vo[0] * t), py - (cy + vo[1] * t)) <= rs:
-                    hit = True
+                    hit = hit_dyn = True
             if hit and free is None:
                 free = i
+            # Params.horizon_static_only: a dynamic hit blocks anywhere on the arc
+            if params.horizon_static_only and hit_dyn and \
+                    (check_dist is None or s <= check_dist):
+                blocked = True
             # only the first arc_check_frac of the arc is checked for Eq. 16's infinity
             if hit and (i + 1) / len(pts) <= _f(params.arc_check_frac) + 1e-6 and \
-                    (check_dist is None or s <= check_dist):
+                    (check_dist is None or s <= check_dist) and \
+                    (_f(params.arc_check_m) <= 0 or s <= _f(params.arc_check_m)):
                 blocked = True
         res["free"].append(len(pts) if free is None else free)
         c = float(params.ref_cell)               # P and dL in cells of the reference grid
