@@ -21,7 +21,10 @@ any ``NAME:field=value,field=value`` variant of the defaults (``--preset`` repea
 comparisons (same worlds, same keys) of each preset against the first: success and collision
 rates with Wilson 95 % intervals and the exact McNemar p of success.
 
-    PYTHONPATH=$PWD python benchmarks/failure_modes.py [--episodes 512] [--seed 0]
+``--family NAME`` runs the worlds of ``atcm-jax evaluate --family NAME`` instead (e.g.
+``clutter``; the presets bound to that family's resolution).
+
+    PYTHONPATH=$PWD python benchmarks/failure_modes.py [--episodes 512] [--seed 0] [--family F]
         [--preset paper --preset default] [--out benchmarks/results/failure_modes.json]
         [--md docs/failure_modes.md]
 """
