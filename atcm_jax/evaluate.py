@@ -265,20 +265,27 @@ def _rec_arrays(state, world, info, idx, limit):
 
 
 def _sim_rec_arrays(ep, world, info, idx, limit):
-    """`_rec_arrays` of an `atcm_jax.sim.Episode` (any planner): the simulator's metrics;
-    the perception counts, which only ATCM has, are zero (NULL in the store)."""
+    """`_rec_arrays` of an `atcm_jax.sim.Episode` (any planner): the simulator's metrics, and
+    the perception counts of a planner whose `PlannerMetrics` give them (the ATCM planner);
+    zero otherwise (NULL in the store)."""
     i32 = jnp.int32
     m = ep.metrics
     zero = jnp.zeros(idx.shape, i32)
+    zf = jnp.zeros(idx.shape, jnp.float32)
+    q = ep.quality if isinstance(ep.quality, dict) else {}
+    n_det = (jnp.sum((q["detected"] & world.dyn_mask).astype(i32), -1) if "detected" in q
+             else zero)
     out = dict(info)
     out.update(
         idx=idx, finished=_finished(ep, idx, limit), outcome=ep.outcome, done=ep.done,
         step=ep.step, steps_to_end=ep.steps_to_end, path_length=m.path_length,
         min_clear_static=m.min_clear_static, min_clear_dynamic=m.min_clear_dynamic,
         scenario_counts=m.scenario_counts, action_counts=m.action_counts,
-        wait_steps=m.wait_steps, overflow=zero, n_clusters=zero, n_correct=zero,
-        n_detected=zero, speed_err_sum=jnp.zeros(idx.shape, jnp.float32),
-        heading_err_sum=jnp.zeros(idx.shape, jnp.float32), motion_count=zero)
+        wait_steps=m.wait_steps, overflow=q.get("overflow", zero),
+        n_clusters=q.get("n_clusters", zero), n_correct=q.get("n_correct", zero),
+        n_detected=n_det, speed_err_sum=q.get("speed_err_sum", zf),
+        heading_err_sum=q.get("heading_err_sum", zf),
+        motion_count=q.get("motion_count", zero))
     return out
 
 

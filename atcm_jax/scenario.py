@@ -140,7 +140,8 @@ def run_planner_episode(world, planner, planner_params, params, key=None,
         for i in range(active):
             a = int(traj.planner["action"][i])
             if a != last and 0 <= a < len(ACTION_NAMES):
-                events.append({"step": i, "t": round(float(traj.t[i]), 4), "scenario": 0,
+                sc = int(traj.planner["scenario"][i]) if "scenario" in traj.planner else 0
+                events.append({"step": i, "t": round(float(traj.t[i]), 4), "scenario": sc,
                                "action": ACTION_NAMES[a], "obstacle": None,
                                "position": [round(float(v), 3) for v in traj.pose[i][:2]]})
             last = a

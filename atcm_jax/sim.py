@@ -80,11 +80,13 @@ class Metrics:
 
 @chex.dataclass(frozen=True)
 class Episode:
-    """One episode in flight: the simulated robot, its metrics and the planner's state."""
+    """One episode in flight: the simulated robot, its metrics, the planner's state and the
+    planner's own ground-truth figures (``quality``: `PlannerMetrics`' dict, None without)."""
 
     sim: SimState
     metrics: Metrics
     planner: object
+    quality: object = None
 
     # the fields the evaluation engine asks every episode state for
     @property
@@ -178,8 +180,10 @@ def init_episode(world, planner, pp, params, key) -> Episode:
                       min_clear_dynamic=jnp.asarray(jnp.inf, f32),
                       scenario_counts=jnp.zeros(7, i32), action_counts=jnp.zeros(4, i32),
                       wait_steps=jnp.zeros((), i32))
+    quality = None if planner.metrics is None else planner.metrics.init(world, params)
     return Episode(sim=sim, metrics=metrics,
-                   planner=planner.init(obs, pp, params, tuple(world.occupancy.shape)))
+                   planner=planner.init(obs, pp, params, tuple(world.occupancy.shape[-2:])),
+                   quality=quality)
 
 
 def episode_step(world, ep: Episode, planner, pp, params) -> tuple[Episode, SimRecord]:
@@ -197,8 +201,11 @@ def episode_step(world, ep: Episode, planner, pp, params) -> tuple[Episode, SimR
     f32, i32 = jnp.float32, jnp.int32
     sim = ep.sim
     key, k_scan = jax.random.split(sim.key)
-    obs, _ = observe(world, sim, params, k_scan)
+    obs, s = observe(world, sim, params, k_scan)
     v, omega, pstate, prec = planner.plan(obs, ep.planner, pp, params)
+    quality = ep.quality
+    if planner.metrics is not None:     # the planner's figures against the truth
+        quality = planner.metrics.update(quality, prec, s.hit, world, sim.t, sim.step)
     # the robot's limits are the simulator's: a planner cannot exceed them
     v = jnp.clip(jnp.asarray(v, f32), 0.0, params.v_max)
     omega = jnp.clip(jnp.asarray(omega, f32), -params.omega_max, params.omega_max)
@@ -221,7 +228,7 @@ def episode_step(world, ep: Episode, planner, pp, params) -> tuple[Episode, SimR
         action_counts=m.action_counts + (jnp.arange(4) == act).astype(i32),
         wait_steps=m.wait_steps + (v <= 0).astype(i32))
     active = ~sim.done
-    new = Episode(sim=nsim, metrics=nm, planner=pstate)
+    new = Episode(sim=nsim, metrics=nm, planner=pstate, quality=quality)
     new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, ep)
     rec = SimRecord(t=sim.t, pose=pose, new_pose=new.sim.pose, v=v, omega=omega,
                     done=new.sim.done, outcome=new.sim.outcome, active=active, planner=prec)

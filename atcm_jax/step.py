@@ -36,7 +36,8 @@ from .window import (local_clear_pad, map_offset_at, map_origin, near_occupied, 
 from .tracker import track_step, tracks_init
 from .world import World
 
-__all__ = ["State", "StepRecord", "Perceived", "init_state", "perceive", "step", "command",
+__all__ = ["State", "StepRecord", "Perceived", "Decision", "init_state", "perceive",
+           "perceive_scan", "decide", "step", "command",
            "move", "safety_stop", "blocked_sign", "livelock_rules", "turn_update",
            "freest_heading", "progress_monitor", "rollout", "rollout_batch",
            "rollout_batch_bound", "check_inputs", "check_params_at",
@@ -69,7 +70,8 @@ class State:
       min_clear_dynamic: float32 ``[]``, least distance robot disc to a dynamic obstacle (m).
       scenario_counts:   int32 ``[7]``, steps per scenario code 0..6.
       action_counts:     int32 ``[4]``, steps per action CONTINUE / WAIT / MORPHIN / BLOCKED.
-      wait_steps:        int32 ``[]``, steps spent waiting.
+      wait_steps:        int32 ``[]``, steps without translation (waits, blocked turns,
+                         safety stops), as the simulator counts them for any planner.
       overflow:          int32 ``[]``, clusters beyond K, summed over the steps.
       n_clusters:        int32 ``[]``, clusters labelled, summed over the steps.
       n_correct:         int32 ``[]``, of those, labelled right against the ground truth.
@@ -301,10 +303,22 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
     move (shared by `step` and the tuner's relaxed step). `first`: the episode's first step
     (always builds a window); `active` False leaves the ring buffer as it was; `map_offset`:
     the window map's (`State.map_offset`; None: a full map at offset 0)."""
-    origin, r = world.origin, world.resolution
     s = scan(world, pose, t, params, key=key)
+    pc = perceive_scan(s.ranges, pose, world.goal, world.origin, world.resolution,
+                       world.occupancy.shape[-2:], history, perceived, window_center,
+                       sub_target, first, params, active=active, tracks=tracks,
+                       map_offset=map_offset)
+    return pc._replace(scan=s)
+
+
+def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived,
+                  window_center, sub_target, first, params, active=True, tracks=None,
+                  map_offset=None) -> Perceived:
+    """`perceive` from a scan's `ranges` and what the robot knows (its pose, the goal, the
+    map's frame: `origin`, resolution `r`, static `world_shape`), without the world: the
+    perception of the ATCM planner (`atcm_jax.planners.atcm`). ``Perceived.scan`` is None."""
     # clusters are described on the reference grid (SPEC §0: the paper's cells, any map)
-    clusters = cluster_scan(s.ranges, pose, origin, params.ref_cell, params)
+    clusters = cluster_scan(ranges, pose, origin, params.ref_cell, params)
     perc, _ = cls.classify_from_history(clusters, history, params)
     if tracks is not None:                 # tracked velocities (Params.tracker)
         tracks, perc, _ = track_step(tracks, clusters, perc, params)
@@ -317,13 +331,12 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
                            jnp.where(clusters.valid, cls.NEW, -1))
 
     # window map (§1) and rolling window (§8): planning uses only what was perceived
-    world_shape = world.occupancy.shape[-2:]
     # the window map's grid: the world's, or a local square (of its own cell, `pm` and `mr`)
     _, local, pm, cell = window_frame(params, world_shape)
     mr = r if cell is None else jnp.float32(cell)
     scale = 1.0 if cell is None else cell / float(params.resolution)
     offset = jnp.zeros(2, jnp.int32) if map_offset is None else map_offset
-    perceived = update_perceived(perceived, pose, s.ranges, beam_label,
+    perceived = update_perceived(perceived, pose, ranges, beam_label,
                                  map_origin(origin, offset, mr), mr, pm,
                                  clear_pad=local_clear_pad(pm) if local else None)
     if local:
@@ -339,19 +352,19 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
     m_origin = map_origin(origin, offset, mr)
     codes = neighbourhood_codes(known, pm.clear_cells)
     center, target, new_window = update_window(
-        window_center, sub_target, pose, world.goal, known, m_origin, mr, pm,
+        window_center, sub_target, pose, goal, known, m_origin, mr, pm,
         force=first, codes=codes, reach=pm.clear_cells)
 
     # collision prediction (§6). The robot stops at the global goal, so when the goal is its
     # sub-target nothing it would meet only beyond the goal is a threat.
     to_target = target - pose[:2]
     dist_target = jnp.sqrt(jnp.sum(to_target * to_target))
-    at_goal = jnp.all(target == world.goal)
+    at_goal = jnp.all(target == goal)
     horizon = jnp.where(at_goal, jnp.minimum(params.horizon, dist_target / params.v_max
                                              + params.dt), params.horizon)
     pred = predict(pose, target, clusters.center, clusters.radius, perc.velocity, perc.label,
                    clusters.mask, params.replace(horizon=horizon))
-    return Perceived(scan=s, clusters=clusters, perception=perc, history=history,
+    return Perceived(scan=None, clusters=clusters, perception=perc, history=history,
                      perceived=perceived, codes=codes, window_center=center, sub_target=target,
                      new_window=new_window, to_target=to_target, dist_target=dist_target,
                      at_goal=at_goal, pred=pred, tracks=tracks, map_offset=offset,
@@ -507,35 +520,49 @@ def move(world, pose, t, step_count, v, omega, codes, params, unsafe=None, map_o
     return new_pose, v, unsafe, d_static, d_dyn, outcome
 
 
-def step(world, state: State, params) -> tuple[State, StepRecord]:
-    """One ATCM control step of one episode (pure; see the module docstring).
+class Decision(NamedTuple):
+    """What `decide` returns (one robot): the action and command ``(v, omega)`` (the safety
+    layer's stop not yet applied: `unsafe`), the Morphin `arcs`, and the decision's memories
+    after the step (the turn commitment before `turn_update`, the progress monitor and the
+    recovery; `State`'s fields of the same names)."""
+    action: Any
+    v: Any
+    omega: Any
+    unsafe: Any
+    arcs: Any
+    turn_dir: Any
+    turn_acc: Any
+    turn_xy: Any
+    best_goal: Any
+    progress_step: Any
+    recover_left: Any
+    recover_heading: Any
+
+
+def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, world_shape,
+           r) -> Decision:
+    """The step's decisions on what was perceived (`perceive` / `perceive_scan`): Morphin
+    arcs (§7), the action of collision prediction (§6), the command, the safety layer, the
+    livelock rules and the progress monitor's recovery. Shared by `step` and the ATCM
+    planner (`atcm_jax.planners.atcm`), so both decide alike.
 
     Args:
-      world: one unbatched `World` (the truth: scanned, collision-checked, scored; never
-        planned on).
-      state: the episode's `State` before the step.
-      params: `Params`.
-    Returns:
-      ``(state, record)``: the `State` after the step (unchanged once the episode is over)
-      and its `StepRecord`.
+      pose: float32 ``[3]``; goal: ``[2]``; step_count: int32 ``[]`` (steps done);
+      last_omega: the last command's omega.
+      pc: the step's `Perceived`.
+      memory: the decision's memories before the step, with the attributes ``last_action,
+        turn_dir, turn_acc, turn_xy, best_goal, progress_step, recover_left,
+        recover_heading`` (a `State`, or the planner's state).
+      world_shape: the map grid's ``(H, W)`` (static); r: its resolution.
     """
     i32 = jnp.int32
-    origin, r = world.origin, world.resolution
-    pose, t = state.pose, state.t
-    key, k_scan = jax.random.split(state.key)
-
-    active = ~state.done
-    pc = perceive(world, pose, t, k_scan, state.history, state.perceived, state.window_center,
-                  state.sub_target, state.step == 0, params, active=active,
-                  tracks=state.tracks, map_offset=state.map_offset)
-    s, clusters, perc, history, perceived, codes = (pc.scan, pc.clusters, pc.perception,
-                                                    pc.history, pc.perceived, pc.codes)
-    center, target, new_window, pred = pc.window_center, pc.sub_target, pc.new_window, pc.pred
-    to_target, dist_target, at_goal = pc.to_target, pc.dist_target, pc.at_goal
+    clusters, perc, codes, pred = pc.clusters, pc.perception, pc.codes, pc.pred
+    target, to_target, dist_target, at_goal = pc.sub_target, pc.to_target, pc.dist_target, \
+        pc.at_goal
     # every window-map query below reads the map in its own frame (a local map's origin,
     # cell `mr` and parameters `pm`)
     origin, known = pc.map_origin, pc.known
-    _, _, pm, cell = window_frame(params, world.occupancy.shape[-2:])
+    _, _, pm, cell = window_frame(params, world_shape)
     mr = r if cell is None else jnp.float32(cell)
     K = params.max_clusters
     idx = jnp.clip(pred.step_index, 0, K - 1)
@@ -553,20 +580,20 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     else:
         arc_heading = arcs.steer_heading
     cmd = (pose, heading_target, dist_target, at_goal)
-    ctx = (arc_heading, arcs.turn_sign, state.last_action, state.omega, params)
-    v, omega = command(*cmd, action, *ctx, turn_dir=state.turn_dir)
+    ctx = (arc_heading, arcs.turn_sign, memory.last_action, last_omega, params)
+    v, omega = command(*cmd, action, *ctx, turn_dir=memory.turn_dir)
     unsafe = safety_stop(pose, v, omega, codes, origin, mr, pm)
-    blocked_cmd = command(*cmd, BLOCKED, *ctx, turn_dir=state.turn_dir)
+    blocked_cmd = command(*cmd, BLOCKED, *ctx, turn_dir=memory.turn_dir)
     action, v, omega, unsafe, turn_dir, turn_acc, turn_xy = livelock_rules(
-        pose, action, v, omega, blocked_cmd, unsafe, state, params)
+        pose, action, v, omega, blocked_cmd, unsafe, memory, params)
     # progress monitor and recovery: drive toward the freest direction of the window map
     # unless a dynamic obstacle decides the step (a wait, or a Morphin for one)
-    best_goal, progress_step, trigger = progress_monitor(pose, world.goal, state.step, state,
+    best_goal, progress_step, trigger = progress_monitor(pose, goal, step_count, memory,
                                                          params)
     rec_left = jnp.where(trigger, jnp.round(params.recover_s / params.dt).astype(i32),
-                         state.recover_left)
-    rec_heading = jnp.where(trigger, freest_heading(pose, world.goal, codes, origin, mr, pm),
-                            state.recover_heading)
+                         memory.recover_left)
+    rec_heading = jnp.where(trigger, freest_heading(pose, goal, codes, origin, mr, pm),
+                            memory.recover_heading)
     recovering = (rec_left > 0) & (pred.step_scenario < CROSS_SAME_TIME)  # 0 .. 3
     v_rec, omega_rec = steer(pose, rec_heading, params.v_max, params)
     unsafe_rec = safety_stop(pose, v_rec, omega_rec, codes, origin, mr, pm)
@@ -576,8 +603,47 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     # a recovery ends when its time is up or the safety layer stops it; it drops a commitment
     rec_left = jnp.where(recovering, jnp.where(unsafe_rec, 0, rec_left - 1), rec_left)
     turn_dir = jnp.where(recovering, 0.0, turn_dir)
+    return Decision(action=action, v=v, omega=omega, unsafe=unsafe, arcs=arcs,
+                    turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=turn_xy, best_goal=best_goal,
+                    progress_step=progress_step, recover_left=rec_left,
+                    recover_heading=rec_heading)
+
+
+def step(world, state: State, params) -> tuple[State, StepRecord]:
+    """One ATCM control step of one episode (pure; see the module docstring).
+
+    Args:
+      world: one unbatched `World` (the truth: scanned, collision-checked, scored; never
+        planned on).
+      state: the episode's `State` before the step.
+      params: `Params`.
+    Returns:
+      ``(state, record)``: the `State` after the step (unchanged once the episode is over)
+      and its `StepRecord`.
+    """
+    i32 = jnp.int32
+    r = world.resolution
+    pose, t = state.pose, state.t
+    key, k_scan = jax.random.split(state.key)
+
+    active = ~state.done
+    pc = perceive(world, pose, t, k_scan, state.history, state.perceived, state.window_center,
+                  state.sub_target, state.step == 0, params, active=active,
+                  tracks=state.tracks, map_offset=state.map_offset)
+    s, clusters, perc, history, perceived = (pc.scan, pc.clusters, pc.perception, pc.history,
+                                             pc.perceived)
+    center, target, new_window, pred = pc.window_center, pc.sub_target, pc.new_window, pc.pred
+    K = params.max_clusters
+    idx = jnp.clip(pred.step_index, 0, K - 1)
+    dc = decide(pose, world.goal, state.step, state.omega, pc, state, params,
+                world.occupancy.shape[-2:], r)
+    action, v, omega, unsafe, arcs = dc.action, dc.v, dc.omega, dc.unsafe, dc.arcs
+    turn_dir, turn_acc, turn_xy = dc.turn_dir, dc.turn_acc, dc.turn_xy
+    best_goal, progress_step = dc.best_goal, dc.progress_step
+    rec_left, rec_heading = dc.recover_left, dc.recover_heading
+    origin = pc.map_origin
     new_pose, v, _, d_static, d_dyn, outcome = move(world, pose, t, state.step, v, omega,
-                                                    codes, params, unsafe=unsafe,
+                                                    pc.codes, params, unsafe=unsafe,
                                                     map_origin=origin)
     turn_dir, turn_acc = turn_update(new_pose, omega, turn_dir, turn_acc, turn_xy, params)
     t1 = t + params.dt
@@ -601,7 +667,7 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         min_clear_dynamic=jnp.minimum(state.min_clear_dynamic, d_dyn - R),
         scenario_counts=state.scenario_counts.at[pred.step_scenario].add(1),
         action_counts=state.action_counts.at[action].add(1),
-        wait_steps=state.wait_steps + ((action == WAIT) | (action == BLOCKED)).astype(i32),
+        wait_steps=state.wait_steps + (v <= 0).astype(i32),     # as `sim` counts standing
         overflow=state.overflow + clusters.overflow,
         n_clusters=state.n_clusters + q.n_clusters, n_correct=state.n_correct + q.n_correct,
         detected=state.detected | q.detected,

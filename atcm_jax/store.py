@@ -58,7 +58,7 @@ EPISODE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("act_wait", "INTEGER", "steps with action wait"),
     ("act_morphin", "INTEGER", "steps with action morphin"),
     ("act_blocked", "INTEGER", "steps with action blocked (all arcs infinite)"),
-    ("wait_s", "REAL", "time standing (wait + blocked steps) * dt"),
+    ("wait_s", "REAL", "time standing (steps without translation) * dt"),
     ("overflow", "INTEGER", "clusters beyond K, summed over steps"),
     ("n_clusters", "INTEGER", "clusters labelled, summed over steps"),
     ("n_correct", "INTEGER", "of them, labelled correctly against ground truth"),

@@ -87,6 +87,7 @@ def test_batch_equals_single_episodes():
 def test_get_planner_names_and_refusals():
     assert get_planner("atcm") is None
     assert get_planner("dwa").name == "dwa"
+    assert get_planner("atcm-sim").name == "atcm" and get_planner("atcm-sim").metrics
     assert get_planner("atcm_jax.planners.gap:PLANNER").name == "gap"
     for bad, match in (("nope", "MODULE:ATTR"), ("no_such_module_x:P", "cannot import"),
                        ("atcm_jax.planners.gap:NOPE", "no attribute"),

@@ -39,6 +39,31 @@ def test_batched_rollout_equals_single_rollouts(batch):
         assert int(f1.outcome) == int(final.outcome[i])
 
 
+def test_atcm_as_a_planner_through_the_simulator_gives_the_same_episodes(batch):
+    """ATCM behind the planner protocol (`planners.atcm`, run by `sim`) decides exactly as the
+    fused step: the same poses, actions, scenarios, outcomes, metrics and perception counts."""
+    from atcm_jax.planners.atcm import PLANNER
+    from atcm_jax.sim import rollout_planner_batch
+    worlds, keys, final, traj = batch
+    fs, ts = jax.device_get(rollout_planner_batch(World.stack(worlds), PLANNER, None, P, keys,
+                                                  num_steps=STEPS, record=True))
+    np.testing.assert_array_equal(ts.pose, traj.pose)
+    np.testing.assert_array_equal(ts.new_pose, traj.new_pose)
+    for name in ("action", "scenario", "sub_target", "window_center", "threat", "arc"):
+        np.testing.assert_array_equal(ts.planner[name], traj[name], err_msg=name)
+    np.testing.assert_array_equal(ts.planner["perception"].label, traj.label)
+    for name in ("outcome", "steps_to_end"):
+        np.testing.assert_array_equal(getattr(fs.sim, name), final[name], err_msg=name)
+    for name in ("path_length", "min_clear_static", "min_clear_dynamic", "action_counts",
+                 "scenario_counts"):
+        np.testing.assert_array_equal(getattr(fs.metrics, name), final[name], err_msg=name)
+    for name in ("overflow", "n_clusters", "n_correct", "detected", "first_detect",
+                 "speed_err_sum", "heading_err_sum", "motion_count"):
+        np.testing.assert_array_equal(fs.quality[name], final[name], err_msg=name)
+    assert len(set(np.asarray(final.outcome).tolist())) >= 2      # not one trivial outcome
+    assert np.asarray(traj.action).max() >= 2                     # Morphin / blocked happen
+
+
 def test_states_are_finite_and_outcomes_consistent(batch):
     worlds, keys, final, traj = batch
     chex.assert_tree_all_finite((traj.pose, traj.new_pose, traj.sub_target, traj.center,

@@ -31,9 +31,10 @@ def add_common(p: argparse.ArgumentParser) -> None:
 
 
 def add_planner_option(p: argparse.ArgumentParser) -> None:
-    """--planner atcm|dwa|MODULE:ATTR (INTERFACE.md)."""
+    """--planner atcm|atcm-sim|dwa|MODULE:ATTR (INTERFACE.md)."""
     p.add_argument("--planner", default="atcm",
-                   help="atcm (default), dwa, or MODULE:ATTR naming an "
+                   help="atcm (default), atcm-sim (ATCM as a planner run by the simulator: "
+                        "the same episodes), dwa, or MODULE:ATTR naming an "
                         "atcm_jax.planners.Planner (docs/planners.md)")
 
 

@@ -1,24 +1,29 @@
 """Planners: pure functions of what the robot observes (`base.Observation`), run by the
-simulator `atcm_jax.sim`. ``"atcm"`` (the default) is the paper's system in `atcm_jax.step`;
-``"dwa"`` is ROS's dynamic window approach (`dwa`); ``"MODULE:ATTR"`` names a `base.Planner`
-of your own (docs/planners.md)."""
+simulator `atcm_jax.sim`. ``"atcm"`` (the default) is the paper's system on its fused step
+(`atcm_jax.step`); ``"atcm-sim"`` is the same system as a planner run by the simulator
+(`atcm`: the same episodes, tested); ``"dwa"`` is ROS's dynamic window approach (`dwa`);
+``"MODULE:ATTR"`` names a `base.Planner` of your own (docs/planners.md)."""
 from __future__ import annotations
 
 import importlib
 
-from .base import Observation, Planner
+from .base import Observation, Planner, PlannerMetrics
 
-__all__ = ["Observation", "Planner", "get_planner", "BUILTIN"]
+__all__ = ["Observation", "Planner", "PlannerMetrics", "get_planner", "BUILTIN"]
 
-BUILTIN = ("atcm", "dwa")
+BUILTIN = ("atcm", "atcm-sim", "dwa")
 
 
 def get_planner(name: str):
-    """The `Planner` named `name`: ``"dwa"`` or ``"MODULE:ATTR"`` (an attribute that is a
-    `Planner`). ``"atcm"`` returns None: ATCM runs on its own step (`atcm_jax.step`).
-    Raises ValueError for an unknown name or an attribute that is not a planner."""
+    """The `Planner` named `name`: ``"atcm-sim"``, ``"dwa"`` or ``"MODULE:ATTR"`` (an
+    attribute that is a `Planner`). ``"atcm"`` returns None: ATCM runs on its fused step
+    (`atcm_jax.step`). Raises ValueError for an unknown name or an attribute that is not a
+    planner."""
     if name == "atcm":
         return None
+    if name == "atcm-sim":
+        from .atcm import PLANNER
+        return PLANNER
     if name == "dwa":
         from .dwa import PLANNER
         return PLANNER

@@ -15,6 +15,12 @@ A planner is a pure function of what a real robot has, never of the true world:
 * `planner_params` is the planner's parameter pytree (numeric leaves traced, so `vmap` can
   sweep them); ``params`` the simulation's `Params` (robot radius, limits, dt, scanner).
 
+A planner may also bring `PlannerMetrics`: figures that need the ground truth beside its record
+(ATCM's perception quality), accumulated by the simulator, which alone holds the truth:
+
+    acc = metrics.init(world, params)
+    acc = metrics.update(acc, record, hit, world, t, step)    # hit: the scan's hit ids
+
 The simulator (`atcm_jax.sim`) clips the command to the robot's limits, moves the robot, tests
 contact and ends the episode; the planner never does any of that.
 """
@@ -24,7 +30,7 @@ from typing import Any, Callable, NamedTuple
 
 import chex
 
-__all__ = ["Observation", "Planner"]
+__all__ = ["Observation", "Planner", "PlannerMetrics"]
 
 
 @chex.dataclass(frozen=True)
@@ -50,8 +56,18 @@ class Observation:
     resolution: chex.Array
 
 
+class PlannerMetrics(NamedTuple):
+    """Figures of a planner scored against ground truth (module docstring): ``init(world,
+    params) -> acc`` and ``update(acc, record, hit, world, t, step) -> acc``, `acc` a dict
+    of fixed-shape arrays (the episode's `sim.Episode.quality`)."""
+
+    init: Callable[..., Any]
+    update: Callable[..., Any]
+
+
 class Planner(NamedTuple):
-    """A planner: its name, its default parameters and its two functions (module docstring).
+    """A planner: its name, its default parameters and its two functions (module docstring),
+    and optionally its ground-truth figures (`PlannerMetrics`).
 
     `params` must be a hashable pytree whose static parts are aux data (as `Params` and
     `DWAParams` are), or None.
@@ -61,3 +77,4 @@ class Planner(NamedTuple):
     init: Callable[..., Any]
     plan: Callable[..., Any]
     params: Any = None
+    metrics: Any = None
