@@ -31,6 +31,17 @@
   obstacles as in `worldgen` (``n_dynamic``, default none: BARN's worlds are static).
   Extra info: ``fill`` (the initial fill fraction), ``smooth_iters``, ``tries`` (fields drawn).
 
+* ``"headon"``: a mover dead on the robot's line, with room to dodge (issue 15's "dead-on
+  movers"). An open ``map_size`` world (``(10, 10)`` m at ``resolution``, default
+  ``Params.resolution``; no walls), the robot at ``x = start_x`` (1 m) facing a goal
+  ``length`` (8) m ahead on the line ``y = y0``, ``y0`` uniform in the middle ``lane`` (3) m
+  of the map; one disc (radius uniform in ``size``, (0.15, 0.4) m) at ``x`` uniform in
+  ``spawn_x`` (6, 9.5) m, offset from the line by at most ``offset`` (0.15) m, coming
+  straight back along the line (heading pi plus at most ``heading_jitter`` rad, 0.05) at a
+  speed uniform in ``speed`` (0.5, 0.9) m/s from ``t_on`` uniform in ``t_on`` (0, 2) s.
+  Info: ``cross_point`` / ``cross_time`` where and when they would meet were the robot to
+  drive the line at ``v_max``.
+
 Every option is a concrete Python value (shapes and loop bounds depend on them); the key alone
 decides the world.
 """
@@ -45,11 +56,16 @@ import numpy as np
 from . import worldgen
 from .world import World
 
-__all__ = ["FAMILIES", "CLUTTER_DEFAULTS", "check_family", "family_world", "family_worlds",
+__all__ = ["FAMILIES", "CLUTTER_DEFAULTS", "HEADON_DEFAULTS", "headon_world", "check_family", "family_world", "family_worlds",
            "family_world_checked",
            "clutter_world", "rectangles_world", "ca_step", "office_grid"]
 
-FAMILIES = ("rectangles", "clutter")
+FAMILIES = ("rectangles", "clutter", "headon")
+
+#: the head-on family's options (module docstring)
+HEADON_DEFAULTS = dict(resolution=None, map_size=(10.0, 10.0), start_x=1.0, length=8.0,
+                       lane=3.0, size=(0.15, 0.4), spawn_x=(6.0, 9.5), offset=0.15,
+                       heading_jitter=0.05, speed=(0.5, 0.9), t_on=(0.0, 2.0))
 
 #: the clutter family's own options (besides worldgen's dynamic-obstacle, clearance and
 #: heading options)
@@ -76,6 +92,8 @@ def check_family(name, params, **kw) -> dict:
     what `family_world` takes (it also holds derived static sizes)."""
     if name not in FAMILIES:
         raise ValueError(f"family: unknown family {name!r} (choose from {', '.join(FAMILIES)})")
+    if name == "headon":
+        return _check_headon(params, kw)
     if name == "rectangles":
         own = {k: kw.pop(k) for k in _RECT_OWN if k in kw}
         o = worldgen.check_kwargs(params, **kw)
@@ -154,7 +172,8 @@ def family_world(name, key, params, **kw):
 
 def family_world_checked(name, key, params, o):
     """`family_world` with options `o` already checked (`check_family`'s result)."""
-    return (_rectangles if name == "rectangles" else _clutter)(key, params, o)
+    return {"rectangles": _rectangles, "clutter": _clutter, "headon": _headon}[name](
+        key, params, o)
 
 
 def family_worlds(name, key, n: int, params, **kw):
@@ -257,6 +276,90 @@ def _clutter(key, params, o):
     info = worldgen.world_facts(world, dg, sep, 0.0)
     info.update(cross_point=P.astype(jnp.float32), cross_time=t_cross.astype(jnp.float32),
                 fill=fill, smooth_iters=iters, tries=tries)
+    return world, info
+
+
+# ----------------------------------------------------------------------------- head-on -----
+def _check_headon(params, kw):
+    bad = sorted(set(kw) - set(HEADON_DEFAULTS))
+    if bad:
+        raise ValueError(f"family headon.{bad[0]}: unknown option (options: "
+                         f"{', '.join(HEADON_DEFAULTS)})")
+    o = dict(HEADON_DEFAULTS, **kw)
+    r = float(params.resolution) if o["resolution"] is None else float(o["resolution"])
+    if not (math.isfinite(r) and r > 0):
+        raise ValueError(f"family headon.resolution: must be > 0 (got {o['resolution']!r})")
+    w_m, h_m = (float(v) for v in worldgen.value_range(o["map_size"]))
+    W, H = int(round(w_m / r)), int(round(h_m / r))
+    if W < 2 or H < 2 or not math.isfinite(w_m + h_m):
+        raise ValueError(f"family headon.map_size: {o['map_size']!r} is under two cells")
+    for k in ("start_x", "length", "lane", "offset", "heading_jitter"):
+        v = float(o[k])
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"family headon.{k}: must be a number >= 0 (got {o[k]!r})")
+    if float(o["start_x"]) + float(o["length"]) > w_m or float(o["lane"]) > h_m:
+        raise ValueError("family headon.length: the robot's line leaves the map")
+    out = dict(o, resolution=r, map_size=(w_m, h_m), _shape=(H, W))
+    for k in ("size", "spawn_x", "speed", "t_on"):
+        lo, hi = (float(v) for v in worldgen.value_range(o[k]))
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi):
+            raise ValueError(f"family headon.{k}: need 0 <= lo <= hi (got {o[k]!r})")
+        out[k] = (lo, hi)
+    if out["spawn_x"][1] > w_m or out["spawn_x"][0] <= float(o["start_x"]):
+        raise ValueError("family headon.spawn_x: must lie ahead of the robot, on the map")
+    if out["speed"][0] <= 0:
+        raise ValueError("family headon.speed: must be > 0")
+    return out
+
+
+def headon_world(key, params, **kw):
+    """A world of the head-on family (module docstring)."""
+    return _headon(key, params, check_family("headon", params, **kw))
+
+
+def _headon(key, params, o):
+    f32 = jnp.float32
+    H, W = o["_shape"]
+    r = o["resolution"]
+    D = params.max_dynamic
+    w_m, h_m = o["map_size"]
+    ks = jax.random.split(key, 7)
+
+    def u(k, lohi):
+        return jax.random.uniform(k, (), f32, lohi[0], lohi[1])
+
+    lane = float(o["lane"])
+    y0 = u(ks[0], (0.5 * (h_m - lane), 0.5 * (h_m + lane)))
+    sx = float(o["start_x"])
+    start = jnp.stack([jnp.asarray(sx, f32), y0, jnp.asarray(0.0, f32)])
+    goal = jnp.stack([jnp.asarray(sx + float(o["length"]), f32), y0])
+    radius = u(ks[1], o["size"])
+    x0 = u(ks[2], o["spawn_x"])
+    off = float(o["offset"])
+    y_m = y0 + jax.random.uniform(ks[3], (), f32, -off, off)
+    jit_ = float(o["heading_jitter"])
+    heading = jnp.pi + jax.random.uniform(ks[4], (), f32, -jit_, jit_)
+    speed = u(ks[5], o["speed"])
+    t_on = u(ks[6], o["t_on"])
+    vel = speed * jnp.stack([jnp.cos(heading), jnp.sin(heading)])
+    first = jnp.arange(D) == 0
+    dyn = dict(dyn_mask=first, dyn_kind=jnp.zeros(D, jnp.int32),
+               dyn_size=jnp.where(first[:, None], radius, 0.2) * jnp.ones((D, 2), f32),
+               dyn_pos=jnp.where(first[:, None], jnp.stack([x0, y_m]), 0.0).astype(f32),
+               dyn_vel=jnp.where(first[:, None], vel, 0.0).astype(f32),
+               dyn_t_on=jnp.where(first, t_on, 0.0).astype(f32),
+               dyn_t_off=jnp.full((D,), jnp.inf, f32))
+    world = World(occupancy=jnp.zeros((H, W), bool),
+                  origin=jnp.asarray([r / 2, r / 2], f32), resolution=jnp.asarray(r, f32),
+                  start=start, goal=goal, **dyn)
+    # where they would meet were the robot to drive the line at v_max
+    v = params.v_max
+    t_meet = (x0 - sx + speed * t_on) / (v + speed)
+    P = jnp.stack([sx + v * t_meet, y0])
+    sep = jnp.asarray(float(o["length"]), f32)
+    info = worldgen.world_facts(world, sep, sep, 0.0)
+    info.update(cross_point=jnp.where(first[:, None], P, 0.0).astype(f32),
+                cross_time=jnp.where(first, t_meet, 0.0).astype(f32))
     return world, info
 
 

@@ -148,7 +148,36 @@ def test_rectangles_family():
     ("clutter", dict(colour=1), "unknown option"),
     ("rectangles", dict(resolution=0.0), "rectangles.resolution"),
     ("rectangles", dict(map_size=(0.1, 5.0), resolution=0.1), "rectangles.map_size"),
+    ("headon", dict(speed=(0.9, 0.5)), "headon.speed"),
+    ("headon", dict(spawn_x=(0.5, 3.0)), "headon.spawn_x"),
+    ("headon", dict(length=20.0), "headon.length"),
+    ("headon", dict(density=0.1), "headon.density"),
 ])
 def test_options_are_validated(name, kw, match):
     with pytest.raises(ValueError, match=match):
         fam.check_family(name, P, **kw)
+
+
+def test_headon_movers_come_straight_down_the_robots_line():
+    """One disc per world, ahead of the robot on its start-goal line (within `offset`),
+    moving back along it at a speed in range; open space on both sides; the meeting point
+    lies between them."""
+    o = fam.HEADON_DEFAULTS
+    w, info = jax.device_get(fam.family_worlds("headon", jax.random.PRNGKey(3), 64, P))
+    assert not np.asarray(w.occupancy).any() and np.asarray(w.occupancy).shape == (64, 20, 20)
+    mask = np.asarray(w.dyn_mask)
+    assert mask[:, 0].all() and not mask[:, 1:].any()
+    start, goal = np.asarray(w.start), np.asarray(w.goal)
+    pos, vel = np.asarray(w.dyn_pos)[:, 0], np.asarray(w.dyn_vel)[:, 0]
+    np.testing.assert_allclose(goal[:, 1], start[:, 1])
+    np.testing.assert_allclose(goal[:, 0] - start[:, 0], o["length"])
+    assert np.all(np.abs(start[:, 1] - 5.0) <= o["lane"] / 2 + 1e-6)
+    assert np.all(np.abs(pos[:, 1] - start[:, 1]) <= o["offset"] + 1e-6)
+    assert np.all((pos[:, 0] >= o["spawn_x"][0]) & (pos[:, 0] <= o["spawn_x"][1]))
+    speed = np.linalg.norm(vel, axis=1)
+    assert np.all((speed >= 0.5 - 1e-6) & (speed <= 0.9 + 1e-6))
+    heading = np.arctan2(vel[:, 1], vel[:, 0])
+    assert np.all(np.abs(np.abs(heading) - np.pi) <= o["heading_jitter"] + 1e-5)
+    cp = np.asarray(info["cross_point"])[:, 0]
+    assert np.all((cp[:, 0] > start[:, 0]) & (cp[:, 0] < pos[:, 0]))
+    assert np.asarray(info["feasible"]).all()
