@@ -108,6 +108,15 @@ class Params:
         False, "a continue / Morphin step that the safety layer stops turns in place as a "
         "blocked step (and starts a committed turn) instead of standing with its heading "
         "command; False: the stop is silent")
+    evade: bool = _static(
+        False, "evasion (atcm_jax.evasion, issue 15): when the step's planned command, held, "
+        "meets a moving obstacle's constant-velocity path within evade_steps, steer to the "
+        "safe heading nearest the goal's (or stand, or take the largest clearance) instead; "
+        "movers are DYNAMIC clusters and NEW ones moving by early_speed since T/4 ago")
+    evade_steps: int = _static(20, "control steps the evasion rule looks ahead (4 s at dt "
+                               "0.2 s)")
+    evade_directions: int = _static(16, "headings the evasion rule compares (evenly spaced "
+                                    "from the goal's), besides standing still")
 
     # ------------------------------------------------------------------ numeric (traced) ----
     # scanner, SPEC §2
@@ -171,6 +180,11 @@ class Params:
     arc_check_m: float = _num(0.0, "clearance horizon: only arc samples within this arc "
                               "length (m) of the robot must be free (0: off, SPEC §7's whole "
                               "arc)")
+    early_speed: float = _num(0.3, "evasion: a NEW cluster whose nearest non-STATIC cluster "
+                              "of the scan T/4 back is this fast (m/s) away is a mover for "
+                              "the evasion rule (its label stays NEW); 0: only DYNAMIC ones")
+    evade_margin: float = _num(0.1, "evasion: clearance (m) beyond R_s that makes a candidate "
+                               "path safe")
     tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
     inf_penalty: float = _num(1.0e3, "finite stand-in for an infinite arc cost (soft variant)")
 
@@ -406,7 +420,7 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    arc_check_m=0.0, horizon_static_only=False, safety_feedback=False,
                    turn_commit_deg=0.0, progress_s=0.0, motion_gate=0.0, smooth_motion=False,
                    association="argmax", center_fit="polar", tracker="none",
-                   reject_static_partner=False, assoc_predict=False)
+                   reject_static_partner=False, assoc_predict=False, evade=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
@@ -484,7 +498,8 @@ def _validate(p: Params) -> None:
 
     for name, lo in (("n_beams", 2), ("max_clusters", 1), ("max_dynamic", 1),
                      ("n_arcs_half", 1), ("arc_samples", 2), ("boundary_samples", 4),
-                     ("history_len", 1), ("max_tracks", 1)):
+                     ("history_len", 1), ("max_tracks", 1), ("evade_steps", 1),
+                     ("evade_directions", 1)):
         v = getattr(p, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
             err(name, "must be an integer")
@@ -526,7 +541,7 @@ def _validate(p: Params) -> None:
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
-                 "assoc_predict"):
+                 "assoc_predict", "evade"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 

@@ -22,6 +22,7 @@ import numpy as np
 
 from . import classification as cls
 from .clustering import cluster_scan
+from .evasion import early_lag, early_motion, evade
 from .morphin import morphin
 from .motion import collision_patch_ok, contact_reach_m, steer, unicycle
 from .params import same_resolution
@@ -603,6 +604,24 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     # a recovery ends when its time is up or the safety layer stops it; it drops a commitment
     rec_left = jnp.where(recovering, jnp.where(unsafe_rec, 0, rec_left - 1), rec_left)
     turn_dir = jnp.where(recovering, 0.0, turn_dir)
+    if params.evade:
+        # evasion of movers (atcm_jax.evasion): DYNAMIC clusters at their Eq. 13-15 velocity,
+        # NEW ones at their early motion (the scan early_lag steps back; pc.history already
+        # holds this step's, hence the + 1); reported as a Morphin step (it leaves the line)
+        prev, ok = cls.history_get(pc.history, early_lag(params) + 1)
+        ev_vel, early = early_motion(clusters.center, perc.label, clusters.mask, prev, ok,
+                                     params)
+        dyn = clusters.mask & (perc.label == cls.DYNAMIC)
+        movers = dyn | early
+        vel = jnp.where(dyn[:, None], perc.velocity, ev_vel)
+        evading, v_e, omega_e, _ = evade(pose, jnp.where(unsafe, 0.0, v), omega, goal,
+                                         clusters.center, clusters.radius, vel, movers,
+                                         codes, origin, mr, params, pm)
+        unsafe_e = safety_stop(pose, v_e, omega_e, codes, origin, mr, pm)
+        action = jnp.where(evading, MORPHIN, action).astype(i32)
+        v, omega = jnp.where(evading, v_e, v), jnp.where(evading, omega_e, omega)
+        unsafe = jnp.where(evading, unsafe_e, unsafe)
+        turn_dir = jnp.where(evading, 0.0, turn_dir)
     return Decision(action=action, v=v, omega=omega, unsafe=unsafe, arcs=arcs,
                     turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=turn_xy, best_goal=best_goal,
                     progress_step=progress_step, recover_left=rec_left,

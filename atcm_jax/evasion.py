@@ -1,0 +1,163 @@
+"""Evasion of what the robot cannot outwait (issue 15; beyond the paper, ``Params.evade``).
+
+The paper's answers to a moving obstacle are to go on, to wait, or to follow a Morphin arc.
+None of them helps when the obstacle comes at the robot itself: waiting lets it arrive, and
+the arcs, which all start tangent to the line to the obstacle, stay inside its swept path
+(every arc is blocked, and a blocked robot stands). Two rules, both on what the robot
+perceived:
+
+* **early motion** (`early_motion`): a cluster is NEW for the T s before Eq. 12-15 can call
+  it dynamic; but the ring buffer already holds the scan ``early_lag`` steps back (T/4).
+  A NEW cluster whose nearest non-STATIC cluster there (within ``obstacle_v_max * dt_e +
+  assoc_slack``, ``dt_e`` the lag in seconds) lies at least ``early_speed * dt_e`` away is
+  moving, at ``(Z - Z_prev) / dt_e`` (centres are in the world frame, so the robot's own motion
+  is already taken out). The label stays NEW: the estimate feeds only this rule.
+* **evasion** (`evade`): the moving obstacles (DYNAMIC clusters at their Eq. 13-15 velocity,
+  early-moving NEW ones at theirs) are extrapolated at constant velocity for ``evade_steps``
+  control steps. The step's planned command, held, gives a path; its clearance is the least
+  ``|q(t) - (Z + v t)| - R_s`` over the steps and obstacles (``R_s = R + radius + margin``, as
+  §6). If it is negative (the plan meets a mover), ``evade_directions`` headings evenly spaced
+  round the robot and standing still are scored the same way, each path driven as the
+  controller would (turn within omega_max, v_max cos of the remaining error) and stopped where
+  the safety layer would stop it on the window map. The robot takes the safe candidate
+  (clearance >= ``evade_margin``) whose heading is nearest the goal's, else standing if that is
+  safe, else the candidate of largest clearance, and only if it beats the plan.
+
+Pure JAX, one robot (``vmap`` adds the batch); the NumPy reference is
+`atcm_jax.reference.evasion`.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import classification as cls
+from .geometry import wrap_angle
+from .motion import steer
+from .window import near_occupied_xy
+
+__all__ = ["early_lag", "early_motion", "path_clearance", "candidate_paths", "planned_path",
+           "evade"]
+
+
+def early_lag(params):
+    """Steps back to the early-motion scan: ``max(1, round(T / dt) // 4)`` (int32 ``[]``)."""
+    return jnp.maximum(cls.comparison_lag(params) // 4, 1)
+
+
+def early_motion(center, label, mask, prev, prev_valid, params):
+    """Velocities of the NEW clusters that move (module docstring).
+
+    Args:
+      center: float32 ``[K, 2]``, this scan's cluster centres; label: int32 ``[K]``;
+      mask: bool ``[K]``.
+      prev: the `classification.Snapshot` ``early_lag`` steps back; prev_valid: bool ``[]``.
+    Returns:
+      ``(velocity [K, 2], moving bool [K])`` (velocity 0 where not moving).
+    """
+    f32 = jnp.float32
+    dt_e = early_lag(params).astype(f32) * jnp.asarray(params.dt, f32)
+    d = center[:, None, :] - prev.center[None, :, :]                              # [K, K']
+    d2 = jnp.sum(d * d, -1)
+    ok = prev.mask & ~prev.static
+    d2 = jnp.where(ok[None, :], d2, jnp.inf)
+    j = jnp.argmin(d2, axis=1)
+    best = jnp.take_along_axis(d2, j[:, None], 1)[:, 0]
+    gate = params.obstacle_v_max * dt_e + params.assoc_slack
+    step = jnp.sqrt(jnp.where(jnp.isfinite(best), best, 0.0))
+    moving = (mask & (label == cls.NEW) & jnp.asarray(prev_valid, bool)
+              & (best <= gate * gate) & (step >= params.early_speed * dt_e)
+              & (params.early_speed > 0))
+    vel = (center - prev.center[j]) / dt_e
+    return jnp.where(moving[:, None], vel, 0.0).astype(f32), moving
+
+
+def path_clearance(q, t, z, vz, radius, mask, params):
+    """Least clearance of robot positions `q` ``[N, C, 2]`` at times `t` ``[N]`` to the
+    obstacles ``z + vz t`` (``[M, 2]`` each, `mask` ``[M]``): ``min |q - z(t)| - R_s``,
+    ``R_s = R + radius + margin``, per candidate ``[C]`` (+inf without obstacles)."""
+    zt = z[None, :, :] + vz[None, :, :] * t[:, None, None]                         # [N, M, 2]
+    d = q[:, :, None, :] - zt[:, None, :, :]                                       # [N, C, M]
+    dist = jnp.sqrt(jnp.sum(d * d, -1))
+    rs = params.robot_radius + radius + params.margin
+    gap = jnp.where(mask[None, None, :], dist - rs[None, None, :], jnp.inf)
+    return jnp.min(gap, axis=(0, 2))
+
+
+def _safety_blocked(a, b, codes, origin, r, params, reach):
+    """The safety layer's stop of a move ``a -> b`` (``[..., 2]``): `b` within ``R +
+    margin / 2`` of a perceived cell while `a` is not (`step.safety_stop`)."""
+    guard = params.robot_radius + 0.5 * params.margin
+    near_b = near_occupied_xy(b[..., 0], b[..., 1], codes, origin, r, guard, reach)
+    near_a = near_occupied_xy(a[..., 0], a[..., 1], codes, origin, r, guard, reach)
+    return near_b & ~near_a
+
+
+def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_steps: int):
+    """Positions ``[n_steps, C, 2]`` of the robot steering to each heading ``[C]`` (the
+    controller's `steer` at v_max, `unicycle` moves), each path stopping for good where the
+    safety layer would stop it on the window map (`codes`, of `map_params`' grid)."""
+    C = headings.shape[0]
+    reach = map_params.clear_cells
+
+    def body(c, _):
+        x, th, stopped = c
+        v, om = steer(jnp.concatenate([x, th[:, None]], -1), headings, params.v_max, params)
+        th1 = wrap_angle(th + om * params.dt)
+        x1 = x + (v * params.dt)[:, None] * jnp.stack([jnp.cos(th1), jnp.sin(th1)], -1)
+        stopped = stopped | _safety_blocked(x, x1, codes, origin, r, params, reach)
+        x1 = jnp.where(stopped[:, None], x, x1)
+        return (x1, th1, stopped), x1
+
+    init = (jnp.broadcast_to(pose[:2], (C, 2)), jnp.broadcast_to(pose[2], (C,)),
+            jnp.zeros(C, bool))
+    _, q = jax.lax.scan(body, init, None, length=n_steps)
+    return q
+
+
+def planned_path(pose, v, omega, params, n_steps: int):
+    """Positions ``[n_steps, 1, 2]`` of the robot holding the command ``(v, omega)``."""
+    k = jnp.arange(1, n_steps + 1, dtype=jnp.float32)
+    th = pose[2] + omega * params.dt * k
+    step = v * params.dt * jnp.stack([jnp.cos(th), jnp.sin(th)], -1)              # [N, 2]
+    return (pose[:2] + jnp.cumsum(step, 0))[:, None, :]
+
+
+def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin, r, params,
+          map_params):
+    """The evasion rule (module docstring) for the step's command ``(v, omega)``.
+
+    Args:
+      pose: float32 ``[3]``; v, omega: the planned command (the safety layer's stop applied);
+      goal: ``[2]``; center, radius, velocity: the clusters' ``[K, 2]``, ``[K]``, ``[K, 2]``;
+      moving: bool ``[K]``, the movers to evade; codes, origin, r: the window map's
+      neighbourhood codes and frame; map_params: `Params` of its grid.
+    Returns:
+      ``(evading bool [], v, omega, heading)``: whether the rule takes over, and then its
+      command (heading: the candidate's, NaN for standing still).
+    """
+    f32 = jnp.float32
+    N, J = params.evade_steps, params.evade_directions
+    t = (jnp.arange(1, N + 1, dtype=f32) * params.dt)
+    plan = path_clearance(planned_path(pose, v, omega, params, N), t, center, velocity,
+                          radius, moving, params)[0]
+    to_goal = goal - pose[:2]
+    phi_goal = jnp.arctan2(to_goal[1], to_goal[0])
+    headings = (phi_goal + jnp.asarray(2 * np.pi * np.arange(J) / J, f32)).astype(f32)
+    q = candidate_paths(pose, headings, codes, origin, r, params, map_params, N)
+    stand = jnp.broadcast_to(pose[:2], (N, 1, 2))
+    score = path_clearance(jnp.concatenate([q, stand], 1), t, center, velocity, radius,
+                           moving, params)                                         # [J + 1]
+    safe = score >= params.evade_margin
+    k = np.arange(J)
+    rank = jnp.asarray(2 * np.minimum(k, J - k) + (k > J // 2))   # nearest the goal's first
+    pick_safe = jnp.argmin(jnp.where(safe[:J], rank, 4 * J))
+    choice = jnp.where(jnp.any(safe[:J]), pick_safe,
+                       jnp.where(safe[J], J, jnp.argmax(score))).astype(jnp.int32)
+    evading = (plan < 0) & (score[choice] > plan)
+    heading = jnp.where(choice < J, headings[jnp.minimum(choice, J - 1)], jnp.nan)
+    ve, oe = steer(pose, headings[jnp.minimum(choice, J - 1)], params.v_max, params)
+    ve = jnp.where(choice < J, ve, 0.0)
+    oe = jnp.where(choice < J, oe, 0.0)
+    return evading, jnp.where(evading, ve, v), jnp.where(evading, oe, omega), heading

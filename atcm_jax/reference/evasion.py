@@ -1,0 +1,109 @@
+"""Plain loop-based NumPy transcription of the evasion rule (`atcm_jax.evasion`, issue 15)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .decision import near_occupied_ref
+from .motion import steer_ref, wrap
+
+NEW = 1
+
+
+def early_lag_ref(params) -> int:
+    return max(int(round(float(params.T) / float(params.dt))) // 4, 1)
+
+
+def early_motion_ref(center, label, mask, prev_center, prev_mask, prev_static, prev_valid,
+                     params):
+    """``(velocity [K, 2], moving [K])``: each NEW cluster against the nearest non-STATIC
+    cluster of the scan early_lag steps back."""
+    K = len(mask)
+    dt_e = early_lag_ref(params) * float(params.dt)
+    gate = float(params.obstacle_v_max) * dt_e + float(params.assoc_slack)
+    vel = np.zeros((K, 2))
+    moving = np.zeros(K, bool)
+    for k in range(K):
+        if not (mask[k] and label[k] == NEW and prev_valid and float(params.early_speed) > 0):
+            continue
+        best, bj = math.inf, -1
+        for j in range(len(prev_mask)):
+            if prev_mask[j] and not prev_static[j]:
+                d = math.hypot(center[k][0] - prev_center[j][0], center[k][1] - prev_center[j][1])
+                if d < best:
+                    best, bj = d, j
+        if bj >= 0 and best <= gate and best >= float(params.early_speed) * dt_e:
+            moving[k] = True
+            vel[k] = (np.asarray(center[k], float) - np.asarray(prev_center[bj], float)) / dt_e
+    return vel, moving
+
+
+def _clearance(path, center, radius, velocity, moving, params):
+    """min over steps i (t = (i + 1) dt) and movers of |q_i - z(t)| - R_s."""
+    dt = float(params.dt)
+    out = math.inf
+    for i, q in enumerate(path):
+        t = (i + 1) * dt
+        for k in range(len(moving)):
+            if moving[k]:
+                zx = center[k][0] + velocity[k][0] * t
+                zy = center[k][1] + velocity[k][1] * t
+                rs = float(params.robot_radius) + radius[k] + float(params.margin)
+                out = min(out, math.hypot(q[0] - zx, q[1] - zy) - rs)
+    return out
+
+
+def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, origin, r, params):
+    """``(evading, v, omega)`` of the evasion rule; `grid`: the window map the robot plans on
+    (outside it occupied), `origin` / `r` its frame."""
+    N, J = int(params.evade_steps), int(params.evade_directions)
+    dt = float(params.dt)
+    occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
+                if grid[iy, ix]]
+    guard = float(params.robot_radius) + 0.5 * float(params.margin)
+
+    def near(p):
+        return near_occupied_ref(p, grid, origin, r, guard, occupied)
+
+    plan, p, th = [], np.asarray(pose[:2], float), float(pose[2])
+    for i in range(N):                               # the planned command, held
+        th = float(pose[2]) + omega * dt * (i + 1)
+        p = p + v * dt * np.array([math.cos(th), math.sin(th)])
+        plan.append(p.copy())
+    c_plan = _clearance(plan, center, radius, velocity, moving, params)
+    phi_goal = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
+    scores, headings = [], []
+    for j in range(J):
+        h = phi_goal + 2 * math.pi * j / J
+        x, th, stopped, path = np.asarray(pose[:2], float), float(pose[2]), False, []
+        for _ in range(N):
+            vv, om = steer_ref(np.array([x[0], x[1], th]), h, float(params.v_max), params)
+            th = wrap(th + om * dt)
+            x1 = x + vv * dt * np.array([math.cos(th), math.sin(th)])
+            if not stopped and near(x1) and not near(x):
+                stopped = True
+            if not stopped:
+                x = x1
+            path.append(x.copy())
+        headings.append(h)
+        scores.append(_clearance(path, center, radius, velocity, moving, params))
+    stand = _clearance([np.asarray(pose[:2], float)] * N, center, radius, velocity, moving,
+                       params)
+    margin = float(params.evade_margin)
+    rank = [2 * min(j, J - j) + (1 if j > J // 2 else 0) for j in range(J)]
+    safe = [j for j in range(J) if scores[j] >= margin]
+    if safe:
+        choice = min(safe, key=lambda j: rank[j])
+    elif stand >= margin:
+        choice = J
+    else:
+        allv = scores + [stand]
+        choice = int(np.argmax(allv))
+    best = stand if choice == J else scores[choice]
+    if not (c_plan < 0 and best > c_plan):
+        return False, v, omega
+    if choice == J:
+        return True, 0.0, 0.0
+    ve, oe = steer_ref(pose, headings[choice], float(params.v_max), params)
+    return True, ve, oe

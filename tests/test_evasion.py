@@ -1,0 +1,124 @@
+"""The evasion rule (`atcm_jax.evasion`, Params.evade): JAX against the NumPy reference on
+random cases, and what it does with a mover coming straight at the robot."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from atcm_jax import Params
+from atcm_jax import classification as cls
+from atcm_jax.evasion import early_motion, evade, path_clearance, planned_path
+from atcm_jax.reference.evasion import early_motion_ref, evade_ref
+from atcm_jax.window import neighbourhood_codes
+
+P = Params(evade=True)
+K = 8
+
+
+@jax.jit
+def _early(center, label, mask, pc, pm, ps, ok):
+    prev = cls.Snapshot(pose=jnp.zeros(3), resolution=jnp.ones(()), mask=pm, center=pc,
+                        bbox=jnp.zeros((K, 4), jnp.int32), anchor=jnp.zeros(2, jnp.int32),
+                        raster=jnp.zeros(1), velocity=jnp.zeros((K, 2)),
+                        dynamic=jnp.zeros(K, bool), static=ps)
+    return early_motion(center, label, mask, prev, ok, P)
+
+
+def test_early_motion_matches_reference():
+    rng = np.random.default_rng(0)
+    n_moving = 0
+    for _ in range(60):
+        c = rng.uniform(0, 8, (K, 2)).astype(np.float32)
+        pc = (c + rng.normal(0, 0.25, (K, 2))).astype(np.float32)[rng.permutation(K)]
+        label = rng.integers(0, 3, K).astype(np.int32)
+        mask, pm, ps = rng.random(K) < 0.8, rng.random(K) < 0.8, rng.random(K) < 0.3
+        ok = bool(rng.random() < 0.9)
+        vel, mov = jax.device_get(_early(c, label, mask, pc, pm, ps, ok))
+        vr, mr = early_motion_ref(c, label, mask, pc, pm, ps, ok, P)
+        np.testing.assert_array_equal(mov, mr)
+        np.testing.assert_allclose(vel, vr, atol=1e-4)
+        n_moving += int(mr.sum())
+    assert n_moving > 20                          # the rule fires on some clusters, not all
+
+
+_evade = jax.jit(lambda *a: evade(*a, P, P)[:3])
+
+
+def _case(rng):
+    grid = rng.random((20, 20)) < 0.06
+    pose = np.array([rng.uniform(3, 7), rng.uniform(3, 7), rng.uniform(-math.pi, math.pi)],
+                    np.float32)
+    grid[int(pose[1] / 0.5 + 0.5) - 1:int(pose[1] / 0.5 + 0.5) + 2,
+         int(pose[0] / 0.5 + 0.5) - 1:int(pose[0] / 0.5 + 0.5) + 2] = False
+    goal = rng.uniform(0.5, 9.5, 2).astype(np.float32)
+    ang = rng.uniform(-math.pi, math.pi, K)
+    dist = rng.uniform(0.8, 4.0, K)
+    center = (pose[:2] + np.stack([np.cos(ang), np.sin(ang)], 1) * dist[:, None]).astype(
+        np.float32)
+    toward = np.arctan2(pose[1] - center[:, 1], pose[0] - center[:, 0]) + rng.normal(0, 0.3, K)
+    speed = rng.uniform(0.2, 1.0, K)
+    vel = (np.stack([np.cos(toward), np.sin(toward)], 1) * speed[:, None]).astype(np.float32)
+    radius = rng.uniform(0.1, 0.4, K).astype(np.float32)
+    moving = rng.random(K) < 0.3
+    v, om = np.float32(rng.choice([0.0, 0.5])), np.float32(rng.uniform(-1.5, 1.5))
+    return pose, v, om, goal, center, radius, vel, moving, grid
+
+
+def test_evade_matches_reference_on_random_cases():
+    rng = np.random.default_rng(2)
+    origin = np.zeros(2, np.float32)
+    fired = 0
+    for _ in range(40):
+        pose, v, om, goal, center, radius, vel, moving, grid = _case(rng)
+        codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
+        got = jax.device_get(_evade(pose, v, om, goal, center, radius, vel, moving, codes,
+                                    origin, np.float32(0.5)))
+        want = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
+                         origin, 0.5, P)
+        assert bool(got[0]) == want[0]
+        np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
+        fired += want[0]
+    assert 5 <= fired <= 35
+
+
+def test_a_mover_coming_at_a_standing_robot_is_evaded_sideways():
+    """A disc 3 m ahead coming straight back at 0.8 m/s: standing (the paper's blocked step)
+    meets it, the rule steers off the line to a path that keeps its margin."""
+    pose = np.array([2.0, 5.0, 0.0], np.float32)
+    goal = np.array([9.0, 5.0], np.float32)
+    center = np.zeros((K, 2), np.float32)
+    center[0] = (5.0, 5.0)
+    vel = np.zeros((K, 2), np.float32)
+    vel[0] = (-0.8, 0.0)
+    radius = np.full(K, 0.3, np.float32)
+    moving = np.arange(K) == 0
+    grid = np.zeros((20, 20), bool)
+    codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
+    ev, v, om, heading = jax.device_get(jax.jit(lambda *a: evade(*a, P, P))(
+        pose, np.float32(0.0), np.float32(0.0), goal, center, radius, vel, moving, codes,
+        np.zeros(2, np.float32), np.float32(0.5)))
+    assert bool(ev)
+    assert 20 < abs(math.degrees(float(heading))) < 160      # off the line, not back
+    assert abs(float(om)) > 0                                # turning toward it
+    # no mover: the plan stands
+    ev0, v0, om0, _ = jax.device_get(jax.jit(lambda *a: evade(*a, P, P))(
+        pose, np.float32(0.5), np.float32(0.0), goal, center, radius, vel, moving & False,
+        codes, np.zeros(2, np.float32), np.float32(0.5)))
+    assert not bool(ev0) and float(v0) == 0.5 and float(om0) == 0.0
+
+
+def test_path_clearance_of_a_held_command():
+    """Driving straight at 0.5 m/s toward a disc coming back at 0.5 m/s from 4 m: they meet
+    (clearance < 0); a disc moving away never comes closer than where it starts."""
+    pose = jnp.array([0.0, 0.0, 0.0])
+    q = planned_path(pose, 0.5, 0.0, P, 20)
+    t = jnp.arange(1, 21, dtype=jnp.float32) * P.dt
+    z = jnp.array([[4.0, 0.0]])
+    rad = jnp.array([0.3])
+    c_meet = path_clearance(q, t, z, jnp.array([[-0.5, 0.0]]), rad, jnp.array([True]), P)
+    c_away = path_clearance(q[:, :, :] * 0, t, z, jnp.array([[0.5, 0.0]]), rad,
+                            jnp.array([True]), P)
+    assert float(c_meet[0]) < 0
+    np.testing.assert_allclose(float(c_away[0]), 4.0 + 0.5 * P.dt - (0.2 + 0.3 + 0.1),
+                               atol=1e-5)
