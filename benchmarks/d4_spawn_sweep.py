@@ -12,10 +12,13 @@ tests ask for happened (>= 2 static Morphins, the wait for D3, D4 as a head-on t
 "all" when all of that holds (what `tests/test_scenarios.py` asserts, headings aside).
 
     python benchmarks/d4_spawn_sweep.py      # about 4 minutes on 2 cores
+    python benchmarks/d4_spawn_sweep.py --set '{"evade": true}' --tag evade
 
-writes ``benchmarks/results/d4_spawn_sweep.json``.
+writes ``benchmarks/results/d4_spawn_sweep[_TAG].json``.
 """
+import argparse
 import itertools
+import json
 import sys
 from pathlib import Path
 
@@ -59,7 +62,13 @@ def one(t_on, y):
 
 
 def main():
-    res = {}
+    global P
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--set", default="{}", help="Params changes as JSON")
+    ap.add_argument("--tag", default="")
+    a = ap.parse_args()
+    P = Params().replace(**json.loads(a.set))
+    res = {"params_changes": json.loads(a.set)}
     for name, (ts, ys) in GRIDS.items():
         rows = []
         for t_on, y in itertools.product(ts, ys):
@@ -71,7 +80,8 @@ def main():
         print(f"{name}: {sum(r['all'] for r in rows)} of {len(rows)} meet every check; "
               f"{sum(r['outcome'] == 'collision' for r in rows)} collide", flush=True)
     res["machine"] = machine_info()
-    write_json(Path(__file__).resolve().parent / "results" / "d4_spawn_sweep.json", res)
+    name = "d4_spawn_sweep" + (f"_{a.tag}" if a.tag else "") + ".json"
+    write_json(Path(__file__).resolve().parent / "results" / name, res)
 
 
 if __name__ == "__main__":
