@@ -56,7 +56,8 @@ import numpy as np
 from . import worldgen
 from .world import World
 
-__all__ = ["FAMILIES", "CLUTTER_DEFAULTS", "HEADON_DEFAULTS", "headon_world", "check_family", "family_world", "family_worlds",
+__all__ = ["FAMILIES", "CLUTTER_DEFAULTS", "HEADON_DEFAULTS", "headon_world", "check_family",
+           "family_world", "family_worlds",
            "family_world_checked",
            "clutter_world", "rectangles_world", "ca_step", "office_grid"]
 

@@ -109,7 +109,7 @@ class Params:
         "blocked step (and starts a committed turn) instead of standing with its heading "
         "command; False: the stop is silent")
     evade: bool = _static(
-        False, "evasion (atcm_jax.evasion, issue 15): when the step's planned command, held, "
+        True, "evasion (atcm_jax.evasion, issue 15): when the step's planned command, held, "
         "meets a moving obstacle's constant-velocity path within evade_steps, steer to the "
         "safe heading nearest the goal's (or stand, or take the largest clearance) instead; "
         "movers are DYNAMIC clusters and NEW ones moving by early_speed since T/4 ago")
@@ -180,7 +180,7 @@ class Params:
     arc_check_m: float = _num(0.0, "clearance horizon: only arc samples within this arc "
                               "length (m) of the robot must be free (0: off, SPEC §7's whole "
                               "arc)")
-    early_speed: float = _num(0.3, "evasion: a NEW cluster whose nearest non-STATIC cluster "
+    early_speed: float = _num(0.0, "evasion: a NEW cluster whose nearest non-STATIC cluster "
                               "of the scan T/4 back is this fast (m/s) away is a mover for "
                               "the evasion rule (its label stays NEW); 0: only DYNAMIC ones")
     evade_margin: float = _num(0.1, "evasion: clearance (m) beyond R_s that makes a candidate "

@@ -170,6 +170,8 @@ class StepRecord:
       assoc:         int32 ``[K]``, slot of each cluster's Eq. 12 partner in the comparison
                      scan (the record ``round(T / dt)`` steps earlier), -1 none.
       n_points:      int32 ``[K]``, points per cluster.
+      evade:         bool ``[]``, the evasion rule took the step (``Params.evade``; its
+                     action is reported as MORPHIN).
     """
 
     t: chex.Array
@@ -200,6 +202,7 @@ class StepRecord:
     # what the per-cause perception analysis reads (benchmarks/perception_causes.py)
     assoc: chex.Array
     n_points: chex.Array
+    evade: chex.Array = None
 
 
 def check_params_at(params, resolution: float) -> None:
@@ -538,6 +541,7 @@ class Decision(NamedTuple):
     progress_step: Any
     recover_left: Any
     recover_heading: Any
+    evade: Any = None
 
 
 def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, world_shape,
@@ -604,6 +608,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     # a recovery ends when its time is up or the safety layer stops it; it drops a commitment
     rec_left = jnp.where(recovering, jnp.where(unsafe_rec, 0, rec_left - 1), rec_left)
     turn_dir = jnp.where(recovering, 0.0, turn_dir)
+    evading = jnp.zeros((), bool)
     if params.evade:
         # evasion of movers (atcm_jax.evasion): DYNAMIC clusters at their Eq. 13-15 velocity,
         # NEW ones at their early motion (the scan early_lag steps back; pc.history already
@@ -625,7 +630,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     return Decision(action=action, v=v, omega=omega, unsafe=unsafe, arcs=arcs,
                     turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=turn_xy, best_goal=best_goal,
                     progress_step=progress_step, recover_left=rec_left,
-                    recover_heading=rec_heading)
+                    recover_heading=rec_heading, evade=evading)
 
 
 def step(world, state: State, params) -> tuple[State, StepRecord]:
@@ -713,7 +718,7 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         det_speed=perc.speed[main], det_heading=perc.heading[main],
         arc=jnp.where(action == MORPHIN, arcs.best, -1).astype(i32),
         done=new.done, outcome=new.outcome, active=active,
-        assoc=perc.assoc, n_points=clusters.n_points)
+        assoc=perc.assoc, n_points=clusters.n_points, evade=dc.evade)
     return new, rec
 
 

@@ -12,7 +12,7 @@ from atcm_jax.evasion import early_motion, evade, path_clearance, planned_path
 from atcm_jax.reference.evasion import early_motion_ref, evade_ref
 from atcm_jax.window import neighbourhood_codes
 
-P = Params(evade=True)
+P = Params(evade=True, early_speed=0.3)      # early motion on, to test it too
 K = 8
 
 

@@ -49,7 +49,7 @@ def test_atcm_as_a_planner_through_the_simulator_gives_the_same_episodes(batch):
                                                   num_steps=STEPS, record=True))
     np.testing.assert_array_equal(ts.pose, traj.pose)
     np.testing.assert_array_equal(ts.new_pose, traj.new_pose)
-    for name in ("action", "scenario", "sub_target", "window_center", "threat", "arc"):
+    for name in ("action", "scenario", "sub_target", "window_center", "threat", "arc", "evade"):
         np.testing.assert_array_equal(ts.planner[name], traj[name], err_msg=name)
     np.testing.assert_array_equal(ts.planner["perception"].label, traj.label)
     for name in ("outcome", "steps_to_end"):

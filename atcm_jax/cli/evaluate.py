@@ -103,7 +103,8 @@ def add_parsers(sub) -> None:
     e.add_argument("--speed", help="random worlds: obstacle speed m/s, V or LO,HI (0.2,0.8)")
     e.add_argument("--dynamic", help="random worlds: dynamic obstacles, N or LO,HI (0,4)")
     e.add_argument("--family", help="random-world family: rectangles (the default generator), "
-                                    "clutter (BARN-style cellular-automaton fields), headon (a mover dead on the robot's line)")
+                                    "clutter (BARN-style cellular-automaton fields), headon "
+                                    "(a mover dead on the robot's line)")
     e.add_argument("--pairs", type=int,
                    help="maps without start/goal: N random feasible start/goal pairs each")
     e.add_argument("--min-dist", type=float, dest="min_dist",

@@ -137,6 +137,7 @@ def plan(obs, st: ATCMState, pp, params):
                   sub_target=pc.sub_target, window_center=pc.window_center,
                   new_window=pc.new_window, threat=pred.step_index.astype(i32),
                   arc=jnp.where(dc.action == MORPHIN, dc.arcs.best, -1).astype(i32),
+                  evade=dc.evade,
                   clusters=pc.clusters, perception=pc.perception)
     return v, dc.omega, new, record
 
