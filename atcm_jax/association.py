@@ -10,6 +10,15 @@ taken out; the slack covers the centre's shift as the view of an obstacle change
 ``gated_one_to_one`` each comparison cluster partners at most one current cluster: the pairs
 are taken greedily by Eq. 10's sigma, best first (ties: lowest comparison slot, then lowest
 current slot); a cluster left without a partner has none (NEW, Fig. 4).
+
+With ``Params.assoc_decisive`` only *decisive* pairs take part: a pair whose Fig. 4 outcome
+(`classification.pair_labels`) is STATIC or DYNAMIC. A pair that leaves its cluster NEW
+whatever the partner - no evidence (the comparison scan could not see the cluster: structure
+that has just come into view), sigma < theta_s1, or a DYNAMIC outcome refused by
+``reject_static_partner`` - decides nothing, so it must not take a comparison cluster from the
+cluster it belongs to (without the rule a wall fragment coming into range beside a mover
+claims the mover's previous cluster, which is nearer to it than the mover has travelled, and
+the mover is left NEW).
 """
 from __future__ import annotations
 
@@ -49,14 +58,18 @@ def greedy_one_to_one(s):
 
 
 def associate_gated(sigma, delta, pmask, cmask, resolution, params, one_to_one: bool,
-                    choice=None):
+                    choice=None, claim=None):
     """As `classification.associate` (``(sigma_max [K], assoc [K], delta [K])``) from the
     Eq. 10-11 pair matrices ``sigma, delta [K2, K]`` and the used slots ``pmask [K2]``
     (comparison, already and-ed with its validity) and ``cmask [K]``: over the feasible
     comparison clusters only, and one-to-one if asked. `choice` ``[K2, K]`` (default `sigma`):
     the score partners are chosen by (``Params.assoc_predict``: sigma against where a moving
-    comparison cluster has moved to); sigma and delta of the chosen pair are returned."""
+    comparison cluster has moved to); sigma and delta of the chosen pair are returned.
+    `claim` bool ``[K2, K]`` (optional, one-to-one only, ``Params.assoc_decisive``): the pairs
+    that may take part in the assignment; a cluster with none left has no partner."""
     ok = pmask[:, None] & cmask[None, :] & feasible(delta, resolution, params)
+    if one_to_one and claim is not None:
+        ok = ok & claim
     s = jnp.where(ok, sigma if choice is None else choice, -jnp.inf)
     if one_to_one:
         assoc = greedy_one_to_one(s)

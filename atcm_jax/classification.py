@@ -19,8 +19,8 @@ from .clustering import Clusters, coincidence_observed, in_view, raster_size, us
 
 __all__ = ["STATIC", "NEW", "DYNAMIC", "NONE", "Perception", "Snapshot", "History", "snapshot",
            "history_init", "history_push", "history_get", "comparison_lag",
-           "spatial_correlation", "associate", "decide", "classify", "robot_motion",
-           "middle_lag", "track_supported", "classify_from_history"]
+           "spatial_correlation", "associate", "pair_labels", "decide", "classify",
+           "robot_motion", "middle_lag", "track_supported", "classify_from_history"]
 
 #: labels (Fig. 4); NONE marks an unused cluster slot
 STATIC, NEW, DYNAMIC = 0, 1, 2
@@ -215,14 +215,45 @@ def spatial_correlation(center, bbox, prev_center, prev_bbox, resolution, params
                  prev_bbox[None, :, :], resolution, params)
 
 
-def associate(current, previous, prev_valid, params):
+def pair_labels(sigma, delta, xi, evidence, p_static, params, track_ok=None):
+    """The label each pair (comparison k2, current k) would give its current cluster (Fig. 4
+    and the checks `classify` applies after it): int32 ``[K2, K]`` from ``sigma, delta
+    [K2, K]``, the current clusters' ``xi [K]`` and ``evidence [K]`` (Eq. 9 does not depend on
+    the partner), ``p_static [K2]`` (the comparison clusters labelled STATIC, or None) and
+    ``track_ok [K2, K]`` (`track_supported` of each pair, or None). A DYNAMIC outcome that the
+    track check contradicts, or (``reject_static_partner``) with a STATIC partner, is NEW."""
+    K2, K = sigma.shape
+    lab = decide(sigma, delta, jnp.broadcast_to(xi[None, :], (K2, K)),
+                 jnp.zeros((K2, K), jnp.int32), jnp.ones((K2, K), bool), params,
+                 evidence=jnp.broadcast_to(evidence[None, :], (K2, K)))
+    if track_ok is not None:
+        lab = jnp.where((lab == DYNAMIC) & ~track_ok, NEW, lab)
+    if params.reject_static_partner and p_static is not None:
+        lab = jnp.where((lab == DYNAMIC) & p_static[:, None], NEW, lab)
+    return lab
+
+
+def _pair_track_ok(current, previous, middle, middle_valid, params):
+    """`track_supported` for every pair (comparison k2, current k): bool ``[K2, K]``."""
+    K2, K = previous.center.shape[0], current.center.shape[0]
+    c = jnp.broadcast_to(current.center[None, :, :], (K2, K, 2)).reshape(K2 * K, 2)
+    pc = jnp.broadcast_to(previous.center[:, None, :], (K2, K, 2)).reshape(K2 * K, 2)
+    return track_supported(c, pc, middle, middle_valid, params).reshape(K2, K)
+
+
+def associate(current, previous, prev_valid, params, xi=None, evidence=None, track_ok=None):
     """Eq. 12 (with ``Params.association`` other than 'argmax': `association.associate_gated`
     instead): ``(sigma_max [K], assoc [K] int32 (-1: none), delta [K])`` over the used
     comparison clusters; sigma_max = 0 and delta = +inf where there is none.
 
     The pair matrix is laid out ``[K2, K]`` and reduced over its leading axis: XLA:CPU
     vectorises that along K, and a reduction is stored once, where an unrolled elementwise
-    arg-max would be fused (recomputed) into every consumer of the labels."""
+    arg-max would be fused (recomputed) into every consumer of the labels.
+
+    `xi`, `evidence` ``[K]`` (Eq. 9 and whether the comparison scan saw any of the cluster's
+    points) and `track_ok` ``[K2, K]`` (optional): with ``gated_one_to_one`` and
+    ``assoc_decisive`` only the pairs `pair_labels` calls STATIC or DYNAMIC take part in the
+    assignment."""
     sigma, delta = _pair(current.center[None, :, :], current.bbox[None, :, :],
                          previous.center[:, None, :], previous.bbox[:, None, :],
                          current.resolution, params)                       # [K2, K]
@@ -237,9 +268,15 @@ def associate(current, previous, prev_valid, params):
             choice, _ = _pair(current.center[None, :, :], current.bbox[None, :, :],
                               ahead[:, None, :], previous.bbox[:, None, :],
                               current.resolution, params)
+        claim = None
+        if params.association == "gated_one_to_one" and params.assoc_decisive \
+                and xi is not None and evidence is not None:
+            lab = pair_labels(sigma, delta, xi, evidence, getattr(previous, "static", None),
+                              params, track_ok=track_ok)
+            claim = lab != NEW
         return associate_gated(sigma, delta, pmask, current.mask, current.resolution, params,
                                one_to_one=params.association == "gated_one_to_one",
-                               choice=choice)
+                               choice=choice, claim=claim)
     s = jnp.where(pmask[:, None], sigma, -jnp.inf)
     any_prev = jnp.any(pmask)
     top = jnp.max(s, axis=0)                                               # Eq. 12
@@ -323,9 +360,14 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
 
     Pure, jit/vmap-able."""
     prev_valid = jnp.asarray(prev_valid, bool)
-    sigma_max, assoc, delta = associate(current, previous, prev_valid, params)
     xi, n_obs = coincidence_observed(current, previous, params)              # Eq. 9
     xi = jnp.where(prev_valid, xi, 0.0)
+    track_ok = None
+    if middle is not None and params.association == "gated_one_to_one" \
+            and params.assoc_decisive:
+        track_ok = _pair_track_ok(current, previous, middle, middle_valid, params)
+    sigma_max, assoc, delta = associate(current, previous, prev_valid, params, xi=xi,
+                                        evidence=n_obs > 0, track_ok=track_ok)
     label = decide(sigma_max, delta, xi, assoc, current.mask, params, evidence=n_obs > 0)
     a = jnp.clip(assoc, 0, previous.center.shape[0] - 1)
     partner = previous.center[a]

@@ -195,6 +195,11 @@ class Params:
         False, "gated association: a comparison cluster that was DYNAMIC is scored (Eq. 10) at "
         "its centre moved on by its velocity times T (the raw pair's sigma and delta still "
         "feed Fig. 4)")
+    assoc_decisive: bool = _static(
+        True, "gated_one_to_one: only a pair whose Fig. 4 outcome is STATIC or DYNAMIC claims "
+        "its comparison cluster; a pair that leaves the cluster NEW whatever its partner (no "
+        "evidence in the comparison scan, sigma < theta_s1, or a rejected static partner) "
+        "does not take an obstacle's past from it")
     reject_static_partner: bool = _static(
         False, "a cluster whose comparison partner was labelled STATIC in its own scan is NEW, "
         "not DYNAMIC (a wall next to an obstacle that has just come into view is not its past)")
@@ -526,7 +531,7 @@ def _validate(p: Params) -> None:
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
-                 "assoc_predict"):
+                 "assoc_predict", "assoc_decisive"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 

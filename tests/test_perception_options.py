@@ -29,16 +29,17 @@ def _runs(p, seed, n_batches=2, steps=LAG + 1):
     return out
 
 
-@pytest.mark.parametrize("mode,reject,predict", [
-    ("gated", False, False), ("gated_one_to_one", False, False),
-    ("gated_one_to_one", True, False), ("gated_one_to_one", True, True)])
-def test_association_matches_reference(mode, reject, predict):
-    """Labels, partners and velocities of the gated (one-to-one) association, and with the
-    static-partner rule, equal the reference's on random worlds with moving robots, at the
-    default lag."""
+@pytest.mark.parametrize("mode,reject,predict,decisive", [
+    ("gated", False, False, True), ("gated_one_to_one", False, False, False),
+    ("gated_one_to_one", True, False, True), ("gated_one_to_one", True, True, True)])
+def test_association_matches_reference(mode, reject, predict, decisive):
+    """Labels, partners and velocities of the gated (one-to-one) association, with the
+    static-partner rule and with only decisive pairs claiming (``assoc_decisive``), equal the
+    reference's on random worlds with moving robots, at the default lag."""
     from atcm_jax.classification import STATIC
-    p = Params(association=mode, reject_static_partner=reject, assoc_predict=predict)
-    rejected = 0
+    p = Params(association=mode, reject_static_partner=reject, assoc_predict=predict,
+               assoc_decisive=decisive)
+    rejected = undecided = 0
     checked = dyn = ties = 0
     # the scan at 2 LAG against the one at LAG, which was itself classified (its STATIC labels)
     for _, run in _runs(p, 3, n_batches=3, steps=2 * LAG + 1):
@@ -54,6 +55,11 @@ def test_association_matches_reference(mode, reject, predict):
                 bare = classify_ref(at(2 * LAG), at(LAG), True,
                                     p.replace(reject_static_partner=False), mid=mid)
                 rejected += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))
+            if decisive and mode == "gated_one_to_one" and not predict:
+                # the rule changes partners here: pairs that decide nothing claim nothing
+                claim_all = classify_ref(at(2 * LAG), prev, True, p.replace(assoc_decisive=False),
+                                         mid=mid)
+                undecided += int(np.sum(claim_all["assoc"] != ref["assoc"]))
             pi = take(take(per, 2 * LAG), i)
             m = np.asarray(take(take(cl, 2 * LAG), i).mask)
             ok = ~ref["tie"] & m
@@ -69,6 +75,7 @@ def test_association_matches_reference(mode, reject, predict):
                 assert len(a) == len(set(a.tolist()))            # one-to-one
     assert checked > 180 and dyn > 3 and ties <= 0.02 * checked, (checked, dyn, ties)
     assert rejected > 0 or not reject
+    assert undecided > 0 or not (decisive and mode == "gated_one_to_one" and not predict)
 
 
 def test_gate_rejects_infeasible_partners():

@@ -262,7 +262,33 @@ def spatial_correlation_ref(c1, b1, c2, b2, resolution, params):
     return sigma, delta
 
 
-def _gated_partners(cur, prev, r, params, one_to_one):
+def _pair_label_ref(s, d, k2, k, xi_exact, n_obs, prev, params, cur=None, mid=None, r=None):
+    """The label pair (k2, k) would give cluster k (`classification.pair_labels`): Fig. 4,
+    then the track check against `mid` and the static-partner rule. Returns (label, whether
+    the track check was near its threshold)."""
+    t_delta = _f(params.theta_delta) / float(params.ref_cell)
+    if s > _f(params.theta_s2):
+        return STATIC_REF, False
+    if s < _f(params.theta_s1):
+        return NEW_REF, False
+    if d < t_delta:
+        return STATIC_REF, False
+    if n_obs[k] == 0:
+        return NEW_REF, False
+    if xi_exact[k] >= Fraction(_f(params.theta_xi)):
+        return STATIC_REF, False
+    near = False
+    if cur is not None:
+        ok, near = track_supported_ref(cur["center"][k], prev["center"][k2], mid, r, params)
+        if not ok:
+            return NEW_REF, near
+    if getattr(params, "reject_static_partner", False) and "static" in prev \
+            and prev["static"][k2]:
+        return NEW_REF, near
+    return DYNAMIC_REF, near
+
+
+def _gated_partners(cur, prev, r, params, one_to_one, xi_exact=None, n_obs=None, mid=None):
     """Issue 17 association (see atcm_jax.association): per current slot k,
     (partner slot or -1, its sigma (0 if none), its delta, the runner-up sigma), and per slot
     whether a pair of it lies on the feasibility boundary."""
@@ -270,6 +296,7 @@ def _gated_partners(cur, prev, r, params, one_to_one):
     reach = _f(params.obstacle_v_max) * _f(params.T) + _f(params.assoc_slack)
     predict = getattr(params, "assoc_predict", False) and "dynamic" in prev and "velocity" in prev
     pairs = {}
+    boundary = []            # pairs whose taking part is near a Fig. 4 threshold
     gate_tie = np.zeros(K, bool)
     for k in range(K):
         if not cur["mask"][k]:
@@ -281,7 +308,18 @@ def _gated_partners(cur, prev, r, params, one_to_one):
                                            prev["bbox"][k2], r, params)
             if abs(d * r - reach) <= TIE_TOL * max(reach, 1e-9):
                 gate_tie[k] = True
-            if d * r <= reach:                                   # feasible within T
+            decisive = True
+            if one_to_one and getattr(params, "assoc_decisive", False) and n_obs is not None:
+                # a pair that leaves k NEW whatever its partner does not claim k2
+                lab, near = _pair_label_ref(s, d, k2, k, xi_exact, n_obs, prev, params,
+                                            cur=cur, mid=mid, r=r)
+                decisive = lab != NEW_REF
+                t_delta = _f(params.theta_delta) / float(params.ref_cell)
+                if d * r <= reach and (near or abs(s - _f(params.theta_s1)) < TIE_TOL
+                                       or abs(s - _f(params.theta_s2)) < TIE_TOL
+                                       or abs(d - t_delta) < TIE_TOL):
+                    boundary.append((k2, k))
+            if d * r <= reach and decisive:                      # feasible within T
                 choice = s
                 if predict and prev["dynamic"][k2]:             # where it has moved to
                     ahead = [prev["center"][k2][i] + _f(params.T) * float(prev["velocity"][k2][i])
@@ -300,6 +338,9 @@ def _gated_partners(cur, prev, r, params, one_to_one):
             used_j.add(j)
             used_k.add(k)
             out[k] = (j, pairs[(j, k)][0], pairs[(j, k)][1], -math.inf)
+        for j, k in boundary:
+            gate_tie[k] = True
+            gate_tie[[k1 for k1 in range(K) if out[k1][0] == j]] = True
         # a near-equal competing pair (any pair sharing a row or column) is a tie
         for j, k in pairs:
             for k1 in range(K):
@@ -347,7 +388,8 @@ def classify_ref(cur, prev, prev_valid, params, mid=None):
     mode = getattr(params, "association", "argmax")
     partners = None
     if prev_valid and mode != "argmax":
-        partners, gate_tie = _gated_partners(cur, prev, r, params, mode == "gated_one_to_one")
+        partners, gate_tie = _gated_partners(cur, prev, r, params, mode == "gated_one_to_one",
+                                             xi_exact=exact, n_obs=n_obs, mid=mid)
     for k in range(K):
         if not cur["mask"][k]:
             continue
