@@ -143,6 +143,11 @@ class Params:
     margin: float = _num(0.1, "safety margin added to R + obstacle radius (m)")
     horizon: float = _num(5.0, "prediction horizon t_h (s)")
     head_on_deg: float = _num(30.0, "tolerance for head-on / same-direction (deg)")
+    wait_safe: bool = _static(
+        False, "a WAIT decision stands only if no moving obstacle would reach the robot "
+        "standing still within the horizon; otherwise the most urgent MORPHIN threat decides "
+        "(SPEC §6 ranks threats by urgency alone: the robot can wait for one crossing obstacle "
+        "in the path of another)")
     # Morphin, SPEC §7
     kappa_max_factor: float = _num(2.0, "kappa_max = factor / window_radius (1/m)")
     eps1: float = _num(1.0, "epsilon_1 of Eq. 16, weight of P (paper)")
@@ -411,7 +416,7 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    arc_check_m=0.0, horizon_static_only=False, safety_feedback=False,
                    turn_commit_deg=0.0, progress_s=0.0, motion_gate=0.0, smooth_motion=False,
                    association="argmax", center_fit="polar", tracker="none",
-                   reject_static_partner=False, assoc_predict=False)
+                   reject_static_partner=False, assoc_predict=False, wait_safe=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
@@ -531,7 +536,7 @@ def _validate(p: Params) -> None:
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
-                 "assoc_predict", "assoc_decisive"):
+                 "assoc_predict", "assoc_decisive", "wait_safe"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 

@@ -27,7 +27,8 @@ import math
 import numpy as np
 
 __all__ = ["CAUSES", "SIZE_RATIO", "attribute", "summarize_causes", "cause_table",
-           "first_detection_latency"]
+           "first_detection_latency", "TRUTH_CLASSES", "label_confusion", "merge_confusion",
+           "confusion_table"]
 
 CAUSES = ("association: other obstacle", "association: static", "split / occlusion",
           "centre bias (disc)", "centre bias (box)")
@@ -161,3 +162,49 @@ def first_detection_latency(rec: dict, world: dict, dt: float) -> list[float]:
         if len(steps_seen) and len(det):
             out.append(float(det[0] - steps_seen[0]) * dt)
     return out
+
+
+#: the truth classes of `label_confusion`
+TRUTH_CLASSES = ("static cells", "still obstacle", "moving obstacle")
+_LABELS = ("STATIC", "NEW", "DYNAMIC")
+
+
+def label_confusion(rec: dict, world: dict) -> dict:
+    """One episode's labels by truth class (as `perception_quality`'s accuracy counts them:
+    every used slot of every active step): ``{truth class: {label: count}}``. A label is right
+    for static cells and still obstacles when STATIC or NEW, for a moving obstacle when
+    DYNAMIC."""
+    vel = np.asarray(world["dyn_vel"], float)
+    moving = np.asarray(world["dyn_mask"], bool) & (np.hypot(vel[:, 0], vel[:, 1]) > 1e-6)
+    act = np.asarray(rec["active"], bool)[:, None]
+    used = act & np.asarray(rec["mask"], bool)
+    truth = np.asarray(rec["truth"])
+    label = np.asarray(rec["label"])
+    o = np.clip(truth - 1, 0, len(moving) - 1)
+    cls = np.where(truth >= 1, np.where(moving[o], 2, 1), 0)
+    out = {}
+    for c, name in enumerate(TRUTH_CLASSES):
+        m = used & (cls == c)
+        out[name] = {lab: int(np.sum(m & (label == li))) for li, lab in enumerate(_LABELS)}
+    return out
+
+
+def merge_confusion(a: dict, b: dict) -> dict:
+    """Sum of two `label_confusion` results."""
+    if not a:
+        return {c: dict(v) for c, v in b.items()}
+    return {c: {lab: a[c][lab] + b[c][lab] for lab in a[c]} for c in a}
+
+
+def confusion_table(conf: dict, title: str = "") -> str:
+    """A markdown table of a `label_confusion` sum: counts, and each wrong cell's share of
+    all clusters (1 - accuracy is the sum of those shares)."""
+    total = sum(sum(v.values()) for v in conf.values())
+    lines = [f"**{title}**" if title else "", "",
+             "| truth | STATIC | NEW | DYNAMIC | wrong (share of all clusters) |",
+             "|---|---:|---:|---:|---:|"]
+    for c, v in conf.items():
+        wrong = v["DYNAMIC"] if c != "moving obstacle" else v["STATIC"] + v["NEW"]
+        lines.append(f"| {c} | {v['STATIC']} | {v['NEW']} | {v['DYNAMIC']} | "
+                     f"{wrong / max(total, 1):.4f} |")
+    return "\n".join(lines)

@@ -249,6 +249,15 @@ def predict(pose, sub_target, center, radius, velocity, label, mask, params, *,
     act = action != CONTINUE
     rec = (sc == CROSS_CLEARS) | (sc == CROSS_AFTER)
     i_act = jnp.argmin(jnp.where(act, urgency, jnp.inf))
+    if params.wait_safe:
+        # waiting for one obstacle where another would reach the robot standing still does
+        # not avoid it: then the most urgent MORPHIN threat decides
+        ttc_still = time_to_collision(p, v_o, safety, horizon)
+        hit_still = mask & moving & (ttc_still <= horizon) & (_dot(p, v_o) < 0)
+        morph = action == MORPHIN
+        i_m = jnp.argmin(jnp.where(morph, urgency, jnp.inf))
+        unsafe = (action[i_act] == WAIT) & jnp.any(hit_still) & jnp.any(morph)
+        i_act = jnp.where(unsafe, i_m, i_act)
     i_rec = jnp.argmin(jnp.where(rec, urgency, jnp.inf))
     any_act, any_rec = jnp.any(act), jnp.any(rec)
     idx = jnp.where(any_act, i_act, jnp.where(any_rec, i_rec, -1)).astype(jnp.int32)

@@ -46,6 +46,7 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
     """Closed-loop episodes ``seed, 0 .. episodes-1`` (worlds and keys as `evaluate`): per
     episode the attribution rows, latencies, and the episode's State counters."""
     rows, lat, n_cl, n_ok, n_mo, s_err, h_err = [], [], 0, 0, 0, 0.0, 0.0
+    conf = {}
     outcomes = {}
     lag, T = int(comparison_lag(p)), float(p.T)
     gen = jax.jit(jax.vmap(lambda i: random_world(episode_keys(seed, i)[0], p)))
@@ -62,6 +63,7 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
             rows += pc.attribute(rec, w, lag, T)
             la = pc.first_detection_latency(rec, w, float(p.dt))
             lat += la
+            conf = pc.merge_confusion(conf, pc.label_confusion(rec, w))
             n_cl += int(final.n_clusters[b])
             n_ok += int(final.n_correct[b])
             n_mo += int(final.motion_count[b])
@@ -69,9 +71,14 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
             h_err += float(final.heading_err_sum[b])
             outcomes[int(idx[b])] = OUTCOME_NAMES[int(final.outcome[b])]
         print(f"  episodes {lo}..{lo + len(idx) - 1} done", file=sys.stderr, flush=True)
-    return dict(rows=rows, latency_s=lat, outcomes=outcomes, label_accuracy=n_ok / max(n_cl, 1),
+    return dict(rows=rows, latency_s=lat, outcomes=outcomes, label_confusion=conf,
+                label_accuracy=n_ok / max(n_cl, 1),
                 motion_count=n_mo, mean_speed_error_mps=s_err / max(n_mo, 1),
                 mean_heading_error_deg=math.degrees(h_err / max(n_mo, 1)))
+
+
+#: first-detection latency histogram bins (s); the last bin collects everything from 6 s
+LAT_EDGES = [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0, 1e9]
 
 
 # ------------------------------------------------------------------ named cases -----------
@@ -202,8 +209,12 @@ def main(argv=None):
             p25=float(np.percentile(lat, 25)) if lat.size else None,
             p75=float(np.percentile(lat, 75)) if lat.size else None,
             p90=float(np.percentile(lat, 90)) if lat.size else None,
-            mean=float(lat.mean()) if lat.size else None))
+            mean=float(lat.mean()) if lat.size else None,
+            # the distribution: counts per half-second bin, the last one open
+            hist_edges_s=LAT_EDGES[:-1],
+            hist=np.histogram(np.minimum(lat, LAT_EDGES[-2]), bins=LAT_EDGES)[0].tolist()))
         print(pc.cause_table(summ, f"random worlds, seed {a.seed}, {a.episodes} episodes"))
+        print(pc.confusion_table(res["random"]["label_confusion"], "labels by truth"))
         oc = list(res["random"]["outcomes"].values())
         res["random"]["outcome_counts"] = {o: oc.count(o) for o in sorted(set(oc))}
         print(json.dumps({k: v for k, v in res["random"].items() if k not in ("causes",

@@ -196,6 +196,23 @@ def test_step_decision_most_urgent_actionable():
     assert out.step_action == CONTINUE
 
 
+def test_wait_safe_does_not_wait_in_the_path_of_another_obstacle():
+    """The robot would wait for a crossing obstacle (scenario 4, the more urgent one) while a
+    head-on one comes along its path and reaches it standing still within the horizon
+    (ttc 4.8 s): the paper's ranking waits; with ``wait_safe`` the head-on Morphin decides."""
+    obstacles = [((2.0, 2.0), 0.25, (0.0, -0.5), DYNAMIC),     # scenario 4, urgency 2.9 s
+                 ((4.4, 0.2), 0.3, (-0.8, 0.0), DYNAMIC)]      # scenario 5, ttc 2.95 s
+    out = _one(obstacles, target=(8.0, 0.0))
+    assert list(out.scenario[:2]) == [CROSS_SAME_TIME, HEAD_ON]
+    assert out.step_index == 0 and out.step_action == WAIT
+    out = _one(obstacles, target=(8.0, 0.0), params=P.replace(wait_safe=True))
+    assert out.step_index == 1 and out.step_action == MORPHIN
+    # the head-on obstacle 0.2 m farther would not reach the standing robot within 5 s: wait
+    far = [obstacles[0], ((4.6, 0.2), 0.3, (-0.8, 0.0), DYNAMIC)]
+    out = _one(far, target=(8.0, 0.0), params=P.replace(wait_safe=True))
+    assert out.step_index == 0 and out.step_action == WAIT
+
+
 def test_intended_velocity_toward_sub_target_even_if_heading_differs():
     # facing away from the sub-target: the prediction uses the intended motion
     out = _one([((2.0, 0.0), 0.3, (0.0, 0.0), STATIC)], pose=(0.0, 0.0, math.pi))
@@ -275,7 +292,8 @@ def test_predict_matches_reference_on_random_cases(seed):
     rng = np.random.default_rng(seed)
     n = 250
     args = _random_batch(rng, n)
-    params = P if seed == 1 else P.replace(head_on_deg=20.0, horizon=4.0, margin=0.15)
+    params = P if seed == 1 else P.replace(head_on_deg=20.0, horizon=4.0, margin=0.15,
+                                           wait_safe=True)
     out = jax.tree_util.tree_map(np.asarray, _predict_batch(*args, params))
     seen = set()
     checked = 0

@@ -63,6 +63,7 @@ def predict_ref(pose, sub_target, center, radius, velocity, label, mask, params,
     ur = (dx / dist, dy / dist) if dist > 1e-6 else (math.cos(th), math.sin(th))
     vr = (v_max * ur[0], v_max * ur[1])
     K = len(mask)
+    hit_still = []
     out = {k: [] for k in ("safety", "ttc", "t_closest", "d_closest", "threat", "crossing",
                            "cross_point", "t_robot", "t_obstacle", "scenario", "action",
                            "urgency")}
@@ -123,6 +124,9 @@ def predict_ref(pose, sub_target, center, radius, velocity, label, mask, params,
             urg = min(ttc, max(ov_lo, 0.0) if same else math.inf)
         elif sc in (2, 3):
             urg = max(t_r, 0.0)
+        if valid and moving and ttc_ref(p, vo, rs, horizon) <= horizon \
+                and p[0] * vo[0] + p[1] * vo[1] < 0:
+            hit_still.append(k)         # would reach the robot standing still
         for key, val in (("safety", rs), ("ttc", ttc if valid else math.inf),
                          ("t_closest", tca), ("d_closest", dca), ("threat", threat),
                          ("crossing", crossing), ("cross_point", cp), ("t_robot", t_r),
@@ -137,6 +141,14 @@ def predict_ref(pose, sub_target, center, radius, velocity, label, mask, params,
                 best = k
         if best >= 0:
             break
+    if getattr(params, "wait_safe", False) and best >= 0 and out["scenario"][best] == 4 \
+            and hit_still:
+        # waiting where another obstacle would reach the robot: the most urgent Morphin threat
+        m = -1
+        for k in range(K):
+            if out["scenario"][k] in (1, 5, 6) and (m < 0 or out["urgency"][k] < out["urgency"][m]):
+                m = k
+        best = m if m >= 0 else best
     out["robot_velocity"] = vr
     out["step_index"] = best
     out["step_scenario"] = out["scenario"][best] if best >= 0 else 0
