@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from atcm_jax.perception_causes import cause_table  # noqa: E402
+from atcm_jax.perception_causes import cause_table, confusion_table  # noqa: E402
 
 RES = Path(__file__).resolve().parent / "results"
 
@@ -32,6 +32,13 @@ def report(tag: str) -> str:
                 f"latency (s) median {lat['median']}, quartiles {lat['p25']:.2f} / "
                 f"{lat['p75']:.2f}, p90 {lat['p90']:.2f} (n = {lat['n']}); outcomes "
                 f"{r.get('outcome_counts', '-')}", ""]
+        if "hist" in lat:
+            edges = lat["hist_edges_s"]
+            bins = [f"{a:g}-{b:g}" for a, b in zip(edges, edges[1:])] + [f">= {edges[-1]:g}"]
+            out += ["first-detection latency (s): " + ", ".join(
+                f"{b}: {n}" for b, n in zip(bins, lat["hist"])), ""]
+        if "label_confusion" in r:
+            out += [confusion_table(r["label_confusion"], "labels by truth"), ""]
     out += ["| named case | obstacle | true speed (m/s) / heading (deg) | frames dynamic | "
             "mean speed (m/s) | mean rel. speed err | mean heading err (deg) | "
             "frames within 15 % / 10 deg |", "|---|---|---|---:|---:|---:|---:|---:|"]
