@@ -19,8 +19,8 @@ from .clustering import Clusters, coincidence_observed, in_view, raster_size, us
 
 __all__ = ["STATIC", "NEW", "DYNAMIC", "NONE", "Perception", "Snapshot", "History", "snapshot",
            "history_init", "history_push", "history_get", "comparison_lag",
-           "spatial_correlation", "associate", "pair_labels", "decide", "classify",
-           "robot_motion", "middle_lag", "track_supported", "classify_from_history"]
+           "spatial_correlation", "associate", "pair_labels", "partner_present", "decide",
+           "classify", "robot_motion", "middle_lag", "track_supported", "classify_from_history"]
 
 #: labels (Fig. 4); NONE marks an unused cluster slot
 STATIC, NEW, DYNAMIC = 0, 1, 2
@@ -215,13 +215,14 @@ def spatial_correlation(center, bbox, prev_center, prev_bbox, resolution, params
                  prev_bbox[None, :, :], resolution, params)
 
 
-def pair_labels(sigma, delta, xi, evidence, p_static, params, track_ok=None):
+def pair_labels(sigma, delta, xi, evidence, p_static, params, track_ok=None, present=None):
     """The label each pair (comparison k2, current k) would give its current cluster (Fig. 4
     and the checks `classify` applies after it): int32 ``[K2, K]`` from ``sigma, delta
     [K2, K]``, the current clusters' ``xi [K]`` and ``evidence [K]`` (Eq. 9 does not depend on
     the partner), ``p_static [K2]`` (the comparison clusters labelled STATIC, or None) and
-    ``track_ok [K2, K]`` (`track_supported` of each pair, or None). A DYNAMIC outcome that the
-    track check contradicts, or (``reject_static_partner``) with a STATIC partner, is NEW."""
+    ``track_ok [K2, K]`` (`track_supported` of each pair, or None) and ``present [K2, K]``
+    (`partner_present`, or None). A DYNAMIC outcome that the track check contradicts, or with
+    a STATIC partner (``reject_static_partner``) or one still there (``present``), is NEW."""
     K2, K = sigma.shape
     lab = decide(sigma, delta, jnp.broadcast_to(xi[None, :], (K2, K)),
                  jnp.zeros((K2, K), jnp.int32), jnp.ones((K2, K), bool), params,
@@ -230,7 +231,25 @@ def pair_labels(sigma, delta, xi, evidence, p_static, params, track_ok=None):
         lab = jnp.where((lab == DYNAMIC) & ~track_ok, NEW, lab)
     if params.reject_static_partner and p_static is not None:
         lab = jnp.where((lab == DYNAMIC) & p_static[:, None], NEW, lab)
+    if present is not None:
+        lab = jnp.where((lab == DYNAMIC) & present, NEW, lab)
     return lab
+
+
+def partner_present(current, previous, params):
+    """Whether each comparison cluster is still there for each current cluster (gap filled
+    here, ``Params.reject_present_partner``): bool ``[K2, K]``, True where a valid point of
+    the current scan outside cluster k lies within ``present_radius`` of comparison cluster
+    k2's centre Z (Eq. 6; it lies on the surface that was seen). Where nothing of the current
+    scan is there (moved away, out of view, occluded) it is False: no evidence either way."""
+    K = current.mask.shape[0]
+    rad = jnp.asarray(params.present_radius, jnp.float32)
+    dx = current.points[:, None, 0] - previous.center[None, :, 0]            # [N, K2]
+    dy = current.points[:, None, 1] - previous.center[None, :, 1]
+    near = (current.valid[:, None] & (dx * dx + dy * dy <= rad * rad)).astype(jnp.int32)
+    seg = jnp.where(current.beam_cluster >= 0, current.beam_cluster, K)
+    own = jax.ops.segment_sum(near, seg, num_segments=K + 1)[:K]             # [K, K2]
+    return (jnp.sum(near, axis=0)[:, None] - own.T) > 0
 
 
 def _pair_track_ok(current, previous, middle, middle_valid, params):
@@ -241,7 +260,8 @@ def _pair_track_ok(current, previous, middle, middle_valid, params):
     return track_supported(c, pc, middle, middle_valid, params).reshape(K2, K)
 
 
-def associate(current, previous, prev_valid, params, xi=None, evidence=None, track_ok=None):
+def associate(current, previous, prev_valid, params, xi=None, evidence=None, track_ok=None,
+              present=None):
     """Eq. 12 (with ``Params.association`` other than 'argmax': `association.associate_gated`
     instead): ``(sigma_max [K], assoc [K] int32 (-1: none), delta [K])`` over the used
     comparison clusters; sigma_max = 0 and delta = +inf where there is none.
@@ -251,7 +271,7 @@ def associate(current, previous, prev_valid, params, xi=None, evidence=None, tra
     arg-max would be fused (recomputed) into every consumer of the labels.
 
     `xi`, `evidence` ``[K]`` (Eq. 9 and whether the comparison scan saw any of the cluster's
-    points) and `track_ok` ``[K2, K]`` (optional): with ``gated_one_to_one`` and
+    points), `track_ok` and `present` ``[K2, K]`` (optional): with ``gated_one_to_one`` and
     ``assoc_decisive`` only the pairs `pair_labels` calls STATIC or DYNAMIC take part in the
     assignment."""
     sigma, delta = _pair(current.center[None, :, :], current.bbox[None, :, :],
@@ -272,7 +292,7 @@ def associate(current, previous, prev_valid, params, xi=None, evidence=None, tra
         if params.association == "gated_one_to_one" and params.assoc_decisive \
                 and xi is not None and evidence is not None:
             lab = pair_labels(sigma, delta, xi, evidence, getattr(previous, "static", None),
-                              params, track_ok=track_ok)
+                              params, track_ok=track_ok, present=present)
             claim = lab != NEW
         return associate_gated(sigma, delta, pmask, current.mask, current.resolution, params,
                                one_to_one=params.association == "gated_one_to_one",
@@ -366,8 +386,10 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     if middle is not None and params.association == "gated_one_to_one" \
             and params.assoc_decisive:
         track_ok = _pair_track_ok(current, previous, middle, middle_valid, params)
+    present = partner_present(current, previous, params) if params.reject_present_partner \
+        else None
     sigma_max, assoc, delta = associate(current, previous, prev_valid, params, xi=xi,
-                                        evidence=n_obs > 0, track_ok=track_ok)
+                                        evidence=n_obs > 0, track_ok=track_ok, present=present)
     label = decide(sigma_max, delta, xi, assoc, current.mask, params, evidence=n_obs > 0)
     a = jnp.clip(assoc, 0, previous.center.shape[0] - 1)
     partner = previous.center[a]
@@ -378,6 +400,9 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     if params.reject_static_partner and p_static is not None:
         # the partner was static structure in its own scan: not this obstacle's past
         label = jnp.where((label == DYNAMIC) & p_static[a], NEW, label)
+    if present is not None:
+        # what was at the partner's place is still there: not this obstacle's past
+        label = jnp.where((label == DYNAMIC) & present[a, jnp.arange(a.shape[0])], NEW, label)
     dyn = label == DYNAMIC
 
     T = jnp.asarray(params.T, jnp.float32)

@@ -208,6 +208,13 @@ class Params:
     reject_static_partner: bool = _static(
         False, "a cluster whose comparison partner was labelled STATIC in its own scan is NEW, "
         "not DYNAMIC (a wall next to an obstacle that has just come into view is not its past)")
+    reject_present_partner: bool = _static(
+        False, "a cluster whose comparison partner is still there - a point of the current "
+        "scan outside the cluster lies within present_radius of the partner's centre - is NEW, "
+        "not DYNAMIC (what was at the partner's place T ago has not moved away: structure, not "
+        "this obstacle's past)")
+    present_radius: float = _num(0.15, "reject_present_partner: a current point this close "
+                                 "to the partner's centre (Eq. 6) means it is still there (m)")
     tracker: str = _static("none", "velocity of dynamic clusters: 'none' (Eqs. 13-15) or "
                            "'kalman' (a constant-velocity Kalman filter per track, atcm_jax."
                            "tracker; Eq. 13 until a track has track_min_updates updates)")
@@ -416,7 +423,8 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    arc_check_m=0.0, horizon_static_only=False, safety_feedback=False,
                    turn_commit_deg=0.0, progress_s=0.0, motion_gate=0.0, smooth_motion=False,
                    association="argmax", center_fit="polar", tracker="none",
-                   reject_static_partner=False, assoc_predict=False, wait_safe=False)
+                   reject_static_partner=False, assoc_predict=False, wait_safe=False,
+                   reject_present_partner=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
@@ -536,7 +544,7 @@ def _validate(p: Params) -> None:
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
-                 "assoc_predict", "assoc_decisive", "wait_safe"):
+                 "assoc_predict", "assoc_decisive", "wait_safe", "reject_present_partner"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 
@@ -564,7 +572,7 @@ def _validate(p: Params) -> None:
     finite = math.isfinite
     for n in ("beam_step_deg", "lam", "T", "robot_radius", "v_max", "omega_max",
               "dt", "goal_tol", "horizon", "kappa_max_factor", "tau", "obstacle_v_max",
-              "fit_radius_max", "track_gate", "track_r", "track_v0_std"):
+              "fit_radius_max", "track_gate", "track_r", "track_v0_std", "present_radius"):
         check(n, pos, "must be positive and finite")
     for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",
               "motion_gate", "eps1", "eps2", "eps3", "eps4", "assoc_slack", "track_q"):

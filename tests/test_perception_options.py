@@ -29,17 +29,18 @@ def _runs(p, seed, n_batches=2, steps=LAG + 1):
     return out
 
 
-@pytest.mark.parametrize("mode,reject,predict,decisive", [
-    ("gated", False, False, True), ("gated_one_to_one", False, False, False),
-    ("gated_one_to_one", True, False, True), ("gated_one_to_one", True, True, True)])
-def test_association_matches_reference(mode, reject, predict, decisive):
+@pytest.mark.parametrize("mode,reject,predict,decisive,present", [
+    ("gated", False, False, True, True), ("gated_one_to_one", False, False, False, False),
+    ("gated_one_to_one", True, False, True, False), ("gated_one_to_one", True, True, True, True)])
+def test_association_matches_reference(mode, reject, predict, decisive, present):
     """Labels, partners and velocities of the gated (one-to-one) association, with the
-    static-partner rule and with only decisive pairs claiming (``assoc_decisive``), equal the
-    reference's on random worlds with moving robots, at the default lag."""
+    static-partner and present-partner rules and with only decisive pairs claiming
+    (``assoc_decisive``), equal the reference's on random worlds with moving robots, at the
+    default lag."""
     from atcm_jax.classification import STATIC
     p = Params(association=mode, reject_static_partner=reject, assoc_predict=predict,
-               assoc_decisive=decisive)
-    rejected = undecided = 0
+               assoc_decisive=decisive, reject_present_partner=present)
+    rejected = undecided = still = 0
     checked = dyn = ties = 0
     # the scan at 2 LAG against the one at LAG, which was itself classified (its STATIC labels)
     for _, run in _runs(p, 3, n_batches=3, steps=2 * LAG + 1):
@@ -55,6 +56,10 @@ def test_association_matches_reference(mode, reject, predict, decisive):
                 bare = classify_ref(at(2 * LAG), at(LAG), True,
                                     p.replace(reject_static_partner=False), mid=mid)
                 rejected += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))
+            if present:
+                bare = classify_ref(at(2 * LAG), prev, True,
+                                    p.replace(reject_present_partner=False), mid=mid)
+                still += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))
             if decisive and mode == "gated_one_to_one" and not predict:
                 # the rule changes partners here: pairs that decide nothing claim nothing
                 claim_all = classify_ref(at(2 * LAG), prev, True, p.replace(assoc_decisive=False),
@@ -76,6 +81,7 @@ def test_association_matches_reference(mode, reject, predict, decisive):
     assert checked > 180 and dyn > 3 and ties <= 0.02 * checked, (checked, dyn, ties)
     assert rejected > 0 or not reject
     assert undecided > 0 or not (decisive and mode == "gated_one_to_one" and not predict)
+    assert still > 0 or not present or reject      # (here the static rule takes them first)
 
 
 def test_gate_rejects_infeasible_partners():

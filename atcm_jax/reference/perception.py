@@ -262,6 +262,18 @@ def spatial_correlation_ref(c1, b1, c2, b2, resolution, params):
     return sigma, delta
 
 
+def partner_present_ref(cur, prev_center, k, params):
+    """`classification.partner_present` for one pair: (a valid point of `cur` outside cluster
+    k lies within present_radius of `prev_center`, whether one is near that radius)."""
+    rad = _f(params.present_radius)
+    best = math.inf
+    for i in range(len(cur["valid"])):
+        if cur["valid"][i] and cur["beam_cluster"][i] != k:
+            best = min(best, math.hypot(float(cur["points"][i][0]) - prev_center[0],
+                                        float(cur["points"][i][1]) - prev_center[1]))
+    return best <= rad, abs(best - rad) < 1e-4
+
+
 def _pair_label_ref(s, d, k2, k, xi_exact, n_obs, prev, params, cur=None, mid=None, r=None):
     """The label pair (k2, k) would give cluster k (`classification.pair_labels`): Fig. 4,
     then the track check against `mid` and the static-partner rule. Returns (label, whether
@@ -285,6 +297,11 @@ def _pair_label_ref(s, d, k2, k, xi_exact, n_obs, prev, params, cur=None, mid=No
     if getattr(params, "reject_static_partner", False) and "static" in prev \
             and prev["static"][k2]:
         return NEW_REF, near
+    if getattr(params, "reject_present_partner", False) and cur is not None:
+        pres, pnear = partner_present_ref(cur, [float(v) for v in prev["center"][k2]], k, params)
+        if pres:
+            return NEW_REF, near or pnear
+        near |= pnear
     return DYNAMIC_REF, near
 
 
@@ -434,6 +451,12 @@ def classify_ref(cur, prev, prev_valid, params, mid=None):
             elif getattr(params, "reject_static_partner", False) and "static" in prev \
                     and prev["static"][best_k]:
                 label = NEW_REF      # the partner was static structure
+            if label == DYNAMIC_REF and getattr(params, "reject_present_partner", False):
+                pres, pnear = partner_present_ref(
+                    cur, [float(v) for v in prev["center"][best_k]], k, params)
+                tie |= pnear
+                if pres:
+                    label = NEW_REF  # what was at the partner's place is still there
         if best_k >= 0:
             tie |= (abs(best - s2) < TIE_TOL or abs(best - s1) < TIE_TOL
                     or abs(best_delta - t_delta) < TIE_TOL)
