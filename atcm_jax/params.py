@@ -144,7 +144,7 @@ class Params:
     horizon: float = _num(5.0, "prediction horizon t_h (s)")
     head_on_deg: float = _num(30.0, "tolerance for head-on / same-direction (deg)")
     wait_safe: bool = _static(
-        False, "a WAIT decision stands only if no moving obstacle would reach the robot "
+        True, "a WAIT decision stands only if no moving obstacle would reach the robot "
         "standing still within the horizon; otherwise the most urgent MORPHIN threat decides "
         "(SPEC §6 ranks threats by urgency alone: the robot can wait for one crossing obstacle "
         "in the path of another)")
@@ -182,12 +182,13 @@ class Params:
     # ------------------------------------------------ motion estimation beyond the paper ----
     # measured in docs/perception.md; Params.paper() turns them all off
     association: str = _static(
-        "argmax", "comparison partner of a cluster: 'argmax' (Eq. 12 over all comparison "
-        "clusters), 'gated' (Eq. 12 over the feasible ones: centre within obstacle_v_max*T + "
+        "gated_one_to_one", "comparison partner of a cluster: 'argmax' (Eq. 12 over all "
+        "comparison clusters), 'gated' (Eq. 12 over the feasible ones: centre within "
+        "obstacle_v_max*T + "
         "assoc_slack), 'gated_one_to_one' (feasible, and each comparison cluster partners at "
         "most one cluster, assigned greedily by Eq. 10's sigma)")
     center_fit: str = _static(
-        "polar", "centre the motion (Eq. 13) is measured between: 'polar' (Eq. 6), 'circle' "
+        "circle", "centre the motion (Eq. 13) is measured between: 'polar' (Eq. 6), 'circle' "
         "(algebraic circle fit to the cluster's points, Eq. 6 where the fit is unusable)")
     obstacle_v_max: float = _num(1.0, "fastest obstacle speed the gated association allows "
                                  "(m/s)")
@@ -197,7 +198,7 @@ class Params:
                                  "a box face) is unusable (m)")
     fit_min_points: int = _num(5, "a circle fit needs at least this many points")
     assoc_predict: bool = _static(
-        False, "gated association: a comparison cluster that was DYNAMIC is scored (Eq. 10) at "
+        True, "gated association: a comparison cluster that was DYNAMIC is scored (Eq. 10) at "
         "its centre moved on by its velocity times T (the raw pair's sigma and delta still "
         "feed Fig. 4)")
     assoc_decisive: bool = _static(
@@ -206,10 +207,10 @@ class Params:
         "evidence in the comparison scan, sigma < theta_s1, or a rejected static partner) "
         "does not take an obstacle's past from it")
     reject_static_partner: bool = _static(
-        False, "a cluster whose comparison partner was labelled STATIC in its own scan is NEW, "
+        True, "a cluster whose comparison partner was labelled STATIC in its own scan is NEW, "
         "not DYNAMIC (a wall next to an obstacle that has just come into view is not its past)")
     reject_present_partner: bool = _static(
-        False, "a cluster whose comparison partner is still there - a point of the current "
+        True, "a cluster whose comparison partner is still there - a point of the current "
         "scan outside the cluster lies within present_radius of the partner's centre - is NEW, "
         "not DYNAMIC (what was at the partner's place T ago has not moved away: structure, not "
         "this obstacle's past)")

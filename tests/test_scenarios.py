@@ -90,14 +90,26 @@ def test_scenario_cli_writes_figure_animation_and_json(tmp_path):
     assert traj["pose"].shape == (res["steps"], 3)
 
 
-def test_mixed_table1_with_the_issue17_estimator():
-    """Table 1 in the mixed experiment with issue 17's association and centre options on
-    (the episode itself may end otherwise: these options are not the defaults)."""
-    p = Params(association="gated_one_to_one", center_fit="circle", reject_static_partner=True,
-               assoc_predict=True)
+def test_mixed_with_eq12_association_and_eq6_centres():
+    """The mixed experiment with the estimator the defaults had before issue 17's options
+    (Eq. 12 arg-max association, Eq. 6 centres, the paper's wait ranking; the track check
+    kept): it still succeeds and gives Table 1's speeds within 10 %."""
+    p = Params(association="argmax", center_fit="polar", reject_static_partner=False,
+               assoc_predict=False, reject_present_partner=False, wait_safe=False)
     s = run_episode(paper_world("mixed", p), p, jax.random.PRNGKey(0))[2]
+    assert s["outcome"] == "success", s["outcome"]
     det = {d["obstacle"]: d for d in s["detections"]}
     assert set(det) == set(TABLE1)
     for k, (speed, head) in TABLE1.items():
         assert abs(det[k]["speed_mps"] - speed) <= 0.10 * speed, det[k]
+    for k in ("D3", "D4"):
+        err = (det[k]["heading_deg"] - TABLE1[k][1] + 180.0) % 360.0 - 180.0
+        assert abs(err) <= 25.0, det[k]
+
+
+def test_mixed_table1_headings_with_the_defaults(runs):
+    """With the defaults (issue 17's association and circle-fit centres) every Table 1 heading
+    is within 5 deg as well (the Eq. 12 / Eq. 6 estimator above needs 25 deg for D3 / D4)."""
+    det = {d["obstacle"]: d for d in runs["mixed"]["detections"]}
+    for k, (speed, head) in TABLE1.items():
         assert abs((det[k]["heading_deg"] - head + 180.0) % 360.0 - 180.0) <= 5.0, det[k]
