@@ -345,7 +345,9 @@ def track_supported(center, prev_center, middle, middle_valid, params):
     moved, if it is one obstacle, through the midpoint at T/2. The association is supported
     unless the scan taken then (`middle`, a `Snapshot` / `Clusters`) could see the midpoint
     (within its window and field of view) and has no cluster centre within ``motion_gate``
-    of it. Returns bool ``[K]`` (all True without a middle scan or with ``motion_gate = 0``).
+    of it (with ``Params.track_halfway``: within ``motion_gate`` of it and nearer to it than
+    to either end). Returns bool ``[K]`` (all True without a middle scan or with
+    ``motion_gate = 0``).
 
     Why: Eq. 12 associates every cluster with its best comparison cluster, however poor; an
     obstacle that has just come into view (from behind a wall, or out of range) is paired with
@@ -355,7 +357,17 @@ def track_supported(center, prev_center, middle, middle_valid, params):
     dx = middle.center[:, None, 0] - mid[None, :, 0]                        # [K3, K]
     dy = middle.center[:, None, 1] - mid[None, :, 1]
     gate = jnp.asarray(params.motion_gate, jnp.float32)
-    near = jnp.any(middle.mask[:, None] & (dx * dx + dy * dy <= gate * gate), axis=0)
+    d2 = dx * dx + dy * dy
+    ok = middle.mask[:, None] & (d2 <= gate * gate)
+    if params.track_halfway:
+        # half-way: a wall beside the partner supports any pairing up to 2 x motion_gate long
+        # through its own centre, which stays at the partner's place
+        def to(c):
+            ex = middle.center[:, None, 0] - c[None, :, 0]
+            ey = middle.center[:, None, 1] - c[None, :, 1]
+            return ex * ex + ey * ey
+        ok = ok & (d2 < to(prev_center)) & (d2 < to(center))
+    near = jnp.any(ok, axis=0)
     seen = in_view(mid, middle.pose, middle.resolution, params)
     check = jnp.asarray(middle_valid, bool) & (gate > 0)
     return ~check | ~seen | near

@@ -132,6 +132,10 @@ class Params:
     motion_gate: float = _num(0.5, "track check (m): a dynamic cluster is NEW unless the scan "
                               "T/2 earlier, where it could see the midpoint of the estimated "
                               "motion, has a cluster centre this close to it; 0: off")
+    track_halfway: bool = _static(
+        False, "track check: the supporting cluster centre of the scan T/2 earlier must also "
+        "be nearer the midpoint than either end of the motion (half-way, not still at the "
+        "partner's place or already at the cluster's)")
     # robot, SPEC §1
     robot_radius: float = _num(0.2, "R, robot disc radius (m)")
     v_max: float = _num(0.5, "maximum speed (m/s)")
@@ -425,7 +429,7 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    turn_commit_deg=0.0, progress_s=0.0, motion_gate=0.0, smooth_motion=False,
                    association="argmax", center_fit="polar", tracker="none",
                    reject_static_partner=False, assoc_predict=False, wait_safe=False,
-                   reject_present_partner=False)
+                   reject_present_partner=False, track_halfway=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
@@ -545,7 +549,8 @@ def _validate(p: Params) -> None:
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
-                 "assoc_predict", "assoc_decisive", "wait_safe", "reject_present_partner"):
+                 "assoc_predict", "assoc_decisive", "wait_safe", "reject_present_partner",
+                 "track_halfway"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 

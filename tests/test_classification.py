@@ -1,5 +1,6 @@
 """Association, the Fig. 4 decision tree, motion (SPEC §3–§5), the ring buffer, and static
-worlds."""
+worlds, with the paper's Eq. 12 association and Eq. 6 centres (and the track check); issue 17's
+association and partner rules, the defaults, are tested in test_perception_options.py."""
 import chex
 import jax
 import jax.numpy as jnp
@@ -14,7 +15,8 @@ from atcm_jax.reference import classify_ref, spatial_correlation_ref
 
 from perception_cases import B, GRID, as_ref, perceive_run, random_pairs, take, to_numpy
 
-P = Params()
+P = Params(association="argmax", center_fit="polar", reject_static_partner=False,
+           assoc_predict=False, reject_present_partner=False)
 K = P.max_clusters
 # one compilation for every hand-made case (the comparison is always a Snapshot)
 _classify_jit = jax.jit(chex.assert_max_traces(classify, n=1))

@@ -211,9 +211,23 @@ def track_supported_ref(center, prev_center, mid, r, params):
     my = 0.5 * (center[1] + prev_center[1])
     if not in_view_ref(mx, my, mid["pose"], r, params):
         return True, False
-    best = min((math.hypot(mid["center"][k][0] - mx, mid["center"][k][1] - my)
-                for k in range(len(mid["mask"])) if mid["mask"][k]), default=math.inf)
-    return best <= gate, abs(best - gate) < TIE_TOL
+    tie = False
+    cands = []
+    for k in range(len(mid["mask"])):
+        if not mid["mask"][k]:
+            continue
+        c = mid["center"][k]
+        d = math.hypot(c[0] - mx, c[1] - my)
+        if getattr(params, "track_halfway", False):
+            # nearer the midpoint than either end of the motion (squared, as the JAX code)
+            ends = [(c[0] - e[0]) ** 2 + (c[1] - e[1]) ** 2 for e in (prev_center, center)]
+            if any(abs(d * d - e) < TIE_TOL for e in ends) and d <= gate + TIE_TOL:
+                tie = True
+            if not all(d * d < e for e in ends):
+                continue
+        cands.append(d)
+    best = min(cands, default=math.inf)
+    return best <= gate, tie or abs(best - gate) < TIE_TOL
 
 
 def coincidence_observed_ref(cur, comp, params):
@@ -467,7 +481,9 @@ def classify_ref(cur, prev, prev_valid, params, mid=None):
             c1, c0 = cur["center"][k], prev["center"][best_k]
             if getattr(params, "center_fit", "polar") != "polar":
                 c1, c0 = cur["fit_center"][k], prev["fit_center"][best_k]
-                tie |= bool(cur["fit_tie"][k] or prev["fit_tie"][best_k])
+                # fit ties exist only where the reference fitted the centres itself
+                tie |= bool(cur.get("fit_tie", np.zeros(K, bool))[k]
+                            or prev.get("fit_tie", np.zeros(len(prev["mask"]), bool))[best_k])
             dx = c1[0] - c0[0]                                                 # Eq. 13
             dy = c1[1] - c0[1]
             v = np.array([dx / T, dy / T])                                     # Eq. 14
