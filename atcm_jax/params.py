@@ -133,7 +133,7 @@ class Params:
                               "T/2 earlier, where it could see the midpoint of the estimated "
                               "motion, has a cluster centre this close to it; 0: off")
     track_halfway: bool = _static(
-        False, "track check: the supporting cluster centre of the scan T/2 earlier must also "
+        True, "track check: the supporting cluster centre of the scan T/2 earlier must also "
         "be nearer the midpoint than either end of the motion (half-way, not still at the "
         "partner's place or already at the cluster's)")
     # robot, SPEC §1

@@ -245,6 +245,16 @@ def test_track_check_rejects_a_pairing_the_middle_scan_contradicts():
     assert run([], gate=0.0) == DYNAMIC                 # the check off
     assert run([], mid_pose=(1.0, 2.0, np.pi)) == DYNAMIC   # midpoint behind it: no evidence
     assert run([], mid_pose=(8.0, 2.0, np.pi)) == DYNAMIC     # beyond its window: no evidence
+    # track_halfway: within the gate but nearer the partner's end than the midpoint (what a
+    # wall beside the partner looks like) is no support
+    half = P.replace(track_halfway=True)
+    for c, want in (((1.8 - 0.45, 1.0), NEW), ((1.8 + 0.3, 1.0), DYNAMIC),
+                    ((1.8 - 0.35, 1.0), DYNAMIC)):
+        mid = _clusters([c], [(0, 0, 0, 0)], pose=(1.0, 2.0, 0.0))
+        got = int(to_numpy(jax.jit(classify)(cur, prev, True, half, snapshot(mid), True))
+                  .label[0])
+        ref = classify_ref(as_ref(cur), as_ref(prev_c), True, half, mid=as_ref(mid))
+        assert got == ref["label"][0] == want and not ref["tie"][0], c
 
 
 # ------------------------------------------------------------------ ring buffer -----------
