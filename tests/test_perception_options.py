@@ -172,7 +172,7 @@ def test_paper_params():
     p = Params.paper()
     assert p.association == "argmax" and p.center_fit == "polar" and p.motion_gate == 0
     assert not (p.reject_static_partner or p.assoc_predict or p.reject_present_partner
-                or p.wait_safe)
+                or p.wait_safe or p.track_halfway)
     with pytest.raises(ValueError, match="present_radius"):
         Params(present_radius=0.0)
     with pytest.raises(ValueError, match="wait_safe"):
