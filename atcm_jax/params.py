@@ -141,6 +141,10 @@ class Params:
     motion_gate: float = _num(0.5, "track check (m): a dynamic cluster is NEW unless the scan "
                               "T/2 earlier, where it could see the midpoint of the estimated "
                               "motion, has a cluster centre this close to it; 0: off")
+    track_halfway: bool = _static(
+        True, "track check: the supporting cluster centre of the scan T/2 earlier must also "
+        "be nearer the midpoint than either end of the motion (half-way, not still at the "
+        "partner's place or already at the cluster's)")
     # robot, SPEC §1
     robot_radius: float = _num(0.2, "R, robot disc radius (m)")
     v_max: float = _num(0.5, "maximum speed (m/s)")
@@ -152,6 +156,11 @@ class Params:
     margin: float = _num(0.1, "safety margin added to R + obstacle radius (m)")
     horizon: float = _num(5.0, "prediction horizon t_h (s)")
     head_on_deg: float = _num(30.0, "tolerance for head-on / same-direction (deg)")
+    wait_safe: bool = _static(
+        True, "a WAIT decision stands only if no moving obstacle would reach the robot "
+        "standing still within the horizon; otherwise the most urgent MORPHIN threat decides "
+        "(SPEC §6 ranks threats by urgency alone: the robot can wait for one crossing obstacle "
+        "in the path of another)")
     # Morphin, SPEC §7
     kappa_max_factor: float = _num(2.0, "kappa_max = factor / window_radius (1/m)")
     eps1: float = _num(1.0, "epsilon_1 of Eq. 16, weight of P (paper)")
@@ -191,12 +200,13 @@ class Params:
     # ------------------------------------------------ motion estimation beyond the paper ----
     # measured in docs/perception.md; Params.paper() turns them all off
     association: str = _static(
-        "argmax", "comparison partner of a cluster: 'argmax' (Eq. 12 over all comparison "
-        "clusters), 'gated' (Eq. 12 over the feasible ones: centre within obstacle_v_max*T + "
+        "gated_one_to_one", "comparison partner of a cluster: 'argmax' (Eq. 12 over all "
+        "comparison clusters), 'gated' (Eq. 12 over the feasible ones: centre within "
+        "obstacle_v_max*T + "
         "assoc_slack), 'gated_one_to_one' (feasible, and each comparison cluster partners at "
         "most one cluster, assigned greedily by Eq. 10's sigma)")
     center_fit: str = _static(
-        "polar", "centre the motion (Eq. 13) is measured between: 'polar' (Eq. 6), 'circle' "
+        "circle", "centre the motion (Eq. 13) is measured between: 'polar' (Eq. 6), 'circle' "
         "(algebraic circle fit to the cluster's points, Eq. 6 where the fit is unusable)")
     obstacle_v_max: float = _num(1.0, "fastest obstacle speed the gated association allows "
                                  "(m/s)")
@@ -206,12 +216,24 @@ class Params:
                                  "a box face) is unusable (m)")
     fit_min_points: int = _num(5, "a circle fit needs at least this many points")
     assoc_predict: bool = _static(
-        False, "gated association: a comparison cluster that was DYNAMIC is scored (Eq. 10) at "
+        True, "gated association: a comparison cluster that was DYNAMIC is scored (Eq. 10) at "
         "its centre moved on by its velocity times T (the raw pair's sigma and delta still "
         "feed Fig. 4)")
+    assoc_decisive: bool = _static(
+        True, "gated_one_to_one: only a pair whose Fig. 4 outcome is STATIC or DYNAMIC claims "
+        "its comparison cluster; a pair that leaves the cluster NEW whatever its partner (no "
+        "evidence in the comparison scan, sigma < theta_s1, or a rejected static partner) "
+        "does not take an obstacle's past from it")
     reject_static_partner: bool = _static(
-        False, "a cluster whose comparison partner was labelled STATIC in its own scan is NEW, "
+        True, "a cluster whose comparison partner was labelled STATIC in its own scan is NEW, "
         "not DYNAMIC (a wall next to an obstacle that has just come into view is not its past)")
+    reject_present_partner: bool = _static(
+        True, "a cluster whose comparison partner is still there - a point of the current "
+        "scan outside the cluster lies within present_radius of the partner's centre - is NEW, "
+        "not DYNAMIC (what was at the partner's place T ago has not moved away: structure, not "
+        "this obstacle's past)")
+    present_radius: float = _num(0.15, "reject_present_partner: a current point this close "
+                                 "to the partner's centre (Eq. 6) means it is still there (m)")
     tracker: str = _static("none", "velocity of dynamic clusters: 'none' (Eqs. 13-15) or "
                            "'kalman' (a constant-velocity Kalman filter per track, atcm_jax."
                            "tracker; Eq. 13 until a track has track_min_updates updates)")
@@ -420,7 +442,8 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    arc_check_m=0.0, horizon_static_only=False, safety_feedback=False,
                    turn_commit_deg=0.0, progress_s=0.0, motion_gate=0.0, smooth_motion=False,
                    association="argmax", center_fit="polar", tracker="none",
-                   reject_static_partner=False, assoc_predict=False, evade=False)
+                   reject_static_partner=False, assoc_predict=False, wait_safe=False,
+                   reject_present_partner=False, track_halfway=False, evade=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
@@ -541,7 +564,8 @@ def _validate(p: Params) -> None:
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
-                 "assoc_predict", "evade"):
+                 "assoc_predict", "assoc_decisive", "wait_safe", "reject_present_partner",
+                 "track_halfway", "evade"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 
@@ -569,7 +593,7 @@ def _validate(p: Params) -> None:
     finite = math.isfinite
     for n in ("beam_step_deg", "lam", "T", "robot_radius", "v_max", "omega_max",
               "dt", "goal_tol", "horizon", "kappa_max_factor", "tau", "obstacle_v_max",
-              "fit_radius_max", "track_gate", "track_r", "track_v0_std"):
+              "fit_radius_max", "track_gate", "track_r", "track_v0_std", "present_radius"):
         check(n, pos, "must be positive and finite")
     for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",
               "motion_gate", "eps1", "eps2", "eps3", "eps4", "assoc_slack", "track_q"):

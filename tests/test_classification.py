@@ -1,5 +1,6 @@
 """Association, the Fig. 4 decision tree, motion (SPEC §3–§5), the ring buffer, and static
-worlds."""
+worlds, with the paper's Eq. 12 association and Eq. 6 centres (and the track check); issue 17's
+association and partner rules, the defaults, are tested in test_perception_options.py."""
 import chex
 import jax
 import jax.numpy as jnp
@@ -14,7 +15,8 @@ from atcm_jax.reference import classify_ref, spatial_correlation_ref
 
 from perception_cases import B, GRID, as_ref, perceive_run, random_pairs, take, to_numpy
 
-P = Params()
+P = Params(association="argmax", center_fit="polar", reject_static_partner=False,
+           assoc_predict=False, reject_present_partner=False, track_halfway=False)
 K = P.max_clusters
 # one compilation for every hand-made case (the comparison is always a Snapshot)
 _classify_jit = jax.jit(chex.assert_max_traces(classify, n=1))
@@ -243,6 +245,16 @@ def test_track_check_rejects_a_pairing_the_middle_scan_contradicts():
     assert run([], gate=0.0) == DYNAMIC                 # the check off
     assert run([], mid_pose=(1.0, 2.0, np.pi)) == DYNAMIC   # midpoint behind it: no evidence
     assert run([], mid_pose=(8.0, 2.0, np.pi)) == DYNAMIC     # beyond its window: no evidence
+    # track_halfway: within the gate but nearer the partner's end than the midpoint (what a
+    # wall beside the partner looks like) is no support
+    half = P.replace(track_halfway=True)
+    for c, want in (((1.8 - 0.45, 1.0), NEW), ((1.8 + 0.3, 1.0), DYNAMIC),
+                    ((1.8 - 0.35, 1.0), DYNAMIC)):
+        mid = _clusters([c], [(0, 0, 0, 0)], pose=(1.0, 2.0, 0.0))
+        got = int(to_numpy(jax.jit(classify)(cur, prev, True, half, snapshot(mid), True))
+                  .label[0])
+        ref = classify_ref(as_ref(cur), as_ref(prev_c), True, half, mid=as_ref(mid))
+        assert got == ref["label"][0] == want and not ref["tie"][0], c
 
 
 # ------------------------------------------------------------------ ring buffer -----------

@@ -29,16 +29,18 @@ def _runs(p, seed, n_batches=2, steps=LAG + 1):
     return out
 
 
-@pytest.mark.parametrize("mode,reject,predict", [
-    ("gated", False, False), ("gated_one_to_one", False, False),
-    ("gated_one_to_one", True, False), ("gated_one_to_one", True, True)])
-def test_association_matches_reference(mode, reject, predict):
-    """Labels, partners and velocities of the gated (one-to-one) association, and with the
-    static-partner rule, equal the reference's on random worlds with moving robots, at the
+@pytest.mark.parametrize("mode,reject,predict,decisive,present", [
+    ("gated", False, False, True, True), ("gated_one_to_one", False, False, False, False),
+    ("gated_one_to_one", True, False, True, False), ("gated_one_to_one", True, True, True, True)])
+def test_association_matches_reference(mode, reject, predict, decisive, present):
+    """Labels, partners and velocities of the gated (one-to-one) association, with the
+    static-partner and present-partner rules and with only decisive pairs claiming
+    (``assoc_decisive``), equal the reference's on random worlds with moving robots, at the
     default lag."""
     from atcm_jax.classification import STATIC
-    p = Params(association=mode, reject_static_partner=reject, assoc_predict=predict)
-    rejected = 0
+    p = Params(association=mode, reject_static_partner=reject, assoc_predict=predict,
+               assoc_decisive=decisive, reject_present_partner=present)
+    rejected = undecided = still = 0
     checked = dyn = ties = 0
     # the scan at 2 LAG against the one at LAG, which was itself classified (its STATIC labels)
     for _, run in _runs(p, 3, n_batches=3, steps=2 * LAG + 1):
@@ -54,6 +56,15 @@ def test_association_matches_reference(mode, reject, predict):
                 bare = classify_ref(at(2 * LAG), at(LAG), True,
                                     p.replace(reject_static_partner=False), mid=mid)
                 rejected += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))
+            if present:
+                bare = classify_ref(at(2 * LAG), prev, True,
+                                    p.replace(reject_present_partner=False), mid=mid)
+                still += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))
+            if decisive and mode == "gated_one_to_one" and not predict:
+                # the rule changes partners here: pairs that decide nothing claim nothing
+                claim_all = classify_ref(at(2 * LAG), prev, True, p.replace(assoc_decisive=False),
+                                         mid=mid)
+                undecided += int(np.sum(claim_all["assoc"] != ref["assoc"]))
             pi = take(take(per, 2 * LAG), i)
             m = np.asarray(take(take(cl, 2 * LAG), i).mask)
             ok = ~ref["tie"] & m
@@ -69,6 +80,8 @@ def test_association_matches_reference(mode, reject, predict):
                 assert len(a) == len(set(a.tolist()))            # one-to-one
     assert checked > 180 and dyn > 3 and ties <= 0.02 * checked, (checked, dyn, ties)
     assert rejected > 0 or not reject
+    assert undecided > 0 or not (decisive and mode == "gated_one_to_one" and not predict)
+    assert still > 0 or not present or reject      # (here the static rule takes them first)
 
 
 def test_gate_rejects_infeasible_partners():
@@ -158,6 +171,12 @@ def test_circle_fit_matches_reference():
 def test_paper_params():
     p = Params.paper()
     assert p.association == "argmax" and p.center_fit == "polar" and p.motion_gate == 0
+    assert not (p.reject_static_partner or p.assoc_predict or p.reject_present_partner
+                or p.wait_safe or p.track_halfway)
+    with pytest.raises(ValueError, match="present_radius"):
+        Params(present_radius=0.0)
+    with pytest.raises(ValueError, match="wait_safe"):
+        Params(wait_safe=1)
     assert Params.paper(T=1.0).T == 1.0
     with pytest.raises(ValueError, match="association"):
         Params(association="nearest")
