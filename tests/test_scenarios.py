@@ -47,8 +47,9 @@ def test_dynamic_continue_wait_morphin(runs):
     assert not _has(s["events"], obstacle="D1", action="wait")
     # Ob2 meets the robot at the crossing point: wait until it has passed
     assert _has(s["events"], obstacle="D2", scenario=4, action="wait")
-    # Ob3 comes head-on: Morphin
-    assert _has(s["events"], obstacle="D3", scenario=5, action="morphin")
+    # Ob3 comes head-on: Morphin (a threat entry: the robot may already be on a Morphin arc,
+    # for Ob3 still labelled NEW, when Ob3 becomes the head-on threat, so no new event)
+    assert _has(s["threats"], obstacle="D3", scenario=5, action="morphin")
     assert {d["obstacle"] for d in s["detections"]} == {"D1", "D2", "D3"}
 
 
