@@ -38,7 +38,7 @@ from .motion import steer
 from .window import near_occupied_xy
 
 __all__ = ["early_lag", "early_motion", "path_clearance", "candidate_paths", "planned_path",
-           "evade"]
+           "evade", "escape"]
 
 
 def early_lag(params):
@@ -161,3 +161,26 @@ def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin,
     ve = jnp.where(choice < J, ve, 0.0)
     oe = jnp.where(choice < J, oe, 0.0)
     return evading, jnp.where(evading, ve, v), jnp.where(evading, oe, omega), heading
+
+
+def escape(pose, goal, codes, origin, r, params, map_params):
+    """The blocked escape (``Params.blocked_escape``): when every Morphin arc is blocked by
+    the window map, the heading nearest the goal's, of ``evade_directions`` evenly spaced from
+    it, along which the controller would drive at least ``escape_m`` within ``escape_steps``
+    steps before the safety layer stops it (`candidate_paths`). Returns ``(found bool [],
+    v, omega)``: the command toward it (0, 0 when none is found)."""
+    f32 = jnp.float32
+    J = params.evade_directions
+    to_goal = goal - pose[:2]
+    phi_goal = jnp.arctan2(to_goal[1], to_goal[0])
+    headings = (phi_goal + jnp.asarray(2 * np.pi * np.arange(J) / J, f32)).astype(f32)
+    q = candidate_paths(pose, headings, codes, origin, r, params, map_params,
+                        params.escape_steps)
+    travel = jnp.sqrt(jnp.sum((q[-1] - pose[:2]) ** 2, -1))                       # [J]
+    ok = travel >= params.escape_m
+    k = np.arange(J)
+    rank = jnp.asarray(2 * np.minimum(k, J - k) + (k > J // 2))
+    j = jnp.argmin(jnp.where(ok, rank, 4 * J))
+    v, om = steer(pose, headings[j], params.v_max, params)
+    found = jnp.any(ok)
+    return found, jnp.where(found, v, 0.0), jnp.where(found, om, 0.0)

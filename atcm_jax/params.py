@@ -113,6 +113,13 @@ class Params:
         "meets a moving obstacle's constant-velocity path within evade_steps, steer to the "
         "safe heading nearest the goal's (or stand, or take the largest clearance) instead; "
         "movers are DYNAMIC clusters and NEW ones moving by early_speed since T/4 ago")
+    blocked_escape: bool = _static(
+        False, "blocked escape (atcm_jax.evasion.escape, issue 15): a blocked step (every "
+        "Morphin arc blocked) with no moving threat drives toward the heading nearest the "
+        "goal's along which the robot can move escape_m within escape_steps, instead of "
+        "turning in place")
+    escape_steps: int = _static(5, "blocked escape: control steps a candidate heading is "
+                                "driven (1 s at dt 0.2 s)")
     evade_steps: int = _static(20, "control steps the evasion rule looks ahead (4 s at dt "
                                "0.2 s)")
     evade_directions: int = _static(16, "headings the evasion rule compares (evenly spaced "
@@ -192,6 +199,8 @@ class Params:
     early_speed: float = _num(0.0, "evasion: a NEW cluster whose nearest non-STATIC cluster "
                               "of the scan T/4 back is this fast (m/s) away is a mover for "
                               "the evasion rule (its label stays NEW); 0: only DYNAMIC ones")
+    escape_m: float = _num(0.3, "blocked escape: least distance (m) a heading must let the "
+                           "robot drive within escape_steps")
     evade_margin: float = _num(0.1, "evasion: clearance (m) beyond R_s that makes a candidate "
                                "path safe")
     tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
@@ -443,7 +452,8 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    turn_commit_deg=0.0, progress_s=0.0, motion_gate=0.0, smooth_motion=False,
                    association="argmax", center_fit="polar", tracker="none",
                    reject_static_partner=False, assoc_predict=False, wait_safe=False,
-                   reject_present_partner=False, track_halfway=False, evade=False)
+                   reject_present_partner=False, track_halfway=False, evade=False,
+                   blocked_escape=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
@@ -521,7 +531,7 @@ def _validate(p: Params) -> None:
 
     for name, lo in (("n_beams", 2), ("max_clusters", 1), ("max_dynamic", 1),
                      ("n_arcs_half", 1), ("arc_samples", 2), ("boundary_samples", 4),
-                     ("history_len", 1), ("max_tracks", 1), ("evade_steps", 1),
+                     ("history_len", 1), ("max_tracks", 1), ("evade_steps", 1), ("escape_steps", 1),
                      ("evade_directions", 1)):
         v = getattr(p, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
@@ -565,7 +575,7 @@ def _validate(p: Params) -> None:
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
                  "assoc_predict", "assoc_decisive", "wait_safe", "reject_present_partner",
-                 "track_halfway", "evade"):
+                 "track_halfway", "evade", "blocked_escape"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 

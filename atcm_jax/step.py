@@ -22,7 +22,7 @@ import numpy as np
 
 from . import classification as cls
 from .clustering import cluster_scan
-from .evasion import early_lag, early_motion, evade
+from .evasion import early_lag, early_motion, escape, evade
 from .morphin import morphin
 from .motion import collision_patch_ok, contact_reach_m, steer, unicycle
 from .params import same_resolution
@@ -608,6 +608,15 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     # a recovery ends when its time is up or the safety layer stops it; it drops a commitment
     rec_left = jnp.where(recovering, jnp.where(unsafe_rec, 0, rec_left - 1), rec_left)
     turn_dir = jnp.where(recovering, 0.0, turn_dir)
+    if params.blocked_escape:
+        # every arc blocked by the window map and no mover deciding: drive out along the
+        # free heading nearest the goal's instead of turning in place (atcm_jax.evasion)
+        found, v_x, omega_x = escape(pose, goal, codes, origin, mr, params, pm)
+        esc = (action == BLOCKED) & (pred.step_scenario < CROSS_SAME_TIME) & found & \
+            ~recovering
+        v, omega = jnp.where(esc, v_x, v), jnp.where(esc, omega_x, omega)
+        unsafe = jnp.where(esc, safety_stop(pose, v_x, omega_x, codes, origin, mr, pm), unsafe)
+        turn_dir = jnp.where(esc, 0.0, turn_dir)
     evading = jnp.zeros((), bool)
     if params.evade:
         # evasion of movers (atcm_jax.evasion): DYNAMIC clusters at their Eq. 13-15 velocity,
