@@ -302,18 +302,19 @@ def _wave_setup(cost, goal_cell):
 
 def _line_relax(d, weight, axis: int, reverse: bool):
     """``d'[i] = min(d[i], d'[i-1] + weight[i])`` along `axis` (backwards with `reverse`):
-    every straight run of free cells relaxed in one pass, by an associative scan of the maps
-    ``z -> min(z + a, b)`` (composition ``(a1 + a2, min(b1 + a2, b2))``); a blocked cell has
-    ``a = b = inf`` and stops the run."""
-    a, b = weight, d
-    if reverse:
-        a, b = jnp.flip(a, axis), jnp.flip(b, axis)
+    every straight run of free cells relaxed in one pass, cell by cell as the reference's
+    loop (a `lax.scan` along the axis, all lines at once; an associative scan's log-depth
+    slicing cost more than it saved on these grids); a blocked cell has ``weight = d = inf``
+    and stops the run."""
+    a, b = jnp.moveaxis(weight, axis, 0), jnp.moveaxis(d, axis, 0)
 
-    def comb(x, y):
-        return x[0] + y[0], jnp.minimum(x[1] + y[0], y[1])
+    def run(prev, ab):
+        cur = jnp.minimum(ab[1], prev + ab[0])
+        return cur, cur
 
-    out = jax.lax.associative_scan(comb, (a, b), axis=axis)[1]
-    return jnp.flip(out, axis) if reverse else out
+    _, out = jax.lax.scan(run, jnp.full(a.shape[1:], jnp.inf, a.dtype), (a, b),
+                          reverse=reverse)
+    return jnp.moveaxis(out, 0, axis)
 
 
 def wave_cycle(d, free, weight):
@@ -415,29 +416,34 @@ def samples(velocity, pp: DWAParams, params):
 def trajectories(pose, vx, vth, pp: DWAParams):
     """Constant-velocity Euler rollouts (ROS's trajectory generator): points ``[S, K, 2]``
     after each of the K = sim_points steps, and the final headings ``[S]``."""
-    xs, ys, th = _trajectories_xy(pose, vx, vth, pp)
-    return jnp.stack([xs, ys], -1), th
+    xs, ys, th = _trajectories_ks(pose, vx, vth, pp)
+    return jnp.stack([xs.T, ys.T], -1), th
 
 
-def _trajectories_xy(pose, vx, vth, pp: DWAParams):
-    """`trajectories` as separate coordinates ``xs, ys [S, K]`` (no trailing axis of 2, which
-    vectorises poorly) and the final headings."""
+def _trajectories_ks(pose, vx, vth, pp: DWAParams):
+    """`trajectories` as separate coordinates ``xs, ys [K, S]``, point-major (no trailing
+    axis of 2, which vectorises poorly, and each step's points one contiguous row), and the
+    final headings ``[S]``."""
     K = pp.sim_points
     h = pp.sim_time / K
     # the heading before step k is th0 + k vth h: its cosine and sine by rotating step by
-    # step (one sin/cos per sample rather than per point)
+    # step (one sin/cos per sample rather than per point); a lax.scan, not an unrolled loop:
+    # XLA fuses the unrolled chain into its consumers and recomputes it for every point
     cphi, sphi = jnp.cos(vth * h), jnp.sin(vth * h)
     c = jnp.broadcast_to(jnp.cos(pose[2]), vth.shape)
     s = jnp.broadcast_to(jnp.sin(pose[2]), vth.shape)
-    x, y = pose[0], pose[1]
-    xs, ys = [], []
-    for _ in range(K):
-        x = x + vx * c * h
-        y = y + vx * s * h
-        xs.append(x)
-        ys.append(y)
-        c, s = c * cphi - s * sphi, s * cphi + c * sphi
-    return jnp.stack(xs, -1), jnp.stack(ys, -1), pose[2] + vth * h * K
+    x = jnp.broadcast_to(pose[0], vth.shape)
+    y = jnp.broadcast_to(pose[1], vth.shape)
+    vh = vx * h
+
+    def body(carry, _):
+        x, y, c, s = carry
+        x = x + vh * c
+        y = y + vh * s
+        return (x, y, c * cphi - s * sphi, s * cphi + c * sphi), (x, y)
+
+    _, (xs, ys) = jax.lax.scan(body, (x, y, c, s), None, length=K)
+    return xs, ys, pose[2] + vth * h * K
 
 
 def footprint_clear(pts, codes, origin, r, params):
@@ -456,21 +462,20 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
           pp: DWAParams, params):
     """Costs of the trajectories ``[S]`` (+inf: illegal) by the module docstring's step 3
     and the oscillation rule (step 4): `cost` is the inflation layer at the cell centres."""
-    # materialised once: otherwise XLA fuses the unrolled rollout into each of its consumers
-    xs, ys, th_end = jax.lax.optimization_barrier(_trajectories_xy(pose, vx, vth, pp))
+    xs, ys, th_end = _trajectories_ks(pose, vx, vth, pp)                  # [K, S]
+    clearance = params.robot_radius + 0.5 * params.margin       # as `footprint_clear`
+    reach = params.clear_cells
     h, w = cost.shape
     ix = jnp.floor((xs - origin[0]) / r + 0.5).astype(jnp.int32)             # as `_cell`
     iy = jnp.floor((ys - origin[1]) / r + 0.5).astype(jnp.int32)
     inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
     flat = jnp.clip(iy, 0, h - 1) * w + jnp.clip(ix, 0, w - 1)
-    occ = jnp.max(jnp.where(inside, cost.reshape(-1)[flat], LETHAL), -1)       # [S]
-    clearance = params.robot_radius + 0.5 * params.margin       # as `footprint_clear`
-    legal = ~jnp.any(near_occupied_xy(xs, ys, codes, origin, r, clearance, params.clear_cells),
-                     -1)
+    occ = jnp.max(jnp.where(inside, cost.reshape(-1)[flat], LETHAL), 0)        # [S]
+    legal = ~jnp.any(near_occupied_xy(xs, ys, codes, origin, r, clearance, reach), 0)
     # (coordinates kept as separate x, y arrays throughout: a trailing axis of 2 vectorises
     # poorly on CPU)
     fpd = pp.forward_point_distance
-    ex, ey = xs[:, -1], ys[:, -1]
+    ex, ey = xs[-1], ys[-1]
     fx, fy = ex + fpd * jnp.cos(th_end), ey + fpd * jnp.sin(th_end)
 
     # the path as a polyline through its cells' centres (a lone cell: that point), its first
@@ -600,11 +605,26 @@ def oscillation_update(osc_sign, rot_prev, osc_pose, pose, v, w, valid, pp: DWAP
             jnp.where(valid, opose, osc_pose).astype(f32))
 
 
+def _materialise(x):
+    """`x` computed once, into a buffer of its own, by writing it into one (a scatter, which
+    XLA:CPU fuses into nothing that reads it). Otherwise XLA fuses an elementwise producer
+    (even a reduction, into a gather) into each of its consumers and recomputes it there for
+    every element read; an optimization_barrier did not stop that here (the compiled
+    program keeps none)."""
+    flat = x.reshape(-1)
+    out = jnp.zeros_like(flat).at[jnp.arange(flat.shape[0])].set(
+        flat, indices_are_sorted=True, unique_indices=True)
+    return out.reshape(x.shape)
+
+
 def plan(obs, st: DWAState, pp: DWAParams, params):
     """One DWA step (module docstring): ``(v, omega, state, record)``."""
     origin, r, pose, goal = obs.origin, obs.resolution, obs.pose, obs.goal
-    labels = jnp.where(jnp.isfinite(obs.ranges), STATIC, -1)
-    perceived = update_perceived(st.perceived, pose, obs.ranges, labels, origin, r, params)
+    # the scan materialised once: XLA otherwise fuses the ray cast's last (elementwise)
+    # stage into each consumer of the ranges in the map update and recomputes it there
+    ranges = _materialise(obs.ranges)
+    labels = jnp.where(jnp.isfinite(ranges), STATIC, -1)
+    perceived = update_perceived(st.perceived, pose, ranges, labels, origin, r, params)
     # the maps are materialised once each (XLA would otherwise fuse them into every consumer)
     perceived = jax.lax.optimization_barrier(perceived)
     cost = jax.lax.optimization_barrier(inflation_costs(perceived, origin, r, pp, params))
@@ -628,12 +648,14 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     new_nav, new_path, new_n = global_plan(cost, pose[:2], goal, origin, r, pp, nav=work,
                                            n_cells=st.path.shape[0])
     nav = jnp.where(replan, new_nav, st.nav)
+    nav = _materialise(nav)
     path = jnp.where(replan, new_path, st.path)
     path_n = jnp.where(replan, new_n, st.path_n)
     work = jnp.where(replan, d0, work)
 
     vx, vth = samples(obs.velocity, pp, params)
     codes = neighbourhood_codes(perceived, params.clear_cells)
+    codes = _materialise(codes)
     total = score(pose, vx, vth, codes, cost, nav, path, path_n, goal, st.osc_sign, origin, r,
                   pp, params)
     best = jnp.argmin(total)
