@@ -237,3 +237,125 @@ def test_wave_cycles_match_reference_and_bound_the_potential():
         fin = np.isfinite(want)
         assert np.array_equal(np.isinf(np.asarray(d)), ~fin)
         np.testing.assert_allclose(np.asarray(d)[fin], want[fin], rtol=1e-5)
+
+
+@pytest.mark.parametrize("f, shape", [(2, (9, 13)), (3, (10, 7)), (4, (16, 16))])
+def test_coarse_grid_matches_reference(f, shape):
+    """The coarse plan grid: a cell of f x f map cells is marked where any of them is, or
+    where its block reaches beyond the map; its centre is the block's."""
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        g = _grid(rng, shape, 0.05)
+        occ, o, r = D.coarse_grid(jnp.asarray(g), jnp.asarray([0.3, -0.2]), 0.1, f)
+        assert np.array_equal(np.asarray(occ), ref.coarse_grid_ref(g, f))
+        assert math.isclose(float(r), 0.1 * f, rel_tol=1e-6)
+        np.testing.assert_allclose(np.asarray(o), [0.3 + 0.05 * (f - 1), -0.2 + 0.05 * (f - 1)],
+                                   atol=1e-6)
+
+
+P1 = P.for_resolution(0.1)
+
+
+def _fine_case(rng, n=48, fill=0.03):
+    g = _grid(rng, (n, n), fill)
+    g[:, 0] = g[:, -1] = g[0, :] = g[-1, :] = True
+    return g
+
+
+def test_scores_on_a_coarse_plan_match_reference():
+    """On a 0.1 m map with the plan on 0.4 m cells (`plan_resolution`): the potential and
+    path of the coarse grid, the trajectories' costs counted in map cells, as the
+    reference."""
+    rng = np.random.default_rng(8)
+    pp = PP.replace(plan_resolution=0.4)
+    f = pp.plan_factor(0.1)
+    assert f == 4
+    origin = jnp.zeros(2)
+    score = jax.jit(lambda *a: D.score(*a[:10], origin, 0.1, pp, P1, nav_origin=a[10],
+                                       nav_r=a[11]))
+    n_inf = n_fin = 0
+    for k in range(3):
+        g = _fine_case(rng)
+        occ_c, po, pr = D.coarse_grid(jnp.asarray(g), origin, 0.1, f)
+        cost_c = D.inflation_costs(occ_c, po, pr, pp, P1, cells=pp.search_cells(pr))
+        cost = D.inflation_costs(jnp.asarray(g), origin, 0.1, pp, P1)
+        pose = jnp.asarray([*rng.uniform(1.0, 3.7, 2), rng.uniform(-3, 3)], jnp.float32)
+        goal = jnp.asarray(rng.uniform(1.0, 3.7, 2), jnp.float32)
+        nav, path, n = D.global_plan(cost_c, pose[:2], goal, po, pr, pp,
+                                     n_cells=pp.local_cells(pr))
+        vx, vth = D.samples(jnp.asarray(rng.uniform([0, -1], [0.5, 1])), pp, P1)
+        codes = neighbourhood_codes(jnp.asarray(g), P1.clear_cells)
+        got = np.asarray(score(pose, vx, vth, codes, cost, nav, path, n, goal, jnp.asarray(0.0),
+                               po, pr))
+        used = [tuple(p) for p in np.asarray(path)[:int(n)]]
+        want = np.array([ref.score_ref(np.asarray(pose, float), float(a), float(b), g,
+                                       np.asarray(nav), used, np.asarray(goal, float), 0.0,
+                                       np.zeros(2), 0.1, pp, P1, nav_origin=np.asarray(po),
+                                       nav_r=float(pr))
+                         for a, b in zip(np.asarray(vx), np.asarray(vth))])
+        assert np.array_equal(np.isinf(got), np.isinf(want))
+        fin = np.isfinite(want)
+        np.testing.assert_allclose(got[fin], want[fin], rtol=1e-4, atol=1e-3)
+        n_inf += int((~fin).sum())
+        n_fin += int(fin.sum())
+    assert n_fin > 0
+
+
+def test_rolling_window_scores_equal_the_full_map():
+    """The rolling local costmap (`local_window`, `window_half`) gives every trajectory the
+    cost it has on the whole map, next to the map's edge too."""
+    rng = np.random.default_rng(9)
+    pp = PP.replace(plan_resolution=0.4, local_path=1.0)
+    half = D.window_half(pp, P1)
+    g = _fine_case(rng, n=64)
+    assert 2 * half + 1 < g.shape[0]
+    origin = jnp.asarray([0.2, -0.3])
+
+    def both(pose, goal, velocity):
+        perceived = jnp.asarray(g)
+        occ_c, po, pr = D.coarse_grid(perceived, origin, 0.1, 4)
+        cost_c = D.inflation_costs(occ_c, po, pr, pp, P1, cells=pp.search_cells(pr))
+        nav, path, n = D.global_plan(cost_c, pose[:2], goal, po, pr, pp,
+                                     n_cells=pp.local_cells(pr))
+        vx, vth = D.samples(velocity, pp, P1)
+        full = D.score(pose, vx, vth, neighbourhood_codes(perceived, P1.clear_cells),
+                       D.inflation_costs(perceived, origin, 0.1, pp, P1), nav, path, n, goal,
+                       jnp.asarray(0.0), origin, 0.1, pp, P1, nav_origin=po, nav_r=pr)
+        win, lo = D.local_window(perceived, pose[:2], origin, 0.1, half)
+        local = D.score(pose, vx, vth, neighbourhood_codes(win, P1.clear_cells),
+                        D.inflation_costs(win, lo, 0.1, pp, P1), nav, path, n, goal,
+                        jnp.asarray(0.0), lo, 0.1, pp, P1, nav_origin=po, nav_r=pr)
+        return full, local
+
+    f = jax.jit(both)
+    n_fin = 0
+    for k in range(6):
+        xy = rng.uniform(0.3, 6.0, 2) if k % 2 else rng.choice([0.35, 5.9], 2)  # edges too
+        pose = jnp.asarray([*(np.asarray(origin) + xy), rng.uniform(-3, 3)], jnp.float32)
+        goal = jnp.asarray(np.asarray(origin) + rng.uniform(0.3, 6.0, 2), jnp.float32)
+        full, local = f(pose, goal, jnp.asarray(rng.uniform([0, -1], [0.5, 1]), jnp.float32))
+        np.testing.assert_array_equal(np.asarray(local), np.asarray(full))
+        n_fin += int(np.isfinite(np.asarray(full)).sum())
+    assert n_fin > 0
+
+
+def test_plan_on_a_coarse_grid_keeps_small_potentials():
+    """With `plan_resolution`, the state's potentials are on the coarse grid (memory 1/f^2 of
+    the map's) and a step in an open room drives toward the goal."""
+    pp = D.DWAParams(plan_resolution=0.4)
+    with pytest.raises(ValueError, match="DWAParams.plan_resolution"):
+        D.DWAParams(plan_resolution=0.0)
+    assert D.DWAParams().plan_factor(0.05) == 1 and pp.plan_factor(0.05) == 8
+    from atcm_jax.planners.base import Observation
+    n = 64
+    obs = Observation(ranges=jnp.full(P1.n_beams, jnp.inf), pose=jnp.asarray([1.0, 3.2, 0.0]),
+                      velocity=jnp.zeros(2), goal=jnp.asarray([5.0, 3.2]), t=jnp.zeros(()),
+                      origin=jnp.zeros(2), resolution=jnp.asarray(0.1))
+    st = D.init(obs, pp, P1, (n, n))
+    assert st.nav.shape == (16, 16) and st.work.shape == (16, 16)
+    step = jax.jit(lambda o, s: D.plan(o, s, pp, P1))
+    v = w = None
+    for _ in range(3):
+        v, w, st, rec = step(obs, st)
+    assert bool(rec["replanned"]) or int(st.since) > 0
+    assert float(v) > 0 and abs(float(w)) < 0.5

@@ -65,7 +65,7 @@ from .base import Planner
 __all__ = ["DWAParams", "DWAState", "init", "plan", "point_costs", "inflation_costs",
            "footprint_clear", "oscillation_update",
            "wavefront", "global_plan", "samples", "trajectories", "score", "PLANNER", "LETHAL",
-           "INSCRIBED"]
+           "INSCRIBED", "coarse_grid", "local_window", "window_half"]
 
 LETHAL, INSCRIBED = 254.0, 253.0
 
@@ -100,6 +100,14 @@ class DWAParams:
     replan_steps: int = _static(5, "global replanning period (steps; 1 s at dt 0.2)")
     wave_cycles: int = _static(1, "relaxation cycles of the next plan's wavefront per step "
                                "(`wave_cycle`; replan_steps x this per plan)")
+    plan_resolution: float | None = _static(None, "m, cells of the global plan (the "
+                                            "wavefront, its path): None the map's own grid "
+                                            "(navfn on the global costmap); coarser (e.g. "
+                                            "0.2 on a 0.05 m map: cells of 4 x 4 map cells, "
+                                            "marked where any is) keeps the plan's memory "
+                                            "and time 1/16 of the map's, and the local "
+                                            "costmap becomes a rolling window "
+                                            "(`local_path` metres about the robot)")
     local_path: float = _static(3.0, "m of the global path that the path distance is taken to "
                                 "(ROS cuts the plan to the local costmap, "
                                 "transformGlobalPlan; 3 m: half a 6 m rolling window); "
@@ -129,6 +137,11 @@ class DWAParams:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
                     math.isfinite(v) and v >= 0):
                 raise ValueError(f"DWAParams.{n}: must be finite and >= 0 (got {v!r})")
+        pr = self.plan_resolution
+        if pr is not None and (isinstance(pr, bool) or not isinstance(pr, (int, float))
+                               or not (math.isfinite(pr) and pr > 0)):
+            raise ValueError(f"DWAParams.plan_resolution: must be None or a number > 0 "
+                             f"(got {pr!r})")
         if self.path_cells is not None and (isinstance(self.path_cells, bool) or not isinstance(
                 self.path_cells, (int, np.integer)) or self.path_cells < 2):
             raise ValueError(f"DWAParams.path_cells: must be None or an integer >= 2 "
@@ -153,6 +166,13 @@ class DWAParams:
         if self.inflation_cells is not None:
             return int(self.inflation_cells)
         return max(1, math.ceil(float(self.inflation_radius) / float(resolution) + 0.5 - 1e-9))
+
+    def plan_factor(self, resolution: float) -> int:
+        """Map cells per global-plan cell along each axis (static): 1 without
+        `plan_resolution`, else the nearest integer to ``plan_resolution / resolution``."""
+        if self.plan_resolution is None:
+            return 1
+        return max(1, int(round(float(self.plan_resolution) / float(resolution))))
 
     def local_cells(self, resolution) -> int:
         """Path cells (from the robot's) that the path distance uses: enough for
@@ -248,16 +268,17 @@ def point_costs(pts, perceived, origin, r, pp: DWAParams, params):
     return _cost_of_distance(d, pp, params)
 
 
-def inflation_costs(perceived, origin, r, pp: DWAParams, params):
+def inflation_costs(perceived, origin, r, pp: DWAParams, params, cells: int | None = None):
     """The inflation layer at the cell centres: float32 ``[H, W]``, the `point_costs` of the
     centres. A centre's distance to the square of the cell at offset (dx, dy) is
     ``r * hypot(e(dx), e(dy))``, ``e(t) = max(|t| - 1/2, 0)``, so the nearest marked cell of
     the ``(2k+1)^2`` window is found in two separable passes: along each row the least
     ``e(dx)^2`` to a marked cell, then down the columns the least ``that + e(dy)^2`` (2 (2k+1)
-    shifted copies of the grid instead of (2k+1)^2)."""
+    shifted copies of the grid instead of (2k+1)^2). `cells`: k (default `search_cells` at
+    the map's resolution; the coarse plan grid passes its own)."""
     occ = jnp.asarray(perceived, bool)
     h, w = occ.shape
-    k = pp.search_cells(params.resolution)
+    k = pp.search_cells(params.resolution) if cells is None else int(cells)
     e2 = [max(abs(t) - 0.5, 0.0) ** 2 for t in range(-k, k + 1)]   # exact in float32
     p = jnp.pad(occ, k, constant_values=True)                       # outside: marked
     rows = jnp.full((h + 2 * k, w), jnp.inf, jnp.float32)
@@ -278,6 +299,44 @@ def _lookup(grid, cells, fill):
     ix, iy = cells[..., 0], cells[..., 1]
     inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
     return jnp.where(inside, grid[jnp.clip(iy, 0, h - 1), jnp.clip(ix, 0, w - 1)], fill)
+
+
+def coarse_grid(perceived, origin, r, f: int):
+    """The obstacle layer on cells of ``f x f`` map cells (the coarse global plan's grid):
+    ``(occ [ceil(H/f), ceil(W/f)], origin, resolution)``, a coarse cell marked where any of
+    its map cells is (cells beyond the map's edge count as marked, as outside the map does);
+    its origin is the centre of the block of map cells (0..f-1, 0..f-1)."""
+    occ = jnp.asarray(perceived, bool)
+    if f == 1:
+        return occ, origin, r
+    h, w = occ.shape
+    hc, wc = -(-h // f), -(-w // f)
+    p = jnp.pad(occ, ((0, hc * f - h), (0, wc * f - w)), constant_values=True)
+    occ_c = jnp.any(p.reshape(hc, f, wc, f), axis=(1, 3))
+    return occ_c, origin + 0.5 * (f - 1) * r, r * f
+
+
+def local_window(perceived, xy, origin, r, half: int):
+    """The rolling local costmap's obstacle layer: the ``(2 half + 1)^2`` map cells about
+    the cell of `xy` (clipped into the map; beyond the map marked), and its origin (the
+    centre of its cell (0, 0)). The costs and clearance codes of a cell are exact on it
+    wherever the cell's own search stays inside the window."""
+    occ = jnp.asarray(perceived, bool)
+    h, w = occ.shape
+    c = jnp.clip(_cell(xy, origin, r), 0, jnp.asarray([w - 1, h - 1]))
+    p = jnp.pad(occ, half, constant_values=True)
+    # padded index of map cell i is i + half: the window starting at c - half starts at c
+    win = jax.lax.dynamic_slice(p, (c[1], c[0]), (2 * half + 1, 2 * half + 1))
+    return win, origin + (c - half).astype(jnp.float32) * r
+
+
+def window_half(pp: DWAParams, params) -> int:
+    """Half-width (cells) of the rolling local window: `local_path` metres, plus the cost
+    search and the clearance reach (+2) so that costs and codes are exact within
+    `local_path` of the robot's cell (static)."""
+    r = params.resolution
+    return (math.ceil(float(pp.local_path) / float(r) - 1e-9) + pp.search_cells(r)
+            + int(params.clear_cells) + 2)
 
 
 # ------------------------------------------------------------------------- global plan ----
@@ -459,9 +518,14 @@ def footprint_clear(pts, codes, origin, r, params):
 
 
 def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin, r,
-          pp: DWAParams, params):
+          pp: DWAParams, params, nav_origin=None, nav_r=None):
     """Costs of the trajectories ``[S]`` (+inf: illegal) by the module docstring's step 3
-    and the oscillation rule (step 4): `cost` is the inflation layer at the cell centres."""
+    and the oscillation rule (step 4): `cost` is the inflation layer at the cell centres of
+    the grid (`origin`, `r`) that `codes` are of; `nav` the potential on its own grid
+    (`nav_origin`, `nav_r`, default the same), in its own cells (distances are counted in
+    cells of `r`)."""
+    nav_origin = origin if nav_origin is None else nav_origin
+    nav_r = r if nav_r is None else nav_r
     xs, ys, th_end = _trajectories_ks(pose, vx, vth, pp)                  # [K, S]
     clearance = params.robot_radius + 0.5 * params.margin       # as `footprint_clear`
     reach = params.clear_cells
@@ -495,13 +559,13 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
         return jnp.min(jnp.where(seg_used[None, :], d, jnp.inf), -1)
 
     h_, w_ = nav.shape
-    nav_flat = nav.reshape(-1)
-    gcx = jnp.floor((goal[0] - origin[0]) / r + 0.5).astype(jnp.int32)
-    gcy = jnp.floor((goal[1] - origin[1]) / r + 0.5).astype(jnp.int32)
+    nav_flat = nav.reshape(-1) * (nav_r / r)          # in cells of r
+    gcx = jnp.floor((goal[0] - nav_origin[0]) / nav_r + 0.5).astype(jnp.int32)
+    gcy = jnp.floor((goal[1] - nav_origin[1]) / nav_r + 0.5).astype(jnp.int32)
 
-    def cells(px, py):
-        return (jnp.floor((px - origin[0]) / r + 0.5).astype(jnp.int32),
-                jnp.floor((py - origin[1]) / r + 0.5).astype(jnp.int32))
+    def cells(px, py):                                 # on the potential's grid
+        return (jnp.floor((px - nav_origin[0]) / nav_r + 0.5).astype(jnp.int32),
+                jnp.floor((py - nav_origin[1]) / nav_r + 0.5).astype(jnp.int32))
 
     def goal_dist(px, py):
         # the wavefront read continuously: through the cheapest of the 9 cells around p
@@ -516,8 +580,8 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
                 inside = (jx >= 0) & (jx < w_) & (jy >= 0) & (jy < h_)
                 val = jnp.where(inside, nav_flat[jnp.clip(jy, 0, h_ - 1) * w_
                                                  + jnp.clip(jx, 0, w_ - 1)], jnp.inf)
-                dx = px - (origin[0] + jx.astype(jnp.float32) * r)
-                dy = py - (origin[1] + jy.astype(jnp.float32) * r)
+                dx = px - (nav_origin[0] + jx.astype(jnp.float32) * nav_r)
+                dy = py - (nav_origin[1] + jy.astype(jnp.float32) * nav_r)
                 g = jnp.minimum(g, val + jnp.sqrt(dx * dx + dy * dy) / r)
         straight = jnp.sqrt((px - goal[0]) ** 2 + (py - goal[1]) ** 2) / r
         beside = jnp.maximum(jnp.abs(cx - gcx), jnp.abs(cy - gcy)) <= 1
@@ -568,11 +632,14 @@ def _path_len(pp: DWAParams, grid_shape, resolution) -> int:
 
 
 def init(obs, pp: DWAParams, params, grid_shape) -> DWAState:
-    """Nothing perceived, no plan yet (the first step plans)."""
-    P = _path_len(pp, grid_shape, params.resolution)
+    """Nothing perceived, no plan yet (the first step plans). The potentials are on the
+    plan's grid (`DWAParams.plan_resolution`)."""
+    f = pp.plan_factor(params.resolution)
+    P = _path_len(pp, grid_shape, params.resolution * f)
+    plan_shape = (-(-grid_shape[0] // f), -(-grid_shape[1] // f))
     return DWAState(perceived=jnp.zeros(grid_shape, bool),
-                    nav=jnp.full(grid_shape, jnp.inf, jnp.float32),
-                    work=jnp.full(grid_shape, jnp.inf, jnp.float32),
+                    nav=jnp.full(plan_shape, jnp.inf, jnp.float32),
+                    work=jnp.full(plan_shape, jnp.inf, jnp.float32),
                     path=jnp.broadcast_to(jnp.asarray(obs.goal, jnp.float32), (P, 2)),
                     path_n=jnp.ones((), jnp.int32),
                     since=jnp.asarray(pp.replan_steps, jnp.int32),
@@ -627,25 +694,38 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     perceived = update_perceived(st.perceived, pose, ranges, labels, origin, r, params)
     # the maps are materialised once each (XLA would otherwise fuse them into every consumer)
     perceived = jax.lax.optimization_barrier(perceived)
-    cost = jax.lax.optimization_barrier(inflation_costs(perceived, origin, r, pp, params))
+    f = pp.plan_factor(params.resolution)
+    if f == 1:
+        # one costmap, the map's grid, for the global and the local plan
+        cost = jax.lax.optimization_barrier(inflation_costs(perceived, origin, r, pp, params))
+        plan_cost, po, pr = cost, origin, r
+        local_occ, lo = perceived, origin
+    else:
+        # the global plan on the coarse grid, the local plan on a rolling window of the map
+        occ_c, po, pr = coarse_grid(perceived, origin, r, f)
+        pr_static = params.resolution * f
+        plan_cost = _materialise(inflation_costs(occ_c, po, pr, pp, params,
+                                                 cells=pp.search_cells(pr_static)))
+        local_occ, lo = local_window(perceived, pose[:2], origin, r, window_half(pp, params))
+        cost = _materialise(inflation_costs(local_occ, lo, r, pp, params))
 
     # global plan (amortised): the potential `work` is relaxed `wave_cycles` cycles a step on
     # the current costmap from the goal's seed; once it reaches the robot's cell, at the
     # plan's period or when the kept path now runs through an inscribed cell, it becomes the
     # plan and a fresh relaxation starts. Under vmap a full plan (a lax.cond is a select
     # there) would cost every robot every step.
-    free, weight, d0 = _wave_setup(cost, _cell(goal, origin, r))
+    free, weight, d0 = _wave_setup(plan_cost, _cell(goal, po, pr))
     work = jnp.minimum(jnp.where(free, st.work, jnp.inf), d0)
     for _ in range(pp.wave_cycles):
         work = jax.lax.optimization_barrier(wave_cycle(work, free, weight))
     used = jnp.arange(st.path.shape[0]) < st.path_n
-    blocked_path = jnp.any(used & (_lookup(cost, _cell(st.path, origin, r), LETHAL)
+    blocked_path = jnp.any(used & (_lookup(plan_cost, _cell(st.path, po, pr), LETHAL)
                                    >= INSCRIBED))
-    reaches = jnp.isfinite(_lookup(work, _cell(pose[:2], origin, r), jnp.inf))
+    reaches = jnp.isfinite(_lookup(work, _cell(pose[:2], po, pr), jnp.inf))
     # due and reaching the robot (or twice overdue: the robot may be cut off from the goal)
     replan = (((st.since + 1 >= pp.replan_steps) | blocked_path) & reaches) | (
         st.since + 1 >= 2 * pp.replan_steps)
-    new_nav, new_path, new_n = global_plan(cost, pose[:2], goal, origin, r, pp, nav=work,
+    new_nav, new_path, new_n = global_plan(plan_cost, pose[:2], goal, po, pr, pp, nav=work,
                                            n_cells=st.path.shape[0])
     nav = jnp.where(replan, new_nav, st.nav)
     nav = _materialise(nav)
@@ -654,10 +734,10 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     work = jnp.where(replan, d0, work)
 
     vx, vth = samples(obs.velocity, pp, params)
-    codes = neighbourhood_codes(perceived, params.clear_cells)
+    codes = neighbourhood_codes(local_occ, params.clear_cells)
     codes = _materialise(codes)
-    total = score(pose, vx, vth, codes, cost, nav, path, path_n, goal, st.osc_sign, origin, r,
-                  pp, params)
+    total = score(pose, vx, vth, codes, cost, nav, path, path_n, goal, st.osc_sign, lo, r,
+                  pp, params, nav_origin=po, nav_r=pr)
     best = jnp.argmin(total)
     any_legal = jnp.isfinite(total[best])
     # recovery: turn in place toward the path's next cell (or the goal)

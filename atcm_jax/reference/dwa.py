@@ -10,7 +10,7 @@ import numpy as np
 
 __all__ = ["cost_of_distance_ref", "point_distance_ref", "point_cost_ref", "inflation_costs_ref", "wavefront_ref",
            "path_ref", "samples_ref", "trajectory_ref", "score_ref",
-           "oscillation_update_ref", "wave_cycle_ref"]
+           "oscillation_update_ref", "wave_cycle_ref", "coarse_grid_ref"]
 
 LETHAL, INSCRIBED = 254.0, 253.0
 NAV_COST_FACTOR = 0.8 / 50.0
@@ -180,10 +180,14 @@ def _seg_dist(p, a, b):
     return math.hypot(ax + s * (bx - ax) - px, ay + s * (by - ay) - py)
 
 
-def score_ref(pose, vx, vth, perceived, nav, path, goal, osc_sign, origin, r, pp, params):
-    """The cost of one trajectory (+inf: illegal); `path`: the used path points (world)."""
+def score_ref(pose, vx, vth, perceived, nav, path, goal, osc_sign, origin, r, pp, params,
+              nav_origin=None, nav_r=None):
+    """The cost of one trajectory (+inf: illegal); `path`: the used path points (world);
+    `nav` on its own grid (`nav_origin`, `nav_r`; default the map's), in its own cells."""
     nav = np.asarray(nav, float)
-    h, w = nav.shape
+    no = np.asarray(origin if nav_origin is None else nav_origin, float)
+    nr = float(r if nav_r is None else nav_r)
+    h, w = np.asarray(perceived).shape
     pts, th_end = trajectory_ref(pose, vx, vth, pp)
     # legal: the robot disc grown by half the margin clear of every marked cell at every
     # point (exact)
@@ -215,16 +219,18 @@ def score_ref(pose, vx, vth, perceived, nav, path, goal, osc_sign, origin, r, pp
     def path_dist(p):
         return min(_seg_dist(p, a, b) for a, b in segs) / r
 
-    gx, gy = _cell(goal[0], goal[1], origin, r)
+    gx, gy = _cell(goal[0], goal[1], no, nr)
+    nh, nw = nav.shape
 
     def goal_dist(p):
-        cx, cy = _cell(p[0], p[1], origin, r)
+        # the potential's cells around p (its grid), its values counted in cells of r
+        cx, cy = _cell(p[0], p[1], no, nr)
         g = math.inf
         for jy in range(cy - 1, cy + 2):
             for jx in range(cx - 1, cx + 2):
-                if 0 <= jx < w and 0 <= jy < h and math.isfinite(nav[jy, jx]):
-                    g = min(g, nav[jy, jx] + math.hypot(p[0] - origin[0] - jx * r,
-                                                        p[1] - origin[1] - jy * r) / r)
+                if 0 <= jx < nw and 0 <= jy < nh and math.isfinite(nav[jy, jx]):
+                    g = min(g, nav[jy, jx] * nr / r + math.hypot(p[0] - no[0] - jx * nr,
+                                                                 p[1] - no[1] - jy * nr) / r)
         straight = math.hypot(p[0] - goal[0], p[1] - goal[1]) / r
         if max(abs(cx - gx), abs(cy - gy)) <= 1:
             g = min(g, straight)
@@ -234,7 +240,7 @@ def score_ref(pose, vx, vth, perceived, nav, path, goal, osc_sign, origin, r, pp
     gf = (goal[0] + fpd * math.cos(ang), goal[1] + fpd * math.sin(ang))
 
     def front_dist(p):
-        cx, cy = _cell(p[0], p[1], origin, r)
+        cx, cy = _cell(p[0], p[1], no, nr)
         if max(abs(cx - gx), abs(cy - gy)) <= 1:
             return math.hypot(p[0] - gf[0], p[1] - gf[1]) / r
         return goal_dist(p) + fpd / r
@@ -247,6 +253,22 @@ def score_ref(pose, vx, vth, perceived, nav, path, goal, osc_sign, origin, r, pp
              + half * float(pp.goal_distance_bias) * front_dist(front)
              + float(pp.occdist_scale) * occ)
     return total
+
+
+def coarse_grid_ref(perceived, f):
+    """The obstacle layer on cells of f x f map cells: a coarse cell is marked where any of
+    its map cells is, or where its block reaches beyond the map."""
+    grid = np.asarray(perceived, bool)
+    h, w = grid.shape
+    hc, wc = -(-h // f), -(-w // f)
+    out = np.zeros((hc, wc), bool)
+    for cy in range(hc):
+        for cx in range(wc):
+            for y in range(cy * f, cy * f + f):
+                for x in range(cx * f, cx * f + f):
+                    if not (y < h and x < w) or grid[y, x]:
+                        out[cy, cx] = True
+    return out
 
 
 def oscillation_update_ref(osc_sign, rot_prev, osc_pose, pose, v, w, valid, pp):
