@@ -9,6 +9,7 @@ With ``--office``, the same on a 0.05 m office floor plan (`families.office_grid
 Writes ``benchmarks/results/planners.json`` (``planners_office.json`` with ``--office``).
 
     python benchmarks/planners.py [--batch 256 1024] [--steps 20] [--repeats 5] [--office]
+                                  [--dwa-plan-resolution 0.2]
 """
 from __future__ import annotations
 
@@ -57,16 +58,25 @@ def office_worlds(params, batch: int, seed: int = 0):
     return worlds, keys, params
 
 
-def run(batches, steps: int, repeats: int, office: bool = False) -> dict:
+def run(batches, steps: int, repeats: int, office: bool = False,
+        dwa_plan_resolution: float | None = None) -> dict:
     params = Params()
     rows = []
+    names = ["atcm", "dwa", "atcm_jax.planners.gap:PLANNER"]
+    if dwa_plan_resolution is not None:
+        names.insert(2, f"dwa:plan_resolution={dwa_plan_resolution:g}")
     for B in batches:
         if office:
             worlds, keys, params = office_worlds(Params(), B)
         else:
             worlds, keys = bench_worlds(params, B)
-        for name in ("atcm", "dwa", "atcm_jax.planners.gap:PLANNER"):
-            pl = get_planner(name)
+        for name in names:
+            if name.startswith("dwa:plan_resolution="):
+                base = get_planner("dwa")
+                pl = base._replace(params=base.params.replace(
+                    plan_resolution=float(dwa_plan_resolution)))
+            else:
+                pl = get_planner(name)
             if pl is None:
                 st = jax.jit(jax.vmap(init_state, (0, None, 0)))(worlds, params, keys)
 
@@ -107,8 +117,11 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--office", action="store_true", help="a 0.05 m office map instead")
+    ap.add_argument("--dwa-plan-resolution", type=float, default=None, metavar="M",
+                    help="also DWA with DWAParams.plan_resolution M (the global plan on "
+                         "M-metre cells, a rolling local costmap)")
     a = ap.parse_args(argv)
-    res = run(a.batch, a.steps, a.repeats, a.office)
+    res = run(a.batch, a.steps, a.repeats, a.office, a.dwa_plan_resolution)
     res["worlds"] = "office 0.05 m" if a.office else "default random"
     out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                        "planners_office.json" if a.office else "planners.json")

@@ -43,8 +43,15 @@ Per control step, for one robot, on what it perceived (never the true world):
 
 Deviations from ROS, for a fixed-shape batch: the path and goal distances of step 3 are
 Euclidean to the path's cells and the wavefront's values (ROS runs two more grid searches per
-step); the costmap is the map's grid (ROS's local costmap is a rolling window of its own); the
-plan is amortised (step 2: at most 2 `replan_steps` old).
+step); by default the costmap is the map's grid, for both plans (ROS's local costmap is a
+rolling window of its own); the plan is amortised (step 2: at most 2 `replan_steps` old).
+
+Fine maps (`DWAParams.plan_resolution`): the global plan (its costmap, potential and path)
+runs on cells of ``f x f`` map cells (`coarse_grid`: marked where any map cell is), and the
+local plan's costmap and clearance codes on a rolling window of `local_path` metres about the
+robot (`local_window`; exact there), so that a step's time and the planner's potentials do not
+grow with the map's area at its resolution (the obstacle layer stays the map's grid, a byte a
+cell).
 """
 from __future__ import annotations
 
