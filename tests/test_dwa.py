@@ -342,7 +342,8 @@ def test_rolling_window_scores_equal_the_full_map():
 def test_plan_on_a_coarse_grid_keeps_small_potentials():
     """With `plan_resolution`, the state's potentials are on the coarse grid (memory 1/f^2 of
     the map's) and a step in an open room drives toward the goal."""
-    pp = D.DWAParams(plan_resolution=0.4)
+    pp = D.DWAParams(plan_resolution=0.4, local_path=1.0)     # a window smaller than the map
+    assert (2 * D.window_half(pp, P1) + 1) < 64
     with pytest.raises(ValueError, match="DWAParams.plan_resolution"):
         D.DWAParams(plan_resolution=0.0)
     assert D.DWAParams().plan_factor(0.05) == 1 and pp.plan_factor(0.05) == 8

@@ -49,9 +49,9 @@ rolling window of its own); the plan is amortised (step 2: at most 2 `replan_ste
 Fine maps (`DWAParams.plan_resolution`): the global plan (its costmap, potential and path)
 runs on cells of ``f x f`` map cells (`coarse_grid`: marked where any map cell is), and the
 local plan's costmap and clearance codes on a rolling window of `local_path` metres about the
-robot (`local_window`; exact there), so that a step's time and the planner's potentials do not
-grow with the map's area at its resolution (the obstacle layer stays the map's grid, a byte a
-cell).
+robot (`local_window`; exact there; the whole map where that is smaller), so that a step's
+time and the planner's potentials do not grow with the map's area at its resolution (the
+obstacle layer stays the map's grid, a byte a cell).
 """
 from __future__ import annotations
 
@@ -713,7 +713,11 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
         pr_static = params.resolution * f
         plan_cost = _materialise(inflation_costs(occ_c, po, pr, pp, params,
                                                  cells=pp.search_cells(pr_static)))
-        local_occ, lo = local_window(perceived, pose[:2], origin, r, window_half(pp, params))
+        half = window_half(pp, params)
+        if (2 * half + 1) ** 2 < perceived.shape[0] * perceived.shape[1]:
+            local_occ, lo = local_window(perceived, pose[:2], origin, r, half)
+        else:                                   # a map smaller than the window: all of it
+            local_occ, lo = perceived, origin
         cost = _materialise(inflation_costs(local_occ, lo, r, pp, params))
 
     # global plan (amortised): the potential `work` is relaxed `wave_cycles` cycles a step on
