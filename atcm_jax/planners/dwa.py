@@ -43,8 +43,15 @@ Per control step, for one robot, on what it perceived (never the true world):
 
 Deviations from ROS, for a fixed-shape batch: the path and goal distances of step 3 are
 Euclidean to the path's cells and the wavefront's values (ROS runs two more grid searches per
-step); the costmap is the map's grid (ROS's local costmap is a rolling window of its own); the
-plan is amortised (step 2: at most 2 `replan_steps` old).
+step); by default the costmap is the map's grid, for both plans (ROS's local costmap is a
+rolling window of its own); the plan is amortised (step 2: at most 2 `replan_steps` old).
+
+Fine maps (`DWAParams.plan_resolution`): the global plan (its costmap, potential and path)
+runs on cells of ``f x f`` map cells (`coarse_grid`: marked where any map cell is), and the
+local plan's costmap and clearance codes on a rolling window of `local_path` metres about the
+robot (`local_window`; exact there; the whole map where that is smaller), so that a step's
+time and the planner's potentials do not grow with the map's area at its resolution (the
+obstacle layer stays the map's grid, a byte a cell).
 """
 from __future__ import annotations
 
@@ -65,7 +72,7 @@ from .base import Planner
 __all__ = ["DWAParams", "DWAState", "init", "plan", "point_costs", "inflation_costs",
            "footprint_clear", "oscillation_update",
            "wavefront", "global_plan", "samples", "trajectories", "score", "PLANNER", "LETHAL",
-           "INSCRIBED"]
+           "INSCRIBED", "coarse_grid", "local_window", "window_half"]
 
 LETHAL, INSCRIBED = 254.0, 253.0
 
@@ -100,6 +107,14 @@ class DWAParams:
     replan_steps: int = _static(5, "global replanning period (steps; 1 s at dt 0.2)")
     wave_cycles: int = _static(1, "relaxation cycles of the next plan's wavefront per step "
                                "(`wave_cycle`; replan_steps x this per plan)")
+    plan_resolution: float | None = _static(None, "m, cells of the global plan (the "
+                                            "wavefront, its path): None the map's own grid "
+                                            "(navfn on the global costmap); coarser (e.g. "
+                                            "0.2 on a 0.05 m map: cells of 4 x 4 map cells, "
+                                            "marked where any is) keeps the plan's memory "
+                                            "and time 1/16 of the map's, and the local "
+                                            "costmap becomes a rolling window "
+                                            "(`local_path` metres about the robot)")
     local_path: float = _static(3.0, "m of the global path that the path distance is taken to "
                                 "(ROS cuts the plan to the local costmap, "
                                 "transformGlobalPlan; 3 m: half a 6 m rolling window); "
@@ -129,6 +144,11 @@ class DWAParams:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
                     math.isfinite(v) and v >= 0):
                 raise ValueError(f"DWAParams.{n}: must be finite and >= 0 (got {v!r})")
+        pr = self.plan_resolution
+        if pr is not None and (isinstance(pr, bool) or not isinstance(pr, (int, float))
+                               or not (math.isfinite(pr) and pr > 0)):
+            raise ValueError(f"DWAParams.plan_resolution: must be None or a number > 0 "
+                             f"(got {pr!r})")
         if self.path_cells is not None and (isinstance(self.path_cells, bool) or not isinstance(
                 self.path_cells, (int, np.integer)) or self.path_cells < 2):
             raise ValueError(f"DWAParams.path_cells: must be None or an integer >= 2 "
@@ -153,6 +173,13 @@ class DWAParams:
         if self.inflation_cells is not None:
             return int(self.inflation_cells)
         return max(1, math.ceil(float(self.inflation_radius) / float(resolution) + 0.5 - 1e-9))
+
+    def plan_factor(self, resolution: float) -> int:
+        """Map cells per global-plan cell along each axis (static): 1 without
+        `plan_resolution`, else the nearest integer to ``plan_resolution / resolution``."""
+        if self.plan_resolution is None:
+            return 1
+        return max(1, int(round(float(self.plan_resolution) / float(resolution))))
 
     def local_cells(self, resolution) -> int:
         """Path cells (from the robot's) that the path distance uses: enough for
@@ -248,16 +275,17 @@ def point_costs(pts, perceived, origin, r, pp: DWAParams, params):
     return _cost_of_distance(d, pp, params)
 
 
-def inflation_costs(perceived, origin, r, pp: DWAParams, params):
+def inflation_costs(perceived, origin, r, pp: DWAParams, params, cells: int | None = None):
     """The inflation layer at the cell centres: float32 ``[H, W]``, the `point_costs` of the
     centres. A centre's distance to the square of the cell at offset (dx, dy) is
     ``r * hypot(e(dx), e(dy))``, ``e(t) = max(|t| - 1/2, 0)``, so the nearest marked cell of
     the ``(2k+1)^2`` window is found in two separable passes: along each row the least
     ``e(dx)^2`` to a marked cell, then down the columns the least ``that + e(dy)^2`` (2 (2k+1)
-    shifted copies of the grid instead of (2k+1)^2)."""
+    shifted copies of the grid instead of (2k+1)^2). `cells`: k (default `search_cells` at
+    the map's resolution; the coarse plan grid passes its own)."""
     occ = jnp.asarray(perceived, bool)
     h, w = occ.shape
-    k = pp.search_cells(params.resolution)
+    k = pp.search_cells(params.resolution) if cells is None else int(cells)
     e2 = [max(abs(t) - 0.5, 0.0) ** 2 for t in range(-k, k + 1)]   # exact in float32
     p = jnp.pad(occ, k, constant_values=True)                       # outside: marked
     rows = jnp.full((h + 2 * k, w), jnp.inf, jnp.float32)
@@ -278,6 +306,44 @@ def _lookup(grid, cells, fill):
     ix, iy = cells[..., 0], cells[..., 1]
     inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
     return jnp.where(inside, grid[jnp.clip(iy, 0, h - 1), jnp.clip(ix, 0, w - 1)], fill)
+
+
+def coarse_grid(perceived, origin, r, f: int):
+    """The obstacle layer on cells of ``f x f`` map cells (the coarse global plan's grid):
+    ``(occ [ceil(H/f), ceil(W/f)], origin, resolution)``, a coarse cell marked where any of
+    its map cells is (cells beyond the map's edge count as marked, as outside the map does);
+    its origin is the centre of the block of map cells (0..f-1, 0..f-1)."""
+    occ = jnp.asarray(perceived, bool)
+    if f == 1:
+        return occ, origin, r
+    h, w = occ.shape
+    hc, wc = -(-h // f), -(-w // f)
+    p = jnp.pad(occ, ((0, hc * f - h), (0, wc * f - w)), constant_values=True)
+    occ_c = jnp.any(p.reshape(hc, f, wc, f), axis=(1, 3))
+    return occ_c, origin + 0.5 * (f - 1) * r, r * f
+
+
+def local_window(perceived, xy, origin, r, half: int):
+    """The rolling local costmap's obstacle layer: the ``(2 half + 1)^2`` map cells about
+    the cell of `xy` (clipped into the map; beyond the map marked), and its origin (the
+    centre of its cell (0, 0)). The costs and clearance codes of a cell are exact on it
+    wherever the cell's own search stays inside the window."""
+    occ = jnp.asarray(perceived, bool)
+    h, w = occ.shape
+    c = jnp.clip(_cell(xy, origin, r), 0, jnp.asarray([w - 1, h - 1]))
+    p = jnp.pad(occ, half, constant_values=True)
+    # padded index of map cell i is i + half: the window starting at c - half starts at c
+    win = jax.lax.dynamic_slice(p, (c[1], c[0]), (2 * half + 1, 2 * half + 1))
+    return win, origin + (c - half).astype(jnp.float32) * r
+
+
+def window_half(pp: DWAParams, params) -> int:
+    """Half-width (cells) of the rolling local window: `local_path` metres, plus the cost
+    search and the clearance reach (+2) so that costs and codes are exact within
+    `local_path` of the robot's cell (static)."""
+    r = params.resolution
+    return (math.ceil(float(pp.local_path) / float(r) - 1e-9) + pp.search_cells(r)
+            + int(params.clear_cells) + 2)
 
 
 # ------------------------------------------------------------------------- global plan ----
@@ -302,18 +368,19 @@ def _wave_setup(cost, goal_cell):
 
 def _line_relax(d, weight, axis: int, reverse: bool):
     """``d'[i] = min(d[i], d'[i-1] + weight[i])`` along `axis` (backwards with `reverse`):
-    every straight run of free cells relaxed in one pass, by an associative scan of the maps
-    ``z -> min(z + a, b)`` (composition ``(a1 + a2, min(b1 + a2, b2))``); a blocked cell has
-    ``a = b = inf`` and stops the run."""
-    a, b = weight, d
-    if reverse:
-        a, b = jnp.flip(a, axis), jnp.flip(b, axis)
+    every straight run of free cells relaxed in one pass, cell by cell as the reference's
+    loop (a `lax.scan` along the axis, all lines at once; an associative scan's log-depth
+    slicing cost more than it saved on these grids); a blocked cell has ``weight = d = inf``
+    and stops the run."""
+    a, b = jnp.moveaxis(weight, axis, 0), jnp.moveaxis(d, axis, 0)
 
-    def comb(x, y):
-        return x[0] + y[0], jnp.minimum(x[1] + y[0], y[1])
+    def run(prev, ab):
+        cur = jnp.minimum(ab[1], prev + ab[0])
+        return cur, cur
 
-    out = jax.lax.associative_scan(comb, (a, b), axis=axis)[1]
-    return jnp.flip(out, axis) if reverse else out
+    _, out = jax.lax.scan(run, jnp.full(a.shape[1:], jnp.inf, a.dtype), (a, b),
+                          reverse=reverse)
+    return jnp.moveaxis(out, 0, axis)
 
 
 def wave_cycle(d, free, weight):
@@ -415,29 +482,34 @@ def samples(velocity, pp: DWAParams, params):
 def trajectories(pose, vx, vth, pp: DWAParams):
     """Constant-velocity Euler rollouts (ROS's trajectory generator): points ``[S, K, 2]``
     after each of the K = sim_points steps, and the final headings ``[S]``."""
-    xs, ys, th = _trajectories_xy(pose, vx, vth, pp)
-    return jnp.stack([xs, ys], -1), th
+    xs, ys, th = _trajectories_ks(pose, vx, vth, pp)
+    return jnp.stack([xs.T, ys.T], -1), th
 
 
-def _trajectories_xy(pose, vx, vth, pp: DWAParams):
-    """`trajectories` as separate coordinates ``xs, ys [S, K]`` (no trailing axis of 2, which
-    vectorises poorly) and the final headings."""
+def _trajectories_ks(pose, vx, vth, pp: DWAParams):
+    """`trajectories` as separate coordinates ``xs, ys [K, S]``, point-major (no trailing
+    axis of 2, which vectorises poorly, and each step's points one contiguous row), and the
+    final headings ``[S]``."""
     K = pp.sim_points
     h = pp.sim_time / K
     # the heading before step k is th0 + k vth h: its cosine and sine by rotating step by
-    # step (one sin/cos per sample rather than per point)
+    # step (one sin/cos per sample rather than per point); a lax.scan, not an unrolled loop:
+    # XLA fuses the unrolled chain into its consumers and recomputes it for every point
     cphi, sphi = jnp.cos(vth * h), jnp.sin(vth * h)
     c = jnp.broadcast_to(jnp.cos(pose[2]), vth.shape)
     s = jnp.broadcast_to(jnp.sin(pose[2]), vth.shape)
-    x, y = pose[0], pose[1]
-    xs, ys = [], []
-    for _ in range(K):
-        x = x + vx * c * h
-        y = y + vx * s * h
-        xs.append(x)
-        ys.append(y)
-        c, s = c * cphi - s * sphi, s * cphi + c * sphi
-    return jnp.stack(xs, -1), jnp.stack(ys, -1), pose[2] + vth * h * K
+    x = jnp.broadcast_to(pose[0], vth.shape)
+    y = jnp.broadcast_to(pose[1], vth.shape)
+    vh = vx * h
+
+    def body(carry, _):
+        x, y, c, s = carry
+        x = x + vh * c
+        y = y + vh * s
+        return (x, y, c * cphi - s * sphi, s * cphi + c * sphi), (x, y)
+
+    _, (xs, ys) = jax.lax.scan(body, (x, y, c, s), None, length=K)
+    return xs, ys, pose[2] + vth * h * K
 
 
 def footprint_clear(pts, codes, origin, r, params):
@@ -453,24 +525,28 @@ def footprint_clear(pts, codes, origin, r, params):
 
 
 def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin, r,
-          pp: DWAParams, params):
+          pp: DWAParams, params, nav_origin=None, nav_r=None):
     """Costs of the trajectories ``[S]`` (+inf: illegal) by the module docstring's step 3
-    and the oscillation rule (step 4): `cost` is the inflation layer at the cell centres."""
-    # materialised once: otherwise XLA fuses the unrolled rollout into each of its consumers
-    xs, ys, th_end = jax.lax.optimization_barrier(_trajectories_xy(pose, vx, vth, pp))
+    and the oscillation rule (step 4): `cost` is the inflation layer at the cell centres of
+    the grid (`origin`, `r`) that `codes` are of; `nav` the potential on its own grid
+    (`nav_origin`, `nav_r`, default the same), in its own cells (distances are counted in
+    cells of `r`)."""
+    nav_origin = origin if nav_origin is None else nav_origin
+    nav_r = r if nav_r is None else nav_r
+    xs, ys, th_end = _trajectories_ks(pose, vx, vth, pp)                  # [K, S]
+    clearance = params.robot_radius + 0.5 * params.margin       # as `footprint_clear`
+    reach = params.clear_cells
     h, w = cost.shape
     ix = jnp.floor((xs - origin[0]) / r + 0.5).astype(jnp.int32)             # as `_cell`
     iy = jnp.floor((ys - origin[1]) / r + 0.5).astype(jnp.int32)
     inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
     flat = jnp.clip(iy, 0, h - 1) * w + jnp.clip(ix, 0, w - 1)
-    occ = jnp.max(jnp.where(inside, cost.reshape(-1)[flat], LETHAL), -1)       # [S]
-    clearance = params.robot_radius + 0.5 * params.margin       # as `footprint_clear`
-    legal = ~jnp.any(near_occupied_xy(xs, ys, codes, origin, r, clearance, params.clear_cells),
-                     -1)
+    occ = jnp.max(jnp.where(inside, cost.reshape(-1)[flat], LETHAL), 0)        # [S]
+    legal = ~jnp.any(near_occupied_xy(xs, ys, codes, origin, r, clearance, reach), 0)
     # (coordinates kept as separate x, y arrays throughout: a trailing axis of 2 vectorises
     # poorly on CPU)
     fpd = pp.forward_point_distance
-    ex, ey = xs[:, -1], ys[:, -1]
+    ex, ey = xs[-1], ys[-1]
     fx, fy = ex + fpd * jnp.cos(th_end), ey + fpd * jnp.sin(th_end)
 
     # the path as a polyline through its cells' centres (a lone cell: that point), its first
@@ -490,13 +566,13 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
         return jnp.min(jnp.where(seg_used[None, :], d, jnp.inf), -1)
 
     h_, w_ = nav.shape
-    nav_flat = nav.reshape(-1)
-    gcx = jnp.floor((goal[0] - origin[0]) / r + 0.5).astype(jnp.int32)
-    gcy = jnp.floor((goal[1] - origin[1]) / r + 0.5).astype(jnp.int32)
+    nav_flat = nav.reshape(-1) * (nav_r / r)          # in cells of r
+    gcx = jnp.floor((goal[0] - nav_origin[0]) / nav_r + 0.5).astype(jnp.int32)
+    gcy = jnp.floor((goal[1] - nav_origin[1]) / nav_r + 0.5).astype(jnp.int32)
 
-    def cells(px, py):
-        return (jnp.floor((px - origin[0]) / r + 0.5).astype(jnp.int32),
-                jnp.floor((py - origin[1]) / r + 0.5).astype(jnp.int32))
+    def cells(px, py):                                 # on the potential's grid
+        return (jnp.floor((px - nav_origin[0]) / nav_r + 0.5).astype(jnp.int32),
+                jnp.floor((py - nav_origin[1]) / nav_r + 0.5).astype(jnp.int32))
 
     def goal_dist(px, py):
         # the wavefront read continuously: through the cheapest of the 9 cells around p
@@ -511,8 +587,8 @@ def score(pose, vx, vth, codes, cost, nav, path, path_n, goal, osc_sign, origin,
                 inside = (jx >= 0) & (jx < w_) & (jy >= 0) & (jy < h_)
                 val = jnp.where(inside, nav_flat[jnp.clip(jy, 0, h_ - 1) * w_
                                                  + jnp.clip(jx, 0, w_ - 1)], jnp.inf)
-                dx = px - (origin[0] + jx.astype(jnp.float32) * r)
-                dy = py - (origin[1] + jy.astype(jnp.float32) * r)
+                dx = px - (nav_origin[0] + jx.astype(jnp.float32) * nav_r)
+                dy = py - (nav_origin[1] + jy.astype(jnp.float32) * nav_r)
                 g = jnp.minimum(g, val + jnp.sqrt(dx * dx + dy * dy) / r)
         straight = jnp.sqrt((px - goal[0]) ** 2 + (py - goal[1]) ** 2) / r
         beside = jnp.maximum(jnp.abs(cx - gcx), jnp.abs(cy - gcy)) <= 1
@@ -563,11 +639,14 @@ def _path_len(pp: DWAParams, grid_shape, resolution) -> int:
 
 
 def init(obs, pp: DWAParams, params, grid_shape) -> DWAState:
-    """Nothing perceived, no plan yet (the first step plans)."""
-    P = _path_len(pp, grid_shape, params.resolution)
+    """Nothing perceived, no plan yet (the first step plans). The potentials are on the
+    plan's grid (`DWAParams.plan_resolution`)."""
+    f = pp.plan_factor(params.resolution)
+    P = _path_len(pp, grid_shape, params.resolution * f)
+    plan_shape = (-(-grid_shape[0] // f), -(-grid_shape[1] // f))
     return DWAState(perceived=jnp.zeros(grid_shape, bool),
-                    nav=jnp.full(grid_shape, jnp.inf, jnp.float32),
-                    work=jnp.full(grid_shape, jnp.inf, jnp.float32),
+                    nav=jnp.full(plan_shape, jnp.inf, jnp.float32),
+                    work=jnp.full(plan_shape, jnp.inf, jnp.float32),
                     path=jnp.broadcast_to(jnp.asarray(obs.goal, jnp.float32), (P, 2)),
                     path_n=jnp.ones((), jnp.int32),
                     since=jnp.asarray(pp.replan_steps, jnp.int32),
@@ -600,42 +679,76 @@ def oscillation_update(osc_sign, rot_prev, osc_pose, pose, v, w, valid, pp: DWAP
             jnp.where(valid, opose, osc_pose).astype(f32))
 
 
+def _materialise(x):
+    """`x` computed once, into a buffer of its own, by writing it into one (a scatter, which
+    XLA:CPU fuses into nothing that reads it). Otherwise XLA fuses an elementwise producer
+    (even a reduction, into a gather) into each of its consumers and recomputes it there for
+    every element read; an optimization_barrier did not stop that here (the compiled
+    program keeps none)."""
+    flat = x.reshape(-1)
+    out = jnp.zeros_like(flat).at[jnp.arange(flat.shape[0])].set(
+        flat, indices_are_sorted=True, unique_indices=True)
+    return out.reshape(x.shape)
+
+
 def plan(obs, st: DWAState, pp: DWAParams, params):
     """One DWA step (module docstring): ``(v, omega, state, record)``."""
     origin, r, pose, goal = obs.origin, obs.resolution, obs.pose, obs.goal
-    labels = jnp.where(jnp.isfinite(obs.ranges), STATIC, -1)
-    perceived = update_perceived(st.perceived, pose, obs.ranges, labels, origin, r, params)
+    # the scan materialised once: XLA otherwise fuses the ray cast's last (elementwise)
+    # stage into each consumer of the ranges in the map update and recomputes it there
+    ranges = _materialise(obs.ranges)
+    labels = jnp.where(jnp.isfinite(ranges), STATIC, -1)
+    perceived = update_perceived(st.perceived, pose, ranges, labels, origin, r, params)
     # the maps are materialised once each (XLA would otherwise fuse them into every consumer)
     perceived = jax.lax.optimization_barrier(perceived)
-    cost = jax.lax.optimization_barrier(inflation_costs(perceived, origin, r, pp, params))
+    f = pp.plan_factor(params.resolution)
+    if f == 1:
+        # one costmap, the map's grid, for the global and the local plan
+        cost = jax.lax.optimization_barrier(inflation_costs(perceived, origin, r, pp, params))
+        plan_cost, po, pr = cost, origin, r
+        local_occ, lo = perceived, origin
+    else:
+        # the global plan on the coarse grid, the local plan on a rolling window of the map
+        occ_c, po, pr = coarse_grid(perceived, origin, r, f)
+        pr_static = params.resolution * f
+        plan_cost = _materialise(inflation_costs(occ_c, po, pr, pp, params,
+                                                 cells=pp.search_cells(pr_static)))
+        half = window_half(pp, params)
+        if (2 * half + 1) ** 2 < perceived.shape[0] * perceived.shape[1]:
+            local_occ, lo = local_window(perceived, pose[:2], origin, r, half)
+        else:                                   # a map smaller than the window: all of it
+            local_occ, lo = perceived, origin
+        cost = _materialise(inflation_costs(local_occ, lo, r, pp, params))
 
     # global plan (amortised): the potential `work` is relaxed `wave_cycles` cycles a step on
     # the current costmap from the goal's seed; once it reaches the robot's cell, at the
     # plan's period or when the kept path now runs through an inscribed cell, it becomes the
     # plan and a fresh relaxation starts. Under vmap a full plan (a lax.cond is a select
     # there) would cost every robot every step.
-    free, weight, d0 = _wave_setup(cost, _cell(goal, origin, r))
+    free, weight, d0 = _wave_setup(plan_cost, _cell(goal, po, pr))
     work = jnp.minimum(jnp.where(free, st.work, jnp.inf), d0)
     for _ in range(pp.wave_cycles):
         work = jax.lax.optimization_barrier(wave_cycle(work, free, weight))
     used = jnp.arange(st.path.shape[0]) < st.path_n
-    blocked_path = jnp.any(used & (_lookup(cost, _cell(st.path, origin, r), LETHAL)
+    blocked_path = jnp.any(used & (_lookup(plan_cost, _cell(st.path, po, pr), LETHAL)
                                    >= INSCRIBED))
-    reaches = jnp.isfinite(_lookup(work, _cell(pose[:2], origin, r), jnp.inf))
+    reaches = jnp.isfinite(_lookup(work, _cell(pose[:2], po, pr), jnp.inf))
     # due and reaching the robot (or twice overdue: the robot may be cut off from the goal)
     replan = (((st.since + 1 >= pp.replan_steps) | blocked_path) & reaches) | (
         st.since + 1 >= 2 * pp.replan_steps)
-    new_nav, new_path, new_n = global_plan(cost, pose[:2], goal, origin, r, pp, nav=work,
+    new_nav, new_path, new_n = global_plan(plan_cost, pose[:2], goal, po, pr, pp, nav=work,
                                            n_cells=st.path.shape[0])
     nav = jnp.where(replan, new_nav, st.nav)
+    nav = _materialise(nav)
     path = jnp.where(replan, new_path, st.path)
     path_n = jnp.where(replan, new_n, st.path_n)
     work = jnp.where(replan, d0, work)
 
     vx, vth = samples(obs.velocity, pp, params)
-    codes = neighbourhood_codes(perceived, params.clear_cells)
-    total = score(pose, vx, vth, codes, cost, nav, path, path_n, goal, st.osc_sign, origin, r,
-                  pp, params)
+    codes = neighbourhood_codes(local_occ, params.clear_cells)
+    codes = _materialise(codes)
+    total = score(pose, vx, vth, codes, cost, nav, path, path_n, goal, st.osc_sign, lo, r,
+                  pp, params, nav_origin=po, nav_r=pr)
     best = jnp.argmin(total)
     any_legal = jnp.isfinite(total[best])
     # recovery: turn in place toward the path's next cell (or the goal)
