@@ -115,9 +115,9 @@ class Params:
         "movers are DYNAMIC clusters and NEW ones moving by early_speed since T/4 ago")
     blocked_escape: bool = _static(
         False, "blocked escape (atcm_jax.evasion.escape, issue 15): a blocked step (every "
-        "Morphin arc blocked) with no moving threat drives toward the heading nearest the "
-        "goal's along which the robot can move escape_m within escape_steps, instead of "
-        "turning in place")
+        "Morphin arc blocked) with no moving threat, once the committed turn has turned "
+        "escape_turn_deg in place, drives toward the heading nearest the goal's along which "
+        "the robot can move escape_m within escape_steps, instead of turning on")
     escape_steps: int = _static(5, "blocked escape: control steps a candidate heading is "
                                 "driven (1 s at dt 0.2 s)")
     evade_steps: int = _static(20, "control steps the evasion rule looks ahead (4 s at dt "
@@ -199,6 +199,9 @@ class Params:
     early_speed: float = _num(0.0, "evasion: a NEW cluster whose nearest non-STATIC cluster "
                               "of the scan T/4 back is this fast (m/s) away is a mover for "
                               "the evasion rule (its label stays NEW); 0: only DYNAMIC ones")
+    escape_turn_deg: float = _num(15.0, "blocked escape: only once the robot has turned "
+                                  "this far (deg) in place under the committed turn and is "
+                                  "still blocked")
     escape_m: float = _num(0.3, "blocked escape: least distance (m) a heading must let the "
                            "robot drive within escape_steps")
     evade_margin: float = _num(0.1, "evasion: clearance (m) beyond R_s that makes a candidate "

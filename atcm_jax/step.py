@@ -610,10 +610,13 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     turn_dir = jnp.where(recovering, 0.0, turn_dir)
     if params.blocked_escape:
         # every arc blocked by the window map and no mover deciding: drive out along the
-        # free heading nearest the goal's instead of turning in place (atcm_jax.evasion)
+        # free heading nearest the goal's instead of turning on in place (atcm_jax.evasion)
         found, v_x, omega_x = escape(pose, goal, codes, origin, mr, params, pm)
+        # only a block that persists: the robot has already turned escape_turn_deg in place
+        # under the committed turn (a brief block keeps the paper's turn)
+        held = (turn_dir != 0) & (turn_acc >= jnp.deg2rad(params.escape_turn_deg) - 1e-3)
         esc = (action == BLOCKED) & (pred.step_scenario < CROSS_SAME_TIME) & found & \
-            ~recovering
+            ~recovering & held
         v, omega = jnp.where(esc, v_x, v), jnp.where(esc, omega_x, omega)
         unsafe = jnp.where(esc, safety_stop(pose, v_x, omega_x, codes, origin, mr, pm), unsafe)
         turn_dir = jnp.where(esc, 0.0, turn_dir)
