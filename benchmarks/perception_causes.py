@@ -37,8 +37,8 @@ from atcm_jax.step import OUTCOME_NAMES, init_state, perceive, rollout_batch  # 
 from atcm_jax.perception_quality import perception_quality     # noqa: E402
 from atcm_jax.worldgen import episode_keys, random_world       # noqa: E402
 
-_WORLD_KEYS = ("dyn_mask", "dyn_kind", "dyn_pos", "dyn_vel", "dyn_t_on")
-_REC_KEYS = ("t", "active", "pose", "mask", "label", "truth", "assoc", "n_points", "center", "velocity")
+WORLD_KEYS = _WORLD_KEYS = ("dyn_mask", "dyn_kind", "dyn_pos", "dyn_vel", "dyn_t_on")
+REC_KEYS = _REC_KEYS = ("t", "active", "pose", "mask", "label", "truth", "assoc", "n_points", "center", "velocity")
 
 
 # ------------------------------------------------------------------ random worlds ---------

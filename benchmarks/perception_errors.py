@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_json                     # noqa: E402
-from perception_causes import _REC_KEYS, _WORLD_KEYS  # noqa: E402
+from perception_causes import REC_KEYS, WORLD_KEYS    # noqa: E402
 
 from atcm_jax import Params                        # noqa: E402
 from atcm_jax import perception_causes as pc       # noqa: E402
@@ -95,8 +95,8 @@ def main(argv=None):
         _, traj = rollout_batch(worlds, p, keys, num_steps=a.steps, record=True)
         traj, worlds, info = jax.device_get((traj, worlds, info))
         for b in np.flatnonzero(np.asarray(info["feasible"], bool)):
-            rec = {k: np.asarray(getattr(traj, k)[b]) for k in _REC_KEYS}
-            w = {k: np.asarray(getattr(worlds, k)[b]) for k in _WORLD_KEYS}
+            rec = {k: np.asarray(getattr(traj, k)[b]) for k in REC_KEYS}
+            w = {k: np.asarray(getattr(worlds, k)[b]) for k in WORLD_KEYS}
             episode_errors(rec, w, lag, T, assoc, heading, labels)
     out = {"params_set": json.loads(a.set), "seed": a.seed, "episodes": a.episodes,
            "steps": a.steps,
