@@ -29,17 +29,19 @@ def _runs(p, seed, n_batches=2, steps=LAG + 1):
     return out
 
 
-@pytest.mark.parametrize("mode,reject,predict,decisive,present", [
-    ("gated", False, False, True, True), ("gated_one_to_one", False, False, False, False),
-    ("gated_one_to_one", True, False, True, False), ("gated_one_to_one", True, True, True, True)])
-def test_association_matches_reference(mode, reject, predict, decisive, present):
+@pytest.mark.parametrize("mode,reject,predict,decisive,present,half", [
+    ("gated", False, False, True, True, False),
+    ("gated_one_to_one", False, False, False, False, True),
+    ("gated_one_to_one", True, False, True, False, True),
+    ("gated_one_to_one", True, True, True, True, True)])
+def test_association_matches_reference(mode, reject, predict, decisive, present, half):
     """Labels, partners and velocities of the gated (one-to-one) association, with the
     static-partner and present-partner rules and with only decisive pairs claiming
     (``assoc_decisive``), equal the reference's on random worlds with moving robots, at the
     default lag."""
     from atcm_jax.classification import STATIC
     p = Params(association=mode, reject_static_partner=reject, assoc_predict=predict,
-               assoc_decisive=decisive, reject_present_partner=present)
+               assoc_decisive=decisive, reject_present_partner=present, track_halfway=half)
     rejected = undecided = still = 0
     checked = dyn = ties = 0
     # the scan at 2 LAG against the one at LAG, which was itself classified (its STATIC labels)
