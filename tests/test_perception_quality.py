@@ -12,7 +12,10 @@ from atcm_jax.reference import perception_quality_ref
 
 from perception_cases import B, D, as_ref, random_pairs, take, to_numpy
 
-P = Params()
+# scan pairs one step apart (T = dt): the Eq. 12 / Eq. 6 estimator, which finds motion over
+# one step; the defaults' partner rules are measured at T = 2 s (docs/perception.md)
+P = Params(association="argmax", center_fit="polar", reject_static_partner=False,
+           assoc_predict=False, reject_present_partner=False, track_halfway=False)
 K = P.max_clusters
 N = P.n_beams
 
