@@ -202,7 +202,7 @@ def test_wait_safe_does_not_wait_in_the_path_of_another_obstacle():
     (ttc 4.8 s): the paper's ranking waits; with ``wait_safe`` the head-on Morphin decides."""
     obstacles = [((2.0, 2.0), 0.25, (0.0, -0.5), DYNAMIC),     # scenario 4, urgency 2.9 s
                  ((4.4, 0.2), 0.3, (-0.8, 0.0), DYNAMIC)]      # scenario 5, ttc 2.95 s
-    out = _one(obstacles, target=(8.0, 0.0))
+    out = _one(obstacles, target=(8.0, 0.0), params=P.replace(wait_safe=False))
     assert list(out.scenario[:2]) == [CROSS_SAME_TIME, HEAD_ON]
     assert out.step_index == 0 and out.step_action == WAIT
     out = _one(obstacles, target=(8.0, 0.0), params=P.replace(wait_safe=True))
