@@ -8,8 +8,8 @@ import numpy as np
 
 from atcm_jax import Params
 from atcm_jax import classification as cls
-from atcm_jax.evasion import early_motion, evade, path_clearance, planned_path
-from atcm_jax.reference.evasion import early_motion_ref, evade_ref
+from atcm_jax.evasion import early_motion, escape, evade, path_clearance, planned_path
+from atcm_jax.reference.evasion import early_motion_ref, escape_ref, evade_ref
 from atcm_jax.window import neighbourhood_codes
 
 P = Params(evade=True, early_speed=0.3)      # early motion on, to test it too
@@ -122,3 +122,28 @@ def test_path_clearance_of_a_held_command():
     assert float(c_meet[0]) < 0
     np.testing.assert_allclose(float(c_away[0]), 4.0 + 0.5 * P.dt - (0.2 + 0.3 + 0.1),
                                atol=1e-5)
+
+
+def test_blocked_escape_matches_reference_on_random_cases():
+    """The escape heading (nearest the goal's with escape_m of free driving) and its command,
+    JAX against the reference, on cluttered window maps where some headings are shut."""
+    from atcm_jax.reference.motion import steer_ref
+    rng = np.random.default_rng(4)
+    origin = np.zeros(2, np.float32)
+    pe = P.replace(escape_m=0.45)       # below the 0.5 m of five full steps: no tie
+    f = jax.jit(lambda pose, goal, codes: escape(pose, goal, codes, origin, np.float32(0.5),
+                                                 pe, pe))
+    aside = 0
+    for _ in range(30):
+        pose, _, _, goal, _, _, _, _, grid = _case(rng)
+        grid = grid | (rng.random(grid.shape) < 0.3)
+        iy, ix = int(pose[1] / 0.5 + 0.5), int(pose[0] / 0.5 + 0.5)
+        grid[iy - 1:iy + 2, ix - 1:ix + 2] = False
+        got = jax.device_get(f(pose, goal, neighbourhood_codes(jnp.asarray(grid),
+                                                                P.clear_cells)))
+        want = escape_ref(pose, goal, grid, origin, 0.5, pe)
+        assert bool(got[0]) == want[0]
+        np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
+        direct = steer_ref(pose, math.atan2(goal[1] - pose[1], goal[0] - pose[0]), 0.5, pe)
+        aside += want[0] and not np.allclose(want[1:], direct, atol=1e-4)
+    assert aside >= 5                        # the goal's own heading is shut in some cases

@@ -107,3 +107,38 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
         return True, 0.0, 0.0
     ve, oe = steer_ref(pose, headings[choice], float(params.v_max), params)
     return True, ve, oe
+
+
+def escape_ref(pose, goal, grid, origin, r, params):
+    """``(found, v, omega)`` of the blocked escape: the heading nearest the goal's along which
+    the controller drives at least escape_m within escape_steps (safety stop on `grid`)."""
+    J, N = int(params.evade_directions), int(params.escape_steps)
+    dt = float(params.dt)
+    occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
+                if grid[iy, ix]]
+    guard = float(params.robot_radius) + 0.5 * float(params.margin)
+
+    def near(p):
+        return near_occupied_ref(p, grid, origin, r, guard, occupied)
+
+    phi_goal = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
+    rank = [2 * min(j, J - j) + (1 if j > J // 2 else 0) for j in range(J)]
+    best = None
+    for j in sorted(range(J), key=lambda j: rank[j]):
+        h = phi_goal + 2 * math.pi * j / J
+        x, th, stopped = np.asarray(pose[:2], float), float(pose[2]), False
+        for _ in range(N):
+            vv, om = steer_ref(np.array([x[0], x[1], th]), h, float(params.v_max), params)
+            th = wrap(th + om * dt)
+            x1 = x + vv * dt * np.array([math.cos(th), math.sin(th)])
+            if not stopped and near(x1) and not near(x):
+                stopped = True
+            if not stopped:
+                x = x1
+        if math.hypot(x[0] - pose[0], x[1] - pose[1]) >= float(params.escape_m):
+            best = h
+            break
+    if best is None:
+        return False, 0.0, 0.0
+    v, om = steer_ref(pose, best, float(params.v_max), params)
+    return True, v, om
