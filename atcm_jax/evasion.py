@@ -163,21 +163,29 @@ def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin,
     return evading, jnp.where(evading, ve, v), jnp.where(evading, oe, omega), heading
 
 
-def escape(pose, goal, codes, origin, r, params, map_params):
+def escape(pose, goal, codes, origin, r, params, map_params, movers=None):
     """The blocked escape (``Params.blocked_escape``): when every Morphin arc is blocked by
     the window map, the heading nearest the goal's, of ``evade_directions`` evenly spaced from
     it, along which the controller would drive at least ``escape_m`` within ``escape_steps``
-    steps before the safety layer stops it (`candidate_paths`). Returns ``(found bool [],
-    v, omega)``: the command toward it (0, 0 when none is found)."""
+    steps before the safety layer stops it (`candidate_paths`) and, with `movers` (``(center,
+    radius, velocity, moving)`` as `evade` takes them), whose path over ``evade_steps`` keeps
+    ``evade_margin`` from every mover. Returns ``(found bool [], v, omega)``: the command
+    toward it (0, 0 when none is found)."""
     f32 = jnp.float32
     J = params.evade_directions
     to_goal = goal - pose[:2]
     phi_goal = jnp.arctan2(to_goal[1], to_goal[0])
     headings = (phi_goal + jnp.asarray(2 * np.pi * np.arange(J) / J, f32)).astype(f32)
-    q = candidate_paths(pose, headings, codes, origin, r, params, map_params,
-                        params.escape_steps)
-    travel = jnp.sqrt(jnp.sum((q[-1] - pose[:2]) ** 2, -1))                       # [J]
+    n = max(params.escape_steps, params.evade_steps) if movers is not None else \
+        params.escape_steps
+    q = candidate_paths(pose, headings, codes, origin, r, params, map_params, n)
+    travel = jnp.sqrt(jnp.sum((q[params.escape_steps - 1] - pose[:2]) ** 2, -1))  # [J]
     ok = travel >= params.escape_m
+    if movers is not None:
+        center, radius, velocity, moving = movers
+        t = jnp.arange(1, n + 1, dtype=f32) * params.dt
+        ok = ok & (path_clearance(q, t, center, velocity, radius, moving, params)
+                   >= params.evade_margin)
     k = np.arange(J)
     rank = jnp.asarray(2 * np.minimum(k, J - k) + (k > J // 2))
     j = jnp.argmin(jnp.where(ok, rank, 4 * J))

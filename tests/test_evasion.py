@@ -133,15 +133,22 @@ def test_blocked_escape_matches_reference_on_random_cases():
     pe = P.replace(escape_m=0.45)       # below the 0.5 m of five full steps: no tie
     f = jax.jit(lambda pose, goal, codes: escape(pose, goal, codes, origin, np.float32(0.5),
                                                  pe, pe))
+    g = jax.jit(lambda pose, goal, codes, c, rad, vel, mov: escape(
+        pose, goal, codes, origin, np.float32(0.5), pe, pe, movers=(c, rad, vel, mov)))
     aside = 0
-    for _ in range(30):
-        pose, _, _, goal, _, _, _, _, grid = _case(rng)
+    for i in range(30):
+        pose, _, _, goal, center, radius, vel, moving, grid = _case(rng)
         grid = grid | (rng.random(grid.shape) < 0.3)
         iy, ix = int(pose[1] / 0.5 + 0.5), int(pose[0] / 0.5 + 0.5)
         grid[iy - 1:iy + 2, ix - 1:ix + 2] = False
-        got = jax.device_get(f(pose, goal, neighbourhood_codes(jnp.asarray(grid),
-                                                                P.clear_cells)))
-        want = escape_ref(pose, goal, grid, origin, 0.5, pe)
+        codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
+        if i % 2:                                # with movers: their paths rule headings out
+            got = jax.device_get(g(pose, goal, codes, center, radius, vel, moving))
+            want = escape_ref(pose, goal, grid, origin, 0.5, pe,
+                              movers=(center, radius, vel, moving))
+        else:
+            got = jax.device_get(f(pose, goal, codes))
+            want = escape_ref(pose, goal, grid, origin, 0.5, pe)
         assert bool(got[0]) == want[0]
         np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
         direct = steer_ref(pose, math.atan2(goal[1] - pose[1], goal[0] - pose[0]), 0.5, pe)

@@ -109,10 +109,19 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
     return True, ve, oe
 
 
-def escape_ref(pose, goal, grid, origin, r, params):
+def movers_args(movers):
+    """``(center, radius, velocity, moving)`` in `_clearance`'s order."""
+    center, radius, velocity, moving = movers
+    return center, radius, velocity, moving
+
+
+def escape_ref(pose, goal, grid, origin, r, params, movers=None):
     """``(found, v, omega)`` of the blocked escape: the heading nearest the goal's along which
-    the controller drives at least escape_m within escape_steps (safety stop on `grid`)."""
-    J, N = int(params.evade_directions), int(params.escape_steps)
+    the controller drives at least escape_m within escape_steps (safety stop on `grid`) and,
+    with `movers` ``(center, radius, velocity, moving)``, keeps evade_margin from them over
+    max(escape_steps, evade_steps) steps."""
+    J, E = int(params.evade_directions), int(params.escape_steps)
+    N = max(E, int(params.evade_steps)) if movers is not None else E
     dt = float(params.dt)
     occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
                 if grid[iy, ix]]
@@ -126,7 +135,7 @@ def escape_ref(pose, goal, grid, origin, r, params):
     best = None
     for j in sorted(range(J), key=lambda j: rank[j]):
         h = phi_goal + 2 * math.pi * j / J
-        x, th, stopped = np.asarray(pose[:2], float), float(pose[2]), False
+        x, th, stopped, path = np.asarray(pose[:2], float), float(pose[2]), False, []
         for _ in range(N):
             vv, om = steer_ref(np.array([x[0], x[1], th]), h, float(params.v_max), params)
             th = wrap(th + om * dt)
@@ -135,7 +144,12 @@ def escape_ref(pose, goal, grid, origin, r, params):
                 stopped = True
             if not stopped:
                 x = x1
-        if math.hypot(x[0] - pose[0], x[1] - pose[1]) >= float(params.escape_m):
+            path.append(x.copy())
+        ok = math.hypot(path[E - 1][0] - pose[0], path[E - 1][1] - pose[1]) >= \
+            float(params.escape_m)
+        if ok and movers is not None:
+            ok = _clearance(path, *movers_args(movers), params) >= float(params.evade_margin)
+        if ok:
             best = h
             break
     if best is None:
