@@ -54,6 +54,23 @@ def _clearance(path, center, radius, velocity, moving, params):
     return out
 
 
+def _drive_ref(pose, h, n, near, params):
+    """Positions of the n steps of the controller steering to heading `h` at v_max, stopped
+    for good where the safety layer (`near`: within R + margin / 2 of a cell) stops it."""
+    dt = float(params.dt)
+    x, th, stopped, path = np.asarray(pose[:2], float), float(pose[2]), False, []
+    for _ in range(n):
+        vv, om = steer_ref(np.array([x[0], x[1], th]), h, float(params.v_max), params)
+        th = wrap(th + om * dt)
+        x1 = x + vv * dt * np.array([math.cos(th), math.sin(th)])
+        if not stopped and near(x1) and not near(x):
+            stopped = True
+        if not stopped:
+            x = x1
+        path.append(x.copy())
+    return path
+
+
 def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, origin, r, params):
     """``(evading, v, omega)`` of the evasion rule; `grid`: the window map the robot plans on
     (outside it occupied), `origin` / `r` its frame."""
@@ -76,16 +93,7 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
     scores, headings = [], []
     for j in range(J):
         h = phi_goal + 2 * math.pi * j / J
-        x, th, stopped, path = np.asarray(pose[:2], float), float(pose[2]), False, []
-        for _ in range(N):
-            vv, om = steer_ref(np.array([x[0], x[1], th]), h, float(params.v_max), params)
-            th = wrap(th + om * dt)
-            x1 = x + vv * dt * np.array([math.cos(th), math.sin(th)])
-            if not stopped and near(x1) and not near(x):
-                stopped = True
-            if not stopped:
-                x = x1
-            path.append(x.copy())
+        path = _drive_ref(pose, h, N, near, params)
         headings.append(h)
         scores.append(_clearance(path, center, radius, velocity, moving, params))
     stand = _clearance([np.asarray(pose[:2], float)] * N, center, radius, velocity, moving,
@@ -122,7 +130,6 @@ def escape_ref(pose, goal, grid, origin, r, params, movers=None):
     max(escape_steps, evade_steps) steps."""
     J, E = int(params.evade_directions), int(params.escape_steps)
     N = max(E, int(params.evade_steps)) if movers is not None else E
-    dt = float(params.dt)
     occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
                 if grid[iy, ix]]
     guard = float(params.robot_radius) + 0.5 * float(params.margin)
@@ -135,16 +142,7 @@ def escape_ref(pose, goal, grid, origin, r, params, movers=None):
     best = None
     for j in sorted(range(J), key=lambda j: rank[j]):
         h = phi_goal + 2 * math.pi * j / J
-        x, th, stopped, path = np.asarray(pose[:2], float), float(pose[2]), False, []
-        for _ in range(N):
-            vv, om = steer_ref(np.array([x[0], x[1], th]), h, float(params.v_max), params)
-            th = wrap(th + om * dt)
-            x1 = x + vv * dt * np.array([math.cos(th), math.sin(th)])
-            if not stopped and near(x1) and not near(x):
-                stopped = True
-            if not stopped:
-                x = x1
-            path.append(x.copy())
+        path = _drive_ref(pose, h, N, near, params)
         ok = math.hypot(path[E - 1][0] - pose[0], path[E - 1][1] - pose[1]) >= \
             float(params.escape_m)
         if ok and movers is not None:
