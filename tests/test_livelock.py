@@ -82,7 +82,10 @@ def test_no_in_place_oscillation_in_front_of_a_wall():
 
 
 # --------------------------------------------------------------- JAX against the reference ----
-P = Params(n_beams=91, beam_step_deg=2.0, max_steps=80, grid_shape=(12, 12), **RULES)
+# evasion off: the reference step (reference/step.py) has the livelock rules but not the
+# evasion rule, which tests/test_evasion.py checks against its own reference
+P = Params(n_beams=91, beam_step_deg=2.0, max_steps=80, grid_shape=(12, 12), evade=False,
+           **RULES)
 STEPS = 70
 
 
