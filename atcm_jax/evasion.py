@@ -37,8 +37,11 @@ from .geometry import wrap_angle
 from .motion import steer
 from .window import near_occupied_xy
 
-__all__ = ["early_lag", "early_motion", "path_clearance", "candidate_paths", "planned_path",
-           "evade", "escape"]
+__all__ = ["IMPROVE_M", "early_lag", "early_motion", "path_clearance", "candidate_paths",
+           "planned_path", "evade", "escape"]
+
+#: least clearance gain (m) for the evasion rule to take over from the plan
+IMPROVE_M = 1e-3
 
 
 def early_lag(params):
@@ -155,7 +158,9 @@ def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin,
     pick_safe = jnp.argmin(jnp.where(safe[:J], rank, 4 * J))
     choice = jnp.where(jnp.any(safe[:J]), pick_safe,
                        jnp.where(safe[J], J, jnp.argmax(score))).astype(jnp.int32)
-    evading = (plan < 0) & (score[choice] > plan)
+    # an improvement of at least IMPROVE_M: standing, scored as a candidate, equals a standing
+    # plan up to rounding, which must not decide (the record would differ across batches)
+    evading = (plan < 0) & (score[choice] > plan + IMPROVE_M)
     heading = jnp.where(choice < J, headings[jnp.minimum(choice, J - 1)], jnp.nan)
     ve, oe = steer(pose, headings[jnp.minimum(choice, J - 1)], params.v_max, params)
     ve = jnp.where(choice < J, ve, 0.0)

@@ -109,7 +109,7 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
         allv = scores + [stand]
         choice = int(np.argmax(allv))
     best = stand if choice == J else scores[choice]
-    if not (c_plan < 0 and best > c_plan):
+    if not (c_plan < 0 and best > c_plan + 1e-3):      # evasion.IMPROVE_M
         return False, v, omega
     if choice == J:
         return True, 0.0, 0.0
