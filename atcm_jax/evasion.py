@@ -127,6 +127,18 @@ def planned_path(pose, v, omega, params, n_steps: int):
     return (pose[:2] + jnp.cumsum(step, 0))[:, None, :]
 
 
+def _fan(pose, goal, J: int):
+    """``J`` headings evenly spaced from the goal's ``[J]``, and the rank of each by its
+    angular offset from it ``[J]`` (0 the goal's own, counter-clockwise first on a tie, as
+    `step.freest_heading` ranks)."""
+    f32 = jnp.float32
+    to_goal = goal - pose[:2]
+    phi_goal = jnp.arctan2(to_goal[1], to_goal[0])
+    headings = (phi_goal + jnp.asarray(2 * np.pi * np.arange(J) / J, f32)).astype(f32)
+    k = np.arange(J)
+    return headings, jnp.asarray(2 * np.minimum(k, J - k) + (k > J // 2))
+
+
 def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin, r, params,
           map_params):
     """The evasion rule (module docstring) for the step's command ``(v, omega)``.
@@ -145,16 +157,12 @@ def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin,
     t = (jnp.arange(1, N + 1, dtype=f32) * params.dt)
     plan = path_clearance(planned_path(pose, v, omega, params, N), t, center, velocity,
                           radius, moving, params)[0]
-    to_goal = goal - pose[:2]
-    phi_goal = jnp.arctan2(to_goal[1], to_goal[0])
-    headings = (phi_goal + jnp.asarray(2 * np.pi * np.arange(J) / J, f32)).astype(f32)
+    headings, rank = _fan(pose, goal, J)        # rank: nearest the goal's first
     q = candidate_paths(pose, headings, codes, origin, r, params, map_params, N)
     stand = jnp.broadcast_to(pose[:2], (N, 1, 2))
     score = path_clearance(jnp.concatenate([q, stand], 1), t, center, velocity, radius,
                            moving, params)                                         # [J + 1]
     safe = score >= params.evade_margin
-    k = np.arange(J)
-    rank = jnp.asarray(2 * np.minimum(k, J - k) + (k > J // 2))   # nearest the goal's first
     pick_safe = jnp.argmin(jnp.where(safe[:J], rank, 4 * J))
     choice = jnp.where(jnp.any(safe[:J]), pick_safe,
                        jnp.where(safe[J], J, jnp.argmax(score))).astype(jnp.int32)
@@ -178,9 +186,7 @@ def escape(pose, goal, codes, origin, r, params, map_params, movers=None):
     toward it (0, 0 when none is found)."""
     f32 = jnp.float32
     J = params.evade_directions
-    to_goal = goal - pose[:2]
-    phi_goal = jnp.arctan2(to_goal[1], to_goal[0])
-    headings = (phi_goal + jnp.asarray(2 * np.pi * np.arange(J) / J, f32)).astype(f32)
+    headings, rank = _fan(pose, goal, J)
     n = max(params.escape_steps, params.evade_steps) if movers is not None else \
         params.escape_steps
     q = candidate_paths(pose, headings, codes, origin, r, params, map_params, n)
@@ -191,8 +197,6 @@ def escape(pose, goal, codes, origin, r, params, map_params, movers=None):
         t = jnp.arange(1, n + 1, dtype=f32) * params.dt
         ok = ok & (path_clearance(q, t, center, velocity, radius, moving, params)
                    >= params.evade_margin)
-    k = np.arange(J)
-    rank = jnp.asarray(2 * np.minimum(k, J - k) + (k > J // 2))
     j = jnp.argmin(jnp.where(ok, rank, 4 * J))
     v, om = steer(pose, headings[j], params.v_max, params)
     found = jnp.any(ok)

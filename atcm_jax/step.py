@@ -611,10 +611,9 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     if params.blocked_escape:
         # every arc blocked by the window map and no mover deciding: drive out along the
         # free heading nearest the goal's instead of turning on in place (atcm_jax.evasion)
-        dyn_x = clusters.mask & (perc.label == cls.DYNAMIC)
         found, v_x, omega_x = escape(pose, goal, codes, origin, mr, params, pm,
                                      movers=(clusters.center, clusters.radius, perc.velocity,
-                                             dyn_x))
+                                             dynamic))
         # only a block that persists: the robot has already turned escape_turn_deg in place
         # under the committed turn (a brief block keeps the paper's turn)
         held = (turn_dir != 0) & (turn_acc >= jnp.deg2rad(params.escape_turn_deg) - 1e-3)
@@ -631,9 +630,8 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
         prev, ok = cls.history_get(pc.history, early_lag(params) + 1)
         ev_vel, early = early_motion(clusters.center, perc.label, clusters.mask, prev, ok,
                                      params)
-        dyn = clusters.mask & (perc.label == cls.DYNAMIC)
-        movers = dyn | early
-        vel = jnp.where(dyn[:, None], perc.velocity, ev_vel)
+        movers = dynamic | early
+        vel = jnp.where(dynamic[:, None], perc.velocity, ev_vel)
         evading, v_e, omega_e, _ = evade(pose, jnp.where(unsafe, 0.0, v), omega, goal,
                                          clusters.center, clusters.radius, vel, movers,
                                          codes, origin, mr, params, pm)
