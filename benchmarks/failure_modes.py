@@ -181,7 +181,12 @@ def parse_preset(text: str):
     changes = {}
     for item in filter(None, rest.split(",")):
         k, _, val = item.partition("=")
-        changes[k] = json.loads(val)
+        # JSON values; Python's True / False / None spellings too
+        val = {"True": "true", "False": "false", "None": "null"}.get(val, val)
+        try:
+            changes[k] = json.loads(val)
+        except json.JSONDecodeError:
+            changes[k] = val                                   # a bare string option
     return name, base.replace(**changes)
 
 
