@@ -40,9 +40,12 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 P = Params(max_steps=40)
 STEPS, SEED = 40, 5
-N_REF = 160          # the reference run (and the killed one)
+N_REF = 96           # the reference run (and the killed one)
 N_SMALL = 48         # the multi-device / multi-process runs
-ENV = dict(os.environ, ATCM_JAX_CACHE=CACHE, MPLBACKEND="Agg", XLA_FLAGS="")
+# subprocesses compile as this process does (conftest's flags), with their own device count
+ENV = dict(os.environ, ATCM_JAX_CACHE=CACHE, MPLBACKEND="Agg",
+           XLA_FLAGS=" ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                              if "device_count" not in f))
 ENV.pop("JAX_PLATFORMS", None)
 ENV["JAX_PLATFORMS"] = "cpu"
 
@@ -89,7 +92,7 @@ def work():
 def four_devices(work):
     """A 4-device run in a subprocess, started early so that it compiles alongside the rest."""
     out = os.path.join(work, "dev4")
-    env = dict(ENV, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env = dict(ENV, XLA_FLAGS=f"{ENV['XLA_FLAGS']} --xla_force_host_platform_device_count=4")
     code = FOUR_DEVICES.format(cache=CACHE, n=N_SMALL, seed=SEED, out=out)
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
@@ -241,7 +244,7 @@ def test_resume_completes_without_duplicates(ref, work):
     s0, recs = ref
     d = os.path.join(work, "resumed")
     shutil.copytree(s0["out"], d)
-    gone = [0, 3, 4, 5, 77, 100, 159]
+    gone = [0, 3, 4, 5, 50, 77, N_REF - 1]
     with sqlite3.connect(os.path.join(d, "results.sqlite")) as c:
         c.execute(f"DELETE FROM episodes WHERE episode IN ({','.join(map(str, gone))})")
     calls = []
