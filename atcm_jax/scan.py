@@ -21,9 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .geometry import DIR_EPS, beam_directions
-from .world import BOX
+from .world import BOX, World
 
-__all__ = ["Scan", "scan", "scan_batch", "grid_tables", "DIR_EPS", "bind_params"]
+__all__ = ["Scan", "scan", "scan_batch", "grid_tables", "fine_tables", "DIR_EPS",
+           "bind_params"]
 
 
 def bind_params(world, params):
@@ -127,6 +128,221 @@ def _grid_ray_cells(tables, u0, v0, c, s, n_cross):
     return jnp.where(inside, 0.0, t_hit)
 
 
+# ------------------------------------------------------------------ fine maps ----------------
+#: from this many cells of range on, the scanner runs `_fine_ray_cells` (row segments with
+#: band skipping) instead of testing every crossing (`_grid_ray_cells`)
+FINE_MIN_CELLS = 20
+#: rows (columns) per band of the skipping level of `_fine_ray_cells`
+FINE_BAND = 4
+#: beams per scan that one pass of the exact fallback takes (the beams whose first two
+#: candidate bands were both false alarms); more of them take further passes
+FINE_FALLBACK = 8
+_BIG = 1e30
+_INV_SQRT2 = 0.70711        # a bound on |minor component| of a unit vector in float32
+
+
+def _fine_layout(shape, n_cells):
+    """Static layout of `fine_tables` for a grid of `shape` ``(H, W)``: per mode (0: rows of
+    the padded grid, 1: its columns) ``(rows, cols, bands, offsets of [fwd, bwd, band fwd,
+    band bwd])``, the total size, the dtype (int8 when the clipped distances fit) and the
+    clip."""
+    hq, wq = shape[0] + 2, shape[1] + 2
+    modes, off = [], 0
+    for rows, cols in ((hq, wq), (wq, hq)):
+        bands = -(-rows // FINE_BAND)
+        offs = (off, off + rows * cols, off + 2 * rows * cols, off + (2 * rows + bands) * cols)
+        off += (2 * rows + 2 * bands) * cols
+        modes.append((rows, cols, bands, offs))
+    clip = n_cells + 3
+    return modes, off, (jnp.int8 if clip <= 127 else jnp.int16), clip
+
+
+def fine_tables(occupancy, n_cells: int) -> jnp.ndarray:
+    """Run-length tables of a grid for `_fine_ray_cells`, one flat array (`_fine_layout`).
+
+    For the grid padded by one occupied border cell, along its rows (mode 0) and its columns
+    (mode 1): ``fwd[p, i]`` = free cells from cell i on, towards increasing i, before the next
+    occupied one in row p (0: cell i is occupied); ``bwd`` the same towards decreasing i,
+    stored mirrored (``bwd[p, cols-1-i]``) so that both are read alike; and per band of
+    `FINE_BAND` rows their minimum over the band's rows. Distances are clipped at
+    ``n_cells + 3``: a clipped distance puts the cell beyond the range. Built once per map
+    (jit-able) and passed as ``scan(..., tables=)``: ``2 (2 + 2 / FINE_BAND)`` entries per
+    cell of the padded grid, int8 up to 124 cells of range (5 bytes a cell at the default
+    band), int16 beyond.
+    """
+    occ = jnp.pad(jnp.asarray(occupancy, bool), 1, constant_values=True)
+    modes, _, dtype, clip = _fine_layout(occupancy.shape[-2:], n_cells)
+    parts = []
+    for (rows, cols, bands, _), grid in zip(modes, (occ, occ.T)):
+        idx = jnp.arange(cols, dtype=jnp.int32)
+        big = jnp.int32(cols + clip + 1)
+        fwd = jnp.minimum(jax.lax.cummin(jnp.where(grid, idx, big), axis=1, reverse=True)
+                          - idx, clip)
+        rev = grid[:, ::-1]
+        bwd = jnp.minimum(jax.lax.cummin(jnp.where(rev, idx, big), axis=1, reverse=True)
+                          - idx, clip)
+        padr = bands * FINE_BAND - rows      # rows past the padding, never reached first
+        band = lambda d: jnp.pad(d, ((0, padr), (0, 0)), constant_values=0).reshape(  # noqa
+            bands, FINE_BAND, cols).min(1)
+        parts += [fwd, bwd, band(fwd), band(bwd)]
+    return jnp.concatenate([p.reshape(-1).astype(dtype) for p in parts])
+
+
+def _take(flat, idx):
+    """``flat[idx]`` for indices >= 0, clamped at the end (no negative-index wrapping)."""
+    return jax.lax.gather(flat, idx[..., None], jax.lax.GatherDimensionNumbers(
+        offset_dims=(), collapsed_slice_dims=(0,), start_index_map=(0,)), (1,),
+        mode=jax.lax.GatherScatterMode.CLIP)
+
+
+def _materialise(*xs):
+    """Each of `xs` computed once into a buffer of its own (see `planners.dwa._materialise`):
+    XLA:CPU otherwise fuses a gather's elementwise producers into it and recomputes them for
+    every gather, here the whole per-beam set-up once per segment."""
+    def one(x):
+        flat = x.reshape(-1)
+        return jnp.zeros_like(flat).at[jnp.arange(flat.shape[0])].set(
+            flat, indices_are_sorted=True, unique_indices=True).reshape(x.shape)
+    return tuple(one(x) for x in xs)
+
+
+def _segment(tables, a0m, A, A_next, off):
+    """One row (band) segment of the beams: the part between the minor-axis lines where its
+    mirrored major coordinate is `A` and `A_next` (from the start `a0m` on), looked up in the
+    run-length row that starts at flat offset `off`. Returns ``(may, a_hit)``: whether the
+    segment holds an occupied cell, and the major coordinate where the beam first meets one.
+    Rows and cells past the padded border are not clipped: the beam meets the border first."""
+    S = jnp.maximum(a0m, A)
+    i_lo = jnp.ceil(S) - 1.0                 # closed cells: both cells at an integer S
+    n = jnp.floor(A_next) - i_lo             # cells of the run after the first
+    d = _take(tables, off + i_lo.astype(jnp.int32)).astype(jnp.float32)
+    may = (S <= A_next) & (d <= n)
+    return may, jnp.maximum(S, i_lo + d)
+
+
+def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
+    """`_grid_ray_cells` for long ranges: distance in cells to the first occupied (closed)
+    cell along each beam (exact up to ``n_cells``; beyond, anything larger or +inf).
+
+    A beam mostly along x (``|c| >= |s|``) is cut by the horizontal grid lines into row
+    segments, each a run of consecutive cells of one row (closed: the cells at both ends, and
+    both rows on a line); the row's run-length table (`fine_tables`) says in one lookup
+    whether the run holds an occupied cell, and which is first. A beam mostly along y does
+    the same on columns, and a beam going to -x (-y) reads the mirrored tables in mirrored
+    coordinates. The bands of `FINE_BAND` rows are tested first on the band tables (a
+    superset of the beam's cells in the band); only the first two bands that may hold a hit
+    are tested row by row. The few beams left without a hit with more candidate bands are
+    finished exactly by `_fine_fallback`. A beam along a grid line (minor component 0) is one
+    run, in one row or the two rows beside the line.
+    """
+    modes, _, _, _ = _fine_layout(shape, n_cells)
+    (r0, c0, nj0, o0), (r1, c1, nj1, o1) = modes
+    B = FINE_BAND
+    colmode = jnp.abs(s) > jnp.abs(c)
+    sel = lambda m1, m0: jnp.where(colmode, m1, m0)  # noqa: E731
+    a0 = sel(v0, u0) + 1.0                   # +1: padded cell units
+    b0 = sel(u0, v0) + 1.0
+    da, db = sel(s, c), sel(c, s)
+    posa = da > 0
+    cols = sel(c1, c0)
+    fine = jnp.where(posa, sel(o1[0], o0[0]), sel(o1[1], o0[1]))
+    band = jnp.where(posa, sel(o1[2], o0[2]), sel(o1[3], o0[3]))
+    a0m = jnp.where(posa, a0, cols.astype(jnp.float32) - a0)   # increasing along the beam
+    adir = jnp.abs(da)
+    flat = db == 0
+    ratio = adir / jnp.where(flat, 1.0, jnp.abs(db))           # major per minor cell
+    sb = jnp.where(db < 0, -1, 1).astype(jnp.int32)
+    j0 = jnp.where(db < 0, jnp.floor(b0), jnp.ceil(b0) - 1.0).astype(jnp.int32)
+    J0 = j0 // B
+    # band k of the beam: J0 + k sb, entered at its line (J0 + k) B (sb > 0) / (J0 + 1 - k) B
+    line0 = ((J0 + jnp.where(db < 0, 1, 0)) * B).astype(jnp.float32)
+    AB0 = jnp.where(flat, -_BIG, a0m + (line0 - b0) * sb.astype(jnp.float32) * ratio)
+    dAB = jnp.where(flat, 0.0, B * ratio)
+    dA = jnp.where(flat, 0.0, ratio)
+    boff0 = band + J0 * cols                 # band k's row: boff0 + k dboff
+    dboff = sb * cols
+    roff0 = fine + (J0 * B + jnp.where(sb < 0, B - 1, 0)) * cols   # its first row in order
+    # a beam along a line: the whole run in row j0, and in row j0 + 1 when b0 is on its line
+    flat_off = (jnp.where(flat, fine + j0 * cols, -1),
+                jnp.where(flat & (b0 == (j0 + 1).astype(jnp.float32)), fine + (j0 + 1) * cols,
+                          -1))
+    flat_off0, flat_off1 = flat_off
+
+    # phase 1: the bands along the beam, and the first two that may hold a hit
+    nb = int(np.floor(n_cells * _INV_SQRT2 / B)) + 2
+    assert nb <= 31, "FINE_BAND too small for the range: the band bitmask is an int32"
+    mask = jnp.zeros(c.shape, jnp.int32)                # bit k: band k may hold a hit
+    for k in range(nb):
+        A = AB0 + k * dAB
+        may, _ = _segment(tables, a0m, A, A + dAB, boff0 + k * dboff)
+        mask = mask | (may.astype(jnp.int32) << k)
+    mask, = _materialise(mask)
+
+    def lowest(m):                           # index of the lowest set bit, -1 for none
+        return jnp.where(m == 0, -1, 31 - jax.lax.clz(m & -m))
+    cand1 = lowest(mask)
+    rest = mask & (mask - 1)
+    cand2 = lowest(rest)
+    more = (rest & (rest - 1)) != 0          # a third candidate band
+
+    # phase 2: the rows of those two bands, in the beam's order
+    def band_rows(k, best):
+        A = AB0 + k.astype(jnp.float32) * dAB
+        off = roff0 + k * B * dboff
+        for q in range(B):
+            may, ah = _segment(tables, a0m, A + q * dA, A + (q + 1) * dA, off + q * dboff)
+            best = jnp.minimum(best, jnp.where(may & (k >= 0), ah, jnp.inf))
+        return best
+    best = band_rows(cand2, band_rows(cand1, jnp.full(c.shape, jnp.inf, jnp.float32)))
+    for off in (flat_off0, flat_off1):
+        may, ah = _segment(tables, a0m, a0m, jnp.full_like(a0m, _BIG), jnp.maximum(off, 0))
+        best = jnp.minimum(best, jnp.where(may & (off >= 0), ah, jnp.inf))
+    best, = _materialise(best)
+    left = jnp.isinf(best) & more
+    best = _fine_fallback(tables, (a0m, AB0, dAB, dA, roff0, dboff), best, left, cand2, nb)
+    # the start point itself, once per scan: every closed cell containing it (up to four;
+    # a fwd distance 0 is an occupied cell). The segments see it too, but a segment that
+    # starts exactly there is cut from the line crossings' rounding.
+    cu = (jnp.floor(u0) + 1.0, jnp.ceil(u0))          # padded column indices
+    cv = (jnp.floor(v0) + 1.0, jnp.ceil(v0))
+    inside = jnp.zeros((), bool)
+    for iu in cu:
+        for iv in cv:
+            cell = (jnp.clip(iv, 0, r0 - 1) * c0 + jnp.clip(iu, 0, c0 - 1)).astype(jnp.int32)
+            inside = inside | (_take(tables, o0[0] + cell) == 0)
+    return jnp.where(inside, 0.0, (best - a0m) / adir)
+
+
+def _fine_fallback(tables, geo, best, left, k2, nb):
+    """Exact finish of the beams in `left`: every row after their band `k2`, in passes over
+    `FINE_FALLBACK` beams of a scan at a time (gathered), as long as any is left."""
+    n = best.shape[0]
+    F = min(FINE_FALLBACK, n)
+    B = FINE_BAND
+    nr = (nb - 2) * B                        # the rows of the bands after the second
+
+    def one_pass(carry):
+        best, left = carry
+        idx = jnp.nonzero(left, size=F, fill_value=n)[0]
+        ii = jnp.minimum(idx, n - 1)
+        a0m, AB0, dAB, dA, roff0, dboff = (g[ii] for g in geo)
+        k = k2[ii] + 1
+        A = AB0 + k.astype(jnp.float32) * dAB
+        off = roff0 + k * B * dboff
+
+        def row(q, b):
+            qf = q.astype(jnp.float32)
+            may, ah = _segment(tables, a0m, A + qf * dA, A + (qf + 1.0) * dA, off + q * dboff)
+            return jnp.minimum(b, jnp.where(may, ah, jnp.inf))
+        got = jax.lax.fori_loop(0, nr, row, jnp.full((F,), jnp.inf, jnp.float32))
+        best = best.at[idx].set(got, mode="drop")       # the fill index n is dropped
+        left = left.at[idx].set(False, mode="drop")
+        return best, left
+
+    best, _ = jax.lax.while_loop(lambda cl: jnp.any(cl[1]), one_pass, (best, left))
+    return best
+
+
 def _dynamic_ray(world, x, y, c, s, t):
     """Distance (m) along each beam to the nearest present dynamic obstacle, and its slot:
     ``([N], [N] int32, -1 for none)``. Unrolled over the D slots (see `_grid_ray_cells`)."""
@@ -169,7 +385,7 @@ def _dynamic_ray(world, x, y, c, s, t):
     return best, best_k
 
 
-def scan(world, pose, t, params, key=None) -> Scan:
+def scan(world, pose, t, params, key=None, tables=None) -> Scan:
     """Scan of one unbatched world (SPEC §2): the exact first hit of every beam.
 
     Args:
@@ -180,17 +396,22 @@ def scan(world, pose, t, params, key=None) -> Scan:
         first (`bind_params`).
       key: optional PRNG key ``[2]``: adds Gaussian range noise (``noise_std``) to returns and
         drops beams (NaN) with probability ``dropout``; hit ids stay the ground truth.
+      tables: optional `fine_tables` of the world's grid for the params' ``scan_cells``,
+        built once per map. On a fine map (``scan_cells >= FINE_MIN_CELLS``) the scanner
+        then runs `_fine_ray_cells` (the same ranges, faster); without them, or on coarser
+        maps, it tests every crossing (building the tables inside every scan would cost more
+        than they save on a batch of per-robot grids).
     Returns:
       `Scan` with ``ranges`` float32 ``[n_beams]`` (+inf: nothing within range) and ``hit``
       int32 ``[n_beams]`` (-1 nothing, 0 static cell, k+1 dynamic obstacle k).
 
     Pure, jitted (static Params fields recompile, numeric ones do not) and vmap-able.
     """
-    return _scan(world, pose, t, bind_params(world, params), key)
+    return _scan(world, pose, t, bind_params(world, params), key, tables)
 
 
 @jax.jit
-def _scan(world, pose, t, params, key=None) -> Scan:
+def _scan(world, pose, t, params, key=None, tables=None) -> Scan:
     pose = jnp.asarray(pose, jnp.float32)
     x, y, th = pose[0], pose[1], pose[2]
     c, s = beam_directions(pose, params)        # rotation of constant beam directions
@@ -198,7 +419,10 @@ def _scan(world, pose, t, params, key=None) -> Scan:
     u0 = (x - world.origin[0]) / r + 0.5
     v0 = (y - world.origin[1]) / r + 0.5
     L = params.scan_cells
-    t_static = _grid_ray_cells(grid_tables(world.occupancy), u0, v0, c, s, L + 1) * r   # [N]
+    if tables is not None and L >= FINE_MIN_CELLS:   # static: skip a fine map's free rows
+        t_static = _fine_ray_cells(tables, world.occupancy.shape, u0, v0, c, s, L) * r
+    else:
+        t_static = _grid_ray_cells(grid_tables(world.occupancy), u0, v0, c, s, L + 1) * r
     t_dmin, k_dyn = _dynamic_ray(world, x, y, c, s, t)                            # [N]
     static_first = t_static <= t_dmin
     rng = jnp.where(static_first, t_static, t_dmin)
@@ -221,17 +445,22 @@ def _scan(world, pose, t, params, key=None) -> Scan:
     return Scan(ranges=ranges, hit=hit)
 
 
-def scan_batch(worlds, poses, t, params, keys=None) -> Scan:
-    """`scan` over a leading batch axis of worlds, poses ``[B, 3]`` and times ``[B]``."""
-    return _scan_batch(worlds, poses, t, bind_params(worlds, params), keys)
+def scan_batch(worlds, poses, t, params, keys=None, tables=None) -> Scan:
+    """`scan` over a leading batch axis of worlds, poses ``[B, 3]`` and times ``[B]``.
+    `tables`: `fine_tables` per world ``[B, S]``, or ``[S]`` of a grid the batch shares."""
+    return _scan_batch(worlds, poses, t, bind_params(worlds, params), keys, tables)
 
 
 @jax.jit
-def _scan_batch(worlds, poses, t, params, keys=None) -> Scan:
+def _scan_batch(worlds, poses, t, params, keys=None, tables=None) -> Scan:
     t = jnp.broadcast_to(jnp.asarray(t, jnp.float32), poses.shape[:1])
+    tax = None if tables is None or tables.ndim == 1 else 0
     if keys is None:
-        return jax.vmap(lambda w, p, tt: _scan(w, p, tt, params))(worlds, poses, t)
-    return jax.vmap(lambda w, p, tt, k: _scan(w, p, tt, params, k))(worlds, poses, t, keys)
+        return jax.vmap(lambda w, p, tt, tb: _scan(w, p, tt, params, None, tb),
+                        in_axes=(World.batch_axes(worlds), 0, 0, tax))(worlds, poses, t, tables)
+    return jax.vmap(lambda w, p, tt, k, tb: _scan(w, p, tt, params, k, tb),
+                    in_axes=(World.batch_axes(worlds), 0, 0, 0, tax))(worlds, poses, t, keys,
+                                                                       tables)
 
 
 # the un-jitted bodies (without the binding), for callers that jit a scan themselves

@@ -301,3 +301,33 @@ def test_one_trace_per_resolution_and_mixed_batches_refused():
                                          goal=(2.0, 2.0)) for r in (0.5, 0.25)])
     with pytest.raises(ValueError, match="World.resolution"):
         scan_batch(mixed, jnp.zeros((2, 3)), 0.0, P)
+
+
+def test_fine_tables_path_equals_the_crossings(jax_scans):
+    """`scan(..., tables=fine_tables(...))` (row runs with band skipping, `_fine_ray_cells`)
+    on the 0.05 m cases of `CASES` (every kind of pose, 361 beams each): every beam equals
+    the crossing scanner (checked against the reference above) within 1e-5 m, but for beams
+    that the reference itself shows to be ill-conditioned (a 1e-5 m / 1e-6 rad pose change
+    moves their range); hit ids equal."""
+    from atcm_jax.scan import fine_tables
+    idx = [i for i, c in enumerate(CASES) if abs(float(c[1].resolution) - 0.05) < 1e-9]
+    pr = P.for_resolution(0.05)
+    assert pr.scan_cells == 80 and len(idx) == 8
+    assert {CASES[i][0] for i in idx} == {"random", "near_wall", "cell_edge", "grid_line"}
+    W = World.stack([CASES[i][1] for i in idx])
+    poses = jnp.stack([CASES[i][2] for i in idx])
+    ts = jnp.asarray([CASES[i][3] for i in idx], jnp.float32)
+    tab = jax.vmap(lambda o: fine_tables(o, pr.scan_cells))(W.occupancy)
+    got = scan_batch(W, poses, ts, pr, tables=tab)
+    got_r, want = np.asarray(got.ranges), jax_scans[0][idx]
+    assert np.mean(np.isfinite(want)) > 0.5
+    ok = _close(got_r, want, 1e-5)
+    for b in np.nonzero(~ok.all(1))[0]:
+        bad = np.nonzero(~ok[b])[0]
+        alts = np.stack([scan_ref(CASES[idx[b]][1], np.asarray(poses[b], float) + dp,
+                                  float(ts[b]), P, beams=bad)[0][bad]
+                         for dp in ([1e-5, 0, 0], [-1e-5, 0, 0], [0, 1e-5, 0], [0, -1e-5, 0],
+                                    [0, 0, 1e-6], [0, 0, -1e-6])])
+        assert np.all(~np.all(_close(alts, alts[:1], 1e-5), axis=0)), (b, bad)
+    assert (~ok).sum() <= 1e-3 * ok.size
+    np.testing.assert_array_equal(np.asarray(got.hit)[ok], jax_scans[1][idx][ok])
