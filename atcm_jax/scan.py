@@ -133,10 +133,10 @@ def _grid_ray_cells(tables, u0, v0, c, s, n_cross):
 #: band skipping) instead of testing every crossing (`_grid_ray_cells`)
 FINE_MIN_CELLS = 20
 #: rows (columns) per band of the skipping level of `_fine_ray_cells`
-FINE_BAND = 4
+FINE_BAND = 3
 #: beams per scan that one pass of the exact fallback takes (the beams whose first two
 #: candidate bands were both false alarms); more of them take further passes
-FINE_FALLBACK = 8
+FINE_FALLBACK = 16
 _BIG = 1e30
 _INV_SQRT2 = 0.70711        # a bound on |minor component| of a unit vector in float32
 
@@ -299,7 +299,7 @@ def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
         best = jnp.minimum(best, jnp.where(may & (off >= 0), ah, jnp.inf))
     best, = _materialise(best)
     left = jnp.isinf(best) & more
-    best = _fine_fallback(tables, (a0m, AB0, dAB, dA, roff0, dboff), best, left, cand2, nb)
+    best = _fine_fallback(tables, (a0m, AB0, dAB, dA, roff0, dboff), best, left, mask, nb)
     # the start point itself, once per scan: every closed cell containing it (up to four;
     # a fwd distance 0 is an occupied cell). The segments see it too, but a segment that
     # starts exactly there is cut from the line crossings' rounding.
@@ -313,28 +313,34 @@ def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
     return jnp.where(inside, 0.0, (best - a0m) / adir)
 
 
-def _fine_fallback(tables, geo, best, left, k2, nb):
-    """Exact finish of the beams in `left`: every row after their band `k2`, in passes over
-    `FINE_FALLBACK` beams of a scan at a time (gathered), as long as any is left."""
+def _fine_fallback(tables, geo, best, left, mask, nb):
+    """Exact finish of the beams in `left`: the rows of their further candidate bands (the
+    set bits of `mask` after the lowest two), band by band until one holds the hit, in
+    passes over `FINE_FALLBACK` beams of a scan at a time (gathered), while any is left."""
     n = best.shape[0]
     F = min(FINE_FALLBACK, n)
     B = FINE_BAND
-    nr = (nb - 2) * B                        # the rows of the bands after the second
 
     def one_pass(carry):
         best, left = carry
         idx = jnp.nonzero(left, size=F, fill_value=n)[0]
         ii = jnp.minimum(idx, n - 1)
         a0m, AB0, dAB, dA, roff0, dboff = (g[ii] for g in geo)
-        k = k2[ii] + 1
-        A = AB0 + k.astype(jnp.float32) * dAB
-        off = roff0 + k * B * dboff
+        m = mask[ii]
+        m = m & (m - 1)
+        m = jnp.where(idx < n, m & (m - 1), 0)          # the bands after the first two
 
-        def row(q, b):
-            qf = q.astype(jnp.float32)
-            may, ah = _segment(tables, a0m, A + qf * dA, A + (qf + 1.0) * dA, off + q * dboff)
-            return jnp.minimum(b, jnp.where(may, ah, jnp.inf))
-        got = jax.lax.fori_loop(0, nr, row, jnp.full((F,), jnp.inf, jnp.float32))
+        def band(carry):
+            got, m = carry
+            k = 31 - jax.lax.clz(m & -m)
+            A = AB0 + k.astype(jnp.float32) * dAB
+            off = roff0 + k * B * dboff
+            for q in range(B):
+                may, ah = _segment(tables, a0m, A + q * dA, A + (q + 1) * dA, off + q * dboff)
+                got = jnp.minimum(got, jnp.where(may & (m != 0), ah, jnp.inf))
+            return got, jnp.where(jnp.isinf(got), m & (m - 1), 0)
+        got, _ = jax.lax.while_loop(lambda c: jnp.any(c[1] != 0), band,
+                                    (jnp.full((F,), jnp.inf, jnp.float32), m))
         best = best.at[idx].set(got, mode="drop")       # the fill index n is dropped
         left = left.at[idx].set(False, mode="drop")
         return best, left
