@@ -12,6 +12,10 @@ range ``L = scan_cells`` (the sensor range in cells of the map, rounded up). Eve
 looking up the cell(s) on the far side; the hit is the earliest crossing that meets an occupied
 cell. A crossing exactly at a grid corner must see two cells; a precomputed OR-table of
 vertically (horizontally) adjacent cells makes that one lookup.
+
+On fine maps (at least `FINE_MIN_CELLS` cells of range) a caller that passes the map's
+`fine_tables` (built once per map) gets `_fine_ray_cells` instead: the same ranges from row
+runs looked up in run-length tables, with band skipping (docs/performance.md).
 """
 from __future__ import annotations
 
@@ -236,7 +240,7 @@ def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
     run, in one row or the two rows beside the line.
     """
     modes, _, _, _ = _fine_layout(shape, n_cells)
-    (r0, c0, nj0, o0), (r1, c1, nj1, o1) = modes
+    (r0, c0, _, o0), (_, c1, _, o1) = modes
     B = FINE_BAND
     colmode = jnp.abs(s) > jnp.abs(c)
     sel = lambda m1, m0: jnp.where(colmode, m1, m0)  # noqa: E731
