@@ -145,15 +145,31 @@ _BIG = 1e30
 _INV_SQRT2 = 0.70711        # a bound on |minor component| of a unit vector in float32
 
 
+def _band(n_cells):
+    """Rows per band: `FINE_BAND`, or more when the beam's bands would overflow the int32
+    bitmask of `_fine_ray_cells` (over 31 bands: a long range in cells)."""
+    B = FINE_BAND
+    while _n_bands(n_cells, B) > 31:
+        B += 1
+    return B
+
+
+def _n_bands(n_cells, B):
+    """Bands of B rows that a beam of `n_cells` can touch (its minor extent is at most
+    ``n_cells / sqrt 2`` cells, from anywhere in a band)."""
+    return int(np.floor(n_cells * _INV_SQRT2 / B)) + 2
+
+
 def _fine_layout(shape, n_cells):
     """Static layout of `fine_tables` for a grid of `shape` ``(H, W)``: per mode (0: rows of
     the padded grid, 1: its columns) ``(rows, cols, bands, offsets of [fwd, bwd, band fwd,
     band bwd])``, the total size, the dtype (int8 when the clipped distances fit) and the
     clip."""
     hq, wq = shape[0] + 2, shape[1] + 2
+    B = _band(n_cells)
     modes, off = [], 0
     for rows, cols in ((hq, wq), (wq, hq)):
-        bands = -(-rows // FINE_BAND)
+        bands = -(-rows // B)
         offs = (off, off + rows * cols, off + 2 * rows * cols, off + (2 * rows + bands) * cols)
         off += (2 * rows + 2 * bands) * cols
         modes.append((rows, cols, bands, offs))
@@ -168,11 +184,11 @@ def fine_tables(occupancy, n_cells: int) -> jnp.ndarray:
     (mode 1): ``fwd[p, i]`` = free cells from cell i on, towards increasing i, before the next
     occupied one in row p (0: cell i is occupied); ``bwd`` the same towards decreasing i,
     stored mirrored (``bwd[p, cols-1-i]``) so that both are read alike; and per band of
-    `FINE_BAND` rows their minimum over the band's rows. Distances are clipped at
-    ``n_cells + 3``: a clipped distance puts the cell beyond the range. Built once per map
-    (jit-able) and passed as ``scan(..., tables=)``: ``2 (2 + 2 / FINE_BAND)`` entries per
-    cell of the padded grid, int8 up to 124 cells of range (5 bytes a cell at the default
-    band), int16 beyond.
+    B rows (`_band`: `FINE_BAND`, more on a long range) their minimum over the band's rows.
+    Distances are clipped at ``n_cells + 3``: a clipped distance puts the cell beyond the
+    range. Built once per map (jit-able) and passed as ``scan(..., tables=)``:
+    ``2 (2 + 2 / B)`` entries per cell of the padded grid, int8 up to 124 cells of range,
+    int16 beyond.
     """
     occ = jnp.pad(jnp.asarray(occupancy, bool), 1, constant_values=True)
     modes, _, dtype, clip = _fine_layout(occupancy.shape[-2:], n_cells)
@@ -185,9 +201,10 @@ def fine_tables(occupancy, n_cells: int) -> jnp.ndarray:
         rev = grid[:, ::-1]
         bwd = jnp.minimum(jax.lax.cummin(jnp.where(rev, idx, big), axis=1, reverse=True)
                           - idx, clip)
-        padr = bands * FINE_BAND - rows      # rows past the padding, never reached first
+        B = _band(n_cells)
+        padr = bands * B - rows              # rows past the padding, never reached first
         band = lambda d: jnp.pad(d, ((0, padr), (0, 0)), constant_values=0).reshape(  # noqa
-            bands, FINE_BAND, cols).min(1)
+            bands, B, cols).min(1)
         parts += [fwd, bwd, band(fwd), band(bwd)]
     return jnp.concatenate([p.reshape(-1).astype(dtype) for p in parts])
 
@@ -233,7 +250,7 @@ def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
     both rows on a line); the row's run-length table (`fine_tables`) says in one lookup
     whether the run holds an occupied cell, and which is first. A beam mostly along y does
     the same on columns, and a beam going to -x (-y) reads the mirrored tables in mirrored
-    coordinates. The bands of `FINE_BAND` rows are tested first on the band tables (a
+    coordinates. The bands of B rows (`_band`) are tested first on the band tables (a
     superset of the beam's cells in the band); only the first two bands that may hold a hit
     are tested row by row. The few beams left without a hit with more candidate bands are
     finished exactly by `_fine_fallback`. A beam along a grid line (minor component 0) is one
@@ -241,7 +258,7 @@ def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
     """
     modes, _, _, _ = _fine_layout(shape, n_cells)
     (r0, c0, _, o0), (_, c1, _, o1) = modes
-    B = FINE_BAND
+    B = _band(n_cells)
     colmode = jnp.abs(s) > jnp.abs(c)
     sel = lambda m1, m0: jnp.where(colmode, m1, m0)  # noqa: E731
     a0 = sel(v0, u0) + 1.0                   # +1: padded cell units
@@ -273,8 +290,8 @@ def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
     flat_off0, flat_off1 = flat_off
 
     # phase 1: the bands along the beam, and the first two that may hold a hit
-    nb = int(np.floor(n_cells * _INV_SQRT2 / B)) + 2
-    assert nb <= 31, "FINE_BAND too small for the range: the band bitmask is an int32"
+    nb = _n_bands(n_cells, B)
+    assert nb <= 31                          # the band bitmask is an int32 (`_band`)
     mask = jnp.zeros(c.shape, jnp.int32)                # bit k: band k may hold a hit
     for k in range(nb):
         A = AB0 + k * dAB
@@ -303,7 +320,7 @@ def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
         best = jnp.minimum(best, jnp.where(may & (off >= 0), ah, jnp.inf))
     best, = _materialise(best)
     left = jnp.isinf(best) & more
-    best = _fine_fallback(tables, (a0m, AB0, dAB, dA, roff0, dboff), best, left, mask, nb)
+    best = _fine_fallback(tables, (a0m, AB0, dAB, dA, roff0, dboff), best, left, mask, B)
     # the start point itself, once per scan: every closed cell containing it (up to four;
     # a fwd distance 0 is an occupied cell). The segments see it too, but a segment that
     # starts exactly there is cut from the line crossings' rounding.
@@ -317,13 +334,12 @@ def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
     return jnp.where(inside, 0.0, (best - a0m) / adir)
 
 
-def _fine_fallback(tables, geo, best, left, mask, nb):
+def _fine_fallback(tables, geo, best, left, mask, B):
     """Exact finish of the beams in `left`: the rows of their further candidate bands (the
     set bits of `mask` after the lowest two), band by band until one holds the hit, in
     passes over `FINE_FALLBACK` beams of a scan at a time (gathered), while any is left."""
     n = best.shape[0]
     F = min(FINE_FALLBACK, n)
-    B = FINE_BAND
 
     def one_pass(carry):
         best, left = carry
