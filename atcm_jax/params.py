@@ -99,7 +99,17 @@ class Params:
         "euclid", "sub-target rule: 'euclid' (SPEC §8: the free window-boundary point nearest "
         "the goal) or 'wavefront' (the free boundary point on the shortest path from the "
         "window centre to the goal over the perceived map, unknown counted free, occupied "
-        "cells inflated by R + margin: window.wavefront_sub_target)")
+        "cells inflated by R + margin: window.wavefront_sub_target) or 'memory' (the free "
+        "window-boundary point of least path length window centre -> point -> goal over the "
+        "coarse memory of the whole map, atcm_jax.memory.memory_sub_target)")
+    memory_cell: float = _static(
+        0.25, "subtarget='memory': cell (m) of the per-robot coarse occupancy memory of the "
+        "whole map (never finer than the map's resolution), marked and cleared from every "
+        "scan like the window map, unknown counted free")
+    memory_sweeps: int = _static(
+        16, "subtarget='memory': relaxation sweeps per step of the memory's goal-distance "
+        "field (warm-started from the last step's, so it follows changes of the memory a "
+        "few cells per sweep)")
     horizon_static_only: bool = _static(
         False, "arc_check_frac / arc_check_m shorten only the arcs' check against the window "
         "map; a dynamic obstacle's predicted position blocks an arc anywhere along it "
@@ -189,6 +199,12 @@ class Params:
                              "the goal (by progress_m) for this long (s), it recovers: it "
                              "drives for recover_s toward the freest direction of its window "
                              "map; 0: off")
+    memory_clearance: float = _num(0.0, "subtarget='memory': a coarse-memory cell is passable "
+                                   "when its centre is farther than this (m) from every "
+                                   "occupied memory cell (0: the occupied cells themselves; "
+                                   "at most memory_cell)")
+    memory_wall_cost: float = _num(0.5, "subtarget='memory': extra path length (m) of entering "
+                                   "a memory cell next to an occupied one")
     progress_m: float = _num(0.25, "approach (m) that counts as progress for progress_s")
     recover_s: float = _num(4.0, "duration of a recovery drive (s)")
     arc_check_frac: float = _num(1.0, "fraction of each arc, from the robot, that must be free "
@@ -534,7 +550,7 @@ def _validate(p: Params) -> None:
 
     for name, lo in (("n_beams", 2), ("max_clusters", 1), ("max_dynamic", 1),
                      ("n_arcs_half", 1), ("arc_samples", 2), ("boundary_samples", 4),
-                     ("history_len", 1), ("max_tracks", 1), ("evade_steps", 1), ("escape_steps", 1),
+                     ("history_len", 1), ("max_tracks", 1), ("memory_sweeps", 1), ("evade_steps", 1), ("escape_steps", 1),
                      ("evade_directions", 1)):
         v = getattr(p, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
@@ -553,6 +569,7 @@ def _validate(p: Params) -> None:
         length(name)
     length("sensor_range", none_ok=True)
     length("window_cell", none_ok=True)
+    length("memory_cell")
     for name, cell in (("window_radius", p.resolution), ("window_radius", p.ref_cell),
                        ("sensor_range", p.resolution), ("clearance_reach", p.resolution),
                        ("contact_reach", p.resolution)):
@@ -572,8 +589,8 @@ def _validate(p: Params) -> None:
         err("center_fit", "must be 'polar' or 'circle'")
     if p.window_map not in ("auto", "full", "local"):
         err("window_map", "must be 'auto', 'full' or 'local'")
-    if p.subtarget not in ("euclid", "wavefront"):
-        err("subtarget", "must be 'euclid' or 'wavefront'")
+    if p.subtarget not in ("euclid", "wavefront", "memory"):
+        err("subtarget", "must be 'euclid', 'wavefront' or 'memory'")
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
@@ -620,6 +637,9 @@ def _validate(p: Params) -> None:
     check("turn_commit_creep", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     check("progress_s", nonneg, "must be >= 0 and finite")
     check("progress_m", nonneg, "must be >= 0 and finite")
+    check("memory_wall_cost", nonneg, "must be >= 0 and finite")
+    check("memory_clearance", lambda v: 0 <= v <= float(p.memory_cell) + 1e-9,
+          "must be in [0, memory_cell]")
     check("recover_s", pos, "must be positive and finite")
     check("theta_s1", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     check("theta_s2", lambda v: 0 <= v <= 1, "must be in [0, 1]")

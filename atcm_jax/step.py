@@ -34,6 +34,7 @@ from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, contact_an
 from .window import (local_clear_pad, map_offset_at, map_origin, near_occupied, near_occupied_xy,
                      neighbourhood_codes, outside_world, shift_map, update_perceived,
                      update_window, window_due, window_frame)
+from .memory import goal_distance, memory_init, memory_sub_target, memory_update
 from .tracker import track_step, tracks_init
 from .world import World
 
@@ -94,6 +95,8 @@ class State:
       recover_left:      int32 ``[]``, recovery steps left.
       recover_heading:   float32 ``[]``, the recovery's heading (rad).
       tracks:            `tracker.Tracks` with ``Params.tracker = 'kalman'``, else None.
+      memory:            `memory.Memory`, the coarse memory of the whole map, with
+                         ``Params.subtarget = 'memory'``, else None.
     """
 
     t: chex.Array
@@ -136,6 +139,8 @@ class State:
     recover_heading: chex.Array
     # the Kalman tracker's tracks (None without one)
     tracks: Any = None
+    # the coarse memory of the whole map (None without subtarget 'memory')
+    memory: Any = None
 
 
 @chex.dataclass(frozen=True)
@@ -269,7 +274,9 @@ def init_state(world, params, key) -> State:
         best_goal=jnp.sqrt(jnp.sum((pose[:2] - jnp.asarray(world.goal, f32)) ** 2)),
         progress_step=jnp.zeros((), i32), recover_left=jnp.zeros((), i32),
         recover_heading=jnp.zeros((), f32),
-        tracks=tracks_init(params) if params.tracker != "none" else None)
+        tracks=tracks_init(params) if params.tracker != "none" else None,
+        memory=(memory_init(world.goal, world.origin, world.occupancy.shape[-2:], params)
+                if params.subtarget == "memory" else None))
 
 
 class Perceived(NamedTuple):
@@ -280,7 +287,9 @@ class Perceived(NamedTuple):
     tracks after the step (None without a tracker); `map_offset`: the window map's offset
     after the step; `map_origin`: the position of its cell (0, 0), the origin for every
     window-map query (`codes`, `known`); `known`: the map with the world's outside occupied,
-    as the step's queries see it."""
+    as the step's queries see it; `memory`: the coarse memory after the step (None
+    without one); `goal_dist`: the memory's path length from the robot to the goal (m),
+    which the progress monitor then measures progress by (None without a memory)."""
     scan: Any
     clusters: Any
     perception: Any
@@ -298,10 +307,12 @@ class Perceived(NamedTuple):
     map_offset: Any = None
     map_origin: Any = None
     known: Any = None
+    memory: Any = None
+    goal_dist: Any = None
 
 
 def perceive(world, pose, t, key, history, perceived, window_center, sub_target, first, params,
-             active=True, tracks=None, map_offset=None) -> Perceived:
+             active=True, tracks=None, map_offset=None, memory=None) -> Perceived:
     """Sense (SPEC §2), perceive (§3-§5), update the window map (§1) and the rolling window
     (§8), and predict collisions (§6): everything of a step before the Morphin arcs and the
     move (shared by `step` and the tuner's relaxed step). `first`: the episode's first step
@@ -311,16 +322,17 @@ def perceive(world, pose, t, key, history, perceived, window_center, sub_target,
     pc = perceive_scan(s.ranges, pose, world.goal, world.origin, world.resolution,
                        world.occupancy.shape[-2:], history, perceived, window_center,
                        sub_target, first, params, active=active, tracks=tracks,
-                       map_offset=map_offset)
+                       map_offset=map_offset, memory=memory)
     return pc._replace(scan=s)
 
 
 def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived,
                   window_center, sub_target, first, params, active=True, tracks=None,
-                  map_offset=None) -> Perceived:
+                  map_offset=None, memory=None) -> Perceived:
     """`perceive` from a scan's `ranges` and what the robot knows (its pose, the goal, the
     map's frame: `origin`, resolution `r`, static `world_shape`), without the world: the
-    perception of the ATCM planner (`atcm_jax.planners.atcm`). ``Perceived.scan`` is None."""
+    perception of the ATCM planner (`atcm_jax.planners.atcm`). ``Perceived.scan`` is None.
+    `memory`: the robot's coarse memory (`memory.Memory`; ``Params.subtarget = 'memory'``)."""
     # clusters are described on the reference grid (SPEC §0: the paper's cells, any map)
     clusters = cluster_scan(ranges, pose, origin, params.ref_cell, params)
     perc, _ = cls.classify_from_history(clusters, history, params)
@@ -355,9 +367,21 @@ def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived
         known = perceived
     m_origin = map_origin(origin, offset, mr)
     codes = neighbourhood_codes(known, pm.clear_cells)
+    chooser = goal_dist = None
+    if memory is not None:
+        # the coarse memory of the whole map takes the same scan (SPEC §1's update on its
+        # cells); the sub-target follows its path to the goal, re-chosen every step on the
+        # same window (atcm_jax.memory)
+        memory = memory_update(memory, pose, ranges, beam_label, goal, origin, params)
+        follow = memory_sub_target(pose, goal, codes, m_origin, mr, memory, origin, pm,
+                                   reach=pm.clear_cells, memory_of=params)
+        chooser = lambda _center: follow  # noqa: E731
+        goal_dist = goal_distance(pose[:2], memory, origin, params)
     center, target, new_window = update_window(
         window_center, sub_target, pose, goal, known, m_origin, mr, pm,
-        force=first, codes=codes, reach=pm.clear_cells)
+        force=first, codes=codes, reach=pm.clear_cells, chooser=chooser)
+    if memory is not None:
+        target = follow[0]
 
     # collision prediction (§6). The robot stops at the global goal, so when the goal is its
     # sub-target nothing it would meet only beyond the goal is a threat.
@@ -372,7 +396,8 @@ def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived
                      perceived=perceived, codes=codes, window_center=center, sub_target=target,
                      new_window=new_window, to_target=to_target, dist_target=dist_target,
                      at_goal=at_goal, pred=pred, tracks=tracks, map_offset=offset,
-                     map_origin=m_origin, known=known)
+                     map_origin=m_origin, known=known, memory=memory,
+                     goal_dist=goal_dist)
 
 
 def blocked_sign(turn_sign, last_action, last_omega, turn_dir=None):
@@ -488,14 +513,22 @@ def freest_heading(pose, goal, codes, origin, r, params):
     return phi[best]
 
 
-def progress_monitor(pose, goal, step_count, state, params):
+def progress_monitor(pose, goal, step_count, state, params, goal_dist=None):
     """Progress monitor (``params.progress_s`` > 0): progress is coming ``progress_m`` closer
     to the goal than ever before; after ``progress_s`` without progress (counted in steps) a
     recovery of ``recover_s`` begins (and the clock restarts). Returns ``(best_goal,
-    progress_step, trigger)``."""
+    progress_step, trigger)``. `goal_dist`: the distance to measure by instead of the
+    straight line (the memory's path length, ``Params.subtarget = 'memory'``, where finite);
+    where it has grown more than ``4 progress_m`` beyond the best (a path the memory has since
+    seen closed, not the robot rocking across a cell border) the best follows it up, the
+    clock running on."""
     d = jnp.sqrt(jnp.sum((pose[:2] - goal) ** 2))
-    improved = d < state.best_goal - params.progress_m
-    best = jnp.where(improved, d, state.best_goal)
+    best0 = state.best_goal
+    if goal_dist is not None:
+        d = jnp.where(jnp.isfinite(goal_dist), goal_dist, d)
+        best0 = jnp.where(d > best0 + 4 * params.progress_m, d, best0)
+    improved = d < best0 - params.progress_m
+    best = jnp.where(improved, d, best0)
     since = jnp.where(improved, step_count, state.progress_step)
     n = jnp.round(params.progress_s / params.dt).astype(jnp.int32)
     trigger = (params.progress_s > 0) & (state.recover_left <= 0) & (step_count - since >= n)
@@ -594,7 +627,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     # progress monitor and recovery: drive toward the freest direction of the window map
     # unless a dynamic obstacle decides the step (a wait, or a Morphin for one)
     best_goal, progress_step, trigger = progress_monitor(pose, goal, step_count, memory,
-                                                         params)
+                                                         params, goal_dist=pc.goal_dist)
     rec_left = jnp.where(trigger, jnp.round(params.recover_s / params.dt).astype(i32),
                          memory.recover_left)
     rec_heading = jnp.where(trigger, freest_heading(pose, goal, codes, origin, mr, pm),
@@ -666,7 +699,7 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     active = ~state.done
     pc = perceive(world, pose, t, k_scan, state.history, state.perceived, state.window_center,
                   state.sub_target, state.step == 0, params, active=active,
-                  tracks=state.tracks, map_offset=state.map_offset)
+                  tracks=state.tracks, map_offset=state.map_offset, memory=state.memory)
     s, clusters, perc, history, perceived = (pc.scan, pc.clusters, pc.perception, pc.history,
                                              pc.perceived)
     center, target, new_window, pred = pc.window_center, pc.sub_target, pc.new_window, pc.pred
@@ -716,7 +749,7 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         last_action=action, last_scenario=pred.step_scenario.astype(i32),
         turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=turn_xy, best_goal=best_goal,
         progress_step=progress_step, recover_left=rec_left, recover_heading=rec_heading,
-        tracks=pc.tracks)
+        tracks=pc.tracks, memory=pc.memory)
     # a finished episode stays exactly as it ended (the ring buffer, the largest part of the
     # state, was already left alone by history_push: a select over all of it is not free)
     frozen = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b),

@@ -608,13 +608,15 @@ def wavefront_sub_target(center, goal, codes, shape, origin, r, params, *,
 
 
 def update_window(center, target, pose, goal, perceived, origin, r, params, *, force=False,
-                  codes=None, reach: int | None = None):
+                  codes=None, reach: int | None = None, chooser=None):
     """Rolling window (SPEC §8). Returns ``(center [2], sub_target [2], new_window bool)``.
 
     center, target: the current window centre and sub-target ``[2]``; pose ``[3]``; goal
     ``[2]``; perceived: bool ``[H, W]`` (the window map after this step's update); origin,
     r: the grid's; force: build a window regardless (episode start); codes: optional
     precomputed `neighbourhood_codes(perceived, reach)`; reach: default ``params.clear_cells``.
+    chooser: optional ``new_center -> (sub_target, on_boundary)`` replacing the rule of
+    ``params.subtarget`` (the memory's, `memory.memory_sub_target`, which needs state).
 
     A new window, centred at the robot, is built when ``force``, when the robot is within
     ``goal_tol`` of its sub-target, or when it is farther than ``window_radius / 2`` from the window
@@ -632,7 +634,12 @@ def update_window(center, target, pose, goal, perceived, origin, r, params, *, f
     new = window_due(center, target, pose, params, force)
     blocked = near_occupied(target, codes, origin, r, params.robot_radius + params.margin, reach)
     new_center = jnp.where(new, pr, center)
-    if params.subtarget == "wavefront":     # path length over the perceived map (issue 15)
+    if chooser is not None:                 # a rule with state of its own: the coarse memory
+        candidate, _ = chooser(new_center)   # (subtarget 'memory', atcm_jax.memory)
+    elif params.subtarget == "memory":
+        raise ValueError("Params.subtarget: 'memory' needs the robot's coarse memory "
+                         "(step.step and planners.atcm keep one); this caller has none")
+    elif params.subtarget == "wavefront":   # path length over the perceived map (issue 15)
         candidate, _ = wavefront_sub_target(new_center, goal, codes, jnp.shape(perceived),
                                             origin, r, params, reach=reach)
     else:                                   # SPEC §8: the free boundary point nearest the goal

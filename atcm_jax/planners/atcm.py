@@ -30,6 +30,7 @@ from ..motion import unicycle
 from ..perception_quality import perception_quality
 from ..prediction import CONTINUE, MORPHIN
 from ..step import decide, perceive_scan, turn_update
+from ..memory import memory_init
 from ..tracker import tracks_init
 from ..window import map_offset_at, window_frame
 from .base import Planner, PlannerMetrics
@@ -54,6 +55,7 @@ class ATCMState:
       best_goal:       float32 ``[]``; progress_step, recover_left: int32 ``[]``;
       recover_heading: float32 ``[]`` (progress monitor and recovery).
       tracks:          `tracker.Tracks` or None.
+      memory:          `memory.Memory` (``Params.subtarget = 'memory'``) or None.
       grid_shape:      the map grid's ``(H, W)`` (static: pytree aux data).
     """
 
@@ -74,6 +76,7 @@ class ATCMState:
     recover_left: Any
     recover_heading: Any
     tracks: Any = None
+    memory: Any = None
     grid_shape: tuple = (0, 0)
 
     def replace(self, **kw):
@@ -103,6 +106,8 @@ def init(obs, pp, params, grid_shape) -> ATCMState:
         progress_step=jnp.zeros((), i32), recover_left=jnp.zeros((), i32),
         recover_heading=jnp.zeros((), f32),
         tracks=tracks_init(params) if params.tracker != "none" else None,
+        memory=(memory_init(obs.goal, obs.origin, grid_shape, params)
+                if params.subtarget == "memory" else None),
         grid_shape=grid_shape)
 
 
@@ -116,7 +121,8 @@ def plan(obs, st: ATCMState, pp, params):
     pose = obs.pose
     pc = perceive_scan(obs.ranges, pose, obs.goal, obs.origin, obs.resolution, st.grid_shape,
                        st.history, st.perceived, st.window_center, st.sub_target,
-                       st.step == 0, params, tracks=st.tracks, map_offset=st.map_offset)
+                       st.step == 0, params, tracks=st.tracks, map_offset=st.map_offset,
+                       memory=st.memory)
     dc = decide(pose, obs.goal, st.step, obs.velocity[1], pc, st, params, st.grid_shape,
                 obs.resolution)
     v = jnp.where(dc.unsafe, 0.0, dc.v)          # the safety layer's stop (`step.move`)
@@ -132,7 +138,7 @@ def plan(obs, st: ATCMState, pp, params):
         last_action=dc.action, last_scenario=pred.step_scenario.astype(i32),
         turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=dc.turn_xy, best_goal=dc.best_goal,
         progress_step=dc.progress_step, recover_left=dc.recover_left,
-        recover_heading=dc.recover_heading, tracks=pc.tracks)
+        recover_heading=dc.recover_heading, tracks=pc.tracks, memory=pc.memory)
     record = dict(action=dc.action, scenario=pred.step_scenario.astype(i32),
                   sub_target=pc.sub_target, window_center=pc.window_center,
                   new_window=pc.new_window, threat=pred.step_index.astype(i32),
