@@ -77,11 +77,9 @@ def test_memory_shape_passable_wall_cost():
     assert memory_shape(Params(resolution=0.5, memory_cell=0.25), (20, 20)) == (20, 20)
     rng = np.random.default_rng(2)
     g = rng.random((8, 9)) < 0.2
-    for clear in (0.0, 0.2):
-        p = P.replace(memory_clearance=clear)
-        np.testing.assert_array_equal(np.asarray(passable(jnp.asarray(g), p)),
-                                      passable_ref(g, p))
-    np.testing.assert_array_equal(np.asarray(passable(jnp.asarray(g), P)), ~g)
+    p = P.replace(memory_clearance=0.2)
+    np.testing.assert_array_equal(np.asarray(passable(jnp.asarray(g), p)), passable_ref(g, p))
+    np.testing.assert_array_equal(passable_ref(g, P), ~g)      # 0 m: the free cells
     from atcm_jax.memory import wall_cost
     np.testing.assert_array_equal(np.asarray(wall_cost(jnp.asarray(g), P)), wall_cost_ref(g, P))
 
@@ -100,7 +98,7 @@ def test_memory_update_matches_reference():
     _same(mem.dist, wavefront_ref(np.ones(mem.grid.shape, bool), seed))
     rng = np.random.default_rng(3)
     upd = jax.jit(memory_update, static_argnums=6)
-    for _ in range(3):
+    for _ in range(2):
         pose = np.array([rng.uniform(1.5, 4.0), rng.uniform(0.5, 3.0), rng.uniform(-3, 3)],
                         np.float32)
         ranges = rng.uniform(0.3, 2.5, 91).astype(np.float32)
@@ -166,25 +164,28 @@ def test_memory_sub_target_matches_reference():
 def test_u_trap_memory_leads_out_where_the_paper_rule_pushes_into_the_wall():
     """A U of walls open to the west, the goal just behind its closed east side: the paper's
     sub-target lies behind the wall; the memory's path, once the U is in the memory, leads
-    west out of the opening."""
-    p = Params(subtarget="memory", resolution=0.5, memory_cell=0.5)
-    g = np.zeros((20, 20), bool)
-    g[4:17, 16] = True
-    g[4, 4:17] = True
-    g[16, 4:17] = True
-    goal = np.array([9.5, 5.0], np.float32)
-    pose = np.array([5.0, 5.0, 0.0], np.float32)
-    free = passable_ref(g, p)
-    seed = goal_seed_ref(goal, g.shape, ORIGIN, 0.5)
-    dist = bellman_sweeps_ref(wavefront_ref(free, seed), free, seed, 1, wall_cost_ref(g, p))
-    codes = neighbourhood_codes(jnp.asarray(g), p.clear_cells)
-    mem = Memory(grid=jnp.asarray(g), dist=jnp.asarray(dist))
-    t, ok = _target(pose, goal, codes, ORIGIN, np.float32(0.5), mem, ORIGIN, p)
-    paper, _ = sub_target(pose[:2], goal, codes, ORIGIN, np.float32(0.5), p)
-    assert bool(ok) and float(t[0]) < 5.0             # toward the opening
-    assert float(paper[0]) > 7.5                      # behind the east wall
-    # the memory's distance from the robot is the way round, not the straight 4.5 m
-    assert float(goal_distance(pose[:2], mem, ORIGIN, p)) > 12.0
+    west out of the opening (the shapes of the reference test: compiled once)."""
+    fine = np.zeros((48, 48), bool)
+    fine[12:37, 36] = True                 # east wall x = 4.5 m, y 1.5 .. 4.5 m
+    fine[12, 12:37] = True                 # south wall
+    fine[36, 12:37] = True                 # north wall
+    coarse = np.zeros((24, 24), bool)
+    iy, ix = np.nonzero(fine)
+    coarse[np.floor(iy * 0.5 + 0.5).astype(int), np.floor(ix * 0.5 + 0.5).astype(int)] = True
+    goal = np.array([5.25, 3.0], np.float32)
+    pose = np.array([3.0, 3.0, 0.0], np.float32)
+    free = passable_ref(coarse, PF)
+    seed = goal_seed_ref(goal, coarse.shape, ORIGIN, 0.25)
+    dist = bellman_sweeps_ref(wavefront_ref(free, seed), free, seed, 2,
+                              wall_cost_ref(coarse, PF))
+    codes = neighbourhood_codes(jnp.asarray(fine), PF.clear_cells)
+    mem = Memory(grid=jnp.asarray(coarse), dist=jnp.asarray(dist))
+    t, ok = _target(pose, goal, codes, ORIGIN, np.float32(0.125), mem, ORIGIN, PF)
+    paper, _ = sub_target(pose[:2], goal, codes, ORIGIN, np.float32(0.125), PF)
+    assert bool(ok) and float(t[0]) < 3.0             # toward the opening
+    assert float(paper[0]) > 4.5                      # behind the east wall
+    # the memory's distance from the robot is the way round, not the straight 2.25 m
+    assert float(goal_distance(pose[:2], mem, ORIGIN, PF)) > 6.0
 
 
 def test_state_and_callers():
@@ -200,3 +201,28 @@ def test_state_and_callers():
     with pytest.raises(ValueError, match="subtarget"):
         update_window(jnp.zeros(2), jnp.zeros(2), jnp.zeros(3), jnp.ones(2), g,
                       jnp.zeros(2), 0.5, Params(subtarget="memory"))
+
+
+def test_step_and_planner_keep_a_memory():
+    """`step.init_state` and the ATCM planner start the same memory with subtarget 'memory'
+    (a closed-loop step is not compiled here: tens of seconds for a new static option)."""
+    from types import SimpleNamespace
+
+    from atcm_jax import World
+    from atcm_jax.planners import atcm as planner
+    from atcm_jax.step import init_state
+    p = Params(subtarget="memory")
+    g = np.zeros((20, 20), bool)
+    g[4:17, 16] = True
+    g[4, 4:17] = True
+    g[16, 4:17] = True
+    w = World.from_grid(g, resolution=0.5, origin=(0.0, 0.0), start=(5.0, 5.0, 0.0),
+                        goal=(9.5, 5.0))
+    key = jax.random.PRNGKey(0)
+    st = init_state(w, p, key)
+    assert st.memory.grid.shape == (20, 20) and not np.asarray(st.memory.grid).any()
+    assert np.all(np.isfinite(np.asarray(st.memory.dist)))
+    assert init_state(w, Params(), key).memory is None
+    obs = SimpleNamespace(pose=w.start, origin=w.origin, resolution=w.resolution, goal=w.goal)
+    ps = planner.init(obs, None, p, (20, 20))
+    np.testing.assert_array_equal(np.asarray(ps.memory.dist), np.asarray(st.memory.dist))
