@@ -176,14 +176,16 @@ def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin,
     return evading, jnp.where(evading, ve, v), jnp.where(evading, oe, omega), heading
 
 
-def escape(pose, goal, codes, origin, r, params, map_params, movers=None):
+def escape(pose, goal, codes, origin, r, params, map_params, movers=None, unknown=None):
     """The blocked escape (``Params.blocked_escape``): when every Morphin arc is blocked by
     the window map, the heading nearest the goal's, of ``evade_directions`` evenly spaced from
     it, along which the controller would drive at least ``escape_m`` within ``escape_steps``
     steps before the safety layer stops it (`candidate_paths`) and, with `movers` (``(center,
     radius, velocity, moving)`` as `evade` takes them), whose path over ``evade_steps`` keeps
-    ``evade_margin`` from every mover. Returns ``(found bool [], v, omega)``: the command
-    toward it (0, 0 when none is found)."""
+    ``evade_margin`` from every mover; with `unknown` (``(center, radius, mask)``: the NEW
+    clusters) and ``escape_new_speed`` > 0, whose first ``escape_steps`` steps keep it from
+    the disc each may have reached, ``|q(t) - z| - R_s - escape_new_speed t``. Returns
+    ``(found bool [], v, omega)``: the command toward it (0, 0 when none is found)."""
     f32 = jnp.float32
     J = params.evade_directions
     headings, rank = _fan(pose, goal, J)
@@ -197,6 +199,18 @@ def escape(pose, goal, codes, origin, r, params, map_params, movers=None):
         t = jnp.arange(1, n + 1, dtype=f32) * params.dt
         ok = ok & (path_clearance(q, t, center, velocity, radius, moving, params)
                    >= params.evade_margin)
+    if unknown is not None:
+        # a NEW cluster's motion is not known yet (T s of history): keep off every place it
+        # could reach at escape_new_speed
+        zc, zr, zmask = unknown
+        E = params.escape_steps
+        t = jnp.arange(1, E + 1, dtype=f32) * params.dt
+        s = jnp.asarray(params.escape_new_speed, f32)
+        d = q[:E, :, None, :] - zc[None, None, :, :]                              # [E, J, K]
+        gap = (jnp.sqrt(jnp.sum(d * d, -1)) - (params.robot_radius + zr + params.margin)
+               - s * t[:, None, None])
+        gap = jnp.min(jnp.where(zmask[None, None, :], gap, jnp.inf), axis=(0, 2))   # [J]
+        ok = ok & ((s <= 0) | (gap >= params.evade_margin))
     j = jnp.argmin(jnp.where(ok, rank, 4 * J))
     v, om = steer(pose, headings[j], params.v_max, params)
     found = jnp.any(ok)

@@ -204,6 +204,10 @@ class Params:
                                   "still blocked")
     escape_m: float = _num(0.3, "blocked escape: least distance (m) a heading must let the "
                            "robot drive within escape_steps")
+    escape_new_speed: float = _num(0.0, "blocked escape: a NEW cluster (not yet known to "
+                                   "move or stand) may be anywhere within this speed (m/s) "
+                                   "times t of where it was seen; an escape heading must keep "
+                                   "evade_margin from that disc over escape_steps (0: off)")
     evade_margin: float = _num(0.1, "evasion: clearance (m) beyond R_s that makes a candidate "
                                "path safe")
     tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
@@ -609,7 +613,8 @@ def _validate(p: Params) -> None:
               "fit_radius_max", "track_gate", "track_r", "track_v0_std", "present_radius"):
         check(n, pos, "must be positive and finite")
     for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",
-              "motion_gate", "eps1", "eps2", "eps3", "eps4", "assoc_slack", "track_q"):
+              "motion_gate", "eps1", "eps2", "eps3", "eps4", "assoc_slack", "track_q",
+              "escape_new_speed"):
         check(n, nonneg, "must be >= 0 and finite")
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")

@@ -613,7 +613,9 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
         # free heading nearest the goal's instead of turning on in place (atcm_jax.evasion)
         found, v_x, omega_x = escape(pose, goal, codes, origin, mr, params, pm,
                                      movers=(clusters.center, clusters.radius, perc.velocity,
-                                             dynamic))
+                                             dynamic),
+                                     unknown=(clusters.center, clusters.radius,
+                                              clusters.mask & (perc.label == cls.NEW)))
         # only a block that persists: the robot has already turned escape_turn_deg in place
         # under the committed turn (a brief block keeps the paper's turn)
         held = (turn_dir != 0) & (turn_acc >= jnp.deg2rad(params.escape_turn_deg) - 1e-3)

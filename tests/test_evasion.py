@@ -135,14 +135,22 @@ def test_blocked_escape_matches_reference_on_random_cases():
                                                  pe, pe))
     g = jax.jit(lambda pose, goal, codes, c, rad, vel, mov: escape(
         pose, goal, codes, origin, np.float32(0.5), pe, pe, movers=(c, rad, vel, mov)))
-    aside = 0
+    pn = pe.replace(escape_new_speed=0.5)
+    h = jax.jit(lambda pose, goal, codes, c, rad, mov: escape(
+        pose, goal, codes, origin, np.float32(0.5), pn, pn, unknown=(c, rad, mov)))
+    aside = ruled_out = 0
     for i in range(30):
         pose, _, _, goal, center, radius, vel, moving, grid = _case(rng)
         grid = grid | (rng.random(grid.shape) < 0.3)
         iy, ix = int(pose[1] / 0.5 + 0.5), int(pose[0] / 0.5 + 0.5)
         grid[iy - 1:iy + 2, ix - 1:ix + 2] = False
         codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
-        if i % 2:                                # with movers: their paths rule headings out
+        if i % 3 == 2:                # NEW clusters, whose reach at escape_new_speed counts
+            got = jax.device_get(h(pose, goal, codes, center, radius, moving))
+            want = escape_ref(pose, goal, grid, origin, 0.5, pn,
+                              unknown=(center, radius, moving))
+            ruled_out += want[1:] != escape_ref(pose, goal, grid, origin, 0.5, pe)[1:]
+        elif i % 3:                              # with movers: their paths rule headings out
             got = jax.device_get(g(pose, goal, codes, center, radius, vel, moving))
             want = escape_ref(pose, goal, grid, origin, 0.5, pe,
                               movers=(center, radius, vel, moving))
@@ -154,3 +162,4 @@ def test_blocked_escape_matches_reference_on_random_cases():
         direct = steer_ref(pose, math.atan2(goal[1] - pose[1], goal[0] - pose[0]), 0.5, pe)
         aside += want[0] and not np.allclose(want[1:], direct, atol=1e-4)
     assert aside >= 5                        # the goal's own heading is shut in some cases
+    assert ruled_out >= 2                    # and NEW clusters' reach shuts others

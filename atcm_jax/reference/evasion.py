@@ -123,11 +123,13 @@ def movers_args(movers):
     return center, radius, velocity, moving
 
 
-def escape_ref(pose, goal, grid, origin, r, params, movers=None):
+def escape_ref(pose, goal, grid, origin, r, params, movers=None, unknown=None):
     """``(found, v, omega)`` of the blocked escape: the heading nearest the goal's along which
     the controller drives at least escape_m within escape_steps (safety stop on `grid`) and,
     with `movers` ``(center, radius, velocity, moving)``, keeps evade_margin from them over
-    max(escape_steps, evade_steps) steps."""
+    max(escape_steps, evade_steps) steps; with `unknown` ``(center, radius, mask)`` and
+    escape_new_speed > 0, keeps evade_margin from the disc each may have reached (radius
+    + escape_new_speed t) over the first escape_steps steps."""
     J, E = int(params.evade_directions), int(params.escape_steps)
     N = max(E, int(params.evade_steps)) if movers is not None else E
     occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
@@ -147,6 +149,18 @@ def escape_ref(pose, goal, grid, origin, r, params, movers=None):
             float(params.escape_m)
         if ok and movers is not None:
             ok = _clearance(path, *movers_args(movers), params) >= float(params.evade_margin)
+        speed = float(params.escape_new_speed)
+        if ok and unknown is not None and speed > 0:
+            zc, zr, zmask = unknown
+            for k in range(E):
+                t = (k + 1) * float(params.dt)
+                for c, rad, m in zip(zc, zr, zmask):
+                    if not m:
+                        continue
+                    gap = math.hypot(path[k][0] - c[0], path[k][1] - c[1]) - (
+                        float(params.robot_radius) + float(rad) + float(params.margin)) - \
+                        speed * t
+                    ok = ok and gap >= float(params.evade_margin)
         if ok:
             best = h
             break
