@@ -585,6 +585,25 @@ def goal_seed_ref(goal, shape, origin, r):
 _MOVES = ((1, 0), (0, 1), (-1, 0), (0, -1), (1, 1), (-1, 1), (-1, -1), (1, -1))
 
 
+def descent_move_ref(ix, iy, isfree, val):
+    """One move of a path descent: the free neighbour of least ``val + step`` (a diagonal
+    only between two free cells; first of `_MOVES` on a tie), or None where none lowers
+    ``val`` (`window.wavefront_sub_target`'s rule)."""
+    best, bval = None, np.float32(np.inf)
+    for dx, dy in _MOVES:
+        nx, ny = ix + dx, iy + dy
+        if not isfree(nx, ny):
+            continue
+        if dx and dy and not (isfree(nx, iy) and isfree(ix, ny)):
+            continue
+        c = np.float32(val(nx, ny) + (_SQRT2_32 if dx and dy else np.float32(1.0)))
+        if c < bval:
+            best, bval = (nx, ny), c
+    if best is None or not val(*best) < val(ix, iy):
+        return None
+    return best
+
+
 def wavefront_sub_target_ref(center, goal, perceived, origin, r, params):
     """(sub-target, on_boundary): the path descent of `atcm_jax.window.wavefront_sub_target`
     on a Dijkstra wavefront from the goal."""
@@ -609,17 +628,8 @@ def wavefront_sub_target_ref(center, goal, perceived, origin, r, params):
     ix0, iy0 = int(math.floor(cu + _F(0.5))), int(math.floor(cv + _F(0.5)))
     ix, iy, out = ix0, iy0, False
     for _ in range(4 * params.rw + 8):
-        best, bval = None, np.float32(np.inf)
-        for dx, dy in _MOVES:
-            nx, ny = ix + dx, iy + dy
-            if not isfree(nx, ny):
-                continue
-            if dx and dy and not (isfree(nx, iy) and isfree(ix, ny)):
-                continue
-            c = np.float32(val(nx, ny) + (_SQRT2_32 if dx and dy else np.float32(1.0)))
-            if c < bval:
-                best, bval = (nx, ny), c
-        if best is None or not val(*best) < val(ix, iy):
+        best = descent_move_ref(ix, iy, isfree, val)
+        if best is None:
             break
         ix, iy = best
         ex, ey = _F(_F(ix) - cu), _F(_F(iy) - cv)

@@ -9,13 +9,11 @@ import math
 import numpy as np
 
 from ..params import cells_for
-from .decision import (free_cells_ref, goal_seed_ref, near_occupied_ref, sub_target_ref,
-                       update_perceived_ref)
+from .decision import (descent_move_ref, free_cells_ref, goal_seed_ref, near_occupied_ref,
+                       sub_target_ref, update_perceived_ref)
 
 _F = np.float32
 _SQRT2 = np.float32(np.sqrt(2.0))
-#: the path descent's moves (dx, dy), first on a tie (`atcm_jax.window.DESCENT_MOVES`)
-_MOVES = ((1, 0), (0, 1), (-1, 0), (0, -1), (1, 1), (-1, 1), (-1, -1), (1, -1))
 
 
 def memory_cell_ref(params) -> float:
@@ -133,17 +131,8 @@ def memory_path_ref(start, grid, dist, origin, params, max_dist):
     cells = [(ix, iy)]
     steps = 2 * cells_for(params.window_radius, float(c)) + 4
     for _ in range(steps):
-        best, bval = None, np.float32(np.inf)
-        for dx, dy in _MOVES:
-            nx, ny = ix + dx, iy + dy
-            if not isfree(nx, ny):
-                continue
-            if dx and dy and not (isfree(nx, iy) and isfree(ix, ny)):
-                continue
-            v = np.float32(val(nx, ny) + (_SQRT2 if dx and dy else np.float32(1.0)))
-            if v < bval:
-                best, bval = (nx, ny), v
-        if best is None or not val(*best) < val(ix, iy):
+        best = descent_move_ref(ix, iy, isfree, val)
+        if best is None:
             break
         ex, ey = _F(_F(best[0]) - su), _F(_F(best[1]) - sv)
         if not _F(ex * ex + ey * ey) <= _F(lim * lim):
