@@ -49,8 +49,9 @@ def early_lag(params):
     return jnp.maximum(cls.comparison_lag(params) // 4, 1)
 
 
-def early_motion(center, label, mask, prev, prev_valid, params):
-    """Velocities of the NEW clusters that move (module docstring).
+def early_motion(center, label, mask, prev, prev_valid, params, speed=None):
+    """Velocities of the NEW clusters that move (module docstring) by at least `speed` m/s
+    (default ``params.early_speed``; 0: none).
 
     Args:
       center: float32 ``[K, 2]``, this scan's cluster centres; label: int32 ``[K]``;
@@ -60,6 +61,7 @@ def early_motion(center, label, mask, prev, prev_valid, params):
       ``(velocity [K, 2], moving bool [K])`` (velocity 0 where not moving).
     """
     f32 = jnp.float32
+    speed = jnp.asarray(params.early_speed if speed is None else speed, f32)
     dt_e = early_lag(params).astype(f32) * jnp.asarray(params.dt, f32)
     d = center[:, None, :] - prev.center[None, :, :]                              # [K, K']
     d2 = jnp.sum(d * d, -1)
@@ -70,8 +72,7 @@ def early_motion(center, label, mask, prev, prev_valid, params):
     gate = params.obstacle_v_max * dt_e + params.assoc_slack
     step = jnp.sqrt(jnp.where(jnp.isfinite(best), best, 0.0))
     moving = (mask & (label == cls.NEW) & jnp.asarray(prev_valid, bool)
-              & (best <= gate * gate) & (step >= params.early_speed * dt_e)
-              & (params.early_speed > 0))
+              & (best <= gate * gate) & (step >= speed * dt_e) & (speed > 0))
     vel = (center - prev.center[j]) / dt_e
     return jnp.where(moving[:, None], vel, 0.0).astype(f32), moving
 

@@ -220,6 +220,10 @@ class Params:
                                   "still blocked")
     escape_m: float = _num(0.3, "blocked escape: least distance (m) a heading must let the "
                            "robot drive within escape_steps")
+    escape_early_speed: float = _num(0.0, "blocked escape: NEW clusters that moved this fast "
+                                     "(m/s) since the scan T/4 back count as movers in the "
+                                     "escape's check, at their early-motion velocity (the "
+                                     "escape only, unlike early_speed; 0: off)")
     escape_new_speed: float = _num(0.0, "blocked escape: a NEW cluster (not yet known to "
                                    "move or stand) may be anywhere within this speed (m/s) "
                                    "times t of where it was seen; an escape heading must keep "
@@ -631,7 +635,7 @@ def _validate(p: Params) -> None:
         check(n, pos, "must be positive and finite")
     for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",
               "motion_gate", "eps1", "eps2", "eps3", "eps4", "assoc_slack", "track_q",
-              "escape_new_speed"):
+              "escape_new_speed", "escape_early_speed"):
         check(n, nonneg, "must be >= 0 and finite")
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")

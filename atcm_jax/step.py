@@ -641,12 +641,19 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     # a recovery ends when its time is up or the safety layer stops it; it drops a commitment
     rec_left = jnp.where(recovering, jnp.where(unsafe_rec, 0, rec_left - 1), rec_left)
     turn_dir = jnp.where(recovering, 0.0, turn_dir)
+    # the scan early_lag steps back, for early motion (pc.history already holds this step's,
+    # hence the + 1)
+    prev, prev_ok = cls.history_get(pc.history, early_lag(params) + 1)
     if params.blocked_escape:
         # every arc blocked by the window map and no mover deciding: drive out along the
-        # free heading nearest the goal's instead of turning on in place (atcm_jax.evasion)
+        # free heading nearest the goal's instead of turning on in place (atcm_jax.evasion);
+        # movers: DYNAMIC clusters, and NEW ones moving by escape_early_speed
+        x_vel, x_early = early_motion(clusters.center, perc.label, clusters.mask, prev, prev_ok,
+                                      params, speed=params.escape_early_speed)
         found, v_x, omega_x = escape(pose, goal, codes, origin, mr, params, pm,
-                                     movers=(clusters.center, clusters.radius, perc.velocity,
-                                             dynamic),
+                                     movers=(clusters.center, clusters.radius,
+                                             jnp.where(dynamic[:, None], perc.velocity, x_vel),
+                                             dynamic | x_early),
                                      unknown=(clusters.center, clusters.radius,
                                               clusters.mask & (perc.label == cls.NEW)))
         # only a block that persists: the robot has already turned escape_turn_deg in place
@@ -660,10 +667,8 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     evading = jnp.zeros((), bool)
     if params.evade:
         # evasion of movers (atcm_jax.evasion): DYNAMIC clusters at their Eq. 13-15 velocity,
-        # NEW ones at their early motion (the scan early_lag steps back; pc.history already
-        # holds this step's, hence the + 1); reported as a Morphin step (it leaves the line)
-        prev, ok = cls.history_get(pc.history, early_lag(params) + 1)
-        ev_vel, early = early_motion(clusters.center, perc.label, clusters.mask, prev, ok,
+        # NEW ones at their early motion; reported as a Morphin step (it leaves the line)
+        ev_vel, early = early_motion(clusters.center, perc.label, clusters.mask, prev, prev_ok,
                                      params)
         movers = dynamic | early
         vel = jnp.where(dynamic[:, None], perc.velocity, ev_vel)

@@ -17,25 +17,28 @@ K = 8
 
 
 @jax.jit
-def _early(center, label, mask, pc, pm, ps, ok):
+def _early(center, label, mask, pc, pm, ps, ok, speed=None):
     prev = cls.Snapshot(pose=jnp.zeros(3), resolution=jnp.ones(()), mask=pm, center=pc,
                         bbox=jnp.zeros((K, 4), jnp.int32), anchor=jnp.zeros(2, jnp.int32),
                         raster=jnp.zeros(1), velocity=jnp.zeros((K, 2)),
                         dynamic=jnp.zeros(K, bool), static=ps)
-    return early_motion(center, label, mask, prev, ok, P)
+    return early_motion(center, label, mask, prev, ok, P, speed=speed)
 
 
 def test_early_motion_matches_reference():
     rng = np.random.default_rng(0)
     n_moving = 0
-    for _ in range(60):
+    for i in range(60):
+        # every third case at the escape's own threshold (`speed`, escape_early_speed)
+        speed = 0.15 if i % 3 == 2 else None
         c = rng.uniform(0, 8, (K, 2)).astype(np.float32)
         pc = (c + rng.normal(0, 0.25, (K, 2))).astype(np.float32)[rng.permutation(K)]
         label = rng.integers(0, 3, K).astype(np.int32)
         mask, pm, ps = rng.random(K) < 0.8, rng.random(K) < 0.8, rng.random(K) < 0.3
         ok = bool(rng.random() < 0.9)
-        vel, mov = jax.device_get(_early(c, label, mask, pc, pm, ps, ok))
-        vr, mr = early_motion_ref(c, label, mask, pc, pm, ps, ok, P)
+        vel, mov = jax.device_get(_early(c, label, mask, pc, pm, ps, ok, speed))
+        vr, mr = early_motion_ref(c, label, mask, pc, pm, ps, ok,
+                                  P if speed is None else P.replace(early_speed=speed))
         np.testing.assert_array_equal(mov, mr)
         np.testing.assert_allclose(vel, vr, atol=1e-4)
         n_moving += int(mr.sum())
