@@ -37,8 +37,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .params import cells_for
-from .window import (_SQRT2, DESCENT_MOVES, free_cells, goal_seed, near_occupied_xy,
+from .window import (DESCENT_MOVES, free_cells, goal_seed, near_occupied_xy,
                      neighbourhood_codes, sub_target, update_perceived, wavefront)
+
+#: a diagonal step's length in cells (as `window`'s wavefront)
+_SQRT2 = np.float32(np.sqrt(2.0))
 
 __all__ = ["Memory", "memory_resolution", "memory_params", "memory_shape", "passable",
            "wall_cost", "bellman_sweeps", "memory_init", "memory_update", "goal_distance", "path_steps", "memory_path",
