@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .params import cells_for
-from .window import (DESCENT_MOVES, free_cells, goal_seed, near_occupied_xy,
+from .window import (descent_step_fn, free_cells, goal_seed, near_occupied_xy,
                      neighbourhood_codes, sub_target, update_perceived, wavefront)
 
 #: a diagonal step's length in cells (as `window`'s wavefront)
@@ -193,30 +193,15 @@ def memory_path(start, memory: Memory, world_origin, params, max_dist=None):
     c = jnp.float32(memory_resolution(params))
     start = jnp.asarray(start, f32) - jnp.asarray(world_origin, f32)
     lim = jnp.asarray(params.window_radius if max_dist is None else max_dist, f32) / c
-    h, w = memory.grid.shape
-    free = passable(memory.grid, params)
-    dp = jnp.pad(memory.dist, 1, constant_values=jnp.inf)
-    fp = jnp.pad(free, 1, constant_values=False)
-    mv = np.asarray(DESCENT_MOVES, np.int32)
-    step_w = np.where(np.abs(mv).sum(1) == 2, _SQRT2, np.float32(1.0)).astype(np.float32)
+    _, descend = descent_step_fn(memory.dist, passable(memory.grid, params))
     su, sv = start[0] / c, start[1] / c                    # cell-centre units
-
-    def value(ix, iy):
-        return dp[jnp.clip(iy + 1, 0, h + 1), jnp.clip(ix + 1, 0, w + 1)]
-
-    def isfree(ix, iy):
-        return fp[jnp.clip(iy + 1, 0, h + 1), jnp.clip(ix + 1, 0, w + 1)]
 
     def body(c_, i):
         ix, iy, done, n = c_
-        nx, ny = ix + mv[:, 0], iy + mv[:, 1]
-        ok = isfree(nx, ny) & jnp.where(mv[:, 0] * mv[:, 1] != 0,
-                                        isfree(nx, iy) & isfree(ix, ny), True)
-        dn = value(nx, ny)
-        j = jnp.argmin(jnp.where(ok, dn + step_w, jnp.inf))
-        ex, ey = nx[j].astype(f32) - su, ny[j].astype(f32) - sv
-        move = ~done & ok[j] & (dn[j] < value(ix, iy)) & (ex * ex + ey * ey <= lim * lim)
-        ix, iy = jnp.where(move, nx[j], ix), jnp.where(move, ny[j], iy)
+        nx, ny, lowers = descend(ix, iy)
+        ex, ey = nx.astype(f32) - su, ny.astype(f32) - sv
+        move = ~done & lowers & (ex * ex + ey * ey <= lim * lim)
+        ix, iy = jnp.where(move, nx, ix), jnp.where(move, ny, iy)
         n = n + move.astype(jnp.int32)
         return (ix, iy, done | ~move, n), jnp.stack([ix, iy])
 

@@ -641,9 +641,10 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     # a recovery ends when its time is up or the safety layer stops it; it drops a commitment
     rec_left = jnp.where(recovering, jnp.where(unsafe_rec, 0, rec_left - 1), rec_left)
     turn_dir = jnp.where(recovering, 0.0, turn_dir)
-    # the scan early_lag steps back, for early motion (pc.history already holds this step's,
-    # hence the + 1)
-    prev, prev_ok = cls.history_get(pc.history, early_lag(params) + 1)
+    if params.blocked_escape or params.evade:
+        # the scan early_lag steps back, for early motion (pc.history already holds this
+        # step's, hence the + 1)
+        prev, prev_ok = cls.history_get(pc.history, early_lag(params) + 1)
     if params.blocked_escape:
         # every arc blocked by the window map and no mover deciding: drive out along the
         # free heading nearest the goal's instead of turning on in place (atcm_jax.evasion);

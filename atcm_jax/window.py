@@ -45,7 +45,7 @@ __all__ = ["window_map_shape", "window_frame", "map_offset_at", "map_origin", "s
            "window_due", "local_clear_pad", "neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2",
            "beam_directions", "table_dot", "update_perceived", "sub_target", "update_window",
            "MARK_NUDGE", "CLEAR_TOL", "free_cells", "wavefront", "goal_seed",
-           "wavefront_sub_target", "DESCENT_MOVES", "descent_steps"]
+           "wavefront_sub_target", "DESCENT_MOVES", "descent_steps", "descent_step_fn"]
 
 #: a beam's point is taken this many cells beyond its range before Eq. 2, so that a point on
 #: the face of the cell it hit falls in that cell (the scanner returns the exact entry point
@@ -527,6 +527,35 @@ def goal_seed(goal, shape, origin, r):
 DESCENT_MOVES = ((1, 0), (0, 1), (-1, 0), (0, -1), (1, 1), (-1, 1), (-1, -1), (1, -1))
 
 
+def descent_step_fn(d, free):
+    """One move of a path descent down `d` (float32 ``[H, W]``) over the `free` cells (bool
+    ``[H, W]``): ``(value, step)``. ``value(ix, iy)`` is ``d`` at a cell (+inf outside the
+    grid); ``step(ix, iy)`` returns ``(nx, ny, lowers)``: the free neighbour of least ``d +
+    step length`` (first of `DESCENT_MOVES` on a tie; a diagonal only with both cells beside
+    it free) and whether moving there lowers ``d``."""
+    h, w = d.shape
+    dp = jnp.pad(d, 1, constant_values=jnp.inf)
+    fp = jnp.pad(free, 1, constant_values=False)
+    mv = np.asarray(DESCENT_MOVES, np.int32)
+    step_w = np.where(np.abs(mv).sum(1) == 2, _SQRT2, np.float32(1.0)).astype(np.float32)
+
+    def value(ix, iy):
+        return dp[jnp.clip(iy + 1, 0, h + 1), jnp.clip(ix + 1, 0, w + 1)]
+
+    def isfree(ix, iy):
+        return fp[jnp.clip(iy + 1, 0, h + 1), jnp.clip(ix + 1, 0, w + 1)]
+
+    def step(ix, iy):
+        nx, ny = ix + mv[:, 0], iy + mv[:, 1]
+        ok = isfree(nx, ny) & jnp.where(mv[:, 0] * mv[:, 1] != 0,
+                                        isfree(nx, iy) & isfree(ix, ny), True)
+        dn = value(nx, ny)
+        j = jnp.argmin(jnp.where(ok, dn + step_w, jnp.inf))
+        return nx[j], ny[j], ok[j] & (dn[j] < value(ix, iy))
+
+    return value, step
+
+
 def descent_steps(params) -> int:
     """Steps the path descent of `wavefront_sub_target` takes at most (static): four window
     radii in cells, plus a few."""
@@ -557,35 +586,19 @@ def wavefront_sub_target(center, goal, codes, shape, origin, r, params, *,
     goal = jnp.asarray(goal, f32)
     origin = jnp.asarray(origin, f32)
     r = jnp.asarray(r, f32)
-    h, w = shape
     clearance = params.robot_radius + params.margin
     free = free_cells(codes, shape, origin, r, clearance, reach)
     d = wavefront(free, goal_seed(goal, shape, origin, r))
     rho_c = jnp.asarray(params.window_radius, f32) / r          # window radius in cells
     cu = (center[0] - origin[0]) / r                              # centre, in cell-centre units
     cv = (center[1] - origin[1]) / r
-    dp = jnp.pad(d, 1, constant_values=jnp.inf)
-    fp = jnp.pad(free, 1, constant_values=False)
-    mv = np.asarray(DESCENT_MOVES, np.int32)
-    step_w = np.where(np.abs(mv).sum(1) == 2, _SQRT2, np.float32(1.0)).astype(np.float32)
-
-    def value(ix, iy):                  # d at a cell, +inf outside the grid
-        return dp[jnp.clip(iy + 1, 0, h + 1), jnp.clip(ix + 1, 0, w + 1)]
-
-    def isfree(ix, iy):
-        return fp[jnp.clip(iy + 1, 0, h + 1), jnp.clip(ix + 1, 0, w + 1)]
+    value, descend = descent_step_fn(d, free)
 
     def body(_, c):
         ix, iy, done, out = c
-        nx, ny = ix + mv[:, 0], iy + mv[:, 1]
-        ok = isfree(nx, ny)
-        ok = ok & jnp.where(mv[:, 0] * mv[:, 1] != 0,
-                            isfree(nx, iy) & isfree(ix, ny), True)
-        dn = value(nx, ny)
-        cand = jnp.where(ok, dn + step_w, jnp.inf)
-        j = jnp.argmin(cand)
-        move = ~done & ok[j] & (dn[j] < value(ix, iy))
-        ix, iy = jnp.where(move, nx[j], ix), jnp.where(move, ny[j], iy)
+        nx, ny, lowers = descend(ix, iy)
+        move = ~done & lowers
+        ix, iy = jnp.where(move, nx, ix), jnp.where(move, ny, iy)
         ex, ey = ix.astype(f32) - cu, iy.astype(f32) - cv
         left = move & (ex * ex + ey * ey > rho_c * rho_c)
         return ix, iy, done | ~move | left, out | left
