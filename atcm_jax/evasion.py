@@ -28,6 +28,8 @@ Pure JAX, one robot (``vmap`` adds the batch); the NumPy reference is
 """
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -38,7 +40,8 @@ from .motion import steer
 from .window import near_occupied_xy
 
 __all__ = ["IMPROVE_M", "early_lag", "early_motion", "path_clearance", "candidate_paths",
-           "planned_path", "evade", "escape"]
+           "planned_path", "evade", "hold", "escape", "Ghosts", "ghosts_init", "in_view",
+           "ghosts_now", "ghosts_store"]
 
 #: least clearance gain (m) for the evasion rule to take over from the plan
 IMPROVE_M = 1e-3
@@ -141,14 +144,16 @@ def _fan(pose, goal, J: int):
 
 
 def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin, r, params,
-          map_params):
+          map_params, plan_heading=None):
     """The evasion rule (module docstring) for the step's command ``(v, omega)``.
 
     Args:
       pose: float32 ``[3]``; v, omega: the planned command (the safety layer's stop applied);
       goal: ``[2]``; center, radius, velocity: the clusters' ``[K, 2]``, ``[K]``, ``[K, 2]``;
       moving: bool ``[K]``, the movers to evade; codes, origin, r: the window map's
-      neighbourhood codes and frame; map_params: `Params` of its grid.
+      neighbourhood codes and frame; map_params: `Params` of its grid;
+      plan_heading: float32 ``[]``, the heading the plan steers to (NaN: none, the command is
+      held), read with ``params.evade_plan == "steered"``.
     Returns:
       ``(evading bool [], v, omega, heading)``: whether the rule takes over, and then its
       command (heading: the candidate's, NaN for standing still).
@@ -156,8 +161,15 @@ def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin,
     f32 = jnp.float32
     N, J = params.evade_steps, params.evade_directions
     t = (jnp.arange(1, N + 1, dtype=f32) * params.dt)
-    plan = path_clearance(planned_path(pose, v, omega, params, N), t, center, velocity,
-                          radius, moving, params)[0]
+    q_plan = planned_path(pose, v, omega, params, N)
+    if params.evade_plan == "steered" and plan_heading is not None:
+        # a step that turns toward the plan's heading leads where the controller takes it,
+        # not round the circle of its held command (which would call the turn safe and let
+        # the next step turn back: evade / continue alternating)
+        steered = candidate_paths(pose, jnp.nan_to_num(plan_heading)[None], codes, origin, r,
+                                  params, map_params, N)
+        q_plan = jnp.where(jnp.isfinite(plan_heading), steered, q_plan)
+    plan = path_clearance(q_plan, t, center, velocity, radius, moving, params)[0]
     headings, rank = _fan(pose, goal, J)        # rank: nearest the goal's first
     q = candidate_paths(pose, headings, codes, origin, r, params, map_params, N)
     stand = jnp.broadcast_to(pose[:2], (N, 1, 2))
@@ -177,6 +189,72 @@ def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin,
     return evading, jnp.where(evading, ve, v), jnp.where(evading, oe, omega), heading
 
 
+class Ghosts(NamedTuple):
+    """Movers out of view (``Params.evade_persist_s``), at the time of the step that stored
+    them: ``center`` / ``velocity`` float32 ``[G, 2]``, ``radius`` float32 ``[G]``, ``left``
+    int32 ``[G]`` (steps each may still persist; 0: an empty slot)."""
+    center: Any
+    velocity: Any
+    radius: Any
+    left: Any
+
+
+def ghosts_init(params) -> Ghosts:
+    G = params.ghost_slots
+    f32 = jnp.float32
+    return Ghosts(center=jnp.zeros((G, 2), f32), velocity=jnp.zeros((G, 2), f32),
+                  radius=jnp.zeros(G, f32), left=jnp.zeros(G, jnp.int32))
+
+
+def in_view(pose, z, params):
+    """Whether points `z` ``[..., 2]`` lie in the scanner's field of view and range from
+    `pose` (SPEC §2: beams from fov_start_deg over (n_beams - 1) beam_step_deg)."""
+    d = z - pose[:2]
+    bearing = jnp.arctan2(d[..., 1], d[..., 0])
+    span = jnp.deg2rad(params.beam_step_deg) * (params.n_beams - 1)
+    a = jnp.mod(bearing - pose[2] - jnp.deg2rad(params.fov_start_deg), 2 * np.pi)
+    return (a <= span) & (jnp.sum(d * d, -1) <= params.range_m ** 2)
+
+
+def ghosts_now(ghosts: Ghosts, pose, params):
+    """The stored movers extrapolated one step on, those still persisting and out of the
+    field of view from `pose` (one in view would be in the scan if it were there):
+    ``(center [G, 2], velocity, radius, valid bool [G])``."""
+    c = ghosts.center + ghosts.velocity * params.dt
+    valid = (ghosts.left > 0) & ~in_view(pose, c, params)
+    return c, ghosts.velocity, ghosts.radius, valid
+
+
+def ghosts_store(center, velocity, radius, moving, ghosts: Ghosts, now, params) -> Ghosts:
+    """The next step's `Ghosts`: this step's movers (``[K]``, `evade_persist_s` to live) and
+    the valid ghosts `now` (`ghosts_now` of `ghosts`; their time left, one step less), the
+    longest-lived first (the lower index on a tie), ``ghost_slots`` of them."""
+    gc, gv, gr, gvalid = now
+    n = jnp.round(params.evade_persist_s / params.dt).astype(jnp.int32)
+    left = jnp.concatenate([jnp.where(moving, n, 0),
+                            jnp.where(gvalid, ghosts.left - 1, 0)])
+    left = jnp.maximum(left, 0)
+    _, idx = jax.lax.top_k(left, params.ghost_slots)
+    pick = lambda a, b: jnp.concatenate([a, b])[idx]
+    return Ghosts(center=pick(center, gc), velocity=pick(velocity, gv),
+                  radius=pick(radius, gr), left=left[idx].astype(jnp.int32))
+
+
+def hold(pose, heading, center, radius, velocity, moving, codes, origin, r, params,
+         map_params):
+    """The evasion hold (``Params.evade_hold_s``): whether steering on to the last evasion's
+    `heading` keeps ``evade_margin`` from the movers (as `evade` takes them) over
+    ``evade_steps`` and is not stopped by the safety layer at once; ``(ok bool [], v, omega)``,
+    the command toward it."""
+    N = params.evade_steps
+    t = jnp.arange(1, N + 1, dtype=jnp.float32) * params.dt
+    q = candidate_paths(pose, heading[None], codes, origin, r, params, map_params, N)
+    clear = path_clearance(q, t, center, velocity, radius, moving, params)[0]
+    moves = jnp.sum((q[0, 0] - pose[:2]) ** 2) > 0           # not stopped on the first step
+    v, om = steer(pose, heading, params.v_max, params)
+    return (clear >= params.evade_margin) & moves, v, om
+
+
 def escape(pose, goal, codes, origin, r, params, map_params, movers=None, unknown=None):
     """The blocked escape (``Params.blocked_escape``): when every Morphin arc is blocked by
     the window map, the heading nearest the goal's, of ``evade_directions`` evenly spaced from
@@ -186,7 +264,8 @@ def escape(pose, goal, codes, origin, r, params, map_params, movers=None, unknow
     ``evade_margin`` from every mover; with `unknown` (``(center, radius, mask)``: the NEW
     clusters) and ``escape_new_speed`` > 0, whose first ``escape_steps`` steps keep it from
     the disc each may have reached, ``|q(t) - z| - R_s - escape_new_speed t``. Returns
-    ``(found bool [], v, omega)``: the command toward it (0, 0 when none is found)."""
+    ``(found bool [], v, omega, heading)``: the command toward it (0, 0 when none is
+    found) and its heading."""
     f32 = jnp.float32
     J = params.evade_directions
     headings, rank = _fan(pose, goal, J)
@@ -215,4 +294,4 @@ def escape(pose, goal, codes, origin, r, params, map_params, movers=None, unknow
     j = jnp.argmin(jnp.where(ok, rank, 4 * J))
     v, om = steer(pose, headings[j], params.v_max, params)
     found = jnp.any(ok)
-    return found, jnp.where(found, v, 0.0), jnp.where(found, om, 0.0)
+    return found, jnp.where(found, v, 0.0), jnp.where(found, om, 0.0), headings[j]

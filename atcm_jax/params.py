@@ -128,6 +128,13 @@ class Params:
         "Morphin arc blocked) with no moving threat, once the committed turn has turned "
         "escape_turn_deg in place, drives toward the heading nearest the goal's along which "
         "the robot can move escape_m within escape_steps, instead of turning on")
+    evade_plan: str = _static(
+        "held", "evasion: the path the step's plan is scored on: 'held' (its command held for "
+        "evade_steps) or 'steered' (the controller steering to the plan's heading, as the "
+        "candidates are driven: a turn toward a mover's path counts as the path it leads to)")
+    ghost_slots: int = _static(8, "evasion: slots for movers out of view (evade_persist_s)")
+    ghost_from: str = _static("movers", "evasion: which movers persist out of view: 'movers' "
+                              "(DYNAMIC clusters and NEW ones with early motion) or 'dynamic'")
     escape_steps: int = _static(5, "blocked escape: control steps a candidate heading is "
                                 "driven (1 s at dt 0.2 s)")
     evade_steps: int = _static(20, "control steps the evasion rule looks ahead (4 s at dt "
@@ -215,6 +222,15 @@ class Params:
     early_speed: float = _num(0.0, "evasion: a NEW cluster whose nearest non-STATIC cluster "
                               "of the scan T/4 back is this fast (m/s) away is a mover for "
                               "the evasion rule (its label stays NEW); 0: only DYNAMIC ones")
+    evade_hold_s: float = _num(0.0, "evasion: after an evasion step that drives off, keep "
+                               "steering to its heading for this long (s) while that path "
+                               "keeps evade_margin from the movers in view and the safety "
+                               "layer lets it move (a mover that the turn put out of the field "
+                               "of view is not forgotten at once); 0: off")
+    evade_persist_s: float = _num(0.0, "evasion: a mover (DYNAMIC, or NEW with early motion) "
+                                  "that leaves the field of view is extrapolated at its last "
+                                  "velocity for this long (s) and evaded as if seen; dropped "
+                                  "once the field of view should show it again; 0: off")
     escape_turn_deg: float = _num(15.0, "blocked escape: only once the robot has turned "
                                   "this far (deg) in place under the committed turn and is "
                                   "still blocked")
@@ -599,6 +615,10 @@ def _validate(p: Params) -> None:
         err("window_map", "must be 'auto', 'full' or 'local'")
     if p.subtarget not in ("euclid", "wavefront", "memory"):
         err("subtarget", "must be 'euclid', 'wavefront' or 'memory'")
+    if p.ghost_from not in ("movers", "dynamic"):
+        err("ghost_from", "must be 'movers' or 'dynamic'")
+    if p.evade_plan not in ("held", "steered"):
+        err("evade_plan", "must be 'held' or 'steered'")
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",

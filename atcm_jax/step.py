@@ -22,7 +22,8 @@ import numpy as np
 
 from . import classification as cls
 from .clustering import cluster_scan
-from .evasion import early_lag, early_motion, escape, evade
+from .evasion import (early_lag, early_motion, escape, evade, ghosts_init, ghosts_now,
+                      ghosts_store, hold)
 from .morphin import morphin
 from .motion import collision_patch_ok, contact_reach_m, steer, unicycle
 from .params import same_resolution
@@ -94,6 +95,11 @@ class State:
       progress_step:     int32 ``[]``, step of the last progress or recovery start.
       recover_left:      int32 ``[]``, recovery steps left.
       recover_heading:   float32 ``[]``, the recovery's heading (rad).
+      evade_left:        int32 ``[]``, steps the evasion's heading is still held
+                         (``Params.evade_hold_s``).
+      evade_heading:     float32 ``[]``, that heading (rad).
+      ghosts:            `evasion.Ghosts`, movers out of view, with ``Params.evade``, else
+                         None.
       tracks:            `tracker.Tracks` with ``Params.tracker = 'kalman'``, else None.
       memory:            `memory.Memory`, the coarse memory of the whole map, with
                          ``Params.subtarget = 'memory'``, else None.
@@ -137,10 +143,14 @@ class State:
     progress_step: chex.Array
     recover_left: chex.Array
     recover_heading: chex.Array
+    evade_left: chex.Array
+    evade_heading: chex.Array
     # the Kalman tracker's tracks (None without one)
     tracks: Any = None
     # the coarse memory of the whole map (None without subtarget 'memory')
     memory: Any = None
+    # movers out of view for the evasion rule (None without it)
+    ghosts: Any = None
 
 
 @chex.dataclass(frozen=True)
@@ -273,10 +283,12 @@ def init_state(world, params, key) -> State:
         turn_dir=jnp.zeros((), f32), turn_acc=jnp.zeros((), f32), turn_xy=pose[:2],
         best_goal=jnp.sqrt(jnp.sum((pose[:2] - jnp.asarray(world.goal, f32)) ** 2)),
         progress_step=jnp.zeros((), i32), recover_left=jnp.zeros((), i32),
-        recover_heading=jnp.zeros((), f32),
+        recover_heading=jnp.zeros((), f32), evade_left=jnp.zeros((), i32),
+        evade_heading=jnp.zeros((), f32),
         tracks=tracks_init(params) if params.tracker != "none" else None,
         memory=(memory_init(world.goal, world.origin, world.occupancy.shape[-2:], params)
-                if params.subtarget == "memory" else None))
+                if params.subtarget == "memory" else None),
+        ghosts=ghosts_init(params) if params.evade else None)
 
 
 class Perceived(NamedTuple):
@@ -575,6 +587,9 @@ class Decision(NamedTuple):
     recover_left: Any
     recover_heading: Any
     evade: Any = None
+    evade_left: Any = None
+    evade_heading: Any = None
+    ghosts: Any = None
 
 
 def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, world_shape,
@@ -590,7 +605,8 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
       pc: the step's `Perceived`.
       memory: the decision's memories before the step, with the attributes ``last_action,
         turn_dir, turn_acc, turn_xy, best_goal, progress_step, recover_left,
-        recover_heading`` (a `State`, or the planner's state).
+        recover_heading, evade_left, evade_heading, ghosts`` (a `State`, or the planner's
+        state).
       world_shape: the map grid's ``(H, W)`` (static); r: its resolution.
     """
     i32 = jnp.int32
@@ -624,6 +640,11 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     blocked_cmd = command(*cmd, BLOCKED, *ctx, turn_dir=memory.turn_dir)
     action, v, omega, unsafe, turn_dir, turn_acc, turn_xy = livelock_rules(
         pose, action, v, omega, blocked_cmd, unsafe, memory, params)
+    # the heading the step's plan steers to (NaN: it stands or turns in place), for the
+    # evasion rule's `evade_plan = "steered"`
+    plan_heading = jnp.where(action == CONTINUE, heading_target,
+                             jnp.where(action == MORPHIN, arc_heading, jnp.nan))
+    plan_heading = jnp.where(at_goal, jnp.nan, plan_heading)
     # progress monitor and recovery: drive toward the freest direction of the window map
     # unless a dynamic obstacle decides the step (a wait, or a Morphin for one)
     best_goal, progress_step, trigger = progress_monitor(pose, goal, step_count, memory,
@@ -638,6 +659,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     action = jnp.where(recovering, CONTINUE, action).astype(i32)
     v, omega = jnp.where(recovering, v_rec, v), jnp.where(recovering, omega_rec, omega)
     unsafe = jnp.where(recovering, unsafe_rec, unsafe)
+    plan_heading = jnp.where(recovering, rec_heading, plan_heading)
     # a recovery ends when its time is up or the safety layer stops it; it drops a commitment
     rec_left = jnp.where(recovering, jnp.where(unsafe_rec, 0, rec_left - 1), rec_left)
     turn_dir = jnp.where(recovering, 0.0, turn_dir)
@@ -645,16 +667,23 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
         # the scan early_lag steps back, for early motion (pc.history already holds this
         # step's, hence the + 1)
         prev, prev_ok = cls.history_get(pc.history, early_lag(params) + 1)
+    if params.evade:
+        # movers out of view (evade_persist_s), extrapolated to this step
+        g_now = ghosts_now(memory.ghosts, pose, params)
+        g_center, g_vel, g_radius, g_valid = g_now
     if params.blocked_escape:
         # every arc blocked by the window map and no mover deciding: drive out along the
         # free heading nearest the goal's instead of turning on in place (atcm_jax.evasion);
         # movers: DYNAMIC clusters, and NEW ones moving by escape_early_speed
         x_vel, x_early = early_motion(clusters.center, perc.label, clusters.mask, prev, prev_ok,
                                       params, speed=params.escape_early_speed)
-        found, v_x, omega_x = escape(pose, goal, codes, origin, mr, params, pm,
-                                     movers=(clusters.center, clusters.radius,
-                                             jnp.where(dynamic[:, None], perc.velocity, x_vel),
-                                             dynamic | x_early),
+        x_movers = (clusters.center, clusters.radius,
+                    jnp.where(dynamic[:, None], perc.velocity, x_vel), dynamic | x_early)
+        if params.evade:
+            x_movers = tuple(jnp.concatenate([a, b]) for a, b in
+                             zip(x_movers, (g_center, g_radius, g_vel, g_valid)))
+        found, v_x, omega_x, heading_x = escape(pose, goal, codes, origin, mr, params, pm,
+                                     movers=x_movers,
                                      unknown=(clusters.center, clusters.radius,
                                               clusters.mask & (perc.label == cls.NEW)))
         # only a block that persists: the robot has already turned escape_turn_deg in place
@@ -665,7 +694,9 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
         v, omega = jnp.where(esc, v_x, v), jnp.where(esc, omega_x, omega)
         unsafe = jnp.where(esc, safety_stop(pose, v_x, omega_x, codes, origin, mr, pm), unsafe)
         turn_dir = jnp.where(esc, 0.0, turn_dir)
+        plan_heading = jnp.where(esc, heading_x, plan_heading)
     evading = jnp.zeros((), bool)
+    ev_left, ev_heading, ghosts = jnp.zeros((), i32), memory.evade_heading, memory.ghosts
     if params.evade:
         # evasion of movers (atcm_jax.evasion): DYNAMIC clusters at their Eq. 13-15 velocity,
         # NEW ones at their early motion; reported as a Morphin step (it leaves the line)
@@ -673,9 +704,32 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
                                      params)
         movers = dynamic | early
         vel = jnp.where(dynamic[:, None], perc.velocity, ev_vel)
-        evading, v_e, omega_e, _ = evade(pose, jnp.where(unsafe, 0.0, v), omega, goal,
-                                         clusters.center, clusters.radius, vel, movers,
-                                         codes, origin, mr, params, pm)
+        ghosts = ghosts_store(clusters.center, vel, clusters.radius,
+                              dynamic if params.ghost_from == "dynamic" else movers,
+                              memory.ghosts,
+                              g_now, params)
+        # the movers in view and those out of it
+        a_center = jnp.concatenate([clusters.center, g_center])
+        a_radius = jnp.concatenate([clusters.radius, g_radius])
+        vel, movers = jnp.concatenate([vel, g_vel]), jnp.concatenate([movers, g_valid])
+        evading, v_e, omega_e, heading_e = evade(
+            pose, jnp.where(unsafe, 0.0, v), omega, goal, a_center, a_radius,
+            vel, movers, codes, origin, mr, params, pm,
+            plan_heading=jnp.where(unsafe, jnp.nan, plan_heading))
+        # the hold (evade_hold_s): the last evasion's heading while its path stays clear of
+        # the movers in view; a turn away can take a mover out of the field of view, and the
+        # plan would turn straight back to it
+        ok_h, v_h, omega_h = hold(pose, memory.evade_heading, a_center, a_radius, vel,
+                                  movers, codes, origin, mr, params, pm)
+        keep = (memory.evade_left > 0) & ok_h & ~at_goal
+        n_hold = jnp.round(params.evade_hold_s / params.dt).astype(i32)
+        fresh = evading & ~keep & jnp.isfinite(heading_e)
+        ev_left = jnp.where(keep, memory.evade_left - 1, jnp.where(fresh, n_hold - 1, 0))
+        ev_left = jnp.maximum(ev_left, 0).astype(i32)
+        ev_heading = jnp.where(keep, memory.evade_heading,
+                               jnp.where(fresh, heading_e, memory.evade_heading))
+        evading = evading | keep
+        v_e, omega_e = jnp.where(keep, v_h, v_e), jnp.where(keep, omega_h, omega_e)
         unsafe_e = safety_stop(pose, v_e, omega_e, codes, origin, mr, pm)
         action = jnp.where(evading, MORPHIN, action).astype(i32)
         v, omega = jnp.where(evading, v_e, v), jnp.where(evading, omega_e, omega)
@@ -684,7 +738,8 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     return Decision(action=action, v=v, omega=omega, unsafe=unsafe, arcs=arcs,
                     turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=turn_xy, best_goal=best_goal,
                     progress_step=progress_step, recover_left=rec_left,
-                    recover_heading=rec_heading, evade=evading)
+                    recover_heading=rec_heading, evade=evading, evade_left=ev_left,
+                    evade_heading=ev_heading, ghosts=ghosts)
 
 
 def step(world, state: State, params) -> tuple[State, StepRecord]:
@@ -757,7 +812,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         last_action=action, last_scenario=pred.step_scenario.astype(i32),
         turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=turn_xy, best_goal=best_goal,
         progress_step=progress_step, recover_left=rec_left, recover_heading=rec_heading,
-        tracks=pc.tracks, memory=pc.memory)
+        evade_left=dc.evade_left, evade_heading=dc.evade_heading,
+        tracks=pc.tracks, memory=pc.memory, ghosts=dc.ghosts)
     # a finished episode stays exactly as it ended (the ring buffer, the largest part of the
     # state, was already left alone by history_push: a select over all of it is not free)
     frozen = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b),

@@ -8,8 +8,10 @@ import numpy as np
 
 from atcm_jax import Params
 from atcm_jax import classification as cls
-from atcm_jax.evasion import early_motion, escape, evade, path_clearance, planned_path
-from atcm_jax.reference.evasion import early_motion_ref, escape_ref, evade_ref
+from atcm_jax.evasion import (Ghosts, early_motion, escape, evade, ghosts_now, ghosts_store,
+                              hold, path_clearance, planned_path)
+from atcm_jax.reference.evasion import (early_motion_ref, escape_ref, evade_ref, ghosts_ref,
+                                        hold_ref)
 from atcm_jax.window import neighbourhood_codes
 
 P = Params(evade=True, early_speed=0.3)      # early motion on, to test it too
@@ -83,6 +85,96 @@ def test_evade_matches_reference_on_random_cases():
         np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
         fired += want[0]
     assert 5 <= fired <= 35
+
+
+PS = P.replace(evade_plan="steered")
+_evade_steered = jax.jit(lambda *a: evade(*a[:-1], PS, PS, plan_heading=a[-1])[:3])
+_hold = jax.jit(lambda *a: hold(*a, P, P))
+
+
+def test_steered_plan_and_hold_match_reference_on_random_cases():
+    """`evade_plan = "steered"` (the plan driven to its heading; NaN: held) and the evasion
+    hold, JAX against the reference on the random cases above."""
+    rng = np.random.default_rng(7)
+    origin = np.zeros(2, np.float32)
+    differ = held_ok = 0
+    for i in range(30):
+        pose, v, om, goal, center, radius, vel, moving, grid = _case(rng)
+        codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
+        h = np.float32(rng.uniform(-math.pi, math.pi)) if i % 4 else np.float32(np.nan)
+        got = jax.device_get(_evade_steered(pose, v, om, goal, center, radius, vel, moving,
+                                            codes, origin, np.float32(0.5), h))
+        want = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
+                         origin, 0.5, PS, plan_heading=float(h))
+        assert bool(got[0]) == want[0]
+        np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
+        differ += want[0] != evade_ref(pose, float(v), float(om), goal, center, radius, vel,
+                                       moving, grid, origin, 0.5, P)[0]
+        hh = np.float32(rng.uniform(-math.pi, math.pi))
+        got = jax.device_get(_hold(pose, hh, center, radius, vel, moving, codes, origin,
+                                   np.float32(0.5)))
+        want = hold_ref(pose, float(hh), center, radius, vel, moving, grid, origin, 0.5, P)
+        assert bool(got[0]) == want[0]
+        np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
+        held_ok += want[0]
+    assert differ >= 2                       # steering the plan changes some decisions
+    assert 5 <= held_ok <= 25                # the hold's check passes some headings, not all
+
+
+PG = P.replace(evade_persist_s=1.0)
+
+
+@jax.jit
+def _ghosts(g, pose, center, vel, radius, moving):
+    now = ghosts_now(g, pose, PG)
+    return now, ghosts_store(center, vel, radius, moving, g, now, PG)
+
+
+def test_ghosts_match_reference_on_random_cases():
+    """Movers out of view (`evade_persist_s`): extrapolated, dropped when the field of view
+    should show them or their time is up, the longest-lived kept; JAX against the reference."""
+    rng = np.random.default_rng(11)
+    G = PG.ghost_slots
+    kept = dropped_in_view = 0
+    for _ in range(40):
+        pose, _, _, _, center, radius, vel, moving, _ = _case(rng)
+        g = Ghosts(center=(pose[:2] + rng.uniform(-5, 5, (G, 2))).astype(np.float32),
+                   velocity=rng.uniform(-1, 1, (G, 2)).astype(np.float32),
+                   radius=rng.uniform(0.1, 0.4, G).astype(np.float32),
+                   left=rng.integers(0, 6, G).astype(np.int32))
+        now, stored = jax.device_get(_ghosts(g, pose, center, vel, radius, moving))
+        want_now, want_stored = ghosts_ref(tuple(g), pose, center, vel, radius, moving, PG)
+        np.testing.assert_array_equal(now[3], want_now[3])
+        np.testing.assert_allclose(now[0], want_now[0], atol=1e-5)
+        np.testing.assert_array_equal(stored.left, want_stored[3])
+        live = want_stored[3] > 0
+        np.testing.assert_allclose(stored.center[live], want_stored[0][live], atol=1e-5)
+        np.testing.assert_allclose(stored.velocity[live], want_stored[1][live], atol=1e-6)
+        np.testing.assert_allclose(stored.radius[live], want_stored[2][live], atol=1e-6)
+        kept += int(np.sum(want_now[3]))
+        dropped_in_view += int(np.sum((g.left > 0) & ~want_now[3]))
+    assert kept >= 20 and dropped_in_view >= 20     # both branches are exercised
+
+
+def test_a_turn_toward_a_mover_is_scored_where_it_leads():
+    """A robot facing away from a disc that comes at it (out of its way as long as it turns
+    in place): the held command (v = 0, turning) is safe, but the plan's heading leads into
+    the disc's path, and the steered plan evades."""
+    pose = np.array([2.0, 5.0, math.pi], np.float32)
+    goal = np.array([9.0, 5.0], np.float32)
+    center = np.zeros((K, 2), np.float32)
+    center[0] = (5.5, 5.0)
+    vel = np.zeros((K, 2), np.float32)
+    vel[0] = (-0.6, 0.0)
+    radius = np.full(K, 0.3, np.float32)
+    moving = np.arange(K) == 0
+    codes = neighbourhood_codes(jnp.zeros((20, 20), bool), P.clear_cells)
+    args = (pose, np.float32(0.0), np.float32(1.5), goal, center, radius, vel, moving, codes,
+            np.zeros(2, np.float32), np.float32(0.5))
+    held = jax.device_get(_evade(*args))
+    steered = jax.device_get(_evade_steered(*args, np.float32(0.0)))
+    assert not bool(held[0])          # turning in place: the disc stops short (2.6 m in 4 s)
+    assert bool(steered[0])           # driving east meets it
 
 
 def test_a_mover_coming_at_a_standing_robot_is_evaded_sideways():

@@ -30,6 +30,7 @@ from ..motion import unicycle
 from ..perception_quality import perception_quality
 from ..prediction import CONTINUE, MORPHIN
 from ..step import decide, perceive_scan, turn_update
+from ..evasion import ghosts_init
 from ..memory import memory_init
 from ..tracker import tracks_init
 from ..window import map_offset_at, window_frame
@@ -54,8 +55,10 @@ class ATCMState:
       turn_dir, turn_acc: float32 ``[]``; turn_xy: float32 ``[2]`` (turn commitment).
       best_goal:       float32 ``[]``; progress_step, recover_left: int32 ``[]``;
       recover_heading: float32 ``[]`` (progress monitor and recovery).
+      evade_left:      int32 ``[]``; evade_heading: float32 ``[]`` (the evasion hold).
       tracks:          `tracker.Tracks` or None.
       memory:          `memory.Memory` (``Params.subtarget = 'memory'``) or None.
+      ghosts:          `evasion.Ghosts` (``Params.evade``) or None.
       grid_shape:      the map grid's ``(H, W)`` (static: pytree aux data).
     """
 
@@ -75,8 +78,11 @@ class ATCMState:
     progress_step: Any
     recover_left: Any
     recover_heading: Any
+    evade_left: Any
+    evade_heading: Any
     tracks: Any = None
     memory: Any = None
+    ghosts: Any = None
     grid_shape: tuple = (0, 0)
 
     def replace(self, **kw):
@@ -104,10 +110,12 @@ def init(obs, pp, params, grid_shape) -> ATCMState:
         turn_acc=jnp.zeros((), f32), turn_xy=pose[:2],
         best_goal=jnp.sqrt(jnp.sum((pose[:2] - jnp.asarray(obs.goal, f32)) ** 2)),
         progress_step=jnp.zeros((), i32), recover_left=jnp.zeros((), i32),
-        recover_heading=jnp.zeros((), f32),
+        recover_heading=jnp.zeros((), f32), evade_left=jnp.zeros((), i32),
+        evade_heading=jnp.zeros((), f32),
         tracks=tracks_init(params) if params.tracker != "none" else None,
         memory=(memory_init(obs.goal, obs.origin, grid_shape, params)
                 if params.subtarget == "memory" else None),
+        ghosts=ghosts_init(params) if params.evade else None,
         grid_shape=grid_shape)
 
 
@@ -138,7 +146,9 @@ def plan(obs, st: ATCMState, pp, params):
         last_action=dc.action, last_scenario=pred.step_scenario.astype(i32),
         turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=dc.turn_xy, best_goal=dc.best_goal,
         progress_step=dc.progress_step, recover_left=dc.recover_left,
-        recover_heading=dc.recover_heading, tracks=pc.tracks, memory=pc.memory)
+        recover_heading=dc.recover_heading, evade_left=dc.evade_left,
+        evade_heading=dc.evade_heading, tracks=pc.tracks, memory=pc.memory,
+        ghosts=dc.ghosts)
     record = dict(action=dc.action, scenario=pred.step_scenario.astype(i32),
                   sub_target=pc.sub_target, window_center=pc.window_center,
                   new_window=pc.new_window, threat=pred.step_index.astype(i32),

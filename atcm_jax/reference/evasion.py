@@ -71,9 +71,11 @@ def _drive_ref(pose, h, n, near, params):
     return path
 
 
-def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, origin, r, params):
+def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, origin, r, params,
+              plan_heading=None):
     """``(evading, v, omega)`` of the evasion rule; `grid`: the window map the robot plans on
-    (outside it occupied), `origin` / `r` its frame."""
+    (outside it occupied), `origin` / `r` its frame; `plan_heading` (finite, with
+    ``evade_plan == "steered"``): the plan is driven to that heading instead of held."""
     N, J = int(params.evade_steps), int(params.evade_directions)
     dt = float(params.dt)
     occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
@@ -88,6 +90,9 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
         th = float(pose[2]) + omega * dt * (i + 1)
         p = p + v * dt * np.array([math.cos(th), math.sin(th)])
         plan.append(p.copy())
+    if params.evade_plan == "steered" and plan_heading is not None and \
+            math.isfinite(plan_heading):
+        plan = _drive_ref(pose, plan_heading, N, near, params)
     c_plan = _clearance(plan, center, radius, velocity, moving, params)
     phi_goal = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
     scores, headings = [], []
@@ -115,6 +120,56 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
         return True, 0.0, 0.0
     ve, oe = steer_ref(pose, headings[choice], float(params.v_max), params)
     return True, ve, oe
+
+
+def hold_ref(pose, heading, center, radius, velocity, moving, grid, origin, r, params):
+    """``(ok, v, omega)`` of the evasion hold: steering on to `heading` keeps evade_margin
+    from the movers over evade_steps and the safety layer does not stop its first step."""
+    N = int(params.evade_steps)
+    occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
+                if grid[iy, ix]]
+    guard = float(params.robot_radius) + 0.5 * float(params.margin)
+
+    def near(p):
+        return near_occupied_ref(p, grid, origin, r, guard, occupied)
+
+    path = _drive_ref(pose, heading, N, near, params)
+    ok = (_clearance(path, center, radius, velocity, moving, params) >=
+          float(params.evade_margin)) and not np.allclose(path[0], pose[:2], rtol=0, atol=0)
+    v, om = steer_ref(pose, heading, float(params.v_max), params)
+    return ok, v, om
+
+
+def in_view_ref(pose, z, params) -> bool:
+    """`z` in the field of view (fov_start_deg over (n_beams - 1) beam_step_deg) and range."""
+    dx, dy = float(z[0]) - float(pose[0]), float(z[1]) - float(pose[1])
+    span = math.radians(float(params.beam_step_deg)) * (int(params.n_beams) - 1)
+    a = (math.atan2(dy, dx) - float(pose[2]) - math.radians(float(params.fov_start_deg))) \
+        % (2 * math.pi)
+    return a <= span and dx * dx + dy * dy <= float(params.range_m) ** 2
+
+
+def ghosts_ref(ghosts, pose, center, velocity, radius, moving, params):
+    """One step of the movers out of view: `ghosts` ``(center, velocity, radius, left)`` as
+    stored last step; returns ``(now, stored)``: ``now`` = ``(center, velocity, radius,
+    valid)`` extrapolated by dt, valid while left > 0 and out of view from `pose`; ``stored``
+    = the ghost_slots longest-lived of this step's movers (evade_persist_s / dt steps to live)
+    and the valid ones now (one step less), the lower index first on a tie."""
+    gc, gv, gr, gl = (np.asarray(a) for a in ghosts)
+    dt = float(params.dt)
+    now_c = [gc[g] + gv[g] * dt for g in range(len(gl))]
+    valid = [bool(gl[g] > 0) and not in_view_ref(pose, now_c[g], params)
+             for g in range(len(gl))]
+    n = int(round(float(params.evade_persist_s) / dt))
+    cands = [(n if moving[k] else 0, center[k], velocity[k], radius[k])
+             for k in range(len(moving))]
+    cands += [(max(int(gl[g]) - 1, 0) if valid[g] else 0, now_c[g], gv[g], gr[g])
+              for g in range(len(gl))]
+    cands = [(max(c[0], 0),) + c[1:] for c in cands]
+    order = sorted(range(len(cands)), key=lambda i: -cands[i][0])[:int(params.ghost_slots)]
+    stored = (np.array([cands[i][1] for i in order]), np.array([cands[i][2] for i in order]),
+              np.array([cands[i][3] for i in order]), np.array([cands[i][0] for i in order]))
+    return (np.array(now_c), gv, gr, np.array(valid)), stored
 
 
 def movers_args(movers):
