@@ -124,7 +124,7 @@ class Params:
         "safe heading nearest the goal's (or stand, or take the largest clearance) instead; "
         "movers are DYNAMIC clusters and NEW ones moving by early_speed since T/4 ago")
     blocked_escape: bool = _static(
-        False, "blocked escape (atcm_jax.evasion.escape, issue 15): a blocked step (every "
+        True, "blocked escape (atcm_jax.evasion.escape, issue 15): a blocked step (every "
         "Morphin arc blocked) with no moving threat, once the committed turn has turned "
         "escape_turn_deg in place, drives toward the heading nearest the goal's along which "
         "the robot can move escape_m within escape_steps, instead of turning on")
@@ -219,10 +219,10 @@ class Params:
     arc_check_m: float = _num(0.0, "clearance horizon: only arc samples within this arc "
                               "length (m) of the robot must be free (0: off, SPEC §7's whole "
                               "arc)")
-    early_speed: float = _num(0.0, "evasion: a NEW cluster whose nearest non-STATIC cluster "
+    early_speed: float = _num(0.3, "evasion: a NEW cluster whose nearest non-STATIC cluster "
                               "of the scan T/4 back is this fast (m/s) away is a mover for "
                               "the evasion rule (its label stays NEW); 0: only DYNAMIC ones")
-    evade_hold_s: float = _num(0.0, "evasion: after an evasion step that drives off, keep "
+    evade_hold_s: float = _num(1.0, "evasion: after an evasion step that drives off, keep "
                                "steering to its heading for this long (s) while that path "
                                "keeps evade_margin from the movers in view and the safety "
                                "layer lets it move (a mover that the turn put out of the field "
@@ -496,7 +496,7 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    association="argmax", center_fit="polar", tracker="none",
                    reject_static_partner=False, assoc_predict=False, wait_safe=False,
                    reject_present_partner=False, track_halfway=False, evade=False,
-                   blocked_escape=False)
+                   blocked_escape=False, early_speed=0.0, evade_hold_s=0.0)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 

@@ -64,7 +64,10 @@ def test_no_in_place_oscillation_in_front_of_a_wall():
     w = _wall_world()
     steps = 200
     _, paper = rollout(w, Params.paper(), jax.random.PRNGKey(0), num_steps=steps)
-    _, new = rollout(w, Params(**RULES), jax.random.PRNGKey(0), num_steps=steps)
+    # the commitment alone: the blocked escape and evasion end a commitment on purpose (they
+    # drive off), and early motion can call a wall's NEW cluster a mover
+    _, new = rollout(w, Params(blocked_escape=False, evade=False, **RULES),
+                     jax.random.PRNGKey(0), num_steps=steps)
     paper, new = jax.device_get(paper), jax.device_get(new)
     # the paper's rules: the robot ends on one spot, alternating its turn every step
     rev = _in_place_reversals(paper)
@@ -82,10 +85,10 @@ def test_no_in_place_oscillation_in_front_of_a_wall():
 
 
 # --------------------------------------------------------------- JAX against the reference ----
-# evasion off: the reference step (reference/step.py) has the livelock rules but not the
-# evasion rule, which tests/test_evasion.py checks against its own reference
+# evasion and the blocked escape off: the reference step (reference/step.py) has the livelock
+# rules but not those two, which tests/test_evasion.py checks against their own references
 P = Params(n_beams=91, beam_step_deg=2.0, max_steps=80, grid_shape=(12, 12), evade=False,
-           **RULES)
+           blocked_escape=False, **RULES)
 STEPS = 70
 
 
