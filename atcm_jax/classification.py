@@ -14,12 +14,13 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from .association import associate_gated
+from .association import associate_gated, greedy_one_to_one
 from .clustering import Clusters, coincidence_observed, in_view, raster_size, uses_bit_raster
 
 __all__ = ["STATIC", "NEW", "DYNAMIC", "NONE", "Perception", "Snapshot", "History", "snapshot",
            "history_init", "history_push", "history_get", "comparison_lag",
            "spatial_correlation", "associate", "pair_labels", "partner_present", "decide",
+           "chain_ids",
            "classify", "robot_motion", "middle_lag", "track_supported", "classify_from_history"]
 
 #: labels (Fig. 4); NONE marks an unused cluster slot
@@ -35,7 +36,8 @@ class Snapshot:
     pose ``[3]``, resolution ``[]``, mask ``[K]``, center ``[K, 2]``, bbox ``[K, 4]``,
     anchor ``[2]``, raster (as in `Clusters`), velocity ``[K, 2]`` (estimate at that step,
     zero unless dynamic), dynamic bool ``[K]``, fit_center ``[K, 2]`` (`Clusters.fit_center`),
-    static bool ``[K]`` (labelled STATIC at that step).
+    static bool ``[K]`` (labelled STATIC at that step), chain int32 ``[K]`` (`chain_ids`,
+    0 without ``Params.assoc_chain``).
     """
 
     pose: chex.Array
@@ -51,6 +53,8 @@ class Snapshot:
     # labelled STATIC at that step (``Params.reject_static_partner``)
     fit_center: chex.Array = None
     static: chex.Array = None
+    # the step-to-step chain of each cluster (``Params.assoc_chain``)
+    chain: chex.Array = None
 
 
 @chex.dataclass(frozen=True)
@@ -58,12 +62,14 @@ class History:
     """Ring buffer of the last ``L = history_len`` snapshots.
 
     snaps: `Snapshot` with a leading ``[L]`` axis on every leaf; filled: bool ``[L]``;
-    head: int32 ``[]``, the slot the next push writes.
+    head: int32 ``[]``, the slot the next push writes; count: int32 ``[]``, pushes so far
+    (fresh chain ids, `chain_ids`).
     """
 
     snaps: Snapshot
     filled: chex.Array
     head: chex.Array
+    count: chex.Array = None
 
 
 @chex.dataclass(frozen=True)
@@ -85,6 +91,7 @@ class Perception:
                poses (0 without a comparison).
     robot_speed:   float32 ``[]``, its norm.
     robot_heading: float32 ``[]``, its direction.
+    chain:     int32 ``[K]``, chain id (`chain_ids`; None without ``Params.assoc_chain``).
     """
 
     label: chex.Array
@@ -99,6 +106,7 @@ class Perception:
     robot_velocity: chex.Array
     robot_speed: chex.Array
     robot_heading: chex.Array
+    chain: chex.Array = None
 
 
 # ------------------------------------------------------------------------ ring buffer ----
@@ -117,6 +125,7 @@ def middle_lag(params):
 
 def snapshot(clusters: Clusters, perception: "Perception | None" = None) -> Snapshot:
     """The `Snapshot` of a step (velocities from `perception`, zero without one)."""
+    chain = jnp.zeros(clusters.mask.shape, jnp.int32)
     if perception is None:
         vel = jnp.zeros(clusters.center.shape, jnp.float32)
         dyn = jnp.zeros(clusters.mask.shape, bool)
@@ -125,10 +134,12 @@ def snapshot(clusters: Clusters, perception: "Perception | None" = None) -> Snap
         vel = perception.velocity
         dyn = perception.label == DYNAMIC
         stat = perception.label == STATIC
+        if getattr(perception, "chain", None) is not None:
+            chain = perception.chain.astype(jnp.int32)
     return Snapshot(pose=clusters.pose, resolution=clusters.resolution, mask=clusters.mask,
                     center=clusters.center, bbox=clusters.bbox, anchor=clusters.anchor,
                     raster=clusters.raster, velocity=vel, dynamic=dyn,
-                    fit_center=_fit_center(clusters), static=stat)
+                    fit_center=_fit_center(clusters), static=stat, chain=chain)
 
 
 def _empty_snapshot(params) -> Snapshot:
@@ -140,7 +151,7 @@ def _empty_snapshot(params) -> Snapshot:
                     bbox=jnp.zeros((K, 4), jnp.int32), anchor=jnp.zeros(2, jnp.int32),
                     raster=raster, velocity=jnp.zeros((K, 2), jnp.float32),
                     dynamic=jnp.zeros(K, bool), fit_center=jnp.zeros((K, 2), jnp.float32),
-                    static=jnp.zeros(K, bool))
+                    static=jnp.zeros(K, bool), chain=jnp.zeros(K, jnp.int32))
 
 
 def _fit_center(c):
@@ -154,7 +165,8 @@ def history_init(params) -> History:
     L = params.history_len
     snaps = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (L,) + x.shape),
                                    _empty_snapshot(params))
-    return History(snaps=snaps, filled=jnp.zeros(L, bool), head=jnp.zeros((), jnp.int32))
+    return History(snaps=snaps, filled=jnp.zeros(L, bool), head=jnp.zeros((), jnp.int32),
+                   count=jnp.zeros((), jnp.int32))
 
 
 def history_push(history: History, clusters: Clusters,
@@ -168,8 +180,10 @@ def history_push(history: History, clusters: Clusters,
     snaps = jax.tree_util.tree_map(
         lambda buf, x: buf.at[h].set(jnp.where(active, x.astype(buf.dtype), buf[h])),
         history.snaps, snap)
+    count = jnp.zeros((), jnp.int32) if history.count is None else history.count
     return History(snaps=snaps, filled=history.filled.at[h].set(history.filled[h] | active),
-                   head=jnp.where(active, (h + 1) % L, h).astype(jnp.int32))
+                   head=jnp.where(active, (h + 1) % L, h).astype(jnp.int32),
+                   count=(count + active.astype(jnp.int32)).astype(jnp.int32))
 
 
 def history_get(history: History, lag):
@@ -215,14 +229,17 @@ def spatial_correlation(center, bbox, prev_center, prev_bbox, resolution, params
                  prev_bbox[None, :, :], resolution, params)
 
 
-def pair_labels(sigma, delta, xi, evidence, p_static, params, track_ok=None, present=None):
+def pair_labels(sigma, delta, xi, evidence, p_static, params, track_ok=None, present=None,
+                chain_ok=None):
     """The label each pair (comparison k2, current k) would give its current cluster (Fig. 4
     and the checks `classify` applies after it): int32 ``[K2, K]`` from ``sigma, delta
     [K2, K]``, the current clusters' ``xi [K]`` and ``evidence [K]`` (Eq. 9 does not depend on
     the partner), ``p_static [K2]`` (the comparison clusters labelled STATIC, or None) and
     ``track_ok [K2, K]`` (`track_supported` of each pair, or None) and ``present [K2, K]``
-    (`partner_present`, or None). A DYNAMIC outcome that the track check contradicts, or with
-    a STATIC partner (``reject_static_partner``) or one still there (``present``), is NEW."""
+    (`partner_present`, or None) and ``chain_ok [K2, K]`` (the pair shares a chain,
+    `chain_ids`, or None). A DYNAMIC outcome that the track check contradicts, or with a
+    STATIC partner (``reject_static_partner``), one still there (``present``) or one on
+    another chain, is NEW."""
     K2, K = sigma.shape
     lab = decide(sigma, delta, jnp.broadcast_to(xi[None, :], (K2, K)),
                  jnp.zeros((K2, K), jnp.int32), jnp.ones((K2, K), bool), params,
@@ -233,7 +250,35 @@ def pair_labels(sigma, delta, xi, evidence, p_static, params, track_ok=None, pre
         lab = jnp.where((lab == DYNAMIC) & p_static[:, None], NEW, lab)
     if present is not None:
         lab = jnp.where((lab == DYNAMIC) & present, NEW, lab)
+    if chain_ok is not None:
+        lab = jnp.where((lab == DYNAMIC) & ~chain_ok, NEW, lab)
     return lab
+
+
+def chain_ids(current, last, last_valid, count, params):
+    """The chain id of each current cluster (gap filled here, ``Params.assoc_chain``):
+    int32 ``[K]`` (0 for unused slots). The clusters of the previous control step (`last`, a
+    `Snapshot`, valid where `last_valid`) and the current ones are paired greedily, nearest
+    centres (Eq. 6) first, one-to-one, within ``chain_gate``; a paired cluster keeps its
+    partner's chain, the others start one: ``count * K + k + 1`` (`count`: the pushes into
+    the ring buffer so far, so fresh ids never repeat).
+
+    Why: an obstacle moves at most a few cells in one control step, so its clusters form an
+    unbroken chain, while a mover that has just come into view starts a chain of its own: the
+    wall or obstacle Eq. 12 pairs it with T earlier lies on another one."""
+    K = current.mask.shape[0]
+    d = last.center[:, None, :] - current.center[None, :, :]               # [K2, K, 2]
+    d2 = jnp.sum(d * d, axis=-1)
+    gate = jnp.asarray(params.chain_gate, jnp.float32)
+    ok = jnp.asarray(last_valid, bool) & last.mask[:, None] & current.mask[None, :] \
+        & (d2 <= gate * gate)
+    pair = greedy_one_to_one(jnp.where(ok, -d2, -jnp.inf))                 # [K] -> row
+    last_chain = getattr(last, "chain", None)
+    last_chain = jnp.zeros(last.mask.shape, jnp.int32) if last_chain is None else last_chain
+    count = jnp.zeros((), jnp.int32) if count is None else jnp.asarray(count, jnp.int32)
+    fresh = count * K + jnp.arange(K, dtype=jnp.int32) + 1
+    chain = jnp.where(pair >= 0, last_chain[jnp.clip(pair, 0, last.mask.shape[0] - 1)], fresh)
+    return jnp.where(current.mask, chain, 0).astype(jnp.int32)
 
 
 def partner_present(current, previous, params):
@@ -261,7 +306,7 @@ def _pair_track_ok(current, previous, middle, middle_valid, params):
 
 
 def associate(current, previous, prev_valid, params, xi=None, evidence=None, track_ok=None,
-              present=None):
+              present=None, chain_ok=None):
     """Eq. 12 (with ``Params.association`` other than 'argmax': `association.associate_gated`
     instead): ``(sigma_max [K], assoc [K] int32 (-1: none), delta [K])`` over the used
     comparison clusters; sigma_max = 0 and delta = +inf where there is none.
@@ -271,7 +316,8 @@ def associate(current, previous, prev_valid, params, xi=None, evidence=None, tra
     arg-max would be fused (recomputed) into every consumer of the labels.
 
     `xi`, `evidence` ``[K]`` (Eq. 9 and whether the comparison scan saw any of the cluster's
-    points), `track_ok` and `present` ``[K2, K]`` (optional): with ``gated_one_to_one`` and
+    points), `track_ok`, `present` and `chain_ok` ``[K2, K]`` (optional): with
+    ``gated_one_to_one`` and
     ``assoc_decisive`` only the pairs `pair_labels` calls STATIC or DYNAMIC take part in the
     assignment."""
     sigma, delta = _pair(current.center[None, :, :], current.bbox[None, :, :],
@@ -292,7 +338,8 @@ def associate(current, previous, prev_valid, params, xi=None, evidence=None, tra
         if params.association == "gated_one_to_one" and params.assoc_decisive \
                 and xi is not None and evidence is not None:
             lab = pair_labels(sigma, delta, xi, evidence, getattr(previous, "static", None),
-                              params, track_ok=track_ok, present=present)
+                              params, track_ok=track_ok, present=present,
+                              chain_ok=chain_ok)
             claim = lab != NEW
         return associate_gated(sigma, delta, pmask, current.mask, current.resolution, params,
                                one_to_one=params.association == "gated_one_to_one",
@@ -374,7 +421,7 @@ def track_supported(center, prev_center, middle, middle_valid, params):
 
 
 def classify(current: Clusters, previous, prev_valid, params, middle=None,
-             middle_valid=False) -> Perception:
+             middle_valid=False, chain=None) -> Perception:
     """Classify the clusters of a scan and estimate their motion (SPEC §4-5, Fig. 4,
     Eqs. 9-15).
 
@@ -387,6 +434,8 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
       middle: optional `Snapshot` of the scan T/2 earlier; a DYNAMIC cluster whose track it
         contradicts (`track_supported`) is NEW.
       middle_valid: bool ``[]``, whether `middle` holds a scan.
+      chain: optional int32 ``[K]``, the current clusters' chain ids (`chain_ids`); a DYNAMIC
+        cluster whose partner's chain (``previous.chain``) differs is NEW.
     Returns:
       `Perception`: labels, association, Eq. 9-12 terms and velocities, ``[K]`` each.
 
@@ -400,8 +449,13 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
         track_ok = _pair_track_ok(current, previous, middle, middle_valid, params)
     present = partner_present(current, previous, params) if params.reject_present_partner \
         else None
+    p_chain = getattr(previous, "chain", None)
+    chain_ok = None
+    if chain is not None and p_chain is not None:
+        chain_ok = p_chain[:, None] == chain[None, :]                        # [K2, K]
     sigma_max, assoc, delta = associate(current, previous, prev_valid, params, xi=xi,
-                                        evidence=n_obs > 0, track_ok=track_ok, present=present)
+                                        evidence=n_obs > 0, track_ok=track_ok, present=present,
+                                        chain_ok=chain_ok)
     label = decide(sigma_max, delta, xi, assoc, current.mask, params, evidence=n_obs > 0)
     a = jnp.clip(assoc, 0, previous.center.shape[0] - 1)
     partner = previous.center[a]
@@ -415,6 +469,9 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     if present is not None:
         # what was at the partner's place is still there: not this obstacle's past
         label = jnp.where((label == DYNAMIC) & present[a, jnp.arange(a.shape[0])], NEW, label)
+    if chain_ok is not None:
+        # the partner lies on another chain of step-to-step associations: another object
+        label = jnp.where((label == DYNAMIC) & (p_chain[a] != chain), NEW, label)
     dyn = label == DYNAMIC
 
     T = jnp.asarray(params.T, jnp.float32)
@@ -440,7 +497,8 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
                       speed=speed.astype(jnp.float32), heading=heading.astype(jnp.float32),
                       robot_velocity=jnp.where(prev_valid, rv, 0.0).astype(jnp.float32),
                       robot_speed=jnp.where(prev_valid, rs, 0.0).astype(jnp.float32),
-                      robot_heading=jnp.where(prev_valid, rh, 0.0).astype(jnp.float32))
+                      robot_heading=jnp.where(prev_valid, rh, 0.0).astype(jnp.float32),
+                      chain=chain)
 
 
 def classify_from_history(current: Clusters, history: History, params):
@@ -449,4 +507,9 @@ def classify_from_history(current: Clusters, history: History, params):
     existed)``; the buffer is not pushed."""
     prev, prev_ok = history_get(history, comparison_lag(params))
     mid, mid_ok = history_get(history, middle_lag(params))
-    return classify(current, prev, prev_ok, params, middle=mid, middle_valid=mid_ok), prev_ok
+    chain = None
+    if params.assoc_chain:
+        last, last_ok = history_get(history, 1)
+        chain = chain_ids(current, last, last_ok, history.count, params)
+    return classify(current, prev, prev_ok, params, middle=mid, middle_valid=mid_ok,
+                    chain=chain), prev_ok

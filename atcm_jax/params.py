@@ -270,6 +270,14 @@ class Params:
         "this obstacle's past)")
     present_radius: float = _num(0.15, "reject_present_partner: a current point this close "
                                  "to the partner's centre (Eq. 6) means it is still there (m)")
+    assoc_chain: bool = _static(
+        False, "a DYNAMIC pair must lie on one chain of step-to-step associations: each "
+        "cluster takes the chain id of the cluster of the previous control step whose centre "
+        "is nearest (greedy one-to-one, within chain_gate), else a fresh one; a cluster whose "
+        "comparison partner is on another chain is NEW, not DYNAMIC (a mover that has just come "
+        "into view is not the past of whatever was near it T ago)")
+    chain_gate: float = _num(0.5, "assoc_chain: the farthest a cluster centre moves between "
+                             "two control steps and stays on its chain (m)")
     tracker: str = _static("none", "velocity of dynamic clusters: 'none' (Eqs. 13-15) or "
                            "'kalman' (a constant-velocity Kalman filter per track, atcm_jax."
                            "tracker; Eq. 13 until a track has track_min_updates updates)")
@@ -603,7 +611,7 @@ def _validate(p: Params) -> None:
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
                  "assoc_predict", "assoc_decisive", "wait_safe", "reject_present_partner",
-                 "track_halfway", "evade", "blocked_escape"):
+                 "track_halfway", "evade", "blocked_escape", "assoc_chain"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
 
@@ -631,7 +639,8 @@ def _validate(p: Params) -> None:
     finite = math.isfinite
     for n in ("beam_step_deg", "lam", "T", "robot_radius", "v_max", "omega_max",
               "dt", "goal_tol", "horizon", "kappa_max_factor", "tau", "obstacle_v_max",
-              "fit_radius_max", "track_gate", "track_r", "track_v0_std", "present_radius"):
+              "fit_radius_max", "track_gate", "track_r", "track_v0_std", "present_radius",
+              "chain_gate"):
         check(n, pos, "must be positive and finite")
     for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",
               "motion_gate", "eps1", "eps2", "eps3", "eps4", "assoc_slack", "track_q",

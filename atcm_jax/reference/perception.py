@@ -23,7 +23,7 @@ import numpy as np
 from .scan import beam_angles_ref, beam_to_world_ref
 
 __all__ = ["cluster_scan_ref", "coincidence_tau_ref", "coincidence_ref", "spatial_correlation_ref",
-           "classify_ref", "robot_motion_ref", "cluster_truth_ref", "perception_quality_ref",
+           "classify_ref", "chain_ids_ref", "robot_motion_ref", "cluster_truth_ref", "perception_quality_ref",
            "CELL_NUDGE_REF", "TIE_TOL", "STATIC_REF", "NEW_REF", "DYNAMIC_REF", "NONE_REF"]
 
 CELL_NUDGE_REF = 1e-2     # Eq. 2 evaluated this many cells beyond the hit along the beam
@@ -288,6 +288,49 @@ def partner_present_ref(cur, prev_center, k, params):
     return best <= rad, abs(best - rad) < 1e-4
 
 
+def chain_ids_ref(cur, last, last_valid, count, params):
+    """`classification.chain_ids`: (chain id per slot of `cur` (0 unused), whether a choice was
+    near a tie). `last`: the previous control step's clusters with their ``chain``. Pairs
+    within chain_gate (centre distance, Eq. 6 centres) are taken nearest first, ties: lowest
+    previous slot, then lowest current slot; each previous and current cluster once."""
+    K, K2 = len(cur["mask"]), len(last["mask"])
+    gate = _f(params.chain_gate)
+    cand, tie = [], False
+    for j in range(K2):
+        for k in range(K):
+            if not (last_valid and last["mask"][j] and cur["mask"][k]):
+                continue
+            d = math.hypot(float(cur["center"][k][0]) - float(last["center"][j][0]),
+                           float(cur["center"][k][1]) - float(last["center"][j][1]))
+            if abs(d - gate) <= TIE_TOL * max(gate, 1e-9):
+                tie = True
+            if d <= gate:
+                cand.append((d, j, k))
+    cand.sort()
+    used_j, used_k, pair = set(), set(), {}
+    taken = []
+    for d, j, k in cand:
+        if j in used_j or k in used_k:
+            continue
+        # a skipped or taken pair nearly as near as this one could have gone the other way
+        if any(abs(d - d1) < TIE_TOL * max(d, 1e-9) and (j == j1 or k == k1)
+               for d1, j1, k1 in taken):
+            tie = True
+        used_j.add(j)
+        used_k.add(k)
+        pair[k] = j
+        taken.append((d, j, k))
+    for d, j, k in cand:
+        if pair.get(k) != j and any(abs(d - d1) < TIE_TOL * max(d, 1e-9)
+                                    and (j == j1 or k == k1) for d1, j1, k1 in taken):
+            tie = True
+    out = np.zeros(K, np.int64)
+    for k in range(K):
+        if cur["mask"][k]:
+            out[k] = int(last["chain"][pair[k]]) if k in pair else count * K + k + 1
+    return out, tie
+
+
 def _pair_label_ref(s, d, k2, k, xi_exact, n_obs, prev, params, cur=None, mid=None, r=None):
     """The label pair (k2, k) would give cluster k (`classification.pair_labels`): Fig. 4,
     then the track check against `mid` and the static-partner rule. Returns (label, whether
@@ -316,6 +359,9 @@ def _pair_label_ref(s, d, k2, k, xi_exact, n_obs, prev, params, cur=None, mid=No
         if pres:
             return NEW_REF, near or pnear
         near |= pnear
+    if getattr(params, "assoc_chain", False) and cur is not None and "chain" in cur \
+            and "chain" in prev and cur["chain"][k] != prev["chain"][k2]:
+        return NEW_REF, near         # the partner lies on another chain
     return DYNAMIC_REF, near
 
 
@@ -471,6 +517,10 @@ def classify_ref(cur, prev, prev_valid, params, mid=None):
                 tie |= pnear
                 if pres:
                     label = NEW_REF  # what was at the partner's place is still there
+            if label == DYNAMIC_REF and getattr(params, "assoc_chain", False) \
+                    and "chain" in cur and "chain" in prev \
+                    and cur["chain"][k] != prev["chain"][best_k]:
+                label = NEW_REF      # the partner lies on another chain of associations
         if best_k >= 0:
             tie |= (abs(best - s2) < TIE_TOL or abs(best - s1) < TIE_TOL
                     or abs(best_delta - t_delta) < TIE_TOL)
