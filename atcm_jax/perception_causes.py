@@ -28,7 +28,7 @@ import numpy as np
 
 __all__ = ["CAUSES", "SIZE_RATIO", "attribute", "summarize_causes", "cause_table",
            "first_detection_latency", "TRUTH_CLASSES", "label_confusion", "merge_confusion",
-           "confusion_table"]
+           "confusion_table", "moving_by_past", "fig4_accuracy"]
 
 CAUSES = ("association: other obstacle", "association: static", "split / occlusion",
           "centre bias (disc)", "centre bias (box)")
@@ -187,6 +187,43 @@ def label_confusion(rec: dict, world: dict) -> dict:
         m = used & (cls == c)
         out[name] = {lab: int(np.sum(m & (label == li))) for li, lab in enumerate(_LABELS)}
     return out
+
+
+def moving_by_past(rec: dict, world: dict, lag: int) -> dict:
+    """One episode's labels of the clusters on moving obstacles, split by whether the obstacle
+    was in some cluster of the comparison scan (the record `lag` steps earlier; none before
+    the first `lag` steps): ``{"seen T earlier" | "not seen T earlier": {label: count}}``.
+    Where it was not, no comparison cluster is its past: Fig. 4 cannot call it DYNAMIC by
+    a right pairing, and NEW is the label it can give (SPEC §4)."""
+    vel = np.asarray(world["dyn_vel"], float)
+    moving = np.asarray(world["dyn_mask"], bool) & (np.hypot(vel[:, 0], vel[:, 1]) > 1e-6)
+    act = np.asarray(rec["active"], bool)
+    mask, truth, label = (np.asarray(rec[k]) for k in ("mask", "truth", "label"))
+    out = {"seen T earlier": dict.fromkeys(_LABELS, 0),
+           "not seen T earlier": dict.fromkeys(_LABELS, 0)}
+    for i in np.flatnonzero(act):
+        for k in np.flatnonzero(mask[i]):
+            t = int(truth[i][k])
+            if t < 1 or not moving[t - 1]:
+                continue
+            seen = i >= lag and bool(np.any(mask[i - lag] & (truth[i - lag] == t)))
+            li = int(label[i][k])
+            if 0 <= li < len(_LABELS):
+                out["seen T earlier" if seen else "not seen T earlier"][_LABELS[li]] += 1
+    return out
+
+
+def fig4_accuracy(conf: dict, past: dict) -> float | None:
+    """Label accuracy against the labels Fig. 4 can give: as `label_confusion`'s, except that
+    a cluster on a moving obstacle not seen T earlier (`moving_by_past`) is right when NEW
+    (not when DYNAMIC: its partner was another object)."""
+    total = sum(sum(v.values()) for v in conf.values())
+    if not total:
+        return None
+    ok = conf["static cells"]["STATIC"] + conf["static cells"]["NEW"] \
+        + conf["still obstacle"]["STATIC"] + conf["still obstacle"]["NEW"] \
+        + past["seen T earlier"]["DYNAMIC"] + past["not seen T earlier"]["NEW"]
+    return ok / total
 
 
 def merge_confusion(a: dict, b: dict) -> dict:

@@ -46,7 +46,7 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
     """Closed-loop episodes ``seed, 0 .. episodes-1`` (worlds and keys as `evaluate`): per
     episode the attribution rows, latencies, and the episode's State counters."""
     rows, lat, n_cl, n_ok, n_mo, s_err, h_err = [], [], 0, 0, 0, 0.0, 0.0
-    conf = {}
+    conf, past = {}, {}
     outcomes = {}
     lag, T = int(comparison_lag(p)), float(p.T)
     gen = jax.jit(jax.vmap(lambda i: random_world(episode_keys(seed, i)[0], p)))
@@ -64,6 +64,7 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
             la = pc.first_detection_latency(rec, w, float(p.dt))
             lat += la
             conf = pc.merge_confusion(conf, pc.label_confusion(rec, w))
+            past = pc.merge_confusion(past, pc.moving_by_past(rec, w, lag))
             n_cl += int(final.n_clusters[b])
             n_ok += int(final.n_correct[b])
             n_mo += int(final.motion_count[b])
@@ -72,7 +73,8 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
             outcomes[int(idx[b])] = OUTCOME_NAMES[int(final.outcome[b])]
         print(f"  episodes {lo}..{lo + len(idx) - 1} done", file=sys.stderr, flush=True)
     return dict(rows=rows, latency_s=lat, outcomes=outcomes, label_confusion=conf,
-                label_accuracy=n_ok / max(n_cl, 1),
+                label_accuracy=n_ok / max(n_cl, 1), moving_by_past=past,
+                label_accuracy_fig4=pc.fig4_accuracy(conf, past) if conf else None,
                 motion_count=n_mo, mean_speed_error_mps=s_err / max(n_mo, 1),
                 mean_heading_error_deg=math.degrees(h_err / max(n_mo, 1)))
 

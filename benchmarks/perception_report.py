@@ -39,6 +39,13 @@ def report(tag: str) -> str:
                 f"{b}: {n}" for b, n in zip(bins, lat["hist"])), ""]
         if "label_confusion" in r:
             out += [confusion_table(r["label_confusion"], "labels by truth"), ""]
+        if r.get("moving_by_past"):
+            mp = r["moving_by_past"]
+            out += ["moving obstacles by whether seen T earlier: " + "; ".join(
+                f"{k}: " + ", ".join(f"{lab} {n}" for lab, n in v.items())
+                for k, v in mp.items())
+                + f"; label accuracy against the labels Fig. 4 can give "
+                f"{r['label_accuracy_fig4']:.4f}", ""]
     out += ["| named case | obstacle | true speed (m/s) / heading (deg) | frames dynamic | "
             "mean speed (m/s) | mean rel. speed err | mean heading err (deg) | "
             "frames within 15 % / 10 deg |", "|---|---|---|---:|---:|---:|---:|---:|"]

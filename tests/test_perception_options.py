@@ -297,6 +297,33 @@ def test_cause_attribution_hand_made():
     assert "centre bias (disc)" in pc.cause_table(s)
 
 
+def test_fig4_accuracy_hand_made():
+    """`moving_by_past` splits the clusters on moving obstacles by whether the obstacle was in
+    a cluster of the comparison scan; `fig4_accuracy` counts NEW right for those that were
+    not, DYNAMIC right only for those that were."""
+    from atcm_jax import perception_causes as pc
+    K = 3
+    world = dict(dyn_mask=np.array([True, True]), dyn_kind=np.zeros(2, int),
+                 dyn_pos=np.zeros((2, 2)), dyn_vel=np.array([[0.5, 0.0], [0.0, 0.0]]),
+                 dyn_t_on=np.zeros(2))
+    # lag 2. Step 0: the mover (truth 1) NEW and a wall; step 1: the mover twice (DYNAMIC,
+    # NEW; no comparison scan yet), the still obstacle (truth 2) NEW; step 2: the mover
+    # DYNAMIC (seen at step 0), the wall STATIC
+    rec = dict(active=np.array([True, True, True]),
+               mask=np.array([[True, True, False], [True, True, True], [True, True, False]]),
+               truth=np.array([[1, 0, -1], [1, 1, 2], [1, 0, -1]]),
+               label=np.array([[1, 1, -1], [2, 1, 1], [2, 0, -1]]))
+    past = pc.moving_by_past(rec, world, lag=2)
+    assert past["seen T earlier"] == {"STATIC": 0, "NEW": 0, "DYNAMIC": 1}
+    assert past["not seen T earlier"] == {"STATIC": 0, "NEW": 2, "DYNAMIC": 1}
+    conf = pc.label_confusion(rec, world)
+    assert conf["moving obstacle"] == {"STATIC": 0, "NEW": 2, "DYNAMIC": 2}
+    # 7 clusters: the issue's accuracy counts the 2 NEW movers wrong (5 / 7), Fig. 4's the
+    # DYNAMIC one that no comparison cluster could pair rightly (6 / 7)
+    assert sum(sum(v.values()) for v in conf.values()) == 7
+    assert pc.fig4_accuracy(conf, past) == pytest.approx(6 / 7)
+
+
 def test_chain_matches_reference():
     """``assoc_chain``: the chain ids (step to step) and the labels, partners and velocities
     with the chain rule equal the reference's on random worlds with moving robots; the rule
