@@ -16,7 +16,8 @@ from atcm_jax.reference import classify_ref, spatial_correlation_ref
 from perception_cases import B, GRID, as_ref, perceive_run, random_pairs, take, to_numpy
 
 P = Params(association="argmax", center_fit="polar", reject_static_partner=False,
-           assoc_predict=False, reject_present_partner=False, track_halfway=False)
+           assoc_predict=False, reject_present_partner=False, track_halfway=False,
+           assoc_chain=False)
 K = P.max_clusters
 # one compilation for every hand-made case (the comparison is always a Snapshot)
 _classify_jit = jax.jit(chex.assert_max_traces(classify, n=1))

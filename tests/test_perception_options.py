@@ -41,7 +41,8 @@ def test_association_matches_reference(mode, reject, predict, decisive, present,
     default lag."""
     from atcm_jax.classification import STATIC
     p = Params(association=mode, reject_static_partner=reject, assoc_predict=predict,
-               assoc_decisive=decisive, reject_present_partner=present, track_halfway=half)
+               assoc_decisive=decisive, reject_present_partner=present, track_halfway=half,
+               assoc_chain=False)
     rejected = undecided = still = 0
     checked = dyn = ties = 0
     # the scan at 2 LAG against the one at LAG, which was itself classified (its STATIC labels)
@@ -174,9 +175,13 @@ def test_paper_params():
     p = Params.paper()
     assert p.association == "argmax" and p.center_fit == "polar" and p.motion_gate == 0
     assert not (p.reject_static_partner or p.assoc_predict or p.reject_present_partner
-                or p.wait_safe or p.track_halfway)
+                or p.wait_safe or p.track_halfway or p.assoc_chain)
     with pytest.raises(ValueError, match="present_radius"):
         Params(present_radius=0.0)
+    with pytest.raises(ValueError, match="chain_gate"):
+        Params(chain_gate=-0.5)
+    with pytest.raises(ValueError, match="assoc_chain"):
+        Params(assoc_chain="yes")
     with pytest.raises(ValueError, match="wait_safe"):
         Params(wait_safe=1)
     assert Params.paper(T=1.0).T == 1.0

@@ -97,7 +97,7 @@ def test_mixed_with_eq12_association_and_eq6_centres():
     the midpoint kept): it still succeeds and gives Table 1's speeds within 10 %."""
     p = Params(association="argmax", center_fit="polar", reject_static_partner=False,
                assoc_predict=False, reject_present_partner=False, wait_safe=False,
-               track_halfway=False)
+               track_halfway=False, assoc_chain=False)
     s = run_episode(paper_world("mixed", p), p, jax.random.PRNGKey(0))[2]
     assert s["outcome"] == "success", s["outcome"]
     det = {d["obstacle"]: d for d in s["detections"]}

@@ -14,7 +14,8 @@ import numpy as np
 from .decision import (morphin_ref, near_occupied_ref, predict_ref, update_perceived_ref,
                        update_window_ref)
 from .motion import dynamic_distance_ref, static_distance_ref, steer_ref, unicycle_ref
-from .perception import DYNAMIC_REF, NEW_REF, STATIC_REF, classify_ref, cluster_scan_ref
+from .perception import (DYNAMIC_REF, NEW_REF, STATIC_REF, chain_ids_ref, classify_ref,
+                         cluster_scan_ref)
 from .scan import scan_ref
 from .tracker import track_step_ref, tracks_init_ref
 
@@ -105,6 +106,10 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     hist = state["history"]
     prev = hist[-lag] if len(hist) >= lag else None
     mid = hist[-(lag // 2)] if 1 <= lag // 2 <= len(hist) else None
+    if getattr(params, "assoc_chain", False):             # chains of step-to-step pairs
+        last = hist[-1] if hist else dict(mask=np.zeros(0, bool))
+        ids, _ = chain_ids_ref(cur, last, bool(hist), state.get("pushes", 0), params)
+        cur = dict(cur, chain=ids)
     perc = classify_ref(cur, prev, prev is not None, params, mid=mid)
     tracks = state.get("tracks")
     if getattr(params, "tracker", "none") != "none":              # the Kalman tracker
@@ -268,7 +273,8 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     reached = math.hypot(new_pose[0] - goal[0], new_pose[1] - goal[1]) <= float(params.goal_tol)
     timeout = state["step"] + 1 >= int(params.max_steps)
     outcome = COLLISION if collided else SUCCESS if reached else TIMEOUT if timeout else RUNNING
-    new = dict(t=t + dt, step=state["step"] + 1, pose=new_pose, done=outcome != RUNNING,
+    new = dict(t=t + dt, step=state["step"] + 1, pushes=state.get("pushes", 0) + 1,
+               pose=new_pose, done=outcome != RUNNING,
                last_action=action, omega=omega, turn_dir=turn_dir, turn_acc=turn_acc,
                turn_xy=turn_xy, best_goal=best, progress_step=since, recover_left=rec_left,
                recover_heading=rec_heading,
