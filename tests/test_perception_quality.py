@@ -15,7 +15,8 @@ from perception_cases import B, D, as_ref, random_pairs, take, to_numpy
 # scan pairs one step apart (T = dt): the Eq. 12 / Eq. 6 estimator, which finds motion over
 # one step; the defaults' partner rules are measured at T = 2 s (docs/perception.md)
 P = Params(association="argmax", center_fit="polar", reject_static_partner=False,
-           assoc_predict=False, reject_present_partner=False, track_halfway=False)
+           assoc_predict=False, reject_present_partner=False, track_halfway=False,
+           assoc_chain=False)
 K = P.max_clusters
 N = P.n_beams
 
