@@ -41,7 +41,8 @@ def test_association_matches_reference(mode, reject, predict, decisive, present,
     default lag."""
     from atcm_jax.classification import STATIC
     p = Params(association=mode, reject_static_partner=reject, assoc_predict=predict,
-               assoc_decisive=decisive, reject_present_partner=present, track_halfway=half)
+               assoc_decisive=decisive, reject_present_partner=present, track_halfway=half,
+               assoc_chain=False)
     rejected = undecided = still = 0
     checked = dyn = ties = 0
     # the scan at 2 LAG against the one at LAG, which was itself classified (its STATIC labels)
@@ -174,9 +175,13 @@ def test_paper_params():
     p = Params.paper()
     assert p.association == "argmax" and p.center_fit == "polar" and p.motion_gate == 0
     assert not (p.reject_static_partner or p.assoc_predict or p.reject_present_partner
-                or p.wait_safe or p.track_halfway)
+                or p.wait_safe or p.track_halfway or p.assoc_chain)
     with pytest.raises(ValueError, match="present_radius"):
         Params(present_radius=0.0)
+    with pytest.raises(ValueError, match="chain_gate"):
+        Params(chain_gate=-0.5)
+    with pytest.raises(ValueError, match="assoc_chain"):
+        Params(assoc_chain="yes")
     with pytest.raises(ValueError, match="wait_safe"):
         Params(wait_safe=1)
     assert Params.paper(T=1.0).T == 1.0
@@ -295,3 +300,77 @@ def test_cause_attribution_hand_made():
     s = pc.summarize_causes(rows)
     assert s["n_estimates"] == 1 and s["causes"]["centre bias (disc)"]["share"] == 1.0
     assert "centre bias (disc)" in pc.cause_table(s)
+
+
+def test_fig4_accuracy_hand_made():
+    """`moving_by_past` splits the clusters on moving obstacles by whether the obstacle was in
+    a cluster of the comparison scan; `fig4_accuracy` counts NEW right for those that were
+    not, DYNAMIC right only for those that were."""
+    from atcm_jax import perception_causes as pc
+    K = 3
+    world = dict(dyn_mask=np.array([True, True]), dyn_kind=np.zeros(2, int),
+                 dyn_pos=np.zeros((2, 2)), dyn_vel=np.array([[0.5, 0.0], [0.0, 0.0]]),
+                 dyn_t_on=np.zeros(2))
+    # lag 2. Step 0: the mover (truth 1) NEW and a wall; step 1: the mover twice (DYNAMIC,
+    # NEW; no comparison scan yet), the still obstacle (truth 2) NEW; step 2: the mover
+    # DYNAMIC (seen at step 0), the wall STATIC
+    rec = dict(active=np.array([True, True, True]),
+               mask=np.array([[True, True, False], [True, True, True], [True, True, False]]),
+               truth=np.array([[1, 0, -1], [1, 1, 2], [1, 0, -1]]),
+               label=np.array([[1, 1, -1], [2, 1, 1], [2, 0, -1]]))
+    past = pc.moving_by_past(rec, world, lag=2)
+    assert past["seen T earlier"] == {"STATIC": 0, "NEW": 0, "DYNAMIC": 1}
+    assert past["not seen T earlier"] == {"STATIC": 0, "NEW": 2, "DYNAMIC": 1}
+    conf = pc.label_confusion(rec, world)
+    assert conf["moving obstacle"] == {"STATIC": 0, "NEW": 2, "DYNAMIC": 2}
+    # 7 clusters: the issue's accuracy counts the 2 NEW movers wrong (5 / 7), Fig. 4's the
+    # DYNAMIC one that no comparison cluster could pair rightly (6 / 7)
+    assert sum(sum(v.values()) for v in conf.values()) == 7
+    assert pc.fig4_accuracy(conf, past) == pytest.approx(6 / 7)
+
+
+def test_chain_matches_reference():
+    """``assoc_chain``: the chain ids (step to step) and the labels, partners and velocities
+    with the chain rule equal the reference's on random worlds with moving robots; the rule
+    does reject pairs there (a DYNAMIC outcome without it is NEW with it), and every slot
+    that keeps its chain is paired with a slot of the step before. (The partner rules that
+    already refuse most wrong pairs are off, so that the chain rule has pairs to refuse.)"""
+    from atcm_jax.classification import STATIC
+    from atcm_jax.reference import chain_ids_ref
+    p = Params(assoc_chain=True, reject_present_partner=False, reject_static_partner=False,
+               motion_gate=0.0)
+    checked = dyn = ties = rejected = ids = kept = 0
+    for _, run in _runs(p, 5, n_batches=2, steps=2 * LAG + 1):
+        cl, per = run[1], run[2]
+        for i in range(B):
+            at = lambda s: as_ref(take(take(cl, s), i))                     # noqa: E731
+            ch = lambda s: np.asarray(per.chain[s, i])                      # noqa: E731
+            for s in range(1, 2 * LAG + 1):
+                ref_ids, tie = chain_ids_ref(at(s), dict(at(s - 1), chain=ch(s - 1)), True, s, p)
+                if tie:
+                    continue
+                m = at(s)["mask"]
+                np.testing.assert_array_equal(ch(s)[m], ref_ids[m])
+                ids += int(m.sum())
+                kept += int(np.sum(m & np.isin(ch(s), ch(s - 1)[at(s - 1)["mask"]])))
+            for s in (2 * LAG - 4, 2 * LAG - 2, 2 * LAG):
+                lab = np.asarray(per.label[s - LAG, i])
+                prev = dict(at(s - LAG), static=lab == STATIC, dynamic=lab == DYNAMIC,
+                            velocity=np.asarray(per.velocity[s - LAG, i]), chain=ch(s - LAG))
+                cur = dict(at(s), chain=ch(s))
+                mid = at(s - LAG // 2)
+                ref = classify_ref(cur, prev, True, p, mid=mid)
+                bare = classify_ref(cur, prev, True, p.replace(assoc_chain=False), mid=mid)
+                rejected += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))
+                pi = take(take(per, s), i)
+                m = cur["mask"]
+                ok = ~ref["tie"] & m
+                ties += int(np.sum(ref["tie"] & m))
+                np.testing.assert_array_equal(pi.label[ok], ref["label"][ok])
+                np.testing.assert_array_equal(pi.assoc[ok], ref["assoc"][ok])
+                np.testing.assert_allclose(pi.velocity[ok], ref["velocity"][ok], atol=1e-4)
+                checked += int(ok.sum())
+                dyn += int(np.sum(ok & (ref["label"] == DYNAMIC)))
+    assert checked > 360 and dyn > 5 and ties <= 0.02 * checked, (checked, dyn, ties)
+    assert ids > 2000 and 0.5 * ids < kept < ids, (ids, kept)
+    assert rejected > 0, rejected

@@ -98,7 +98,8 @@ def test_mixed_with_eq12_association_and_eq6_centres():
     early motion, no evasion hold): it still succeeds and gives Table 1's speeds within 10 %."""
     p = Params(association="argmax", center_fit="polar", reject_static_partner=False,
                assoc_predict=False, reject_present_partner=False, wait_safe=False,
-               track_halfway=False, blocked_escape=False, early_speed=0.0, evade_hold_s=0.0)
+               track_halfway=False, assoc_chain=False, blocked_escape=False, early_speed=0.0,
+               evade_hold_s=0.0)
     s = run_episode(paper_world("mixed", p), p, jax.random.PRNGKey(0))[2]
     assert s["outcome"] == "success", s["outcome"]
     det = {d["obstacle"]: d for d in s["detections"]}
