@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import worldgen
+from .scan import map_tables, tables_axis
 from .step import check_params_at
 from .store import Store
 from .world import World
@@ -291,7 +292,7 @@ def _sim_rec_arrays(ep, world, info, idx, limit):
 
 class _Program(NamedTuple):
     """What an engine runs per episode: ``init(world, params, key)``, ``step(world, state,
-    params) -> state``, ``records(state, world, info, idx, limit)`` (batched) and
+    params, tables=None) -> state`` (`tables`: the map's `scan.map_tables`), ``records(state, world, info, idx, limit)`` (batched) and
     ``rollout(worlds, params, keys, num_steps)`` (jitted, with ``.lower``)."""
     init: Any
     step: Any
@@ -303,7 +304,7 @@ def _program(planner, planner_params) -> _Program:
     """ATCM's own step (``planner`` None), or a `planners.Planner` run by `atcm_jax.sim`."""
     if planner is None:
         from .step import init_state, rollout_batch_bound, step
-        return _Program(init_state, lambda w, s, p: step(w, s, p)[0], _rec_arrays,
+        return _Program(init_state, lambda w, s, p, tb=None: step(w, s, p, tb)[0], _rec_arrays,
                         rollout_batch_bound)
     from . import sim
     pl, pp = planner, planner_params
@@ -314,7 +315,8 @@ def _program(planner, planner_params) -> _Program:
                                                num_steps=num_steps)
 
     return _Program(lambda w, p, k: sim.init_episode(w, pl, pp, p, k),
-                    lambda w, e, p: sim.episode_step(w, e, pl, pp, p)[0], _sim_rec_arrays,
+                    lambda w, e, p, tb=None: sim.episode_step(w, e, pl, pp, p, tb)[0],
+                    _sim_rec_arrays,
                     rollout)
 
 
@@ -349,7 +351,10 @@ class _Engine:
 
         def advance(params, slots, limit, data):
             world, idx = _full_world(slots["world"], data), slots["idx"]
-            vstep = jax.vmap(lambda w, s: step(w, s, params), (World.batch_axes(world), 0))
+            # the scanner's tables once per chunk, outside its loop (one for a shared grid)
+            tables = map_tables(world, params)
+            vstep = jax.vmap(lambda w, s, tb: step(w, s, params, tb),
+                             (World.batch_axes(world), 0, tables_axis(tables)))
 
             def cond(c):
                 st, i = c
@@ -357,7 +362,7 @@ class _Engine:
 
             def body(c):
                 st, i = c
-                nst = vstep(world, st)
+                nst = vstep(world, st, tables)
                 go = st.step < limit
                 nst = jax.tree_util.tree_map(
                     lambda a, b: jnp.where(go.reshape(go.shape + (1,) * (a.ndim - 1)), a, b),

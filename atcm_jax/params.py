@@ -95,6 +95,11 @@ class Params:
         "(e.g. 0.1 on a 0.03 m map) makes the window map's cells and its per-step work "
         "(window_cell / r)^2 times fewer, at the price of marking a perceived obstacle on "
         "the coarse cells it falls in (a full window map always uses the map's cells)")
+    scan_tables: bool = _static(
+        True, "the rollouts build the scanner's run-length tables (scan.fine_tables) once "
+        "per map before the time loop and scan fine maps (a range of at least "
+        "scan.FINE_MIN_CELLS cells) with them: the same ranges, faster; False: every grid "
+        "crossing is tested in every scan (coarser maps always are)")
     subtarget: str = _static(
         "euclid", "sub-target rule: 'euclid' (SPEC §8: the free window-boundary point nearest "
         "the goal) or 'wavefront' (the free boundary point on the shortest path from the "
@@ -606,6 +611,8 @@ def _validate(p: Params) -> None:
                  "track_halfway", "evade", "blocked_escape"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
+    if not isinstance(p.scan_tables, (bool, np.bool_)):
+        err("scan_tables", "must be a boolean")
 
     vals = {n: _concrete(getattr(p, n)) for n in NUMERIC_FIELDS}
     for n in NUMERIC_FIELDS:

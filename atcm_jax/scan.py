@@ -27,8 +27,8 @@ import numpy as np
 from .geometry import DIR_EPS, beam_directions
 from .world import BOX, World
 
-__all__ = ["Scan", "scan", "scan_batch", "grid_tables", "fine_tables", "DIR_EPS",
-           "bind_params"]
+__all__ = ["Scan", "scan", "scan_batch", "grid_tables", "fine_tables", "map_tables",
+           "tables_axis", "DIR_EPS", "bind_params"]
 
 
 def bind_params(world, params):
@@ -70,6 +70,39 @@ def grid_tables(occupancy) -> jnp.ndarray:
     return jnp.stack([occ, occ | below, occ | left])
 
 
+def _axis_crossings(a0, b0, da, db):
+    """The crossings of a beam from ``(a0, b0)`` (cell units) along ``(da, db)`` with the
+    integer lines of axis a: ``(t0, dt, step, cell0, b_first, db_step)``, the parameter of
+    the first crossing and between crossings, the far-side cell index of the first along a,
+    and the b coordinate at the first crossing and between crossings."""
+    pos = da > 0
+    first = jnp.where(pos, jnp.floor(a0) + 1.0, jnp.ceil(a0) - 1.0)
+    step = jnp.where(pos, 1.0, -1.0)
+    inv = 1.0 / jnp.where(da == 0, 1.0, da)
+    t0 = (first - a0) * inv                       # parameter of the first crossing
+    dt = step * inv                               # = 1 / |da|
+    cell0 = jnp.where(pos, first, first - 1.0)    # far-side cell index along a
+    return t0, dt, step, cell0, b0 + t0 * db, dt * db
+
+
+def _crossing_cells(geo, k):
+    """Crossing `k` (a count, float or int) of `_axis_crossings`: the far-side cell
+    ``(ca, cb)`` (int32; cb clamped to 0 where b is not finite) and whether it lies exactly
+    on a b-line (then the cells on both sides of it count)."""
+    _, _, step, cell0, b_first, db_step = geo
+    b = b_first + k * db_step
+    fb = jnp.floor(b)
+    ca = (cell0 + k * step).astype(jnp.int32)
+    cb = jnp.where(jnp.isfinite(fb), fb, 0.0).astype(jnp.int32)
+    return ca, cb, b == fb
+
+
+def _crossing_t(geo, k):
+    """The parameter (cells along the beam) of crossing `k` of `_axis_crossings`."""
+    t0, dt = geo[0], geo[1]
+    return t0 + k * dt
+
+
 #: up to this many crossings per axis the scanner's loop is unrolled (the paper's 0.5 m map
 #: has 9), beyond it a `fori_loop` (a 0.05 m map has 81)
 UNROLL_CROSSINGS = 32
@@ -93,24 +126,13 @@ def _grid_ray_cells(tables, u0, v0, c, s, n_cross):
 
     def first_hit(a0, b0, da, db, along_x):
         """Earliest crossing of the integer lines of axis a whose far-side cell is occupied."""
-        pos = da > 0
-        first = jnp.where(pos, jnp.floor(a0) + 1.0, jnp.ceil(a0) - 1.0)
-        step = jnp.where(pos, 1.0, -1.0)
-        inv = 1.0 / jnp.where(da == 0, 1.0, da)
-        t0 = (first - a0) * inv                       # parameter of the first crossing
-        dt = step * inv                               # = 1 / |da|
-        cell0 = jnp.where(pos, first, first - 1.0)    # far-side cell index along a
-        b_first = b0 + t0 * db
-        db_step = dt * db
+        geo = _axis_crossings(a0, b0, da, db)
         layer_off = (1 if along_x else 2) * plane     # OR-table when exactly on a b-line
         def crossing(k, best):
-            b = b_first + k * db_step
-            fb = jnp.floor(b)
-            ca = (cell0 + k * step).astype(jnp.int32)
-            cb = jnp.where(jnp.isfinite(fb), fb, 0.0).astype(jnp.int32)
-            off = jnp.where(b == fb, layer_off, 0)
+            ca, cb, on_line = _crossing_cells(geo, k)
+            off = jnp.where(on_line, layer_off, 0)
             occ = lookup(off, ca, cb) if along_x else lookup(off, cb, ca)
-            return jnp.minimum(best, jnp.where(occ, t0 + k * dt, jnp.inf))
+            return jnp.minimum(best, jnp.where(occ, _crossing_t(geo, k), jnp.inf))
 
         best = jnp.full(da.shape, jnp.inf, jnp.float32)
         if n_cross <= UNROLL_CROSSINGS:                # static, small: unrolled
@@ -207,6 +229,28 @@ def fine_tables(occupancy, n_cells: int) -> jnp.ndarray:
             bands, B, cols).min(1)
         parts += [fwd, bwd, band(fwd), band(bwd)]
     return jnp.concatenate([p.reshape(-1).astype(dtype) for p in parts])
+
+
+def map_tables(worlds, params):
+    """The scanner's `fine_tables` that a rollout builds once per map, before its time loop,
+    and passes to every `scan` of it; None where the scanner would not use them
+    (``params.scan_tables`` False, or a range under `FINE_MIN_CELLS` cells, as on the paper's
+    0.5 m maps: their program is unchanged). Static decision on `params` bound to the map's
+    resolution. A grid of rank 2 (one world, or one grid shared by a batch,
+    `World.share_grid`) gives ``[S]``, a batch of grids ``[B, S]`` (`tables_axis`)."""
+    L = params.scan_cells
+    if not params.scan_tables or L < FINE_MIN_CELLS:
+        return None
+    occ = worlds.occupancy
+    if occ.ndim == 2:
+        return fine_tables(occ, L)
+    return jax.vmap(lambda o: fine_tables(o, L))(occ)
+
+
+def tables_axis(tables):
+    """``vmap`` in_axes of `map_tables`' result over a batch: 0 per world, None for one
+    shared grid's (or none)."""
+    return None if tables is None or tables.ndim == 1 else 0
 
 
 def _take(flat, idx):
@@ -331,7 +375,40 @@ def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
         for iv in cv:
             cell = (jnp.clip(iv, 0, r0 - 1) * c0 + jnp.clip(iu, 0, c0 - 1)).astype(jnp.int32)
             inside = inside | (_take(tables, o0[0] + cell) == 0)
-    return jnp.where(inside, 0.0, (best - a0m) / adir)
+    t = _snap_to_crossings(tables, modes, u0, v0, c, s, (best - a0m) / adir, n_cells + 1)
+    return jnp.where(inside, 0.0, t)
+
+
+def _snap_to_crossings(tables, modes, u0, v0, c, s, t_fine, n_cross):
+    """The range of `_grid_ray_cells` from the fine path's `t_fine` (cells): the same
+    grid crossing, computed as the crossing scanner computes it (`_axis_crossings`), so
+    that the ranges are bit-identical to the crossings' and a rollout's trajectory does not
+    depend on which scanner ran. Per axis, the crossing nearest `t_fine` (they are at least
+    a cell apart; `t_fine` is within rounding of the true one) is tested as the crossing
+    scanner tests it: its far-side cell, or on a line both cells beside it, which is one
+    lookup of a run-length table (the cell before it or it is occupied: at most 1 free cell
+    from the one before on). The earlier of the occupied ones is the range; `t_fine` where
+    neither is (beyond the range, or a beam that a rounding of the pose would move)."""
+    (_, c0, _, o0), (_, c1, _, o1) = modes
+    hp, wp = c1, c0                          # the padded grid's rows and columns
+    t_best = jnp.full(c.shape, jnp.inf, jnp.float32)
+    for a0, b0, da, db, along_x in ((u0, v0, c, s, True), (v0, u0, s, c, False)):
+        geo = _axis_crossings(a0, b0, da, db)
+        k = jnp.round((t_fine - geo[0]) / geo[1])
+        ok = jnp.isfinite(k) & (k >= 0) & (k < n_cross) & (da != 0)
+        k = jnp.where(ok, k, 0.0)
+        ca, cb, on_line = _crossing_cells(geo, k)
+        ix, iy = (ca, cb) if along_x else (cb, ca)
+        ix = jnp.clip(ix + 1, 0, wp - 1)      # +1: padding; clipped cells are border
+        iy = jnp.clip(iy + 1, 0, hp - 1)
+        on = on_line.astype(jnp.int32)
+        if along_x:                          # on a row line: the cell below too (column run)
+            idx = o1[0] + ix * c1 + jnp.maximum(iy - on, 0)
+        else:                                # on a column line: the cell to its left too
+            idx = o0[0] + iy * c0 + jnp.maximum(ix - on, 0)
+        occ = ok & (_take(tables, idx).astype(jnp.int32) <= on)
+        t_best = jnp.minimum(t_best, jnp.where(occ, _crossing_t(geo, k), jnp.inf))
+    return jnp.where(jnp.isfinite(t_best), t_best, t_fine)
 
 
 def _fine_fallback(tables, geo, best, left, mask, B):

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 from .motion import dynamic_distance, static_distance, unicycle
 from .planners.base import Observation
-from .scan import bind_params, scan
+from .scan import bind_params, map_tables, scan, tables_axis
 from .world import World
 
 __all__ = ["SimState", "Metrics", "Episode", "SimRecord", "observe", "contact_and_end",
@@ -131,10 +131,10 @@ class SimRecord:
     planner: dict
 
 
-def observe(world, sim: SimState, params, key) -> tuple[Observation, object]:
+def observe(world, sim: SimState, params, key, tables=None) -> tuple[Observation, object]:
     """The robot's observation at the start of a step, and the scan (its ``hit`` ids are
-    ground truth for metrics only)."""
-    s = scan(world, sim.pose, sim.t, params, key=key)
+    ground truth for metrics only). `tables`: the map's `scan.map_tables`, or None."""
+    s = scan(world, sim.pose, sim.t, params, key=key, tables=tables)
     obs = Observation(ranges=s.ranges, pose=sim.pose, velocity=jnp.stack([sim.v, sim.omega]),
                       goal=jnp.asarray(world.goal, jnp.float32), t=sim.t,
                       origin=jnp.asarray(world.origin, jnp.float32),
@@ -169,12 +169,12 @@ def _sim0(world, params, key) -> SimState:
                     key=key)
 
 
-def init_episode(world, planner, pp, params, key) -> Episode:
+def init_episode(world, planner, pp, params, key, tables=None) -> Episode:
     """The episode before its first step: the robot at ``world.start``, the planner's state
     from the first observation (taken without noise, as a robot's start-up scan)."""
     f32, i32 = jnp.float32, jnp.int32
     sim = _sim0(world, params, key)
-    obs, _ = observe(world, sim, params, None)
+    obs, _ = observe(world, sim, params, None, tables)
     metrics = Metrics(path_length=jnp.zeros((), f32),
                       min_clear_static=jnp.asarray(jnp.inf, f32),
                       min_clear_dynamic=jnp.asarray(jnp.inf, f32),
@@ -186,7 +186,8 @@ def init_episode(world, planner, pp, params, key) -> Episode:
                    quality=quality)
 
 
-def episode_step(world, ep: Episode, planner, pp, params) -> tuple[Episode, SimRecord]:
+def episode_step(world, ep: Episode, planner, pp, params,
+                 tables=None) -> tuple[Episode, SimRecord]:
     """One control step of one episode with `planner` (pure).
 
     Args:
@@ -195,13 +196,14 @@ def episode_step(world, ep: Episode, planner, pp, params) -> tuple[Episode, SimR
       planner: a `Planner` (static: closed over, not traced).
       pp: the planner's parameters.
       params: `Params` of the simulation.
+      tables: the world's `scan.map_tables` (built once per map by the rollouts), or None.
     Returns:
       ``(episode, record)``; a finished episode stays unchanged (``record.active`` False).
     """
     f32, i32 = jnp.float32, jnp.int32
     sim = ep.sim
     key, k_scan = jax.random.split(sim.key)
-    obs, s = observe(world, sim, params, k_scan)
+    obs, s = observe(world, sim, params, k_scan, tables)
     v, omega, pstate, prec = planner.plan(obs, ep.planner, pp, params)
     quality = ep.quality
     if planner.metrics is not None:     # the planner's figures against the truth
@@ -255,10 +257,11 @@ def rollout_planner(world, planner, pp, params, key, num_steps: int = 400,
 
 @functools.partial(jax.jit, static_argnames=("planner", "num_steps", "record"))
 def _rollout(world, planner, pp, params, key, num_steps, record):
-    ep = init_episode(world, planner, pp, params, key)
+    tables = map_tables(world, params)          # once per map, outside the time loop
+    ep = init_episode(world, planner, pp, params, key, tables)
 
     def body(e, _):
-        ne, rec = episode_step(world, e, planner, pp, params)
+        ne, rec = episode_step(world, e, planner, pp, params, tables)
         return ne, (rec if record else None)
 
     return jax.lax.scan(body, ep, None, length=num_steps)
@@ -279,11 +282,14 @@ def rollout_planner_batch_bound(worlds, planner, pp, params, keys, num_steps: in
     """`rollout_planner_batch` for `params` already bound to the worlds' resolution (the
     jitted function itself)."""
     axes = World.batch_axes(worlds)            # a shared grid (World.share_grid) is not copied
-    ep = jax.vmap(init_episode, (axes, None, None, None, 0))(worlds, planner, pp, params, keys)
-    vstep = jax.vmap(episode_step, (axes, 0, None, None, None))
+    tables = map_tables(worlds, params)        # once per map (one for a shared grid)
+    tax = tables_axis(tables)
+    ep = jax.vmap(init_episode, (axes, None, None, None, 0, tax))(worlds, planner, pp, params,
+                                                                  keys, tables)
+    vstep = jax.vmap(episode_step, (axes, 0, None, None, None, tax))
 
     def body(e, _):
-        ne, rec = vstep(worlds, e, planner, pp, params)
+        ne, rec = vstep(worlds, e, planner, pp, params, tables)
         return ne, (rec if record else None)
 
     final, traj = jax.lax.scan(body, ep, None, length=num_steps)

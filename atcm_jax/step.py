@@ -29,7 +29,7 @@ from .params import same_resolution
 from .perception_quality import perception_quality
 from .placement import check_start_goal
 from .prediction import BLOCKED, CONTINUE, CROSS_SAME_TIME, MORPHIN, WAIT, predict
-from .scan import bind_params, scan
+from .scan import bind_params, map_tables, scan, tables_axis
 from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, contact_and_end  # noqa: F401
 from .window import (local_clear_pad, map_offset_at, map_origin, near_occupied, near_occupied_xy,
                      neighbourhood_codes, outside_world, shift_map, update_perceived,
@@ -312,13 +312,14 @@ class Perceived(NamedTuple):
 
 
 def perceive(world, pose, t, key, history, perceived, window_center, sub_target, first, params,
-             active=True, tracks=None, map_offset=None, memory=None) -> Perceived:
+             active=True, tracks=None, map_offset=None, memory=None, tables=None) -> Perceived:
     """Sense (SPEC §2), perceive (§3-§5), update the window map (§1) and the rolling window
     (§8), and predict collisions (§6): everything of a step before the Morphin arcs and the
     move (shared by `step` and the tuner's relaxed step). `first`: the episode's first step
     (always builds a window); `active` False leaves the ring buffer as it was; `map_offset`:
-    the window map's (`State.map_offset`; None: a full map at offset 0)."""
-    s = scan(world, pose, t, params, key=key)
+    the window map's (`State.map_offset`; None: a full map at offset 0); `tables`: the map's
+    `scan.map_tables` (None: the scanner tests every crossing)."""
+    s = scan(world, pose, t, params, key=key, tables=tables)
     pc = perceive_scan(s.ranges, pose, world.goal, world.origin, world.resolution,
                        world.occupancy.shape[-2:], history, perceived, window_center,
                        sub_target, first, params, active=active, tracks=tracks,
@@ -687,7 +688,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
                     recover_heading=rec_heading, evade=evading)
 
 
-def step(world, state: State, params) -> tuple[State, StepRecord]:
+def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
     """One ATCM control step of one episode (pure; see the module docstring).
 
     Args:
@@ -695,6 +696,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         planned on).
       state: the episode's `State` before the step.
       params: `Params`.
+      tables: the world's `scan.map_tables` (built once per map by the rollouts), or None
+        (every grid crossing tested: the same ranges, slower on fine maps).
     Returns:
       ``(state, record)``: the `State` after the step (unchanged once the episode is over)
       and its `StepRecord`.
@@ -707,7 +710,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     active = ~state.done
     pc = perceive(world, pose, t, k_scan, state.history, state.perceived, state.window_center,
                   state.sub_target, state.step == 0, params, active=active,
-                  tracks=state.tracks, map_offset=state.map_offset, memory=state.memory)
+                  tracks=state.tracks, map_offset=state.map_offset, memory=state.memory,
+                  tables=tables)
     s, clusters, perc, history, perceived = (pc.scan, pc.clusters, pc.perception, pc.history,
                                              pc.perceived)
     center, target, new_window, pred = pc.window_center, pc.sub_target, pc.new_window, pc.pred
@@ -797,9 +801,10 @@ def rollout(world, params, key, num_steps: int = 400, record: bool = True):
 @functools.partial(jax.jit, static_argnames=("num_steps", "record"))
 def _rollout(world, params, key, num_steps: int = 400, record: bool = True):
     state = init_state(world, params, key)
+    tables = map_tables(world, params)          # once per map, outside the time loop
 
     def body(st, _):
-        nst, rec = step(world, st, params)
+        nst, rec = step(world, st, params, tables)
         return nst, (rec if record else None)
 
     final, traj = jax.lax.scan(body, state, None, length=num_steps)
@@ -835,11 +840,12 @@ def rollout_batch_bound(worlds, params, keys, num_steps: int = 400, record: bool
     # vmap of the jitted step: its jaxpr is traced once, unbatched, then batched as a whole
     # (less tracing than batching every nested jnp call as it is traced)
     axes = World.batch_axes(worlds)            # a shared grid (World.share_grid) is not copied
-    vstep = jax.vmap(jax.jit(step), in_axes=(axes, 0, None))
+    tables = map_tables(worlds, params)        # once per map (one for a shared grid)
+    vstep = jax.vmap(jax.jit(step), in_axes=(axes, 0, None, tables_axis(tables)))
     state = jax.vmap(init_state, in_axes=(axes, None, 0))(worlds, params, keys)
 
     def body(st, _):
-        nst, rec = vstep(worlds, st, params)
+        nst, rec = vstep(worlds, st, params, tables)
         return nst, (rec if record else None)
 
     final, traj = jax.lax.scan(body, state, None, length=num_steps)
