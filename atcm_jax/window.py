@@ -159,12 +159,12 @@ def _max_reach_check(reach: int) -> None:
 
 
 def _row_distances(grid, reach: int):
-    """Clearance table for ``reach > 2``: int ``[2, H + 2p, W + 2p]`` (int8 up to reach 125),
-    ``p = reach + 1``,
-    the map padded by p occupied cells. Entry ``[0, y, x]``: x minus the column of the nearest
-    occupied cell at or left of (x, y) in its row; ``[1, y, x]``: that of the nearest at or
-    right of it minus x; both capped at ``reach + 2`` (farther cells are beyond any tested
-    clearance)."""
+    """Clearance table for ``reach > 2``: int ``[H + 2p, W + 2p]``, ``p = reach + 1``, the
+    map padded by p occupied cells, two distances packed per entry (int16 of two 8-bit
+    fields up to reach 125, else int32 of two 16-bit ones): the low field x minus the column
+    of the nearest occupied cell at or left of (x, y) in its row, the high field that of the
+    nearest at or right of it minus x; both capped at ``reach + 2`` (farther cells are beyond
+    any tested clearance). Packed, one look-up per row of a clearance test reads both."""
     g = jnp.asarray(grid, bool)
     pad = reach + 1
     occ = jnp.pad(g, pad, constant_values=True)
@@ -174,18 +174,25 @@ def _row_distances(grid, reach: int):
     it = jnp.int16 if wp < 32767 else jnp.int32
     col = jnp.arange(wp, dtype=it)[None, :]
     big = jnp.asarray(np.iinfo(np.int16).max if it == jnp.int16 else 1 << 30, it)
-    left = jax.lax.cummax(jnp.where(occ, col, -big), axis=1)
-    right = jax.lax.cummin(jnp.where(occ, col, big), axis=1, reverse=True)
+    # associative scans: XLA:CPU's lowering of lax.cummax / cummin (blocked reduce-windows)
+    # is several times slower on a whole window map
+    left = jax.lax.associative_scan(jnp.maximum, jnp.where(occ, col, -big), axis=1)
+    right = jax.lax.associative_scan(jnp.minimum, jnp.where(occ, col, big), axis=1,
+                                     reverse=True)
     cap = reach + 2
-    # the smallest integer type that holds the cap: this table is the largest array of a
-    # step on a fine map (two entries per cell of the window map)
-    dtype = jnp.int8 if cap <= 127 else jnp.int16 if cap <= 32767 else jnp.int32
-    return jnp.stack([jnp.minimum(col - left, cap), jnp.minimum(right - col, cap)]).astype(dtype)
+    # the smallest packed type that holds the cap: this table is the largest array of a
+    # step on a fine map (one entry per cell of the window map)
+    dtype, bits = (jnp.int16, 8) if cap <= 127 else (jnp.int32, 16)
+    dl = jnp.minimum(col - left, cap).astype(dtype)
+    dr = jnp.minimum(right - col, cap).astype(dtype)
+    return dl | (dr << bits)
 
 
 def _near_rows(x, y, table, origin, r, clearance, reach: int):
     """`near_occupied_xy` on a `_row_distances` table (exact for clearance <= reach r)."""
-    _, hp, wp = table.shape
+    hp, wp = table.shape
+    bits = 8 if table.dtype == jnp.int16 else 16
+    low = (1 << bits) - 1
     pad = reach + 1
     u = (x - origin[0]) / r + 0.5
     v = (y - origin[1]) / r + 0.5
@@ -195,14 +202,14 @@ def _near_rows(x, y, table, origin, r, clearance, reach: int):
     iy = jnp.clip(fv.astype(jnp.int32) + pad, 0, hp - 1)
     au, av = u - fu, v - fv
     c2 = (clearance / r) ** 2
-    flat = table.reshape(2, -1)
+    flat = table.reshape(-1)
     hit = jnp.zeros(jnp.shape(u), bool)
     for dy in range(-reach, reach + 1):
         ey = av - (dy + 1) if dy < 0 else (dy - av if dy > 0 else None)
         row = jnp.clip(iy + dy, 0, hp - 1)
-        at = row * wp + ix
-        dl = flat[0][at].astype(u.dtype)
-        dr = flat[1][at].astype(u.dtype)
+        both = flat[row * wp + ix].astype(jnp.int32)
+        dl = (both & low).astype(u.dtype)
+        dr = (both >> bits).astype(u.dtype)
         ex = jnp.minimum(au + (dl - 1.0), dr - au)
         ex = jnp.where(dl == 0, 0.0, ex)                  # the cell itself is occupied
         d2 = ex * ex + (ey * ey if ey is not None else 0.0)
