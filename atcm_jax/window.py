@@ -168,24 +168,26 @@ def _row_distances(grid, reach: int):
     g = jnp.asarray(grid, bool)
     pad = reach + 1
     occ = jnp.pad(g, pad, constant_values=True)
-    wp = occ.shape[1]
-    # int16 columns where they fit (a row starts and ends with occupied padding, so the
-    # sentinels never survive the running extrema and nothing overflows)
-    it = jnp.int16 if wp < 32767 else jnp.int32
-    col = jnp.arange(wp, dtype=it)[None, :]
-    big = jnp.asarray(np.iinfo(np.int16).max if it == jnp.int16 else 1 << 30, it)
-    # associative scans: XLA:CPU's lowering of lax.cummax / cummin (blocked reduce-windows)
-    # is several times slower on a whole window map
-    left = jax.lax.associative_scan(jnp.maximum, jnp.where(occ, col, -big), axis=1)
-    right = jax.lax.associative_scan(jnp.minimum, jnp.where(occ, col, big), axis=1,
-                                     reverse=True)
     cap = reach + 2
+    # capped distances by doubling (min over shifted copies plus the shift, 1, 2, 4, ... up
+    # to the cap): a few elementwise passes, where a running extremum over the whole row
+    # (lax.cummax, or an associative scan) costs several times more on a fine window map
+    d0 = jnp.where(occ, 0, cap).astype(jnp.int16)
+
+    def capped(reverse):
+        d, s = d0, 1
+        while s < cap:
+            if reverse:                      # the nearest at or right of the cell
+                sh = jnp.pad(d[:, s:], ((0, 0), (0, s)), constant_values=cap)
+            else:                            # at or left of it
+                sh = jnp.pad(d[:, :-s], ((0, 0), (s, 0)), constant_values=cap)
+            d = jnp.minimum(d, sh + s)
+            s *= 2
+        return jnp.minimum(d, cap)
     # the smallest packed type that holds the cap: this table is the largest array of a
     # step on a fine map (one entry per cell of the window map)
     dtype, bits = (jnp.int16, 8) if cap <= 127 else (jnp.int32, 16)
-    dl = jnp.minimum(col - left, cap).astype(dtype)
-    dr = jnp.minimum(right - col, cap).astype(dtype)
-    return dl | (dr << bits)
+    return capped(False).astype(dtype) | (capped(True).astype(dtype) << bits)
 
 
 def _near_rows(x, y, table, origin, r, clearance, reach: int):
