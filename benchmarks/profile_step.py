@@ -7,8 +7,11 @@ instruction (from the HLO's stack-frame tables), and lines to the pipeline stage
 module. Kernel times are summed over both cores' threads, so their total exceeds wall time.
 
     python benchmarks/profile_step.py [--batch 1024] [--steps 10] [--top 25]
+        [--resolution R [--window-cell C] [--no-tables]]
 
-writes ``benchmarks/results/profile.json`` and ``benchmarks/results/profile.md``.
+writes ``benchmarks/results/profile.json`` and ``benchmarks/results/profile.md``; with
+``--resolution`` (the benchmark's 0.5 m worlds resampled to R, as
+`benchmarks/resolution_step.py` does) ``profile_R.json`` / ``profile_R.md``.
 """
 from __future__ import annotations
 
@@ -34,7 +37,9 @@ STAGES = {"scan.py": "scan", "clustering.py": "clustering", "classification.py":
           "classification", "window.py": "window", "prediction.py": "prediction",
           "morphin.py": "morphin", "motion.py": "motion", "perception_quality.py": "metrics",
           "step.py": "step (glue, freeze)", "geometry.py": "geometry (shared)",
-          "world.py": "world"}
+          "world.py": "world", "evasion.py": "evasion", "memory.py": "memory",
+          "association.py": "association", "tracker.py": "tracker",
+          "circlefit.py": "circle fit", "decision.py": "decision"}
 
 
 def _source_tables(hlo: str):
@@ -76,9 +81,29 @@ def kernels(hlo: str) -> dict:
     return out
 
 
-def profile(batch: int, steps: int, top: int) -> dict:
-    params = Params()
-    worlds, keys = bench_worlds(params, batch)
+def _resampled_worlds(r, batch, n_unique=16):
+    """The worlds of `benchmarks/resolution_step.py` at resolution `r`, and rollout keys."""
+    import numpy as np
+    from atcm_jax import World
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sys.path.insert(0, os.path.join(here, "tests"))
+    from worldgen import random_world, resample_world
+    rng = np.random.default_rng(0)
+    base = [random_world(rng, density=0.1, n_dyn=2) for _ in range(n_unique)]
+    idx = np.arange(batch) % n_unique
+    worlds = World.stack([resample_world(w, r) for w in base])
+    worlds = jax.tree_util.tree_map(lambda x: x[idx], worlds)
+    return worlds, jax.random.split(jax.random.PRNGKey(0), batch)
+
+
+def profile(batch: int, steps: int, top: int, resolution=None, window_cell=None,
+            tables=True) -> dict:
+    if resolution is None:
+        params = Params()
+        worlds, keys = bench_worlds(params, batch)
+    else:
+        params = Params(window_cell=window_cell, scan_tables=tables).for_resolution(resolution)
+        worlds, keys = _resampled_worlds(resolution, batch)
     fn = jax.jit(lambda w, k: rollout_batch(w, params, k, num_steps=steps, record=False)[0].pose)
     compiled = fn.lower(worlds, keys).compile()
     wall = timed(compiled, worlds, keys, repeats=5)["median_s"]
@@ -107,7 +132,8 @@ def profile(batch: int, steps: int, top: int) -> dict:
         per_line[f"{f}:{ln}" if f else "other"] += ms
     total = sum(per_kernel.values())
     return {
-        "machine": machine_info(), "batch": batch, "steps": steps,
+        "machine": machine_info(), "batch": batch, "steps": steps, "resolution": resolution,
+        "window_cell": window_cell, "scan_tables": tables,
         "wall_ms_per_step": wall / steps * 1e3, "kernel_ms_per_step": total,
         "kernels_per_step": len(ks) / steps,
         "concurrency": {"none": busy[0] / span, "one": busy[1] / span, "two_or_more": busy[2] / span},
@@ -121,7 +147,10 @@ def profile(batch: int, steps: int, top: int) -> dict:
 
 def markdown(res: dict) -> str:
     m = res["machine"]
-    lines = [f"# Profile of the lockstep step (batch {res['batch']})", "",
+    at = "" if res.get("resolution") is None else (
+        f", {res['resolution']} m, window_cell {res['window_cell']}, "
+        f"scan_tables {res['scan_tables']}")
+    lines = [f"# Profile of the lockstep step (batch {res['batch']}{at})", "",
              f"{m['cpu']}, {m['cores']} cores; JAX {m['jax']}; {m['date']}; load "
              f"{m['load_avg_1min']:.2f}. Regenerate with `python benchmarks/profile_step.py`.",
              "", f"Wall {res['wall_ms_per_step']:.1f} ms per lockstep step; kernels "
@@ -143,13 +172,17 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--resolution", type=float, default=None)
+    ap.add_argument("--window-cell", type=float, default=None)
+    ap.add_argument("--no-tables", action="store_true")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     a = ap.parse_args(argv)
-    res = profile(a.batch, a.steps, a.top)
+    res = profile(a.batch, a.steps, a.top, a.resolution, a.window_cell, not a.no_tables)
     from atcm_jax.atomic import write_json as write_json_atomic, write_text
-    write_json_atomic(os.path.join(a.out, "profile.json"), res)
+    name = "profile" if a.resolution is None else f"profile_{a.resolution:g}"
+    write_json_atomic(os.path.join(a.out, name + ".json"), res)
     md = markdown(res)
-    write_text(os.path.join(a.out, "profile.md"), md)
+    write_text(os.path.join(a.out, name + ".md"), md)
     print(md)
 
 

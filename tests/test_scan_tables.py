@@ -1,0 +1,88 @@
+"""The scanner's run-length tables in the rollouts (`Params.scan_tables`, `scan.map_tables`):
+built once per map on fine maps, none on the paper's 0.5 m maps, and the ranges, hence the
+whole closed loop, bit-identical to the crossing scanner's."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from atcm_jax import Params, World, scan_batch
+from atcm_jax.scan import FINE_MIN_CELLS, fine_tables, map_tables, tables_axis
+
+from worldgen import random_world, resample_world
+
+#: a cheap program at 0.05 m: few beams, clusters and arcs, one dynamic obstacle slot
+P_SMALL = Params().replace(n_beams=91, beam_step_deg=2.0, max_clusters=8, n_arcs_half=4,
+                           arc_samples=6, boundary_samples=24, max_dynamic=2)
+
+
+def _worlds(r, n, shape=(10, 10), seed=3, n_dyn=2):
+    rng = np.random.default_rng(seed)
+    return [resample_world(random_world(rng, shape=shape, density=0.12, n_dyn=n_dyn,
+                                        max_dynamic=2), r) for _ in range(n)]
+
+
+def test_map_tables_static_rule():
+    """Tables where the range spans FINE_MIN_CELLS cells and scan_tables is on: one ``[S]``
+    for a single or shared grid, ``[B, S]`` for a batch of grids; none at 0.5 m."""
+    w05 = World.stack(_worlds(0.5, 2))
+    assert map_tables(w05, P_SMALL) is None                   # 8 cells of range
+    ws = World.stack(_worlds(0.05, 2))
+    p = P_SMALL.for_resolution(0.05)
+    assert p.scan_cells >= FINE_MIN_CELLS
+    tb = map_tables(ws, p)
+    one = fine_tables(ws.occupancy[1], p.scan_cells)
+    assert tb.shape == (2,) + one.shape and tables_axis(tb) == 0
+    np.testing.assert_array_equal(np.asarray(tb[1]), np.asarray(one))
+    shared = World.share_grid(ws, ws.occupancy[1])
+    np.testing.assert_array_equal(np.asarray(map_tables(shared, p)), np.asarray(one))
+    assert tables_axis(map_tables(shared, p)) is None
+    assert map_tables(ws, p.replace(scan_tables=False)) is None
+    with pytest.raises(ValueError, match="scan_tables"):
+        Params(scan_tables="yes")
+
+
+@pytest.mark.parametrize("r", [0.15, 0.05])
+def test_fine_ranges_are_bit_identical_to_the_crossings(r):
+    """Random poses, a quarter of them on cell centres, lines and corners with headings in
+    steps of 45 degrees: every range and hit id of the fine path equals the crossing
+    scanner's exactly (not only within rounding)."""
+    ws = _worlds(r, 8, shape=(14, 14), seed=7, n_dyn=0)
+    W = World.stack(ws)
+    p = P_SMALL.for_resolution(r)
+    rng = np.random.default_rng(11)
+    n = 32
+    idx = rng.integers(0, len(ws), n)
+    Wb = jax.tree_util.tree_map(lambda x: x[idx], W)
+    side = W.occupancy.shape[-1] * r
+    poses = np.stack([rng.uniform(0, side - r, n), rng.uniform(0, side - r, n),
+                      rng.uniform(-np.pi, np.pi, n)], 1).astype(np.float32)
+    poses[:8, :2] = np.round(poses[:8, :2] / r * 2) * r / 2
+    poses[:8, 2] = np.deg2rad(rng.integers(-4, 4, 8) * 45.0)
+    with_t = scan_batch(Wb, poses, 0.0, p, tables=map_tables(Wb, p))
+    without = scan_batch(Wb, poses, 0.0, p)
+    a, b = np.asarray(with_t.ranges), np.asarray(without.ranges)
+    assert 0.3 < np.isfinite(b).mean() < 1.0
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(np.asarray(with_t.hit), np.asarray(without.hit))
+
+
+def test_closed_loop_at_fine_resolution_is_the_same_with_and_without_tables():
+    """A short ATCM rollout at 0.05 m (a world with dynamic obstacles; the paper's rules,
+    the cheapest program), with the tables (the default) and with every crossing tested:
+    every leaf of the final state and of the trajectory is identical."""
+    from atcm_jax.step import rollout
+    w = _worlds(0.05, 1)[0]
+    p = Params.paper(n_beams=91, beam_step_deg=2.0, max_clusters=8, n_arcs_half=4,
+                     arc_samples=6, boundary_samples=24, max_dynamic=2).for_resolution(0.05)
+    key = jax.random.PRNGKey(1)
+    a = jax.device_get(rollout(w, p, key, num_steps=10, record=True))
+    b = jax.device_get(rollout(w, p.replace(scan_tables=False), key, num_steps=10,
+                               record=True))
+    moved = np.abs(a[1].new_pose[-1] - a[1].pose[0])
+    assert moved[:2].max() > 0.05 and moved[2] > 0.5          # it drove and turned
+    assert np.isfinite(a[1].center).any()                     # and saw obstacles
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
