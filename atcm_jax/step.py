@@ -811,7 +811,8 @@ def _rollout(world, params, key, num_steps: int = 400, record: bool = True):
     return final, traj
 
 
-def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = False):
+def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = False,
+                  robots_per_call: int | None = None):
     """`rollout` of B episodes in lockstep (jitted; one resolution per batch).
 
     Args:
@@ -822,6 +823,10 @@ def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fal
       keys: PRNG keys ``[B, 2]``, one per episode.
       num_steps: control steps (static).
       record: also return the trajectory (static; memory grows with B * num_steps).
+      robots_per_call: None (default), every step of the batch at once; n (a divisor of B,
+        static): each control step runs the batch n robots at a time (`lax.map`), so the
+        step's temporaries are those of n robots, not B (for large window maps; the same
+        results, a little slower).
     Returns:
       ``(final, traj)``: the final `State` with leading ``[B]``, and the `StepRecord`
       trajectory ``[B, num_steps, ...]`` (as ``vmap(rollout)`` would give) or None.
@@ -830,11 +835,31 @@ def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fal
     vmapping a scan makes JAX trace its body several more times to find which carries are
     batched."""
     return rollout_batch_bound(worlds, bind_params(worlds, params), keys, num_steps=num_steps,
-                          record=record)
+                          record=record, robots_per_call=robots_per_call)
 
 
-@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
-def rollout_batch_bound(worlds, params, keys, num_steps: int = 400, record: bool = False):
+def _in_chunks(vstep, axes, tax, B: int, n: int):
+    """`vstep` (the vmapped step) over the batch n robots at a time (`lax.map` over chunks
+    sliced from the batch; a shared grid and shared tables are not sliced)."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1 or B % n:
+        raise ValueError(f"rollout_batch: robots_per_call must be a positive divisor of the "
+                         f"batch {B}, got {n!r}")
+
+    def run(worlds, st, params, tables):
+        def one(i):
+            take = lambda x: jax.lax.dynamic_slice_in_dim(x, i * n, n, 0)  # noqa: E731
+            w = jax.tree_util.tree_map(lambda a, x: x if a is None else take(x), axes,
+                                       worlds, is_leaf=lambda a: a is None)
+            return vstep(w, jax.tree_util.tree_map(take, st), params,
+                         tables if tax is None else take(tables))
+        out = jax.lax.map(one, jnp.arange(B // n))
+        return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
+    return run
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps", "record", "robots_per_call"))
+def rollout_batch_bound(worlds, params, keys, num_steps: int = 400, record: bool = False,
+                        robots_per_call: int | None = None):
     """`rollout_batch` for `params` already bound to the worlds' resolution: the jitted
     function itself (``.lower(...).compile()`` ahead of time, as `evaluate` does)."""
     # vmap of the jitted step: its jaxpr is traced once, unbatched, then batched as a whole
@@ -842,6 +867,9 @@ def rollout_batch_bound(worlds, params, keys, num_steps: int = 400, record: bool
     axes = World.batch_axes(worlds)            # a shared grid (World.share_grid) is not copied
     tables = map_tables(worlds, params)        # once per map (one for a shared grid)
     vstep = jax.vmap(jax.jit(step), in_axes=(axes, 0, None, tables_axis(tables)))
+    B = keys.shape[0]
+    if robots_per_call is not None and robots_per_call != B:
+        vstep = _in_chunks(vstep, axes, tables_axis(tables), B, robots_per_call)
     state = jax.vmap(init_state, in_axes=(axes, None, 0))(worlds, params, keys)
 
     def body(st, _):

@@ -11,6 +11,8 @@ Each configuration runs in a fresh process, which reports its peak resident memo
 * ``coarse``: the local window map on cells of ``--window-cell`` m (``Params.window_cell``);
 * ``full``: ``Params(window_map="full")``, a window map of the whole map per episode (the
   grid still shared);
+* ``chunked``: the defaults, the batch stepped ``--robots-per-call`` robots at a time
+  (`step.rollout_batch`'s ``robots_per_call``: the step's temporaries are those of a chunk);
 * ``baseline``: the process after reading the map and drawing the pairs, before any rollout.
 
     python benchmarks/map_memory.py --modes baseline local   # 1024 episodes
@@ -65,12 +67,13 @@ worlds = World(occupancy=jnp.asarray(occ), origin=jnp.broadcast_to(jnp.asarray(o
 keys = jax.random.split(jax.random.PRNGKey(0), B)
 out = dict(cells=int(occ.size), setup_s=time.perf_counter() - t0,
            map_cells=p.window_params.local_map_cells, window_map=cfg["window_map"],
-           window_cell=cfg.get("window_cell"))
+           window_cell=cfg.get("window_cell"), robots_per_call=cfg.get("robots_per_call"))
 out["setup_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 if cfg["mode"] != "baseline":
     from atcm_jax.step import rollout_batch_bound
     t0 = time.perf_counter()
-    run = rollout_batch_bound.lower(worlds, p, keys, num_steps=cfg["steps"]).compile()
+    run = rollout_batch_bound.lower(worlds, p, keys, num_steps=cfg["steps"],
+                                    robots_per_call=cfg.get("robots_per_call")).compile()
     out["compile_s"] = time.perf_counter() - t0
     out["compile_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     final, _ = run(worlds, p, keys)
@@ -97,7 +100,9 @@ def main(argv=None):
     ap.add_argument("--size", type=float, nargs=2, default=(49.0, 29.0),
                     help="building size (m); the map adds a 0.5 m unknown band")
     ap.add_argument("--modes", nargs="+", default=["baseline", "local", "coarse"],
-                    help="of baseline, local, coarse, full")
+                    help="of baseline, local, coarse, full, chunked")
+    ap.add_argument("--robots-per-call", type=int, default=128,
+                    help="robots per call of the step in mode chunked")
     ap.add_argument("--window-cell", type=float, default=0.1)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "map_memory.json"))
     a = ap.parse_args(argv)
@@ -111,7 +116,8 @@ def main(argv=None):
         for mode in a.modes:
             cfg = dict(map=str(m), episodes=a.episodes, steps=a.steps, mode=mode,
                        window_map="full" if mode == "full" else "auto",
-                       window_cell=a.window_cell if mode == "coarse" else None)
+                       window_cell=a.window_cell if mode == "coarse" else None,
+                       robots_per_call=a.robots_per_call if mode == "chunked" else None)
             r = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(cfg)],
                                capture_output=True, text=True)
             line = [x for x in r.stdout.splitlines() if x.startswith("RESULT ")]

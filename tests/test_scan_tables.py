@@ -68,21 +68,26 @@ def test_fine_ranges_are_bit_identical_to_the_crossings(r):
 
 
 def test_closed_loop_at_fine_resolution_is_the_same_with_and_without_tables():
-    """A short ATCM rollout at 0.05 m (a world with dynamic obstacles; the paper's rules,
-    the cheapest program), with the tables (the default) and with every crossing tested:
-    every leaf of the final state and of the trajectory is identical."""
-    from atcm_jax.step import rollout
-    w = _worlds(0.05, 1)[0]
+    """A short lockstep ATCM rollout at 0.05 m (two worlds with dynamic obstacles; the
+    paper's rules, the cheapest program) with the tables (the default), and with every
+    crossing tested and the batch stepped one robot at a time (``robots_per_call=1``): every
+    leaf of the final states and of the trajectories is identical. (One comparison for both
+    options, to compile two programs rather than four; the ranges alone are compared above.)
+    A chunk that does not divide the batch is refused."""
+    from atcm_jax.step import rollout_batch
+    W = World.stack(_worlds(0.05, 2))
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
     p = Params.paper(n_beams=91, beam_step_deg=2.0, max_clusters=8, n_arcs_half=4,
                      arc_samples=6, boundary_samples=24, max_dynamic=2).for_resolution(0.05)
-    key = jax.random.PRNGKey(1)
-    a = jax.device_get(rollout(w, p, key, num_steps=10, record=True))
-    b = jax.device_get(rollout(w, p.replace(scan_tables=False), key, num_steps=10,
-                               record=True))
-    moved = np.abs(a[1].new_pose[-1] - a[1].pose[0])
-    assert moved[:2].max() > 0.05 and moved[2] > 0.5          # it drove and turned
-    assert np.isfinite(a[1].center).any()                     # and saw obstacles
+    a = jax.device_get(rollout_batch(W, p, keys, num_steps=10, record=True))
+    b = jax.device_get(rollout_batch(W, p.replace(scan_tables=False), keys, num_steps=10,
+                                     record=True, robots_per_call=1))
+    moved = np.abs(a[1].new_pose[:, -1] - a[1].pose[:, 0])
+    assert moved[:, :2].max() > 0.05 and moved[:, 2].max() > 0.5   # they drove and turned
+    assert np.isfinite(a[1].center).any()                         # and saw obstacles
     la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
     assert len(la) == len(lb)
     for x, y in zip(la, lb):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(ValueError, match="robots_per_call"):
+        rollout_batch(W, p, keys, num_steps=10, robots_per_call=3)
