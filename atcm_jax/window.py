@@ -169,21 +169,22 @@ def _row_distances(grid, reach: int):
     pad = reach + 1
     occ = jnp.pad(g, pad, constant_values=True)
     cap = reach + 2
-    # capped distances by doubling (min over shifted copies plus the shift, 1, 2, 4, ... up
-    # to the cap): a few elementwise passes, where a running extremum over the whole row
-    # (lax.cummax, or an associative scan) costs several times more on a fine window map
-    d0 = jnp.where(occ, 0, cap).astype(jnp.int16)
+    # capped distances as one elementwise pass over shifted copies of the map (the nearest
+    # occupied cell at 0, 1, ... cap - 1 cells): XLA fuses it into one loop with no
+    # temporary of the map's size, where a running extremum over the whole row (lax.cummax,
+    # an associative scan, doubling) costs several times more time or memory on a fine map
+    h, wp = occ.shape
+    small = jnp.int8 if cap <= 127 else jnp.int16
 
     def capped(reverse):
-        d, s = d0, 1
-        while s < cap:
-            if reverse:                      # the nearest at or right of the cell
-                sh = jnp.pad(d[:, s:], ((0, 0), (0, s)), constant_values=cap)
-            else:                            # at or left of it
-                sh = jnp.pad(d[:, :-s], ((0, 0), (s, 0)), constant_values=cap)
-            d = jnp.minimum(d, sh + s)
-            s *= 2
-        return jnp.minimum(d, cap)
+        d = jnp.full(occ.shape, cap, small)
+        for k in range(cap - 1, -1, -1):     # nearer cells last: the nearest wins
+            if reverse:                      # the cell k to the right
+                sh = jnp.pad(occ[:, k:], ((0, 0), (0, k)), constant_values=True)
+            else:                            # k to the left
+                sh = jnp.pad(occ[:, :wp - k], ((0, 0), (k, 0)), constant_values=True)
+            d = jnp.where(sh, jnp.asarray(k, small), d)
+        return d
     # the smallest packed type that holds the cap: this table is the largest array of a
     # step on a fine map (one entry per cell of the window map)
     dtype, bits = (jnp.int16, 8) if cap <= 127 else (jnp.int32, 16)
