@@ -30,7 +30,7 @@ from .params import same_resolution
 from .perception_quality import perception_quality
 from .placement import check_start_goal
 from .prediction import BLOCKED, CONTINUE, CROSS_SAME_TIME, MORPHIN, WAIT, predict
-from .scan import bind_params, scan
+from .scan import bind_params, map_tables, scan, tables_axis
 from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, contact_and_end  # noqa: F401
 from .window import (local_clear_pad, map_offset_at, map_origin, near_occupied, near_occupied_xy,
                      neighbourhood_codes, outside_world, shift_map, update_perceived,
@@ -324,13 +324,14 @@ class Perceived(NamedTuple):
 
 
 def perceive(world, pose, t, key, history, perceived, window_center, sub_target, first, params,
-             active=True, tracks=None, map_offset=None, memory=None) -> Perceived:
+             active=True, tracks=None, map_offset=None, memory=None, tables=None) -> Perceived:
     """Sense (SPEC §2), perceive (§3-§5), update the window map (§1) and the rolling window
     (§8), and predict collisions (§6): everything of a step before the Morphin arcs and the
     move (shared by `step` and the tuner's relaxed step). `first`: the episode's first step
     (always builds a window); `active` False leaves the ring buffer as it was; `map_offset`:
-    the window map's (`State.map_offset`; None: a full map at offset 0)."""
-    s = scan(world, pose, t, params, key=key)
+    the window map's (`State.map_offset`; None: a full map at offset 0); `tables`: the map's
+    `scan.map_tables` (None: the scanner tests every crossing)."""
+    s = scan(world, pose, t, params, key=key, tables=tables)
     pc = perceive_scan(s.ranges, pose, world.goal, world.origin, world.resolution,
                        world.occupancy.shape[-2:], history, perceived, window_center,
                        sub_target, first, params, active=active, tracks=tracks,
@@ -742,7 +743,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
                     evade_heading=ev_heading, ghosts=ghosts)
 
 
-def step(world, state: State, params) -> tuple[State, StepRecord]:
+def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
     """One ATCM control step of one episode (pure; see the module docstring).
 
     Args:
@@ -750,6 +751,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
         planned on).
       state: the episode's `State` before the step.
       params: `Params`.
+      tables: the world's `scan.map_tables` (built once per map by the rollouts), or None
+        (every grid crossing tested: the same ranges, slower on fine maps).
     Returns:
       ``(state, record)``: the `State` after the step (unchanged once the episode is over)
       and its `StepRecord`.
@@ -762,7 +765,8 @@ def step(world, state: State, params) -> tuple[State, StepRecord]:
     active = ~state.done
     pc = perceive(world, pose, t, k_scan, state.history, state.perceived, state.window_center,
                   state.sub_target, state.step == 0, params, active=active,
-                  tracks=state.tracks, map_offset=state.map_offset, memory=state.memory)
+                  tracks=state.tracks, map_offset=state.map_offset, memory=state.memory,
+                  tables=tables)
     s, clusters, perc, history, perceived = (pc.scan, pc.clusters, pc.perception, pc.history,
                                              pc.perceived)
     center, target, new_window, pred = pc.window_center, pc.sub_target, pc.new_window, pc.pred
@@ -853,16 +857,18 @@ def rollout(world, params, key, num_steps: int = 400, record: bool = True):
 @functools.partial(jax.jit, static_argnames=("num_steps", "record"))
 def _rollout(world, params, key, num_steps: int = 400, record: bool = True):
     state = init_state(world, params, key)
+    tables = map_tables(world, params)          # once per map, outside the time loop
 
     def body(st, _):
-        nst, rec = step(world, st, params)
+        nst, rec = step(world, st, params, tables)
         return nst, (rec if record else None)
 
     final, traj = jax.lax.scan(body, state, None, length=num_steps)
     return final, traj
 
 
-def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = False):
+def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = False,
+                  robots_per_call: int | None = None):
     """`rollout` of B episodes in lockstep (jitted; one resolution per batch).
 
     Args:
@@ -873,6 +879,10 @@ def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fal
       keys: PRNG keys ``[B, 2]``, one per episode.
       num_steps: control steps (static).
       record: also return the trajectory (static; memory grows with B * num_steps).
+      robots_per_call: None (default), every step of the batch at once; n (a divisor of B,
+        static): each control step runs the batch n robots at a time (`lax.map`), so the
+        step's temporaries are those of n robots, not B (for large window maps; the same
+        results, a little slower).
     Returns:
       ``(final, traj)``: the final `State` with leading ``[B]``, and the `StepRecord`
       trajectory ``[B, num_steps, ...]`` (as ``vmap(rollout)`` would give) or None.
@@ -881,21 +891,45 @@ def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fal
     vmapping a scan makes JAX trace its body several more times to find which carries are
     batched."""
     return rollout_batch_bound(worlds, bind_params(worlds, params), keys, num_steps=num_steps,
-                          record=record)
+                          record=record, robots_per_call=robots_per_call)
 
 
-@functools.partial(jax.jit, static_argnames=("num_steps", "record"))
-def rollout_batch_bound(worlds, params, keys, num_steps: int = 400, record: bool = False):
+def _in_chunks(vstep, axes, tax, B: int, n: int):
+    """`vstep` (the vmapped step) over the batch n robots at a time (`lax.map` over chunks
+    sliced from the batch; a shared grid and shared tables are not sliced)."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1 or B % n:
+        raise ValueError(f"rollout_batch: robots_per_call must be a positive divisor of the "
+                         f"batch {B}, got {n!r}")
+
+    def run(worlds, st, params, tables):
+        def one(i):
+            take = lambda x: jax.lax.dynamic_slice_in_dim(x, i * n, n, 0)  # noqa: E731
+            w = jax.tree_util.tree_map(lambda a, x: x if a is None else take(x), axes,
+                                       worlds, is_leaf=lambda a: a is None)
+            return vstep(w, jax.tree_util.tree_map(take, st), params,
+                         tables if tax is None else take(tables))
+        out = jax.lax.map(one, jnp.arange(B // n))
+        return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
+    return run
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps", "record", "robots_per_call"))
+def rollout_batch_bound(worlds, params, keys, num_steps: int = 400, record: bool = False,
+                        robots_per_call: int | None = None):
     """`rollout_batch` for `params` already bound to the worlds' resolution: the jitted
     function itself (``.lower(...).compile()`` ahead of time, as `evaluate` does)."""
     # vmap of the jitted step: its jaxpr is traced once, unbatched, then batched as a whole
     # (less tracing than batching every nested jnp call as it is traced)
     axes = World.batch_axes(worlds)            # a shared grid (World.share_grid) is not copied
-    vstep = jax.vmap(jax.jit(step), in_axes=(axes, 0, None))
+    tables = map_tables(worlds, params)        # once per map (one for a shared grid)
+    vstep = jax.vmap(jax.jit(step), in_axes=(axes, 0, None, tables_axis(tables)))
+    B = keys.shape[0]
+    if robots_per_call is not None and robots_per_call != B:
+        vstep = _in_chunks(vstep, axes, tables_axis(tables), B, robots_per_call)
     state = jax.vmap(init_state, in_axes=(axes, None, 0))(worlds, params, keys)
 
     def body(st, _):
-        nst, rec = vstep(worlds, st, params)
+        nst, rec = vstep(worlds, st, params, tables)
         return nst, (rec if record else None)
 
     final, traj = jax.lax.scan(body, state, None, length=num_steps)
