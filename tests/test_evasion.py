@@ -156,24 +156,28 @@ def test_ghosts_match_reference_on_random_cases():
     assert kept >= 20 and dropped_in_view >= 20     # both branches are exercised
 
 
+def _one_disc(c, v):
+    """Goal (9, 5) and one moving disc of radius 0.3 m at `c` with velocity `v` (slot 0)."""
+    center = np.zeros((K, 2), np.float32)
+    center[0] = c
+    vel = np.zeros((K, 2), np.float32)
+    vel[0] = v
+    return (np.array([9.0, 5.0], np.float32), center, vel, np.full(K, 0.3, np.float32),
+            np.arange(K) == 0)
+
+
 def test_a_turn_toward_a_mover_is_scored_where_it_leads():
     """A robot facing away from a disc that comes at it (out of its way as long as it turns
     in place): the held command (v = 0, turning) is safe, but the plan's heading leads into
     the disc's path, and the steered plan evades."""
     pose = np.array([2.0, 5.0, math.pi], np.float32)
-    goal = np.array([9.0, 5.0], np.float32)
-    center = np.zeros((K, 2), np.float32)
-    center[0] = (5.5, 5.0)
-    vel = np.zeros((K, 2), np.float32)
-    vel[0] = (-0.6, 0.0)
-    radius = np.full(K, 0.3, np.float32)
-    moving = np.arange(K) == 0
+    goal, center, vel, radius, moving = _one_disc((5.5, 5.0), (-0.6, 0.0))
     codes = neighbourhood_codes(jnp.zeros((20, 20), bool), P.clear_cells)
     args = (pose, np.float32(0.0), np.float32(1.5), goal, center, radius, vel, moving, codes,
             np.zeros(2, np.float32), np.float32(0.5))
     held = jax.device_get(_evade(*args))
     steered = jax.device_get(_evade_steered(*args, np.float32(0.0)))
-    assert not bool(held[0])          # turning in place: the disc stops short (2.6 m in 4 s)
+    assert not bool(held[0])          # turning in place: the disc stops short (2.4 m in 4 s)
     assert bool(steered[0])           # driving east meets it
 
 
@@ -181,13 +185,7 @@ def test_a_mover_coming_at_a_standing_robot_is_evaded_sideways():
     """A disc 3 m ahead coming straight back at 0.8 m/s: standing (the paper's blocked step)
     meets it, the rule steers off the line to a path that keeps its margin."""
     pose = np.array([2.0, 5.0, 0.0], np.float32)
-    goal = np.array([9.0, 5.0], np.float32)
-    center = np.zeros((K, 2), np.float32)
-    center[0] = (5.0, 5.0)
-    vel = np.zeros((K, 2), np.float32)
-    vel[0] = (-0.8, 0.0)
-    radius = np.full(K, 0.3, np.float32)
-    moving = np.arange(K) == 0
+    goal, center, vel, radius, moving = _one_disc((5.0, 5.0), (-0.8, 0.0))
     grid = np.zeros((20, 20), bool)
     codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
     ev, v, om, heading = jax.device_get(jax.jit(lambda *a: evade(*a, P, P))(

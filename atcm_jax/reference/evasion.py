@@ -54,6 +54,18 @@ def _clearance(path, center, radius, velocity, moving, params):
     return out
 
 
+def _safety_near(grid, origin, r, params):
+    """The safety layer's test on `grid` (outside it occupied): whether a position lies
+    within R + margin / 2 of an occupied cell."""
+    occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
+                if grid[iy, ix]]
+    guard = float(params.robot_radius) + 0.5 * float(params.margin)
+
+    def near(p):
+        return near_occupied_ref(p, grid, origin, r, guard, occupied)
+    return near
+
+
 def _drive_ref(pose, h, n, near, params):
     """Positions of the n steps of the controller steering to heading `h` at v_max, stopped
     for good where the safety layer (`near`: within R + margin / 2 of a cell) stops it."""
@@ -78,12 +90,7 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
     ``evade_plan == "steered"``): the plan is driven to that heading instead of held."""
     N, J = int(params.evade_steps), int(params.evade_directions)
     dt = float(params.dt)
-    occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
-                if grid[iy, ix]]
-    guard = float(params.robot_radius) + 0.5 * float(params.margin)
-
-    def near(p):
-        return near_occupied_ref(p, grid, origin, r, guard, occupied)
+    near = _safety_near(grid, origin, r, params)
 
     plan, p, th = [], np.asarray(pose[:2], float), float(pose[2])
     for i in range(N):                               # the planned command, held
@@ -126,12 +133,7 @@ def hold_ref(pose, heading, center, radius, velocity, moving, grid, origin, r, p
     """``(ok, v, omega)`` of the evasion hold: steering on to `heading` keeps evade_margin
     from the movers over evade_steps and the safety layer does not stop its first step."""
     N = int(params.evade_steps)
-    occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
-                if grid[iy, ix]]
-    guard = float(params.robot_radius) + 0.5 * float(params.margin)
-
-    def near(p):
-        return near_occupied_ref(p, grid, origin, r, guard, occupied)
+    near = _safety_near(grid, origin, r, params)
 
     path = _drive_ref(pose, heading, N, near, params)
     ok = (_clearance(path, center, radius, velocity, moving, params) >=
@@ -187,12 +189,7 @@ def escape_ref(pose, goal, grid, origin, r, params, movers=None, unknown=None):
     + escape_new_speed t) over the first escape_steps steps."""
     J, E = int(params.evade_directions), int(params.escape_steps)
     N = max(E, int(params.evade_steps)) if movers is not None else E
-    occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
-                if grid[iy, ix]]
-    guard = float(params.robot_radius) + 0.5 * float(params.margin)
-
-    def near(p):
-        return near_occupied_ref(p, grid, origin, r, guard, occupied)
+    near = _safety_near(grid, origin, r, params)
 
     phi_goal = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
     rank = [2 * min(j, J - j) + (1 if j > J // 2 else 0) for j in range(J)]
