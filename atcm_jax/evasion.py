@@ -40,7 +40,7 @@ from .motion import steer
 from .window import near_occupied_xy
 
 __all__ = ["IMPROVE_M", "early_lag", "early_motion", "path_clearance", "candidate_paths",
-           "planned_path", "evade", "hold", "escape", "Ghosts", "ghosts_init", "in_view",
+           "planned_path", "evade", "hold", "escape", "Ghosts", "ghosts_on", "ghosts_init", "in_view",
            "ghosts_now", "ghosts_store"]
 
 #: least clearance gain (m) for the evasion rule to take over from the plan
@@ -197,6 +197,11 @@ class Ghosts(NamedTuple):
     velocity: Any
     radius: Any
     left: Any
+
+
+def ghosts_on(params) -> bool:
+    """Whether the step keeps movers out of view (static: evasion on, ``ghost_slots`` > 0)."""
+    return bool(params.evade) and params.ghost_slots > 0
 
 
 def ghosts_init(params) -> Ghosts:

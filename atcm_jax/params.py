@@ -137,7 +137,8 @@ class Params:
         "held", "evasion: the path the step's plan is scored on: 'held' (its command held for "
         "evade_steps) or 'steered' (the controller steering to the plan's heading, as the "
         "candidates are driven: a turn toward a mover's path counts as the path it leads to)")
-    ghost_slots: int = _static(8, "evasion: slots for movers out of view (evade_persist_s)")
+    ghost_slots: int = _static(0, "evasion: slots for movers out of view (evade_persist_s); "
+                               "0: none, the rule is not compiled (8 measured)")
     ghost_from: str = _static("movers", "evasion: which movers persist out of view: 'movers' "
                               "(DYNAMIC clusters and NEW ones with early motion) or 'dynamic'")
     escape_steps: int = _static(5, "blocked escape: control steps a candidate heading is "
@@ -589,7 +590,7 @@ def _validate(p: Params) -> None:
     for name, lo in (("n_beams", 2), ("max_clusters", 1), ("max_dynamic", 1),
                      ("n_arcs_half", 1), ("arc_samples", 2), ("boundary_samples", 4),
                      ("history_len", 1), ("max_tracks", 1), ("memory_sweeps", 1), ("evade_steps", 1), ("escape_steps", 1),
-                     ("evade_directions", 1)):
+                     ("evade_directions", 1), ("ghost_slots", 0)):
         v = getattr(p, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
             err(name, "must be an integer")

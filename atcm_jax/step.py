@@ -23,7 +23,7 @@ import numpy as np
 from . import classification as cls
 from .clustering import cluster_scan
 from .evasion import (early_lag, early_motion, escape, evade, ghosts_init, ghosts_now,
-                      ghosts_store, hold)
+                      ghosts_on, ghosts_store, hold)
 from .morphin import morphin
 from .motion import collision_patch_ok, contact_reach_m, steer, unicycle
 from .params import same_resolution
@@ -98,8 +98,8 @@ class State:
       evade_left:        int32 ``[]``, steps the evasion's heading is still held
                          (``Params.evade_hold_s``).
       evade_heading:     float32 ``[]``, that heading (rad).
-      ghosts:            `evasion.Ghosts`, movers out of view, with ``Params.evade``, else
-                         None.
+      ghosts:            `evasion.Ghosts`, movers out of view, where `evasion.ghosts_on`,
+                         else None.
       tracks:            `tracker.Tracks` with ``Params.tracker = 'kalman'``, else None.
       memory:            `memory.Memory`, the coarse memory of the whole map, with
                          ``Params.subtarget = 'memory'``, else None.
@@ -288,7 +288,7 @@ def init_state(world, params, key) -> State:
         tracks=tracks_init(params) if params.tracker != "none" else None,
         memory=(memory_init(world.goal, world.origin, world.occupancy.shape[-2:], params)
                 if params.subtarget == "memory" else None),
-        ghosts=ghosts_init(params) if params.evade else None)
+        ghosts=ghosts_init(params) if ghosts_on(params) else None)
 
 
 class Perceived(NamedTuple):
@@ -668,10 +668,9 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
         # the scan early_lag steps back, for early motion (pc.history already holds this
         # step's, hence the + 1)
         prev, prev_ok = cls.history_get(pc.history, early_lag(params) + 1)
-    if params.evade:
+    if ghosts_on(params):
         # movers out of view (evade_persist_s), extrapolated to this step
         g_now = ghosts_now(memory.ghosts, pose, params)
-        g_center, g_vel, g_radius, g_valid = g_now
     if params.blocked_escape:
         # every arc blocked by the window map and no mover deciding: drive out along the
         # free heading nearest the goal's instead of turning on in place (atcm_jax.evasion);
@@ -680,9 +679,10 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
                                       params, speed=params.escape_early_speed)
         x_movers = (clusters.center, clusters.radius,
                     jnp.where(dynamic[:, None], perc.velocity, x_vel), dynamic | x_early)
-        if params.evade:
+        if ghosts_on(params):
+            gc, gv, gr, gvalid = g_now
             x_movers = tuple(jnp.concatenate([a, b]) for a, b in
-                             zip(x_movers, (g_center, g_radius, g_vel, g_valid)))
+                             zip(x_movers, (gc, gr, gv, gvalid)))
         found, v_x, omega_x, heading_x = escape(pose, goal, codes, origin, mr, params, pm,
                                      movers=x_movers,
                                      unknown=(clusters.center, clusters.radius,
@@ -705,14 +705,16 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
                                      params)
         movers = dynamic | early
         vel = jnp.where(dynamic[:, None], perc.velocity, ev_vel)
-        ghosts = ghosts_store(clusters.center, vel, clusters.radius,
-                              dynamic if params.ghost_from == "dynamic" else movers,
-                              memory.ghosts,
-                              g_now, params)
-        # the movers in view and those out of it
-        a_center = jnp.concatenate([clusters.center, g_center])
-        a_radius = jnp.concatenate([clusters.radius, g_radius])
-        vel, movers = jnp.concatenate([vel, g_vel]), jnp.concatenate([movers, g_valid])
+        a_center, a_radius = clusters.center, clusters.radius
+        if ghosts_on(params):
+            ghosts = ghosts_store(clusters.center, vel, clusters.radius,
+                                  dynamic if params.ghost_from == "dynamic" else movers,
+                                  memory.ghosts, g_now, params)
+            # the movers in view and those out of it
+            gc, gv, gr, gvalid = g_now
+            a_center = jnp.concatenate([a_center, gc])
+            a_radius = jnp.concatenate([a_radius, gr])
+            vel, movers = jnp.concatenate([vel, gv]), jnp.concatenate([movers, gvalid])
         evading, v_e, omega_e, heading_e = evade(
             pose, jnp.where(unsafe, 0.0, v), omega, goal, a_center, a_radius,
             vel, movers, codes, origin, mr, params, pm,
@@ -727,8 +729,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
         fresh = evading & ~keep & jnp.isfinite(heading_e)
         ev_left = jnp.where(keep, memory.evade_left - 1, jnp.where(fresh, n_hold - 1, 0))
         ev_left = jnp.maximum(ev_left, 0).astype(i32)
-        ev_heading = jnp.where(keep, memory.evade_heading,
-                               jnp.where(fresh, heading_e, memory.evade_heading))
+        ev_heading = jnp.where(fresh, heading_e, memory.evade_heading)
         evading = evading | keep
         v_e, omega_e = jnp.where(keep, v_h, v_e), jnp.where(keep, omega_h, omega_e)
         unsafe_e = safety_stop(pose, v_e, omega_e, codes, origin, mr, pm)

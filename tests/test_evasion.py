@@ -121,7 +121,7 @@ def test_steered_plan_and_hold_match_reference_on_random_cases():
     assert 5 <= held_ok <= 25                # the hold's check passes some headings, not all
 
 
-PG = P.replace(evade_persist_s=1.0)
+PG = P.replace(evade_persist_s=1.0, ghost_slots=8)
 
 
 @jax.jit

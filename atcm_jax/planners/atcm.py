@@ -30,7 +30,7 @@ from ..motion import unicycle
 from ..perception_quality import perception_quality
 from ..prediction import CONTINUE, MORPHIN
 from ..step import decide, perceive_scan, turn_update
-from ..evasion import ghosts_init
+from ..evasion import ghosts_init, ghosts_on
 from ..memory import memory_init
 from ..tracker import tracks_init
 from ..window import map_offset_at, window_frame
@@ -58,7 +58,7 @@ class ATCMState:
       evade_left:      int32 ``[]``; evade_heading: float32 ``[]`` (the evasion hold).
       tracks:          `tracker.Tracks` or None.
       memory:          `memory.Memory` (``Params.subtarget = 'memory'``) or None.
-      ghosts:          `evasion.Ghosts` (``Params.evade``) or None.
+      ghosts:          `evasion.Ghosts` (`evasion.ghosts_on`) or None.
       grid_shape:      the map grid's ``(H, W)`` (static: pytree aux data).
     """
 
@@ -115,7 +115,7 @@ def init(obs, pp, params, grid_shape) -> ATCMState:
         tracks=tracks_init(params) if params.tracker != "none" else None,
         memory=(memory_init(obs.goal, obs.origin, grid_shape, params)
                 if params.subtarget == "memory" else None),
-        ghosts=ghosts_init(params) if params.evade else None,
+        ghosts=ghosts_init(params) if ghosts_on(params) else None,
         grid_shape=grid_shape)
 
 
