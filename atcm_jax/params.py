@@ -240,6 +240,11 @@ class Params:
     escape_turn_deg: float = _num(15.0, "blocked escape: only once the robot has turned "
                                   "this far (deg) in place under the committed turn and is "
                                   "still blocked")
+    escape_hold_s: float = _num(0.0, "blocked escape: after an escape begun by the turn "
+                                "rule, later blocked steps escape at once, without turning "
+                                "escape_turn_deg in place first, for this long (s) (the reset "
+                                "commitment would otherwise turn in place every other step); "
+                                "0: off")
     escape_m: float = _num(0.3, "blocked escape: least distance (m) a heading must let the "
                            "robot drive within escape_steps")
     escape_early_speed: float = _num(0.0, "blocked escape: NEW clusters that moved this fast "
@@ -510,7 +515,7 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    association="argmax", center_fit="polar", tracker="none",
                    reject_static_partner=False, assoc_predict=False, wait_safe=False,
                    reject_present_partner=False, track_halfway=False, evade=False,
-                   blocked_escape=False, early_speed=0.0, evade_hold_s=0.0,
+                   blocked_escape=False, early_speed=0.0, evade_hold_s=0.0, escape_hold_s=0.0,
                    assoc_chain=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")

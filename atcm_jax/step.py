@@ -98,6 +98,8 @@ class State:
       evade_left:        int32 ``[]``, steps the evasion's heading is still held
                          (``Params.evade_hold_s``).
       evade_heading:     float32 ``[]``, that heading (rad).
+      escape_left:       int32 ``[]``, steps a blocked step may still escape at once
+                         (``Params.escape_hold_s``).
       ghosts:            `evasion.Ghosts`, movers out of view, where `evasion.ghosts_on`,
                          else None.
       tracks:            `tracker.Tracks` with ``Params.tracker = 'kalman'``, else None.
@@ -145,6 +147,7 @@ class State:
     recover_heading: chex.Array
     evade_left: chex.Array
     evade_heading: chex.Array
+    escape_left: chex.Array
     # the Kalman tracker's tracks (None without one)
     tracks: Any = None
     # the coarse memory of the whole map (None without subtarget 'memory')
@@ -284,7 +287,7 @@ def init_state(world, params, key) -> State:
         best_goal=jnp.sqrt(jnp.sum((pose[:2] - jnp.asarray(world.goal, f32)) ** 2)),
         progress_step=jnp.zeros((), i32), recover_left=jnp.zeros((), i32),
         recover_heading=jnp.zeros((), f32), evade_left=jnp.zeros((), i32),
-        evade_heading=jnp.zeros((), f32),
+        evade_heading=jnp.zeros((), f32), escape_left=jnp.zeros((), i32),
         tracks=tracks_init(params) if params.tracker != "none" else None,
         memory=(memory_init(world.goal, world.origin, world.occupancy.shape[-2:], params)
                 if params.subtarget == "memory" else None),
@@ -591,6 +594,7 @@ class Decision(NamedTuple):
     evade_left: Any = None
     evade_heading: Any = None
     ghosts: Any = None
+    escape_left: Any = None
 
 
 def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, world_shape,
@@ -606,7 +610,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
       pc: the step's `Perceived`.
       memory: the decision's memories before the step, with the attributes ``last_action,
         turn_dir, turn_acc, turn_xy, best_goal, progress_step, recover_left,
-        recover_heading, evade_left, evade_heading, ghosts`` (a `State`, or the planner's
+        recover_heading, evade_left, evade_heading, ghosts, escape_left`` (a `State`, or the planner's
         state).
       world_shape: the map grid's ``(H, W)`` (static); r: its resolution.
     """
@@ -690,12 +694,20 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
         # only a block that persists: the robot has already turned escape_turn_deg in place
         # under the committed turn (a brief block keeps the paper's turn)
         held = (turn_dir != 0) & (turn_acc >= jnp.deg2rad(params.escape_turn_deg) - 1e-3)
+        # escape_hold_s: an escape resets the commitment, so without this the next blocked
+        # step would turn in place again before escaping (a 2-cycle of turn and drive)
+        going = memory.escape_left > 0
         esc = (action == BLOCKED) & (pred.step_scenario < CROSS_SAME_TIME) & found & \
-            ~recovering & held
+            ~recovering & (held | going)
+        n_esc = jnp.round(params.escape_hold_s / params.dt).astype(i32)
+        esc_left = jnp.where(esc, jnp.where(held, n_esc, memory.escape_left - 1), 0)
+        esc_left = jnp.maximum(esc_left, 0).astype(i32)
         v, omega = jnp.where(esc, v_x, v), jnp.where(esc, omega_x, omega)
         unsafe = jnp.where(esc, safety_stop(pose, v_x, omega_x, codes, origin, mr, pm), unsafe)
         turn_dir = jnp.where(esc, 0.0, turn_dir)
         plan_heading = jnp.where(esc, heading_x, plan_heading)
+    else:
+        esc_left = jnp.zeros((), i32)
     evading = jnp.zeros((), bool)
     ev_left, ev_heading, ghosts = jnp.zeros((), i32), memory.evade_heading, memory.ghosts
     if params.evade:
@@ -741,7 +753,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
                     turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=turn_xy, best_goal=best_goal,
                     progress_step=progress_step, recover_left=rec_left,
                     recover_heading=rec_heading, evade=evading, evade_left=ev_left,
-                    evade_heading=ev_heading, ghosts=ghosts)
+                    evade_heading=ev_heading, ghosts=ghosts, escape_left=esc_left)
 
 
 def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
@@ -817,7 +829,7 @@ def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
         last_action=action, last_scenario=pred.step_scenario.astype(i32),
         turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=turn_xy, best_goal=best_goal,
         progress_step=progress_step, recover_left=rec_left, recover_heading=rec_heading,
-        evade_left=dc.evade_left, evade_heading=dc.evade_heading,
+        evade_left=dc.evade_left, evade_heading=dc.evade_heading, escape_left=dc.escape_left,
         tracks=pc.tracks, memory=pc.memory, ghosts=dc.ghosts)
     # a finished episode stays exactly as it ended (the ring buffer, the largest part of the
     # state, was already left alone by history_push: a select over all of it is not free)

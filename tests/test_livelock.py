@@ -84,6 +84,32 @@ def test_no_in_place_oscillation_in_front_of_a_wall():
     assert np.max(np.hypot(*(xy[-50:] - xy[-1]).T)) > 0.5       # it keeps moving
 
 
+def _escape_pattern(traj):
+    """One letter per step: E an escape (a blocked step that drives), b a blocked turn in
+    place, c continue, m Morphin, w wait."""
+    n = int(np.sum(traj.active))
+    return "".join("E" if a == BLOCKED and v > 0 else "b" if a == BLOCKED else "cwmb"[a]
+                   for a, v in zip(np.asarray(traj.action[:n]), np.asarray(traj.v[:n])))
+
+
+def test_escape_hold_drives_out_without_turning_between_escapes():
+    """In front of the wall, without the escape hold, every escape resets the committed turn,
+    so the next blocked step turns in place again before escaping (E b E b ...); with
+    escape_hold_s the escapes that follow one begun by the turn rule come on consecutive
+    steps. (escape_hold_s is numeric: one program for both.)"""
+    w = _wall_world()
+    p = Params(evade=False)
+    runs = {}
+    for hold_s in (0.0, 1.0):
+        _, traj = rollout(w, p.replace(escape_hold_s=hold_s), jax.random.PRNGKey(0),
+                          num_steps=120)
+        runs[hold_s] = _escape_pattern(jax.device_get(traj))
+    assert runs[0.0].count("EbE") >= 2, runs[0.0]
+    assert "EbE" not in runs[1.0] and "EEEE" in runs[1.0], runs[1.0]
+    n_hold = round(1.0 / p.dt)
+    assert "E" * (n_hold + 2) not in runs[1.0]          # at most n_hold escapes after one
+
+
 # --------------------------------------------------------------- JAX against the reference ----
 # evasion and the blocked escape off: the reference step (reference/step.py) has the livelock
 # rules but not those two, which tests/test_evasion.py checks against their own references

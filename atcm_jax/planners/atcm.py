@@ -56,6 +56,7 @@ class ATCMState:
       best_goal:       float32 ``[]``; progress_step, recover_left: int32 ``[]``;
       recover_heading: float32 ``[]`` (progress monitor and recovery).
       evade_left:      int32 ``[]``; evade_heading: float32 ``[]`` (the evasion hold).
+      escape_left:     int32 ``[]`` (the escape hold).
       tracks:          `tracker.Tracks` or None.
       memory:          `memory.Memory` (``Params.subtarget = 'memory'``) or None.
       ghosts:          `evasion.Ghosts` (`evasion.ghosts_on`) or None.
@@ -80,6 +81,7 @@ class ATCMState:
     recover_heading: Any
     evade_left: Any
     evade_heading: Any
+    escape_left: Any
     tracks: Any = None
     memory: Any = None
     ghosts: Any = None
@@ -111,7 +113,7 @@ def init(obs, pp, params, grid_shape) -> ATCMState:
         best_goal=jnp.sqrt(jnp.sum((pose[:2] - jnp.asarray(obs.goal, f32)) ** 2)),
         progress_step=jnp.zeros((), i32), recover_left=jnp.zeros((), i32),
         recover_heading=jnp.zeros((), f32), evade_left=jnp.zeros((), i32),
-        evade_heading=jnp.zeros((), f32),
+        evade_heading=jnp.zeros((), f32), escape_left=jnp.zeros((), i32),
         tracks=tracks_init(params) if params.tracker != "none" else None,
         memory=(memory_init(obs.goal, obs.origin, grid_shape, params)
                 if params.subtarget == "memory" else None),
@@ -147,7 +149,7 @@ def plan(obs, st: ATCMState, pp, params):
         turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=dc.turn_xy, best_goal=dc.best_goal,
         progress_step=dc.progress_step, recover_left=dc.recover_left,
         recover_heading=dc.recover_heading, evade_left=dc.evade_left,
-        evade_heading=dc.evade_heading, tracks=pc.tracks, memory=pc.memory,
+        evade_heading=dc.evade_heading, escape_left=dc.escape_left, tracks=pc.tracks, memory=pc.memory,
         ghosts=dc.ghosts)
     record = dict(action=dc.action, scenario=pred.step_scenario.astype(i32),
                   sub_target=pc.sub_target, window_center=pc.window_center,
