@@ -3,7 +3,8 @@ resume, device count (4 forced host devices) or process count (two jax.distribut
 127.0.0.1, then merge); a run killed with SIGKILL and resumed equals an uninterrupted one;
 mismatched resumes and corrupt stores are refused; Wilson intervals; figures; CLI.
 
-Small on purpose: Params(max_steps=40), 40 steps. Compiled code is shared between this process
+Small on purpose: `P` (40 steps, a cheap program: the evaluation machinery, not the planner's
+rules, is under test). Compiled code is shared between this process
 and its subprocesses through a persistent XLA cache (ATCM_JAX_CACHE, default a folder in the
 system's temporary directory), so shapes compiled once are not compiled again."""
 from __future__ import annotations
@@ -38,7 +39,9 @@ os.environ["ATCM_JAX_CACHE"] = CACHE          # for cli.main() in this process
 jax.config.update("jax_compilation_cache_dir", CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
-P = Params(max_steps=40)
+#: the run's Params fields (also written as the CLI runs' --params file)
+P_FIELDS = dict(max_steps=40, evade=False, blocked_escape=False, n_beams=91, beam_step_deg=2.0)
+P = Params(**P_FIELDS)
 STEPS, SEED = 40, 5
 N_REF = 96           # the reference run (and the killed one)
 N_SMALL = 48         # the multi-device / multi-process runs
@@ -58,7 +61,7 @@ def records(path):
 def params_file(tmp):
     p = os.path.join(tmp, "params.json")
     with open(p, "w") as fh:
-        json.dump({"max_steps": 40}, fh)
+        json.dump(P_FIELDS, fh)
     return p
 
 
@@ -75,7 +78,7 @@ FOUR_DEVICES = textwrap.dedent("""
     from atcm_jax import Params
     from atcm_jax.evaluate import evaluate
     assert len(jax.local_devices()) == 4, jax.local_devices()
-    s = evaluate({n}, params=Params(max_steps=40), batch=4, seed={seed}, num_steps=40,
+    s = evaluate({n}, params=Params(**{fields!r}), batch=4, seed={seed}, num_steps=40,
                  out={out!r})
     print(json.dumps({{"devices": s["devices"], "batch": s["batch"]}}))
 """)
@@ -93,7 +96,7 @@ def four_devices(work):
     """A 4-device run in a subprocess, started early so that it compiles alongside the rest."""
     out = os.path.join(work, "dev4")
     env = dict(ENV, XLA_FLAGS=f"{ENV['XLA_FLAGS']} --xla_force_host_platform_device_count=4")
-    code = FOUR_DEVICES.format(cache=CACHE, n=N_SMALL, seed=SEED, out=out)
+    code = FOUR_DEVICES.format(cache=CACHE, n=N_SMALL, seed=SEED, out=out, fields=P_FIELDS)
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     yield proc, out
@@ -261,7 +264,7 @@ def test_mismatched_resume_refused(ref, work):
     out = ref[0]["out"]
     before = records(os.path.join(out, "results.sqlite"))
     cases = [(dict(seed=SEED + 1), "seed differs"),
-             (dict(params=Params(max_steps=41)), "params differ"),
+             (dict(params=P.replace(max_steps=41)), "params differ"),
              (dict(num_steps=STEPS - 1), "num_steps differs"),
              (dict(density=(0.1, 0.3)), "world options differ")]
     for change, msg in cases:
