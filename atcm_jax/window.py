@@ -159,65 +159,84 @@ def _max_reach_check(reach: int) -> None:
 
 
 def _row_distances(grid, reach: int):
-    """Clearance table for ``reach > 2``: int ``[H + 2p, W + 2p]``, ``p = reach + 1``, the
-    map padded by p occupied cells, two distances packed per entry (int16 of two 8-bit
-    fields up to reach 125, else int32 of two 16-bit ones): the low field x minus the column
-    of the nearest occupied cell at or left of (x, y) in its row, the high field that of the
-    nearest at or right of it minus x; both capped at ``reach + 2`` (farther cells are beyond
-    any tested clearance). Packed, one look-up per row of a clearance test reads both."""
+    """Clearance table for ``reach > 2``, stored so that the ``2 reach + 1`` rows a clearance
+    test reads around a cell are one contiguous slice (`_near_rows`: one look-up of a slice
+    per point instead of one per row).
+
+    The map is padded by ``p = reach + 1`` occupied cells; entry ``(x, y)`` of the padded map
+    packs two distances: the low field x minus the column of the nearest occupied cell at or
+    left of (x, y) in its row, the high field that of the nearest at or right of it minus x;
+    both capped at ``reach + 2`` (farther cells are beyond any tested clearance). Returns
+    ``[W + 2p, H + 2p + 2 reach]``, transposed (a map column is contiguous) and with `reach`
+    more rows each side holding 0 (occupied, as the padding's own entries), so that the slice
+    of rows ``iy - reach .. iy + reach`` of any clipped row ``iy`` needs no clipping. Fields of
+    4 bits in a uint8 up to reach 13, of 8 in an int16 up to reach 125, else 16 in an int32:
+    this table is the largest array of a step on a fine map (one entry per cell)."""
     g = jnp.asarray(grid, bool)
     pad = reach + 1
-    occ = jnp.pad(g, pad, constant_values=True)
     cap = reach + 2
+    # [x, y] (a map row along axis 0), padded by p occupied cells, and along x by cap more,
+    # so that every shifted copy below is a plain slice (a pad inside the fused loop costs a
+    # bounds test per element and shift)
+    occ = jnp.pad(g.T, ((pad + cap, pad + cap), (pad, pad)), constant_values=True)
     # capped distances as one elementwise pass over shifted copies of the map (the nearest
     # occupied cell at 0, 1, ... cap - 1 cells): XLA fuses it into one loop with no
     # temporary of the map's size, where a running extremum over the whole row (lax.cummax,
     # an associative scan, doubling) costs several times more time or memory on a fine map
-    h, wp = occ.shape
+    wp = occ.shape[0] - 2 * cap
     small = jnp.int8 if cap <= 127 else jnp.int16
 
     def capped(reverse):
-        d = jnp.full(occ.shape, cap, small)
+        d = jnp.full((wp,) + occ.shape[1:], cap, small)
         for k in range(cap - 1, -1, -1):     # nearer cells last: the nearest wins
-            if reverse:                      # the cell k to the right
-                sh = jnp.pad(occ[:, k:], ((0, 0), (0, k)), constant_values=True)
-            else:                            # k to the left
-                sh = jnp.pad(occ[:, :wp - k], ((0, 0), (k, 0)), constant_values=True)
-            d = jnp.where(sh, jnp.asarray(k, small), d)
+            lo = cap + k if reverse else cap - k      # the cell k to the right / left
+            d = jnp.where(occ[lo:lo + wp], jnp.asarray(k, small), d)
         return d
-    # the smallest packed type that holds the cap: this table is the largest array of a
-    # step on a fine map (one entry per cell of the window map)
-    dtype, bits = (jnp.int16, 8) if cap <= 127 else (jnp.int32, 16)
-    return capped(False).astype(dtype) | (capped(True).astype(dtype) << bits)
+    dtype, bits = _row_table_format(reach)
+    packed = capped(False).astype(dtype) | (capped(True).astype(dtype) << bits)
+    return jnp.pad(packed, ((0, 0), (reach, reach)))
+
+
+def _row_table_format(reach: int):
+    """(dtype, bits per field) of the `_row_distances` table for `reach` (static)."""
+    cap = reach + 2
+    if cap <= 15:
+        return jnp.uint8, 4
+    return (jnp.int16, 8) if cap <= 127 else (jnp.int32, 16)
 
 
 def _near_rows(x, y, table, origin, r, clearance, reach: int):
     """`near_occupied_xy` on a `_row_distances` table (exact for clearance <= reach r)."""
-    hp, wp = table.shape
-    bits = 8 if table.dtype == jnp.int16 else 16
+    wp, hpe = table.shape
+    hp = hpe - 2 * reach                  # rows of the padded map
+    _, bits = _row_table_format(reach)
     low = (1 << bits) - 1
     pad = reach + 1
+    n = 2 * reach + 1
     u = (x - origin[0]) / r + 0.5
     v = (y - origin[1]) / r + 0.5
     fu, fv = jnp.floor(u), jnp.floor(v)
     # clipped onto the padding, which is occupied: a point outside the map reads distance 0
     ix = jnp.clip(fu.astype(jnp.int32) + pad, 0, wp - 1)
     iy = jnp.clip(fv.astype(jnp.int32) + pad, 0, hp - 1)
-    au, av = u - fu, v - fv
+    au, av = (u - fu)[..., None], (v - fv)[..., None]
     c2 = (clearance / r) ** 2
+    # the rows iy - reach .. iy + reach of column ix: entries iy .. iy + 2 reach of the
+    # column's run (a row clipped onto the padding reads 0, as the extra rows hold)
+    start = (ix * hpe + iy).reshape(-1)
     flat = table.reshape(-1)
-    hit = jnp.zeros(jnp.shape(u), bool)
-    for dy in range(-reach, reach + 1):
-        ey = av - (dy + 1) if dy < 0 else (dy - av if dy > 0 else None)
-        row = jnp.clip(iy + dy, 0, hp - 1)
-        both = flat[row * wp + ix].astype(jnp.int32)
-        dl = (both & low).astype(u.dtype)
-        dr = (both >> bits).astype(u.dtype)
-        ex = jnp.minimum(au + (dl - 1.0), dr - au)
-        ex = jnp.where(dl == 0, 0.0, ex)                  # the cell itself is occupied
-        d2 = ex * ex + (ey * ey if ey is not None else 0.0)
-        hit = hit | (d2 <= c2)
-    return hit
+    both = jax.vmap(lambda s: jax.lax.dynamic_slice(flat, (s,), (n,)))(start)
+    both = both.reshape(jnp.shape(u) + (n,)).astype(jnp.int32)
+    dy = np.arange(-reach, reach + 1)
+    # distance along y to the closed square of each row (0 for the point's own row)
+    ey = jnp.where(dy < 0, av - (dy + 1).astype(np.float32),
+                   jnp.where(dy > 0, dy.astype(np.float32) - av, 0.0))
+    dl = (both & low).astype(u.dtype)
+    dr = (both >> bits).astype(u.dtype)
+    ex = jnp.minimum(au + (dl - 1.0), dr - au)
+    ex = jnp.where(dl == 0, 0.0, ex)                  # the cell itself is occupied
+    d2 = ex * ex + ey * ey
+    return jnp.any(d2 <= c2, -1)
 
 
 def neighbourhood_codes(grid, reach: int = 1):
