@@ -34,7 +34,7 @@ from .scan import bind_params, map_tables, scan, tables_axis
 from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, contact_and_end  # noqa: F401
 from .window import (local_clear_pad, map_offset_at, map_origin, near_occupied, near_occupied_xy,
                      neighbourhood_codes, outside_world, shift_map, update_perceived,
-                     update_window, window_due, window_frame)
+                     update_window, window_due, window_frame, window_map_shape)
 from .memory import goal_distance, memory_init, memory_sub_target, memory_update
 from .tracker import track_step, tracks_init
 from .world import World
@@ -43,7 +43,7 @@ __all__ = ["State", "StepRecord", "Perceived", "Decision", "init_state", "percei
            "perceive_scan", "decide", "step", "command",
            "move", "safety_stop", "blocked_sign", "livelock_rules", "turn_update",
            "freest_heading", "progress_monitor", "rollout", "rollout_batch",
-           "rollout_batch_bound", "check_inputs", "check_params_at",
+           "rollout_batch_bound", "auto_robots_per_call", "check_inputs", "check_params_at",
            "RUNNING", "SUCCESS", "COLLISION", "TIMEOUT", "OUTCOME_NAMES"]
 
 
@@ -880,10 +880,11 @@ def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fal
       keys: PRNG keys ``[B, 2]``, one per episode.
       num_steps: control steps (static).
       record: also return the trajectory (static; memory grows with B * num_steps).
-      robots_per_call: None (default), every step of the batch at once; n (a divisor of B,
-        static): each control step runs the batch n robots at a time (`lax.map`), so the
-        step's temporaries are those of n robots, not B (for large window maps; the same
-        results, a little slower).
+      robots_per_call: n (a divisor of B, static): each control step runs the batch n
+        robots at a time (`lax.map`), so the step's temporaries are those of n robots, not
+        B (for large window maps; the same results, a little slower); B: the whole batch at
+        once; None (default): `auto_robots_per_call` (the whole batch unless its window maps
+        are large, e.g. 128 of 1024 robots on a 471-cell local map).
     Returns:
       ``(final, traj)``: the final `State` with leading ``[B]``, and the `StepRecord`
       trajectory ``[B, num_steps, ...]`` (as ``vmap(rollout)`` would give) or None.
@@ -893,6 +894,30 @@ def rollout_batch(worlds, params, keys, num_steps: int = 400, record: bool = Fal
     batched."""
     return rollout_batch_bound(worlds, bind_params(worlds, params), keys, num_steps=num_steps,
                           record=record, robots_per_call=robots_per_call)
+
+
+#: `rollout_batch` without `robots_per_call` steps the batch in chunks when the step's
+#: temporaries for the whole batch would exceed this many bytes (estimated from the window
+#: map's cells, `TEMP_BYTES_PER_MAP_CELL`)
+AUTO_CHUNK_BYTES = 512 * 2 ** 20
+#: the step's XLA temporaries per cell of a robot's window map, in bytes (an upper estimate
+#: from `memory_analysis` of the compiled rollout on a 471-cell local map: docs/performance.md)
+TEMP_BYTES_PER_MAP_CELL = 12
+
+
+def auto_robots_per_call(params, world_shape, B: int) -> int:
+    """The robots per call `rollout_batch` uses when none is given (static): the whole batch
+    B where its window maps (`window.window_map_shape` of `params` on `world_shape`) keep the
+    step's temporaries within `AUTO_CHUNK_BYTES`, else the largest divisor of B that does; B
+    if that divisor is below an eighth of the chunk that would fit (a batch of few divisors
+    would otherwise step a robot or two at a time)."""
+    (hm, wm), _ = window_map_shape(params, tuple(int(x) for x in world_shape))
+    per_robot = hm * wm * TEMP_BYTES_PER_MAP_CELL
+    if B * per_robot <= AUTO_CHUNK_BYTES:
+        return B
+    fit = max(1, AUTO_CHUNK_BYTES // per_robot)
+    n = max(d for d in range(1, min(B, fit) + 1) if B % d == 0)
+    return n if 8 * n >= fit else B
 
 
 def _in_chunks(vstep, axes, tax, B: int, n: int):
@@ -925,7 +950,9 @@ def rollout_batch_bound(worlds, params, keys, num_steps: int = 400, record: bool
     tables = map_tables(worlds, params)        # once per map (one for a shared grid)
     vstep = jax.vmap(jax.jit(step), in_axes=(axes, 0, None, tables_axis(tables)))
     B = keys.shape[0]
-    if robots_per_call is not None and robots_per_call != B:
+    if robots_per_call is None:
+        robots_per_call = auto_robots_per_call(params, worlds.occupancy.shape[-2:], B)
+    if robots_per_call != B:
         vstep = _in_chunks(vstep, axes, tables_axis(tables), B, robots_per_call)
     state = jax.vmap(init_state, in_axes=(axes, None, 0))(worlds, params, keys)
 

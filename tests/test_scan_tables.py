@@ -91,3 +91,18 @@ def test_closed_loop_at_fine_resolution_is_the_same_with_and_without_tables():
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     with pytest.raises(ValueError, match="robots_per_call"):
         rollout_batch(W, p, keys, num_steps=10, robots_per_call=3)
+
+
+def test_automatic_robots_per_call():
+    """Without robots_per_call, `rollout_batch` steps the whole batch at once unless the
+    window maps' estimated temporaries exceed the budget: then the largest divisor of the
+    batch that fits (1024 robots on the 1.7 M-cell map at 0.03 m: 128), never a chunk far
+    below what fits (a prime batch runs at once)."""
+    from atcm_jax.step import AUTO_CHUNK_BYTES, TEMP_BYTES_PER_MAP_CELL, auto_robots_per_call
+    p5, p3 = Params(), Params().for_resolution(0.03)
+    assert auto_robots_per_call(p5, (20, 20), 4096) == 4096
+    per = p3.local_map_cells ** 2 * TEMP_BYTES_PER_MAP_CELL
+    n = auto_robots_per_call(p3, (1000, 1667), 1024)
+    assert n == 128 and n * per <= AUTO_CHUNK_BYTES < 2 * n * per
+    assert auto_robots_per_call(p3, (1000, 1667), 8) == 8          # fits at once
+    assert auto_robots_per_call(p3, (1000, 1667), 1021) == 1021    # prime: no tiny chunks
