@@ -107,18 +107,26 @@ def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_step
     safety layer would stop it on the window map (`codes`, of `map_params`' grid)."""
     C = headings.shape[0]
     reach = map_params.clear_cells
+    guard = params.robot_radius + 0.5 * params.margin
+
+    def near(p):
+        return near_occupied_xy(p[..., 0], p[..., 1], codes, origin, r, guard, reach)
 
     def body(c, _):
-        x, th, stopped = c
+        # near_x: the safety layer's test at x, carried from the step before (x is either
+        # that step's end or, once stopped, its start), so each step tests one point
+        x, th, stopped, near_x = c
         v, om = steer(jnp.concatenate([x, th[:, None]], -1), headings, params.v_max, params)
         th1 = wrap_angle(th + om * params.dt)
         x1 = x + (v * params.dt)[:, None] * jnp.stack([jnp.cos(th1), jnp.sin(th1)], -1)
-        stopped = stopped | _safety_blocked(x, x1, codes, origin, r, params, reach)
+        near_x1 = near(x1)
+        stopped = stopped | (near_x1 & ~near_x)          # `_safety_blocked(x, x1)`
         x1 = jnp.where(stopped[:, None], x, x1)
-        return (x1, th1, stopped), x1
+        near_x = jnp.where(stopped, near_x, near_x1)
+        return (x1, th1, stopped, near_x), x1
 
     init = (jnp.broadcast_to(pose[:2], (C, 2)), jnp.broadcast_to(pose[2], (C,)),
-            jnp.zeros(C, bool))
+            jnp.zeros(C, bool), jnp.broadcast_to(near(pose[:2]), (C,)))
     _, q = jax.lax.scan(body, init, None, length=n_steps)
     return q
 
