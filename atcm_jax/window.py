@@ -16,7 +16,8 @@ above 2 do not fit a bit code; there each cell carries instead the distance, in 
 nearest occupied cell at or left of it and at or right of it in its row (capped at
 ``reach + 2``), and a point tests, for each of the ``2 reach + 1`` rows around it, the nearer of
 those two cells: the nearest occupied cell of a row is the nearest of that row's cells to
-the point in x, so this is the same exact test (`_row_distances`).
+the point in x, so this is the same exact test (`_row_distances`). The table is stored
+column by column, so the rows a point tests are one contiguous slice (one look-up).
 
 **Perceived map update** (`update_perceived`): cells that beams cross are cleared first (if
 ``params.clearing``; per cell, by the beam aimed at its centre), then the cells of this scan's
