@@ -255,7 +255,7 @@ def pair_labels(sigma, delta, xi, evidence, p_static, params, track_ok=None, pre
     return lab
 
 
-def chain_ids(current, last, last_valid, count, params):
+def chain_ids(current, last, last_valid, count, params, older=()):
     """The chain id of each current cluster (gap filled here, ``Params.assoc_chain``):
     int32 ``[K]`` (0 for unused slots). The clusters of the previous control step (`last`, a
     `Snapshot`, valid where `last_valid`) and the current ones are paired greedily, nearest
@@ -265,19 +265,40 @@ def chain_ids(current, last, last_valid, count, params):
 
     Why: an obstacle moves at most a few cells in one control step, so its clusters form an
     unbroken chain, while a mover that has just come into view starts a chain of its own: the
-    wall or obstacle Eq. 12 pairs it with T earlier lies on another one."""
+    wall or obstacle Eq. 12 pairs it with T earlier lies on another one.
+
+    `older`: ``((Snapshot, valid), ...)`` of the control steps 2, 3, ... back
+    (``Params.chain_gap - 1`` of them). A cluster left unpaired may continue a chain last
+    seen g steps back (absent from the g - 1 newer snapshots), within ``chain_gate +
+    (g - 1) obstacle_v_max dt``, nearest first, one-to-one: an obstacle at the edge of the
+    field of view, or hidden for a step behind another, drops out of one scan without
+    becoming another object."""
     K = current.mask.shape[0]
-    d = last.center[:, None, :] - current.center[None, :, :]               # [K2, K, 2]
-    d2 = jnp.sum(d * d, axis=-1)
-    gate = jnp.asarray(params.chain_gate, jnp.float32)
-    ok = jnp.asarray(last_valid, bool) & last.mask[:, None] & current.mask[None, :] \
-        & (d2 <= gate * gate)
-    pair = greedy_one_to_one(jnp.where(ok, -d2, -jnp.inf))                 # [K] -> row
-    last_chain = getattr(last, "chain", None)
-    last_chain = jnp.zeros(last.mask.shape, jnp.int32) if last_chain is None else last_chain
     count = jnp.zeros((), jnp.int32) if count is None else jnp.asarray(count, jnp.int32)
     fresh = count * K + jnp.arange(K, dtype=jnp.int32) + 1
-    chain = jnp.where(pair >= 0, last_chain[jnp.clip(pair, 0, last.mask.shape[0] - 1)], fresh)
+    chain = jnp.zeros(K, jnp.int32)
+    paired = jnp.zeros(K, bool)
+    newer = []                                     # (chain [K2], used [K2]) of newer steps
+    gate0 = jnp.asarray(params.chain_gate, jnp.float32)
+    vstep = jnp.asarray(params.obstacle_v_max, jnp.float32) * jnp.asarray(params.dt,
+                                                                          jnp.float32)
+    for g, (snap, valid) in enumerate(((last, last_valid),) + tuple(older), start=1):
+        s_chain = getattr(snap, "chain", None)
+        s_chain = jnp.zeros(snap.mask.shape, jnp.int32) if s_chain is None else s_chain
+        rows = jnp.asarray(valid, bool) & snap.mask
+        for c_new, u_new in newer:             # a chain seen since is not in a gap
+            rows = rows & ~jnp.any((s_chain[:, None] == c_new[None, :]) & u_new[None, :],
+                                   axis=1)
+        d = snap.center[:, None, :] - current.center[None, :, :]           # [K2, K, 2]
+        d2 = jnp.sum(d * d, axis=-1)
+        gate = gate0 + (g - 1) * vstep
+        ok = rows[:, None] & (current.mask & ~paired)[None, :] & (d2 <= gate * gate)
+        pair = greedy_one_to_one(jnp.where(ok, -d2, -jnp.inf))             # [K] -> row
+        got = pair >= 0
+        chain = jnp.where(got, s_chain[jnp.clip(pair, 0, snap.mask.shape[0] - 1)], chain)
+        paired = paired | got
+        newer.append((s_chain, jnp.asarray(valid, bool) & snap.mask))
+    chain = jnp.where(paired, chain, fresh)
     return jnp.where(current.mask, chain, 0).astype(jnp.int32)
 
 
@@ -510,6 +531,7 @@ def classify_from_history(current: Clusters, history: History, params):
     chain = None
     if params.assoc_chain:
         last, last_ok = history_get(history, 1)
-        chain = chain_ids(current, last, last_ok, history.count, params)
+        older = tuple(history_get(history, g) for g in range(2, params.chain_gap + 1))
+        chain = chain_ids(current, last, last_ok, history.count, params, older=older)
     return classify(current, prev, prev_ok, params, middle=mid, middle_valid=mid_ok,
                     chain=chain), prev_ok

@@ -300,6 +300,10 @@ class Params:
         "into view is not the past of whatever was near it T ago)")
     chain_gate: float = _num(0.5, "assoc_chain: the farthest a cluster centre moves between "
                              "two control steps and stays on its chain (m)")
+    chain_gap: int = _static(2, "assoc_chain: a cluster not paired with the previous control "
+                             "step may continue a chain last seen up to chain_gap steps back "
+                             "(gate chain_gate + (g - 1) obstacle_v_max dt for g steps); 1: "
+                             "only the previous step")
     tracker: str = _static("none", "velocity of dynamic clusters: 'none' (Eqs. 13-15) or "
                            "'kalman' (a constant-velocity Kalman filter per track, atcm_jax."
                            "tracker; Eq. 13 until a track has track_min_updates updates)")
@@ -590,7 +594,7 @@ def _validate(p: Params) -> None:
     for name, lo in (("n_beams", 2), ("max_clusters", 1), ("max_dynamic", 1),
                      ("n_arcs_half", 1), ("arc_samples", 2), ("boundary_samples", 4),
                      ("history_len", 1), ("max_tracks", 1), ("memory_sweeps", 1), ("evade_steps", 1), ("escape_steps", 1),
-                     ("evade_directions", 1), ("ghost_slots", 0)):
+                     ("evade_directions", 1), ("ghost_slots", 0), ("chain_gap", 1)):
         v = getattr(p, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
             err(name, "must be an integer")
@@ -714,6 +718,8 @@ def _validate(p: Params) -> None:
         if not 1 <= round(lag) <= p.history_len:
             raise ValueError(f"Params.T: T/dt = {round(lag)} must be in 1..history_len "
                              f"({p.history_len}); raise history_len")
+    if p.chain_gap > p.history_len:
+        err("chain_gap", f"must be <= history_len ({p.history_len})")
     fov, step = vals["fov_start_deg"], vals["beam_step_deg"]
     if fov is not None and step is not None and step * (p.n_beams - 1) > 360 + 1e-9:
         raise ValueError(f"Params.beam_step_deg: {p.n_beams} beams at {step} deg span more "

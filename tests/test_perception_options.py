@@ -333,26 +333,33 @@ def test_chain_matches_reference():
     """``assoc_chain``: the chain ids (step to step) and the labels, partners and velocities
     with the chain rule equal the reference's on random worlds with moving robots; the rule
     does reject pairs there (a DYNAMIC outcome without it is NEW with it), and every slot
-    that keeps its chain is paired with a slot of the step before. (The partner rules that
+    that keeps its chain is paired with a slot of the step before, or (``chain_gap`` 2)
+    continues a chain across a one-step gap, which happens there too. (The partner rules that
     already refuse most wrong pairs are off, so that the chain rule has pairs to refuse.)"""
     from atcm_jax.classification import STATIC
     from atcm_jax.reference import chain_ids_ref
     p = Params(assoc_chain=True, reject_present_partner=False, reject_static_partner=False,
                motion_gate=0.0)
-    checked = dyn = ties = rejected = ids = kept = 0
+    checked = dyn = ties = rejected = ids = kept = bridged = 0
     for _, run in _runs(p, 5, n_batches=2, steps=2 * LAG + 1):
         cl, per = run[1], run[2]
         for i in range(B):
             at = lambda s: as_ref(take(take(cl, s), i))                     # noqa: E731
             ch = lambda s: np.asarray(per.chain[s, i])                      # noqa: E731
             for s in range(1, 2 * LAG + 1):
-                ref_ids, tie = chain_ids_ref(at(s), dict(at(s - 1), chain=ch(s - 1)), True, s, p)
+                older = [(dict(at(s - g), chain=ch(s - g)), True)
+                         for g in range(2, p.chain_gap + 1) if s - g >= 0]
+                ref_ids, tie = chain_ids_ref(at(s), dict(at(s - 1), chain=ch(s - 1)), True, s, p,
+                                             older=older)
                 if tie:
                     continue
                 m = at(s)["mask"]
                 np.testing.assert_array_equal(ch(s)[m], ref_ids[m])
                 ids += int(m.sum())
-                kept += int(np.sum(m & np.isin(ch(s), ch(s - 1)[at(s - 1)["mask"]])))
+                last = np.isin(ch(s), ch(s - 1)[at(s - 1)["mask"]])
+                kept += int(np.sum(m & last))
+                if s >= 2:               # continued across a one-step gap (chain_gap)
+                    bridged += int(np.sum(m & ~last & np.isin(ch(s), ch(s - 2)[at(s - 2)["mask"]])))
             for s in (2 * LAG - 4, 2 * LAG - 2, 2 * LAG):
                 lab = np.asarray(per.label[s - LAG, i])
                 prev = dict(at(s - LAG), static=lab == STATIC, dynamic=lab == DYNAMIC,
@@ -373,4 +380,5 @@ def test_chain_matches_reference():
                 dyn += int(np.sum(ok & (ref["label"] == DYNAMIC)))
     assert checked > 360 and dyn > 5 and ties <= 0.02 * checked, (checked, dyn, ties)
     assert ids > 2000 and 0.5 * ids < kept < ids, (ids, kept)
+    assert p.chain_gap == 2 and bridged > 0, bridged
     assert rejected > 0, rejected

@@ -288,46 +288,64 @@ def partner_present_ref(cur, prev_center, k, params):
     return best <= rad, abs(best - rad) < 1e-4
 
 
-def chain_ids_ref(cur, last, last_valid, count, params):
+def chain_ids_ref(cur, last, last_valid, count, params, older=()):
     """`classification.chain_ids`: (chain id per slot of `cur` (0 unused), whether a choice was
     near a tie). `last`: the previous control step's clusters with their ``chain``. Pairs
     within chain_gate (centre distance, Eq. 6 centres) are taken nearest first, ties: lowest
-    previous slot, then lowest current slot; each previous and current cluster once."""
-    K, K2 = len(cur["mask"]), len(last["mask"])
-    gate = _f(params.chain_gate)
-    cand, tie = [], False
-    for j in range(K2):
-        for k in range(K):
-            if not (last_valid and last["mask"][j] and cur["mask"][k]):
+    previous slot, then lowest current slot; each previous and current cluster once.
+    `older`: ``[(clusters with chain, valid), ...]`` of 2, 3, ... steps back: the clusters
+    still unpaired are then paired, the same way, with the clusters g steps back whose chain
+    is in none of the g - 1 newer steps, within chain_gate + (g - 1) obstacle_v_max dt."""
+    K = len(cur["mask"])
+    gate0 = _f(params.chain_gate)
+    vstep = _f(params.obstacle_v_max) * _f(params.dt)
+    tie = False
+    pair = {}                                  # current slot -> (g, slot g steps back)
+    seen = set()                               # chains of the newer steps
+    steps = [(last, last_valid)] + list(older)
+    for g, (snap, valid) in enumerate(steps, start=1):
+        K2 = len(snap["mask"])
+        gate = gate0 + (g - 1) * vstep
+        cand = []
+        for j in range(K2):
+            if not (valid and snap["mask"][j]) or int(snap["chain"][j]) in seen:
                 continue
-            d = math.hypot(float(cur["center"][k][0]) - float(last["center"][j][0]),
-                           float(cur["center"][k][1]) - float(last["center"][j][1]))
-            if abs(d - gate) <= TIE_TOL * max(gate, 1e-9):
+            for k in range(K):
+                if not cur["mask"][k] or k in pair:
+                    continue
+                d = math.hypot(float(cur["center"][k][0]) - float(snap["center"][j][0]),
+                               float(cur["center"][k][1]) - float(snap["center"][j][1]))
+                if abs(d - gate) <= TIE_TOL * max(gate, 1e-9):
+                    tie = True
+                if d <= gate:
+                    cand.append((d, j, k))
+        cand.sort()
+        used_j, used_k, taken = set(), set(), []
+        for d, j, k in cand:
+            if j in used_j or k in used_k:
+                continue
+            # a skipped or taken pair nearly as near as this one could have gone the other way
+            if any(abs(d - d1) < TIE_TOL * max(d, 1e-9) and (j == j1 or k == k1)
+                   for d1, j1, k1 in taken):
                 tie = True
-            if d <= gate:
-                cand.append((d, j, k))
-    cand.sort()
-    used_j, used_k, pair = set(), set(), {}
-    taken = []
-    for d, j, k in cand:
-        if j in used_j or k in used_k:
-            continue
-        # a skipped or taken pair nearly as near as this one could have gone the other way
-        if any(abs(d - d1) < TIE_TOL * max(d, 1e-9) and (j == j1 or k == k1)
-               for d1, j1, k1 in taken):
-            tie = True
-        used_j.add(j)
-        used_k.add(k)
-        pair[k] = j
-        taken.append((d, j, k))
-    for d, j, k in cand:
-        if pair.get(k) != j and any(abs(d - d1) < TIE_TOL * max(d, 1e-9)
-                                    and (j == j1 or k == k1) for d1, j1, k1 in taken):
-            tie = True
+            used_j.add(j)
+            used_k.add(k)
+            pair[k] = (g, j)
+            taken.append((d, j, k))
+        for d, j, k in cand:
+            if pair.get(k) != (g, j) and any(abs(d - d1) < TIE_TOL * max(d, 1e-9)
+                                             and (j == j1 or k == k1) for d1, j1, k1 in taken):
+                tie = True
+        if valid:
+            seen |= {int(snap["chain"][j]) for j in range(K2) if snap["mask"][j]}
     out = np.zeros(K, np.int64)
     for k in range(K):
         if cur["mask"][k]:
-            out[k] = int(last["chain"][pair[k]]) if k in pair else count * K + k + 1
+            if k in pair:
+                g, j = pair[k]
+                out[k] = int(steps[g - 1][0]["chain"][j])
+            else:
+                out[k] = count * K + k + 1
     return out, tie
 
 

@@ -108,7 +108,10 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     mid = hist[-(lag // 2)] if 1 <= lag // 2 <= len(hist) else None
     if getattr(params, "assoc_chain", False):             # chains of step-to-step pairs
         last = hist[-1] if hist else dict(mask=np.zeros(0, bool))
-        ids, _ = chain_ids_ref(cur, last, bool(hist), state.get("pushes", 0), params)
+        older = [(hist[-g], True) for g in range(2, getattr(params, "chain_gap", 1) + 1)
+                 if g <= len(hist)]
+        ids, _ = chain_ids_ref(cur, last, bool(hist), state.get("pushes", 0), params,
+                               older=older)
         cur = dict(cur, chain=ids)
     perc = classify_ref(cur, prev, prev is not None, params, mid=mid)
     tracks = state.get("tracks")
