@@ -293,7 +293,7 @@ class Params:
     present_radius: float = _num(0.15, "reject_present_partner: a current point this close "
                                  "to the partner's centre (Eq. 6) means it is still there (m)")
     assoc_chain: bool = _static(
-        True, "a DYNAMIC pair must lie on one chain of step-to-step associations: each "
+        False, "a DYNAMIC pair must lie on one chain of step-to-step associations: each "
         "cluster takes the chain id of the cluster of the previous control step whose centre "
         "is nearest (greedy one-to-one, within chain_gate), else a fresh one; a cluster whose "
         "comparison partner is on another chain is NEW, not DYNAMIC (a mover that has just come "
