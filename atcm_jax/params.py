@@ -240,7 +240,7 @@ class Params:
     escape_turn_deg: float = _num(15.0, "blocked escape: only once the robot has turned "
                                   "this far (deg) in place under the committed turn and is "
                                   "still blocked")
-    escape_hold_s: float = _num(0.0, "blocked escape: after an escape begun by the turn "
+    escape_hold_s: float = _num(1.0, "blocked escape: after an escape begun by the turn "
                                 "rule, later blocked steps escape at once, without turning "
                                 "escape_turn_deg in place first, for this long (s) (the reset "
                                 "commitment would otherwise turn in place every other step); "
