@@ -49,9 +49,16 @@ def test_atcm_as_a_planner_through_the_simulator_gives_the_same_episodes(batch):
                                                   num_steps=STEPS, record=True))
     np.testing.assert_array_equal(ts.pose, traj.pose)
     np.testing.assert_array_equal(ts.new_pose, traj.new_pose)
+    # the decisions of the steps that ran; a finished episode's later records are computed on
+    # its frozen state, which the two paths freeze differently (step skips the scan history)
+    act = np.asarray(traj.active)
+    np.testing.assert_array_equal(ts.active, act)
+    assert 0 < act.sum() < act.size                               # some episodes end early
     for name in ("action", "scenario", "sub_target", "window_center", "threat", "arc", "evade"):
-        np.testing.assert_array_equal(ts.planner[name], traj[name], err_msg=name)
-    np.testing.assert_array_equal(ts.planner["perception"].label, traj.label)
+        np.testing.assert_array_equal(np.asarray(ts.planner[name])[act],
+                                      np.asarray(traj[name])[act], err_msg=name)
+    np.testing.assert_array_equal(np.asarray(ts.planner["perception"].label)[act],
+                                  np.asarray(traj.label)[act])
     for name in ("outcome", "steps_to_end"):
         np.testing.assert_array_equal(getattr(fs.sim, name), final[name], err_msg=name)
     for name in ("path_length", "min_clear_static", "min_clear_dynamic", "action_counts",
