@@ -119,6 +119,13 @@ class Params:
         False, "arc_check_frac / arc_check_m shorten only the arcs' check against the window "
         "map; a dynamic obstacle's predicted position blocks an arc anywhere along it "
         "(False: the horizon applies to both, as before)")
+    arc_fallback: bool = _static(
+        False, "when every Morphin arc of the paper's fan is blocked, score a second fan of "
+        "tighter, shorter-checked arcs (curvature up to fallback_kappa_factor / window "
+        "radius, the window map checked on the first fallback_check_frac of each arc, a "
+        "dynamic obstacle's path on all of it) and steer along its best free arc before "
+        "turning in place (doors and clutter that the paper's 4 m arcs cannot pass); False: "
+        "the paper's fan only")
     safety_feedback: bool = _static(
         False, "a continue / Morphin step that the safety layer stops turns in place as a "
         "blocked step (and starts a committed turn) instead of standing with its heading "
@@ -222,6 +229,10 @@ class Params:
     recover_s: float = _num(4.0, "duration of a recovery drive (s)")
     arc_check_frac: float = _num(1.0, "fraction of each arc, from the robot, that must be free "
                                  "(SPEC §7: the whole arc to the window boundary)")
+    fallback_kappa_factor: float = _num(12.566, "arc_fallback: the fallback fan's kappa_max "
+                                        "= factor / window radius (1/m; 4 pi: pi 1/m at 4 m)")
+    fallback_check_frac: float = _num(0.35, "arc_fallback: fraction of each fallback arc, from "
+                                      "the robot, checked against the window map")
     arc_check_m: float = _num(0.0, "clearance horizon: only arc samples within this arc "
                               "length (m) of the robot must be free (0: off, SPEC §7's whole "
                               "arc)")
@@ -520,7 +531,7 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    reject_static_partner=False, assoc_predict=False, wait_safe=False,
                    reject_present_partner=False, track_halfway=False, evade=False,
                    blocked_escape=False, early_speed=0.0, evade_hold_s=0.0, escape_hold_s=0.0,
-                   assoc_chain=False)
+                   assoc_chain=False, arc_fallback=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
@@ -676,7 +687,7 @@ def _validate(p: Params) -> None:
     nonneg = lambda v: v >= 0 and math.isfinite(v)  # noqa: E731
     finite = math.isfinite
     for n in ("beam_step_deg", "lam", "T", "robot_radius", "v_max", "omega_max",
-              "dt", "goal_tol", "horizon", "kappa_max_factor", "tau", "obstacle_v_max",
+              "dt", "goal_tol", "horizon", "kappa_max_factor", "fallback_kappa_factor", "tau", "obstacle_v_max",
               "fit_radius_max", "track_gate", "track_r", "track_v0_std", "present_radius",
               "chain_gate"):
         check(n, pos, "must be positive and finite")
@@ -687,6 +698,7 @@ def _validate(p: Params) -> None:
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
     check("arc_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")
+    check("fallback_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")
     check("arc_check_m", nonneg, "must be >= 0 and finite (0: off)")
     check("turn_commit_deg", lambda v: 0 <= v <= 720, "must be in [0, 720]")
     check("turn_commit_m", pos, "must be positive and finite")

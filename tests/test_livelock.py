@@ -128,16 +128,19 @@ def _cases():
     return out
 
 
-@pytest.mark.parametrize("monitor", [False, True])
-def test_reference_agrees_with_the_rules_on(monitor):
-    # the progress monitor with a short patience, so that recoveries happen within the cases
-    p = P.replace(progress_s=3.0, recover_s=2.0) if monitor else P
+@pytest.mark.parametrize("rule", ["commit", "monitor", "fallback"])
+def test_reference_agrees_with_the_rules_on(rule):
+    # the progress monitor with a short patience, so that recoveries happen within the cases;
+    # the fallback fan of arcs (Params.arc_fallback)
+    p = {"commit": P, "monitor": P.replace(progress_s=3.0, recover_s=2.0),
+         "fallback": P.replace(arc_fallback=True)}[rule]
+    monitor = rule != "commit"
     cases = _cases()
     n_steps = n_same = n_rule = n_recover = 0
     for w in cases:
         final, traj = rollout(w, p, jax.random.PRNGKey(0), num_steps=STEPS)
         traj = jax.device_get(traj)
-        if monitor:        # the monitor changed this episode's decisions
+        if monitor:        # the monitor (the fallback) changed this episode's decisions
             _, plain = rollout(w, P, jax.random.PRNGKey(0), num_steps=STEPS)
             n_recover += not np.array_equal(np.asarray(plain.omega), traj.omega)
         st = init_state_ref(w, p)
@@ -158,5 +161,5 @@ def test_reference_agrees_with_the_rules_on(monitor):
                 assert abs(math.remainder(dth, 2 * math.pi)) < 1e-4
     assert n_steps >= 150
     assert n_rule >= 3, "the cases do not exercise the rules"
-    assert n_recover >= 2 or not monitor, "the cases do not exercise the progress monitor"
+    assert n_recover >= 2 or not monitor, f"the cases do not exercise the rule ({rule})"
     assert n_same == n_steps, f"{n_steps - n_same} of {n_steps} steps decided differently"

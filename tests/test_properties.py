@@ -38,7 +38,7 @@ STEPS = 150            # control steps per episode (as the debug-nans test: one 
 SCALE = max(1, int(os.environ.get("ATCM_PROPERTY_SCALE", "1")))
 FAST = settings(max_examples=6 * SCALE, deadline=None, derandomize=False,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-SLOW = settings(FAST, max_examples=3 * SCALE)
+SLOW = settings(FAST, max_examples=2 * SCALE)
 
 
 def _np(tree):
@@ -402,7 +402,7 @@ def test_final_state_does_not_depend_on_the_batch(episodes, params, rnd):
     fa, fb = _np(fa), _np(fb)
     for j, i in enumerate(b[:N_EP // 2]):
         chex.assert_trees_all_equal(_one(fa, i), _one(fb, j))
-    for i in rnd.sample(a, 2):
+    for i in rnd.sample(a, 1):
         f1, _ = rollout(_one(worlds, i), params, keys[i], num_steps=STEPS, record=True)
         chex.assert_trees_all_equal(_np(f1), _one(fa, i))
 

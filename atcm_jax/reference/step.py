@@ -180,10 +180,22 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     def arcs():
         k = max(pred["step_index"], 0)
         dyn = cur["mask"] & (perc["label"] == DYNAMIC_REF)
-        return morphin_ref(pose, cur["center"][k], target, perceived, origin, r, cur["center"],
-                           cur["radius"], perc["velocity"], dyn, params,
-                           max_dynamic=params.max_dynamic,
-                           check_dist=dist_target if at_goal else None)
+        m = morphin_ref(pose, cur["center"][k], target, perceived, origin, r, cur["center"],
+                        cur["radius"], perc["velocity"], dyn, params,
+                        max_dynamic=params.max_dynamic,
+                        check_dist=dist_target if at_goal else None)
+        if params.arc_fallback and m["blocked"]:
+            # Params.arc_fallback: the paper's fan blocked, a tighter one checked nearer
+            pf = params.replace(kappa_max_factor=params.fallback_kappa_factor,
+                                arc_check_frac=params.fallback_check_frac,
+                                horizon_static_only=True)
+            m2 = morphin_ref(pose, cur["center"][k], target, perceived, origin, r,
+                             cur["center"], cur["radius"], perc["velocity"], dyn, pf,
+                             max_dynamic=params.max_dynamic,
+                             check_dist=dist_target if at_goal else None)
+            if not m2["blocked"]:
+                m = m2
+        return m
 
     def turn_heading(m):
         """Blocked: turn in place; the committed side, else keep turning the same way, else
