@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Any
 
 import chex
 import jax
@@ -104,13 +105,15 @@ class Ctrl:
 @chex.dataclass(frozen=True)
 class PercState:
     """What perception carries from step to step (no gradient): window map, rolling window,
-    scan ring buffer and PRNG key."""
+    scan ring buffer, PRNG key and the coarse memory (``Params.subtarget = 'memory'``, else
+    None)."""
     perceived: chex.Array
     map_offset: chex.Array
     window_center: chex.Array
     sub_target: chex.Array
     history: cls.History
     key: chex.Array
+    memory: Any = None
 
 
 @chex.dataclass(frozen=True)
@@ -176,7 +179,7 @@ def init(world, params, key):
                 outcome=s.outcome, steps_to_end=s.steps_to_end, last_action=s.last_action,
                 clear=jnp.asarray(jnp.inf, jnp.float32))
     ps = PercState(perceived=s.perceived, map_offset=s.map_offset, window_center=s.window_center,
-                   sub_target=s.sub_target, history=s.history, key=s.key)
+                   sub_target=s.sub_target, history=s.history, key=s.key, memory=s.memory)
     return ctrl, ps
 
 
@@ -188,7 +191,8 @@ def perceive(world, ctrl: Ctrl, ps: PercState, params) -> tuple[PercState, Perce
     params = sg(params)
     key, k_scan = jax.random.split(ps.key)
     p = perceive_step(world, pose, t, k_scan, ps.history, ps.perceived, ps.window_center,
-                      ps.sub_target, ctrl.step == 0, params, map_offset=ps.map_offset)
+                      ps.sub_target, ctrl.step == 0, params, map_offset=ps.map_offset,
+                      memory=ps.memory)
     clusters, perc, history, perceived, codes = (p.clusters, p.perception, p.history,
                                                  p.perceived, p.codes)
     origin = p.map_origin                  # the window map's own frame (a local map's)
@@ -211,7 +215,7 @@ def perceive(world, ctrl: Ctrl, ps: PercState, params) -> tuple[PercState, Perce
                  turn_sign=jnp.where(kappa[jnp.argmax(free)] < 0, -1.0, 1.0),
                  codes=codes, map_origin=origin, scenario=pred.step_scenario.astype(jnp.int32))
     nps = PercState(perceived=perceived, map_offset=p.map_offset, window_center=center, sub_target=target,
-                    history=history, key=key)
+                    history=history, key=key, memory=p.memory)
     return nps, pc
 
 

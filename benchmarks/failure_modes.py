@@ -26,7 +26,7 @@ rates with Wilson 95 % intervals and the exact McNemar p of success.
 
     PYTHONPATH=$PWD python benchmarks/failure_modes.py [--episodes 512] [--seed 0] [--family F]
         [--preset paper --preset default] [--out benchmarks/results/failure_modes.json]
-        [--md docs/failure_modes.md]
+        [--md TABLE.md]
 """
 from __future__ import annotations
 
@@ -255,8 +255,9 @@ def main(argv=None):
     ap.add_argument("--no-approach-s", type=float, default=20.0)
     ap.add_argument("--approach-m", type=float, default=0.1)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "failure_modes.json"))
-    ap.add_argument("--md", default=str(ROOT / "docs" / "failure_modes.md"),
-                    help="markdown table ('' for none)")
+    ap.add_argument("--md", default="",
+                    help="also write the markdown table to this file (default: none; "
+                    "docs/failure_modes.md is the study the tables are copied into)")
     ap.add_argument("--render", metavar="JSON", default=None,
                     help="only write the markdown table of an earlier run's JSON")
     a = ap.parse_args(argv)

@@ -98,7 +98,8 @@ def test_escape_hold_drives_out_without_turning_between_escapes():
     escape_hold_s the escapes that follow one begun by the turn rule come on consecutive
     steps. (escape_hold_s is numeric: one program for both.)"""
     w = _wall_world()
-    p = Params(evade=False)
+    # the fallback fan off: its tight arcs pass beside the wall, so no step is blocked
+    p = Params(evade=False, arc_fallback=False)
     runs = {}
     for hold_s in (0.0, 1.0):
         _, traj = rollout(w, p.replace(escape_hold_s=hold_s), jax.random.PRNGKey(0),
@@ -111,10 +112,11 @@ def test_escape_hold_drives_out_without_turning_between_escapes():
 
 
 # --------------------------------------------------------------- JAX against the reference ----
-# evasion and the blocked escape off: the reference step (reference/step.py) has the livelock
-# rules but not those two, which tests/test_evasion.py checks against their own references
+# evasion, the blocked escape and the coarse memory off: the reference step (reference/step.py)
+# has the livelock rules but not those three, which tests/test_evasion.py and test_memory.py
+# check against their own references
 P = Params(n_beams=91, beam_step_deg=2.0, max_steps=80, grid_shape=(12, 12), evade=False,
-           blocked_escape=False, **RULES)
+           blocked_escape=False, subtarget="euclid", arc_fallback=False, **RULES)
 STEPS = 70
 
 

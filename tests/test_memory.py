@@ -222,7 +222,7 @@ def test_step_and_planner_keep_a_memory():
     st = init_state(w, p, key)
     assert st.memory.grid.shape == (20, 20) and not np.asarray(st.memory.grid).any()
     assert np.all(np.isfinite(np.asarray(st.memory.dist)))
-    assert init_state(w, Params(), key).memory is None
+    assert init_state(w, Params(subtarget="euclid"), key).memory is None
     obs = SimpleNamespace(pose=w.start, origin=w.origin, resolution=w.resolution, goal=w.goal)
     ps = planner.init(obs, None, p, (20, 20))
     np.testing.assert_array_equal(np.asarray(ps.memory.dist), np.asarray(st.memory.dist))

@@ -482,7 +482,8 @@ def _float_leaves(tree, prefix):
 
 
 #: float leaves that may be +inf (never NaN): see the module docstring
-MAY_BE_INF = ("final.min_clear_dynamic",)
+MAY_BE_INF = ("final.min_clear_dynamic",
+              "final.memory.dist")    # the coarse memory's goal distance: +inf where cut off
 
 
 @SLOW

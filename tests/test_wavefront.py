@@ -179,7 +179,7 @@ def test_update_window_uses_the_rule_and_matches_reference():
     goal = np.array([9.6, 9.0], np.float32)
     c0 = np.array([6.0, 5.0], np.float32)
     pose = np.array([6.0, 5.0, 0.0], np.float32)
-    for params in (P, Params()):
+    for params in (P, Params(subtarget="euclid")):
         c, t, new = _window(c0, c0, pose, goal, g, ORIGIN, np.float32(0.5), True, params)
         rc, rt, rnew = update_window_ref(c0, c0, pose, goal, g, ORIGIN, 0.5, params, force=True)
         assert bool(new) == rnew
@@ -188,7 +188,7 @@ def test_update_window_uses_the_rule_and_matches_reference():
 
 
 def test_params_option():
-    assert Params().subtarget in ("euclid", "wavefront")
+    assert Params().subtarget in ("euclid", "wavefront", "memory")
     assert Params.paper().subtarget == "euclid"
     with pytest.raises(ValueError, match="subtarget"):
         Params(subtarget="astar")

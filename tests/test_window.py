@@ -17,7 +17,9 @@ from atcm_jax.window import (MARK_NUDGE, fast_atan2, near_occupied, neighbourhoo
 
 from worldgen import random_world, resample_world
 
-P = Params()
+# the paper's sub-target rule: update_window alone (the default, subtarget="memory", needs the
+# robot's coarse memory: tests/test_memory.py)
+P = Params(subtarget="euclid")
 ORIGIN = np.array([0.0, 0.0], np.float32)
 
 
