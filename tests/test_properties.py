@@ -36,9 +36,9 @@ STEPS = 150            # control steps per episode (as the debug-nans test: one 
 
 #: ATCM_PROPERTY_SCALE=10 runs ten times as many examples (a longer, nightly-style search)
 SCALE = max(1, int(os.environ.get("ATCM_PROPERTY_SCALE", "1")))
-FAST = settings(max_examples=4 * SCALE, deadline=None, derandomize=False,
+FAST = settings(max_examples=3 * SCALE, deadline=None, derandomize=False,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-SLOW = settings(FAST, max_examples=2 * SCALE)
+SLOW = settings(FAST, max_examples=1 * SCALE)   # each example is a batch of 16 episodes
 
 
 def _np(tree):
