@@ -346,6 +346,14 @@ class Params:
         return cls(**PAPER_RULES).replace(**changes)
 
     # -- conveniences -----------------------------------------------------------------------
+    def fallback_fan(self) -> "Params":
+        """The parameters of `arc_fallback`'s second fan: curvature up to
+        ``fallback_kappa_factor`` / window radius, the window map checked on the first
+        ``fallback_check_frac`` of each arc, movers on all of it (the step and the reference
+        score it alike)."""
+        return self.replace(kappa_max_factor=self.fallback_kappa_factor,
+                            arc_check_frac=self.fallback_check_frac, horizon_static_only=True)
+
     def replace(self, **changes: Any) -> "Params":
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)} - set(COMPAT_FIELDS)
         if unknown:

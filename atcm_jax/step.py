@@ -626,19 +626,15 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     K = params.max_clusters
     idx = jnp.clip(pred.step_index, 0, K - 1)
     dynamic = clusters.mask & (perc.label == cls.DYNAMIC)
-    arcs = morphin(pose, clusters.center[idx], target, known, origin, mr, clusters.center,
-                   clusters.radius, perc.velocity, dynamic, pm, codes=codes,
-                   reach=pm.clear_cells, max_dynamic=params.max_dynamic,
-                   check_dist=jnp.where(at_goal, dist_target, jnp.inf))
+    fan = functools.partial(morphin, pose, clusters.center[idx], target, known, origin, mr,
+                            clusters.center, clusters.radius, perc.velocity, dynamic,
+                            codes=codes, reach=pm.clear_cells, max_dynamic=params.max_dynamic,
+                            check_dist=jnp.where(at_goal, dist_target, jnp.inf))
+    arcs = fan(pm)
     if params.arc_fallback:
         # every arc of the paper's fan blocked: a tighter fan checked nearer the robot
         # against the window map (a door the 4 m arcs cannot pass), movers on all of it
-        pf = pm.replace(kappa_max_factor=pm.fallback_kappa_factor,
-                        arc_check_frac=pm.fallback_check_frac, horizon_static_only=True)
-        arcs_f = morphin(pose, clusters.center[idx], target, known, origin, mr,
-                         clusters.center, clusters.radius, perc.velocity, dynamic, pf,
-                         codes=codes, reach=pm.clear_cells, max_dynamic=params.max_dynamic,
-                         check_dist=jnp.where(at_goal, dist_target, jnp.inf))
+        arcs_f = fan(pm.fallback_fan())
         use_f = arcs.blocked & ~arcs_f.blocked
         arcs = jax.tree_util.tree_map(lambda a, b: jnp.where(use_f, b, a), arcs, arcs_f)
     action = pred.step_action

@@ -180,19 +180,15 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     def arcs():
         k = max(pred["step_index"], 0)
         dyn = cur["mask"] & (perc["label"] == DYNAMIC_REF)
-        m = morphin_ref(pose, cur["center"][k], target, perceived, origin, r, cur["center"],
-                        cur["radius"], perc["velocity"], dyn, params,
-                        max_dynamic=params.max_dynamic,
-                        check_dist=dist_target if at_goal else None)
+        def fan(p):
+            return morphin_ref(pose, cur["center"][k], target, perceived, origin, r,
+                               cur["center"], cur["radius"], perc["velocity"], dyn, p,
+                               max_dynamic=params.max_dynamic,
+                               check_dist=dist_target if at_goal else None)
+        m = fan(params)
         if params.arc_fallback and m["blocked"]:
             # Params.arc_fallback: the paper's fan blocked, a tighter one checked nearer
-            pf = params.replace(kappa_max_factor=params.fallback_kappa_factor,
-                                arc_check_frac=params.fallback_check_frac,
-                                horizon_static_only=True)
-            m2 = morphin_ref(pose, cur["center"][k], target, perceived, origin, r,
-                             cur["center"], cur["radius"], perc["velocity"], dyn, pf,
-                             max_dynamic=params.max_dynamic,
-                             check_dist=dist_target if at_goal else None)
+            m2 = fan(params.fallback_fan())
             if not m2["blocked"]:
                 m = m2
         return m
