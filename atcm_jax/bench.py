@@ -116,7 +116,7 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
     from .perception_quality import perception_quality
     from .prediction import predict
     from .scan import scan
-    from .step import step
+    from .step import step, window_map
     from .window import map_origin, neighbourhood_codes, update_perceived, update_window
     worlds, keys = bench_worlds(params, batch)
     st = warm_states(worlds, keys, params)
@@ -140,7 +140,7 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
     def window(w, x, rg, c, p):
         bl = jnp.where(c.beam_cluster >= 0, p.label[jnp.clip(c.beam_cluster, 0, K - 1)], -1)
         org = map_origin(w.origin, x.map_offset, w.resolution)     # the window map's frame
-        pm = update_perceived(x.perceived, x.pose, rg, bl, org, w.resolution, params)
+        pm = update_perceived(window_map(x, w.occupancy.shape[-2:], params), x.pose, rg, bl, org, w.resolution, params)
         codes = neighbourhood_codes(pm)
         ce, tg, _ = update_window(x.window_center, x.sub_target, x.pose, w.goal, pm, org,
                                   w.resolution, params, codes=codes)

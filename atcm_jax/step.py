@@ -33,14 +33,15 @@ from .prediction import BLOCKED, CONTINUE, CROSS_SAME_TIME, MORPHIN, WAIT, predi
 from .scan import bind_params, map_tables, scan, tables_axis
 from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, contact_and_end  # noqa: F401
 from .window import (local_clear_pad, map_offset_at, map_origin, near_occupied, near_occupied_xy,
-                     neighbourhood_codes, outside_world, shift_map, update_perceived,
-                     update_window, window_due, window_frame, window_map_shape)
+                     neighbourhood_codes, outside_world, pack_map, shift_map, unpack_map,
+                     update_perceived, update_window, window_due, window_frame,
+                     window_map_shape)
 from .memory import goal_distance, memory_init, memory_sub_target, memory_update
 from .tracker import track_step, tracks_init
 from .world import World
 
 __all__ = ["State", "StepRecord", "Perceived", "Decision", "init_state", "perceive",
-           "perceive_scan", "decide", "step", "command",
+           "perceive_scan", "decide", "step", "window_map", "command",
            "move", "safety_stop", "blocked_sign", "livelock_rules", "turn_update",
            "freest_heading", "progress_monitor", "rollout", "rollout_batch",
            "rollout_batch_bound", "auto_robots_per_call", "check_inputs", "check_params_at",
@@ -59,8 +60,10 @@ class State:
       done:              bool ``[]``, the episode has ended.
       outcome:           int32 ``[]``, RUNNING / SUCCESS / COLLISION / TIMEOUT.
       steps_to_end:      int32 ``[]``, steps the episode took (0 while running).
-      perceived:         bool ``[H_m, W_m]``, the window map: the only grid the robot plans
-                         on (the world's shape, or a local square: `window.window_map_shape`).
+      perceived:         uint8 ``[H_m, ceil(W_m / 8)]``, the window map, packed eight cells
+                         to a byte along its rows (`window.pack_map`; `window_map` unpacks
+                         it to bool ``[H_m, W_m]``): the only grid the robot plans on (the
+                         world's shape, or a local square: `window.window_map_shape`).
       map_offset:        int32 ``[2]``, the world cell (ix, iy) of its cell (0, 0).
       window_center:     float32 ``[2]``, centre of the current rolling window.
       sub_target:        float32 ``[2]``, the current sub-target.
@@ -270,7 +273,7 @@ def init_state(world, params, key) -> State:
         v=jnp.zeros((), f32), omega=jnp.zeros((), f32),
         done=jnp.zeros((), bool), outcome=jnp.asarray(RUNNING, i32),
         steps_to_end=jnp.zeros((), i32),
-        perceived=jnp.zeros(shape, bool),
+        perceived=pack_map(jnp.zeros(shape, bool)),
         map_offset=map_offset_at(pose[:2], world.origin, mr, pm, local),
         window_center=pose[:2], sub_target=pose[:2], n_windows=jnp.zeros((), i32),
         history=cls.history_init(params), key=key,
@@ -763,6 +766,11 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
                     evade_heading=ev_heading, ghosts=ghosts, escape_left=esc_left)
 
 
+def window_map(state: State, world_shape, params):
+    """bool ``[H_m, W_m]``: the state's window map unpacked (`State.perceived` is packed)."""
+    return unpack_map(state.perceived, window_frame(params, world_shape)[0][1])
+
+
 def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
     """One ATCM control step of one episode (pure; see the module docstring).
 
@@ -783,7 +791,8 @@ def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
     key, k_scan = jax.random.split(state.key)
 
     active = ~state.done
-    pc = perceive(world, pose, t, k_scan, state.history, state.perceived, state.window_center,
+    pc = perceive(world, pose, t, k_scan, state.history,
+                  window_map(state, world.occupancy.shape[-2:], params), state.window_center,
                   state.sub_target, state.step == 0, params, active=active,
                   tracks=state.tracks, map_offset=state.map_offset, memory=state.memory,
                   tables=tables)
@@ -816,7 +825,7 @@ def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
     new = State(
         t=t1, step=state.step + 1, pose=new_pose, v=v, omega=omega, done=done,
         outcome=outcome.astype(i32), steps_to_end=jnp.where(done, step_i + 1, 0).astype(i32),
-        perceived=perceived, map_offset=pc.map_offset, window_center=center,
+        perceived=pack_map(perceived), map_offset=pc.map_offset, window_center=center,
         sub_target=target,
         n_windows=state.n_windows + new_window.astype(i32), history=history, key=key,
         path_length=state.path_length + jnp.sqrt(jnp.sum((new_pose[:2] - pose[:2]) ** 2)),

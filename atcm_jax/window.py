@@ -46,7 +46,8 @@ __all__ = ["window_map_shape", "window_frame", "map_offset_at", "map_origin", "s
            "window_due", "local_clear_pad", "neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2",
            "beam_directions", "table_dot", "update_perceived", "sub_target", "update_window",
            "MARK_NUDGE", "CLEAR_TOL", "free_cells", "wavefront", "goal_seed",
-           "wavefront_sub_target", "DESCENT_MOVES", "descent_steps", "descent_step_fn"]
+           "wavefront_sub_target", "DESCENT_MOVES", "descent_steps", "descent_step_fn",
+           "pack_map", "unpack_map"]
 
 #: a beam's point is taken this many cells beyond its range before Eq. 2, so that a point on
 #: the face of the cell it hit falls in that cell (the scanner returns the exact entry point
@@ -91,6 +92,18 @@ def window_frame(params, world_shape):
         return (h, w), False, params, None
     cell = None if wp is params else float(wp.resolution)
     return (m, m), True, wp, cell
+
+
+def pack_map(grid):
+    """uint8 ``[..., H, ceil(W / 8)]``: a bool grid ``[..., H, W]`` eight cells to a byte along
+    its rows, as `step.State` carries the window map between steps (a local map of 471²
+    cells at 0.03 m is 222 kB a robot as bool, 28 kB packed; docs/performance.md)."""
+    return jnp.packbits(jnp.asarray(grid, bool), axis=-1)
+
+
+def unpack_map(packed, width: int):
+    """bool ``[..., H, width]``: the grid that `pack_map` packed (`width`: its W, static)."""
+    return jnp.unpackbits(jnp.asarray(packed, jnp.uint8), axis=-1, count=int(width)).astype(bool)
 
 
 def map_offset_at(center, origin, r, params, local: bool):

@@ -17,6 +17,7 @@ Each configuration runs in a fresh process, which reports its peak resident memo
 
     python benchmarks/map_memory.py --modes baseline local   # 1024 episodes
     python benchmarks/map_memory.py --episodes 64 --resolution 0.05
+    python benchmarks/map_memory.py --modes local --set '{"subtarget": "memory"}'
 
 writes ``benchmarks/results/map_memory.json``.
 """
@@ -40,7 +41,7 @@ cfg = json.loads(sys.argv[1])
 from atcm_jax import Params, World
 from atcm_jax.worldgen import inflate
 p = Params(max_steps=cfg["steps"], window_map=cfg["window_map"],
-           window_cell=cfg.get("window_cell"))
+           window_cell=cfg.get("window_cell"), **cfg.get("set", {}))
 t0 = time.perf_counter()
 from atcm_jax.mapio import read_world_file
 _, (occ, r, org, _) = read_world_file(cfg["map"])
@@ -104,6 +105,8 @@ def main(argv=None):
     ap.add_argument("--robots-per-call", type=int, default=128,
                     help="robots per call of the step in mode chunked")
     ap.add_argument("--window-cell", type=float, default=0.1)
+    ap.add_argument("--set", default="{}", help="JSON object of Params fields for every mode "
+                    "(e.g. '{\"subtarget\": \"memory\"}')")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "map_memory.json"))
     a = ap.parse_args(argv)
     from atcm_jax.families import office_grid
@@ -117,7 +120,8 @@ def main(argv=None):
             cfg = dict(map=str(m), episodes=a.episodes, steps=a.steps, mode=mode,
                        window_map="full" if mode == "full" else "auto",
                        window_cell=a.window_cell if mode == "coarse" else None,
-                       robots_per_call=a.robots_per_call if mode == "chunked" else None)
+                       robots_per_call=a.robots_per_call if mode == "chunked" else None,
+                       set=json.loads(a.set))
             r = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(cfg)],
                                capture_output=True, text=True)
             line = [x for x in r.stdout.splitlines() if x.startswith("RESULT ")]
@@ -130,7 +134,7 @@ def main(argv=None):
             print(json.dumps(res), flush=True)
             rows.append(res)
     write_json(a.out, dict(machine=machine_info(), episodes=a.episodes, steps=a.steps,
-                           resolution=a.resolution, results=rows))
+                           resolution=a.resolution, set=json.loads(a.set), results=rows))
 
 
 if __name__ == "__main__":

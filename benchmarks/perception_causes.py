@@ -33,7 +33,7 @@ from common import machine_info, write_json        # noqa: E402
 from atcm_jax import Params, World                 # noqa: E402
 from atcm_jax import perception_causes as pc       # noqa: E402
 from atcm_jax.classification import comparison_lag  # noqa: E402
-from atcm_jax.step import OUTCOME_NAMES, init_state, perceive, rollout_batch  # noqa: E402
+from atcm_jax.step import OUTCOME_NAMES, init_state, perceive, rollout_batch, window_map  # noqa: E402
 from atcm_jax.perception_quality import perception_quality     # noqa: E402
 from atcm_jax.worldgen import episode_keys, random_world       # noqa: E402
 
@@ -137,7 +137,8 @@ def run_case(world, p: Params, steps: int = 40, robot_speed: float = ROBOT_SPEED
     the main cluster's estimates per step."""
     st = init_state(world, p, jax.random.PRNGKey(0))
     f = jax.jit(_perceive_one)
-    hist, perceived, wc, sub = st.history, st.perceived, st.window_center, st.sub_target
+    hist, wc, sub = st.history, st.window_center, st.sub_target
+    perceived = window_map(st, world.occupancy.shape[-2:], p)
     tracks, offset = st.tracks, st.map_offset
     recs = {k: [] for k in _REC_KEYS}
     main = []

@@ -8,7 +8,7 @@ import pytest
 from atcm_jax import Params
 from atcm_jax.reference.step import (init_state_ref, outside_ref, rollout_ref, shift_map_ref,
                                      step_ref)
-from atcm_jax.step import rollout
+from atcm_jax.step import rollout, window_map
 from atcm_jax.window import outside_world, shift_map, window_map_shape
 
 from worldgen import random_world
@@ -75,7 +75,7 @@ def test_local_map_forgets_and_recentres(cell):
     for w in WORLDS:
         final, traj = jax.device_get(rollout(w, ps, jax.random.PRNGKey(0), num_steps=60,
                                              record=True))
-        assert final.perceived.shape == (m, m)
+        assert window_map(final, w.occupancy.shape, ps).shape == (m, m)
         assert m * (cell or 0.5) < 15.0
         st = init_state_ref(w, ps)
         offsets = set()
@@ -91,7 +91,7 @@ def test_local_map_forgets_and_recentres(cell):
                 np.testing.assert_allclose(rec["new_pose"][:2], traj.new_pose[i][:2], atol=1e-4)
         n_moves += len(offsets) - 1
         if not final.done:
-            np.testing.assert_array_equal(st["perceived"], final.perceived)
+            np.testing.assert_array_equal(st["perceived"], window_map(final, w.occupancy.shape, ps))
             np.testing.assert_array_equal(st["map_offset"], final.map_offset)
     assert n_steps >= 60 and n_moves >= (3 if cell is None else 1)
     assert n_same == n_steps, f"{n_steps - n_same} of {n_steps} steps decided differently"
