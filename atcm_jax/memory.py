@@ -38,22 +38,63 @@ import numpy as np
 
 from .params import cells_for
 from .window import (descent_step_fn, free_cells, goal_seed, near_occupied_xy,
-                     neighbourhood_codes, sub_target, update_perceived, wavefront)
+                     neighbourhood_codes, pack_map, sub_target, unpack_map, update_perceived,
+                     wavefront)
 
 #: a diagonal step's length in cells (as `window`'s wavefront)
 _SQRT2 = np.float32(np.sqrt(2.0))
 
-__all__ = ["Memory", "memory_resolution", "memory_params", "memory_shape", "passable",
+__all__ = ["Memory", "DIST_SCALE", "DIST_INF", "store_dist", "memory_dist", "memory_grid",
+           "memory_resolution", "memory_params", "memory_shape", "passable",
            "wall_cost", "bellman_sweeps", "memory_init", "memory_update", "goal_distance", "path_steps", "memory_path",
            "sight_samples", "memory_sub_target"]
 
 
 @chex.dataclass(frozen=True)
 class Memory:
-    """One robot's coarse memory (module doc): ``grid`` bool ``[H_c, W_c]`` (occupied),
-    ``dist`` float32 ``[H_c, W_c]`` (goal distance estimate, coarse cells)."""
+    """One robot's coarse memory (module doc), stored compactly (it is carried by every
+    robot of a batch: 24 kB instead of 120 kB on a 50 x 30 m map):
+
+    * ``grid``: uint8 ``[H_c, ceil(W_c / 8)]``, the occupancy packed eight cells to a byte
+      (`window.pack_map`; `memory_grid` unpacks it to bool ``[H_c, W_c]``);
+    * ``dist``: uint16 ``[H_c, W_c]``, the goal distance estimate in coarse cells on a fixed
+      point of ``1 / DIST_SCALE`` cell, ``DIST_INF`` for +inf (`store_dist`; `memory_dist`
+      gives float32). Each step's sweeps run in float32 from the stored field and store their
+      result rounded; lengths of ``DIST_INF / DIST_SCALE`` cells (2048) or more count as
+      unreachable.
+
+    A `Memory` built with a bool grid and a float32 field (as tests do) reads the same."""
     grid: chex.Array
     dist: chex.Array
+
+
+#: the fixed point of `Memory.dist`: 1/32 of a coarse cell
+DIST_SCALE = 32
+#: the stored value of +inf (and of every length of 2048 cells or more)
+DIST_INF = 65535
+
+
+def store_dist(d):
+    """uint16: the goal distance `d` (float32, coarse cells, +inf allowed) as `Memory` stores
+    it: ``round(d * DIST_SCALE)`` (half to even), `DIST_INF` for +inf and beyond."""
+    q = jnp.round(jnp.asarray(d, jnp.float32) * DIST_SCALE)
+    return jnp.where(q < DIST_INF, q, DIST_INF).astype(jnp.uint16)
+
+
+def memory_dist(memory: Memory):
+    """float32 ``[H_c, W_c]``: the memory's goal distance (coarse cells; +inf where none)."""
+    d = memory.dist
+    if d.dtype == jnp.uint16:
+        return jnp.where(d == DIST_INF, jnp.inf, d.astype(jnp.float32) / DIST_SCALE)
+    return jnp.asarray(d, jnp.float32)
+
+
+def memory_grid(memory: Memory):
+    """bool ``[H_c, W_c]``: the memory's occupancy grid."""
+    g = memory.grid
+    if g.dtype == jnp.uint8:
+        return unpack_map(g, memory.dist.shape[-1])
+    return jnp.asarray(g, bool)
 
 
 def memory_resolution(params) -> float:
@@ -140,7 +181,7 @@ def memory_init(goal, origin, world_shape, params) -> Memory:
     c = jnp.float32(memory_resolution(params))
     grid = jnp.zeros(shape, bool)
     seed = goal_seed(jnp.asarray(goal, jnp.float32), shape, jnp.asarray(origin, jnp.float32), c)
-    return Memory(grid=grid, dist=wavefront(passable(grid, params), seed))
+    return Memory(grid=pack_map(grid), dist=store_dist(wavefront(passable(grid, params), seed)))
 
 
 def memory_update(memory: Memory, pose, ranges, beam_label, goal, origin, params) -> Memory:
@@ -150,11 +191,11 @@ def memory_update(memory: Memory, pose, ranges, beam_label, goal, origin, params
     mp = memory_params(params)
     c = jnp.float32(memory_resolution(params))
     origin = jnp.asarray(origin, jnp.float32)
-    grid = update_perceived(memory.grid, pose, ranges, beam_label, origin, c, mp)
+    grid = update_perceived(memory_grid(memory), pose, ranges, beam_label, origin, c, mp)
     seed = goal_seed(jnp.asarray(goal, jnp.float32), grid.shape, origin, c)
-    dist = bellman_sweeps(memory.dist, passable(grid, params), seed, params.memory_sweeps,
-                          wall_cost(grid, params))
-    return Memory(grid=grid, dist=dist)
+    dist = bellman_sweeps(memory_dist(memory), passable(grid, params), seed,
+                          params.memory_sweeps, wall_cost(grid, params))
+    return Memory(grid=pack_map(grid), dist=store_dist(dist))
 
 
 def goal_distance(point, memory: Memory, world_origin, params):
@@ -164,8 +205,8 @@ def goal_distance(point, memory: Memory, world_origin, params):
     c = jnp.float32(memory_resolution(params))
     cell = jnp.floor((jnp.asarray(point, jnp.float32) - jnp.asarray(world_origin, jnp.float32))
                      / c + 0.5).astype(jnp.int32)
-    h, w = memory.grid.shape
-    dp = jnp.pad(memory.dist, 1, constant_values=jnp.inf)
+    h, w = memory.dist.shape
+    dp = jnp.pad(memory_dist(memory), 1, constant_values=jnp.inf)
     best = jnp.asarray(jnp.inf, jnp.float32)
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
@@ -193,7 +234,7 @@ def memory_path(start, memory: Memory, world_origin, params, max_dist=None):
     c = jnp.float32(memory_resolution(params))
     start = jnp.asarray(start, f32) - jnp.asarray(world_origin, f32)
     lim = jnp.asarray(params.window_radius if max_dist is None else max_dist, f32) / c
-    _, descend = descent_step_fn(memory.dist, passable(memory.grid, params))
+    _, descend = descent_step_fn(memory_dist(memory), passable(memory_grid(memory), params))
     su, sv = start[0] / c, start[1] / c                    # cell-centre units
 
     def body(c_, i):

@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 
 from atcm_jax import Params
-from atcm_jax.memory import (Memory, bellman_sweeps, goal_distance, memory_init, memory_shape,
-                             memory_sub_target, memory_update, passable)
+from atcm_jax.memory import (DIST_INF, Memory, bellman_sweeps, goal_distance, memory_dist,
+                             memory_grid, memory_init, memory_shape, memory_sub_target,
+                             memory_update, passable, store_dist)
 from atcm_jax.reference.decision import goal_seed_ref, update_perceived_ref, wavefront_ref
 from atcm_jax.reference.memory import (bellman_sweeps_ref, goal_distance_ref, memory_shape_ref,
-                                       memory_sub_target_ref, passable_ref, wall_cost_ref)
+                                       memory_sub_target_ref, passable_ref, store_dist_ref,
+                                       wall_cost_ref)
 from atcm_jax.window import neighbourhood_codes, sub_target, update_window
 
 P = Params(subtarget="memory")
@@ -84,6 +86,27 @@ def test_memory_shape_passable_wall_cost():
     np.testing.assert_array_equal(np.asarray(wall_cost(jnp.asarray(g), P)), wall_cost_ref(g, P))
 
 
+def test_the_stored_memory_reads_back_within_half_a_step_of_its_fixed_point():
+    """`Memory.dist` is uint16 on 1/32 cell and the grid packed bits: what is read back is the
+    value rounded to the fixed point (as the reference's `store_dist_ref`), +inf stays +inf,
+    and lengths past the fixed point's range read as unreachable."""
+    rng = np.random.default_rng(0)
+    d = rng.uniform(0, 2100, (7, 13)).astype(np.float32)
+    d[rng.random(d.shape) < 0.2] = np.inf
+    g = rng.random(d.shape) < 0.3
+    from atcm_jax.window import pack_map
+    m = Memory(grid=pack_map(g), dist=store_dist(d))
+    back = np.asarray(memory_dist(m))
+    np.testing.assert_array_equal(np.asarray(memory_grid(m)), g)
+    np.testing.assert_array_equal(back, store_dist_ref(d))
+    inrange = d < (DIST_INF - 0.5) / 32
+    assert np.all(np.abs(back[inrange] - d[inrange]) <= 1 / 64 + 1e-4)
+    assert np.all(np.isinf(back[~inrange]))
+    # a memory built from bool and float32 arrays (as tests make them) reads as given
+    plain = Memory(grid=jnp.asarray(g), dist=jnp.asarray(d))
+    np.testing.assert_array_equal(np.asarray(memory_dist(plain)), d)
+
+
 def test_memory_update_matches_reference():
     """One step of the memory: the scan cleared and marked on its cells (within the window
     map reference's ambiguity bounds), then the sweeps of its goal distance."""
@@ -93,9 +116,11 @@ def test_memory_update_matches_reference():
     origin = np.array([0.5, -0.3], np.float32)
     goal = np.array([4.1, 2.9], np.float32)
     mem = memory_init(goal, origin, world_shape, p)
-    assert mem.grid.shape == memory_shape_ref(p, world_shape)
-    seed = goal_seed_ref(goal, mem.grid.shape, origin, 0.25)
-    _same(mem.dist, wavefront_ref(np.ones(mem.grid.shape, bool), seed))
+    shape = memory_grid(mem).shape
+    assert shape == memory_shape_ref(p, world_shape) == mem.dist.shape
+    assert mem.dist.dtype == np.uint16 and mem.grid.dtype == np.uint8     # stored compactly
+    seed = goal_seed_ref(goal, shape, origin, 0.25)
+    _same(memory_dist(mem), store_dist_ref(wavefront_ref(np.ones(shape, bool), seed)))
     rng = np.random.default_rng(3)
     upd = jax.jit(memory_update, static_argnums=6)
     for _ in range(2):
@@ -108,14 +133,16 @@ def test_memory_update_matches_reference():
         mem = upd(before, pose, ranges, label, goal, origin, p)
         c = 0.25
         mp = p.for_resolution(c)
-        sure, maybe = update_perceived_ref(np.asarray(before.grid), pose, ranges, label, origin,
-                                           c, mp, slack=1e-4)
-        g = np.asarray(mem.grid)
+        sure, maybe = update_perceived_ref(np.asarray(memory_grid(before)), pose, ranges, label,
+                                           origin, c, mp, slack=1e-4)
+        g = np.asarray(memory_grid(mem))
         assert np.all(g <= sure) and np.all(maybe <= g)
-        ref = bellman_sweeps_ref(before.dist, passable_ref(g, p), seed, p.memory_sweeps,
-                                 wall_cost_ref(g, p))
+        ref = store_dist_ref(bellman_sweeps_ref(np.asarray(memory_dist(before)),
+                                                passable_ref(g, p), seed, p.memory_sweeps,
+                                                wall_cost_ref(g, p)))
+        got = np.asarray(memory_dist(mem))
         np.testing.assert_allclose(np.where(np.isinf(ref), -1, ref),
-                                   np.where(np.isinf(mem.dist), -1, mem.dist), rtol=0, atol=0)
+                                   np.where(np.isinf(got), -1, got), rtol=0, atol=0)
 
 
 _target = jax.jit(memory_sub_target, static_argnames=("params", "reach", "memory_of"))
@@ -220,8 +247,8 @@ def test_step_and_planner_keep_a_memory():
                         goal=(9.5, 5.0))
     key = jax.random.PRNGKey(0)
     st = init_state(w, p, key)
-    assert st.memory.grid.shape == (20, 20) and not np.asarray(st.memory.grid).any()
-    assert np.all(np.isfinite(np.asarray(st.memory.dist)))
+    assert memory_grid(st.memory).shape == (20, 20) and not np.asarray(st.memory.grid).any()
+    assert np.all(np.isfinite(np.asarray(memory_dist(st.memory))))
     assert init_state(w, Params(subtarget="euclid"), key).memory is None
     obs = SimpleNamespace(pose=w.start, origin=w.origin, resolution=w.resolution, goal=w.goal)
     ps = planner.init(obs, None, p, (20, 20))

@@ -86,15 +86,23 @@ def bellman_sweeps_ref(dist, free, seed, n, extra=None):
     return d
 
 
+def store_dist_ref(d):
+    """float32: the goal distance as the memory stores it (`atcm_jax.memory.store_dist`),
+    read back: rounded to 1/32 cell (half to even), +inf from 65535/32 cells on."""
+    q = np.round(np.asarray(d, np.float32) * _F(32))
+    return np.where(q < 65535, q / _F(32), np.inf).astype(np.float32)
+
+
 def memory_update_ref(grid, dist, pose, ranges, beam_label, goal, origin, params):
-    """``(grid, dist)`` after one step (`atcm_jax.memory.memory_update`)."""
+    """``(grid, dist)`` after one step (`atcm_jax.memory.memory_update`; `dist` as stored,
+    `store_dist_ref`)."""
     c = memory_cell_ref(params)
     mp = params.for_resolution(c)
     g = update_perceived_ref(grid, pose, ranges, beam_label, origin, c, mp)
     seed = goal_seed_ref(goal, g.shape, origin, c)
     d = bellman_sweeps_ref(dist, passable_ref(g, params), seed, params.memory_sweeps,
                            wall_cost_ref(g, params))
-    return g, d
+    return g, store_dist_ref(d)
 
 
 def goal_distance_ref(point, dist, origin, params):
