@@ -64,7 +64,7 @@ import numpy as np
 from . import classification as cls
 from .morphin import arc_frame, arc_terms, hard_select, soft_select, wrap_offset
 from .prediction import BLOCKED, MORPHIN
-from .step import RUNNING, SUCCESS, TIMEOUT, command, init_state, move
+from .step import RUNNING, SUCCESS, TIMEOUT, command, init_state, move, window_map
 from .window import window_frame
 from .step import perceive as perceive_step
 
@@ -178,7 +178,8 @@ def init(world, params, key):
     ctrl = Ctrl(t=s.t, step=s.step, pose=s.pose, v=s.v, omega=s.omega, done=s.done,
                 outcome=s.outcome, steps_to_end=s.steps_to_end, last_action=s.last_action,
                 clear=jnp.asarray(jnp.inf, jnp.float32))
-    ps = PercState(perceived=s.perceived, map_offset=s.map_offset, window_center=s.window_center,
+    ps = PercState(perceived=window_map(s, world.occupancy.shape[-2:], params),
+                   map_offset=s.map_offset, window_center=s.window_center,
                    sub_target=s.sub_target, history=s.history, key=s.key, memory=s.memory)
     return ctrl, ps
 
