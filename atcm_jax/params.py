@@ -101,7 +101,8 @@ class Params:
         "scan.FINE_MIN_CELLS cells) with them: the same ranges, faster; False: every grid "
         "crossing is tested in every scan (coarser maps always are)")
     subtarget: str = _static(
-        "euclid", "sub-target rule (measured: docs/failure_modes.md, Session 10): 'euclid' (SPEC §8: the free window-boundary point nearest "
+        "memory", "sub-target rule (default 'memory', measured: docs/failure_modes.md, Sessions "
+        "10-11): 'euclid' (SPEC §8, the paper's: the free window-boundary point nearest "
         "the goal) or 'wavefront' (the free boundary point on the shortest path from the "
         "window centre to the goal over the perceived map, unknown counted free, occupied "
         "cells inflated by R + margin: window.wavefront_sub_target) or 'memory' (the free "
@@ -120,7 +121,7 @@ class Params:
         "map; a dynamic obstacle's predicted position blocks an arc anywhere along it "
         "(False: the horizon applies to both, as before)")
     arc_fallback: bool = _static(
-        False, "when every Morphin arc of the paper's fan is blocked, score a second fan of "
+        True, "when every Morphin arc of the paper's fan is blocked, score a second fan of "
         "tighter, shorter-checked arcs (curvature up to fallback_kappa_factor / window "
         "radius, the window map checked on the first fallback_check_frac of each arc, a "
         "dynamic obstacle's path on all of it) and steer along its best free arc before "
