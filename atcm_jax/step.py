@@ -60,10 +60,11 @@ class State:
       done:              bool ``[]``, the episode has ended.
       outcome:           int32 ``[]``, RUNNING / SUCCESS / COLLISION / TIMEOUT.
       steps_to_end:      int32 ``[]``, steps the episode took (0 while running).
-      perceived:         uint8 ``[H_m, ceil(W_m / 8)]``, the window map, packed eight cells
-                         to a byte along its rows (`window.pack_map`; `window_map` unpacks
-                         it to bool ``[H_m, W_m]``): the only grid the robot plans on (the
-                         world's shape, or a local square: `window.window_map_shape`).
+      perceived:         the window map, the only grid the robot plans on (the world's
+                         shape, or a local square: `window.window_map_shape`): bool
+                         ``[H_m, W_m]`` on the world's shape; a local square (large maps)
+                         uint8 ``[H_m, ceil(W_m / 8)]``, packed eight cells to a byte along
+                         its rows (`window.pack_map`). `window_map` gives bool either way.
       map_offset:        int32 ``[2]``, the world cell (ix, iy) of its cell (0, 0).
       window_center:     float32 ``[2]``, centre of the current rolling window.
       sub_target:        float32 ``[2]``, the current sub-target.
@@ -273,7 +274,7 @@ def init_state(world, params, key) -> State:
         v=jnp.zeros((), f32), omega=jnp.zeros((), f32),
         done=jnp.zeros((), bool), outcome=jnp.asarray(RUNNING, i32),
         steps_to_end=jnp.zeros((), i32),
-        perceived=pack_map(jnp.zeros(shape, bool)),
+        perceived=_store_map(jnp.zeros(shape, bool), local),
         map_offset=map_offset_at(pose[:2], world.origin, mr, pm, local),
         window_center=pose[:2], sub_target=pose[:2], n_windows=jnp.zeros((), i32),
         history=cls.history_init(params), key=key,
@@ -766,9 +767,16 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
                     evade_heading=ev_heading, ghosts=ghosts, escape_left=esc_left)
 
 
+def _store_map(grid, local: bool):
+    """The window map as `State` carries it: packed bits for a local square (on large maps it
+    is most of a robot's state), the bool grid itself on the world's shape (small maps)."""
+    return pack_map(grid) if local else grid
+
+
 def window_map(state: State, world_shape, params):
-    """bool ``[H_m, W_m]``: the state's window map unpacked (`State.perceived` is packed)."""
-    return unpack_map(state.perceived, window_frame(params, world_shape)[0][1])
+    """bool ``[H_m, W_m]``: the state's window map (`State.perceived`, unpacked)."""
+    (_, w), local = window_map_shape(params, world_shape)
+    return unpack_map(state.perceived, w) if local else state.perceived
 
 
 def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
@@ -825,7 +833,8 @@ def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
     new = State(
         t=t1, step=state.step + 1, pose=new_pose, v=v, omega=omega, done=done,
         outcome=outcome.astype(i32), steps_to_end=jnp.where(done, step_i + 1, 0).astype(i32),
-        perceived=pack_map(perceived), map_offset=pc.map_offset, window_center=center,
+        perceived=_store_map(perceived, window_map_shape(params, world.occupancy.shape[-2:])[1]),
+        map_offset=pc.map_offset, window_center=center,
         sub_target=target,
         n_windows=state.n_windows + new_window.astype(i32), history=history, key=key,
         path_length=state.path_length + jnp.sqrt(jnp.sum((new_pose[:2] - pose[:2]) ** 2)),

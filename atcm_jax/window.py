@@ -96,8 +96,8 @@ def window_frame(params, world_shape):
 
 def pack_map(grid):
     """uint8 ``[..., H, ceil(W / 8)]``: a bool grid ``[..., H, W]`` eight cells to a byte along
-    its rows, as `step.State` carries the window map between steps (a local map of 471²
-    cells at 0.03 m is 222 kB a robot as bool, 28 kB packed; docs/performance.md)."""
+    its rows, as `step.State` carries a local window map between steps (471² cells at
+    0.03 m are 222 kB a robot as bool, 28 kB packed; docs/performance.md)."""
     return jnp.packbits(jnp.asarray(grid, bool), axis=-1)
 
 
