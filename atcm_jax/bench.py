@@ -140,7 +140,8 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
     def window(w, x, rg, c, p):
         bl = jnp.where(c.beam_cluster >= 0, p.label[jnp.clip(c.beam_cluster, 0, K - 1)], -1)
         org = map_origin(w.origin, x.map_offset, w.resolution)     # the window map's frame
-        pm = update_perceived(window_map(x, w.occupancy.shape[-2:], params), x.pose, rg, bl, org, w.resolution, params)
+        pm = update_perceived(window_map(x, w.occupancy.shape[-2:], params), x.pose, rg, bl,
+                              org, w.resolution, params)
         codes = neighbourhood_codes(pm)
         ce, tg, _ = update_window(x.window_center, x.sub_target, x.pose, w.goal, pm, org,
                                   w.resolution, params, codes=codes)

@@ -44,7 +44,8 @@ from .window import (descent_step_fn, free_cells, goal_seed, near_occupied_xy,
 #: a diagonal step's length in cells (as `window`'s wavefront)
 _SQRT2 = np.float32(np.sqrt(2.0))
 
-__all__ = ["Memory", "DIST_SCALE", "DIST_INF", "store_dist", "memory_dist", "memory_grid",
+__all__ = ["Memory", "DIST_SCALE", "DIST_INF", "store_dist", "store_memory", "memory_dist",
+           "memory_grid",
            "memory_resolution", "memory_params", "memory_shape", "passable",
            "wall_cost", "bellman_sweeps", "memory_init", "memory_update", "goal_distance", "path_steps", "memory_path",
            "sight_samples", "memory_sub_target"]
@@ -63,7 +64,7 @@ class Memory:
       result rounded; lengths of ``DIST_INF / DIST_SCALE`` cells (2048) or more count as
       unreachable.
 
-    A `Memory` built with a bool grid and a float32 field (as tests do) reads the same."""
+    `store_memory` makes one from a bool grid and a float32 field."""
     grid: chex.Array
     dist: chex.Array
 
@@ -81,20 +82,21 @@ def store_dist(d):
     return jnp.where(q < DIST_INF, q, DIST_INF).astype(jnp.uint16)
 
 
+def store_memory(grid, dist) -> Memory:
+    """The `Memory` of an occupancy grid (bool ``[H_c, W_c]``) and a goal distance (float32,
+    coarse cells), stored compactly."""
+    return Memory(grid=pack_map(grid), dist=store_dist(dist))
+
+
 def memory_dist(memory: Memory):
     """float32 ``[H_c, W_c]``: the memory's goal distance (coarse cells; +inf where none)."""
     d = memory.dist
-    if d.dtype == jnp.uint16:
-        return jnp.where(d == DIST_INF, jnp.inf, d.astype(jnp.float32) / DIST_SCALE)
-    return jnp.asarray(d, jnp.float32)
+    return jnp.where(d == DIST_INF, jnp.inf, d.astype(jnp.float32) / DIST_SCALE)
 
 
 def memory_grid(memory: Memory):
     """bool ``[H_c, W_c]``: the memory's occupancy grid."""
-    g = memory.grid
-    if g.dtype == jnp.uint8:
-        return unpack_map(g, memory.dist.shape[-1])
-    return jnp.asarray(g, bool)
+    return unpack_map(memory.grid, memory.dist.shape[-1])
 
 
 def memory_resolution(params) -> float:
@@ -181,7 +183,7 @@ def memory_init(goal, origin, world_shape, params) -> Memory:
     c = jnp.float32(memory_resolution(params))
     grid = jnp.zeros(shape, bool)
     seed = goal_seed(jnp.asarray(goal, jnp.float32), shape, jnp.asarray(origin, jnp.float32), c)
-    return Memory(grid=pack_map(grid), dist=store_dist(wavefront(passable(grid, params), seed)))
+    return store_memory(grid, wavefront(passable(grid, params), seed))
 
 
 def memory_update(memory: Memory, pose, ranges, beam_label, goal, origin, params) -> Memory:
@@ -195,7 +197,7 @@ def memory_update(memory: Memory, pose, ranges, beam_label, goal, origin, params
     seed = goal_seed(jnp.asarray(goal, jnp.float32), grid.shape, origin, c)
     dist = bellman_sweeps(memory_dist(memory), passable(grid, params), seed,
                           params.memory_sweeps, wall_cost(grid, params))
-    return Memory(grid=pack_map(grid), dist=store_dist(dist))
+    return store_memory(grid, dist)
 
 
 def goal_distance(point, memory: Memory, world_origin, params):

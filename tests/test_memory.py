@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from atcm_jax import Params
-from atcm_jax.memory import (DIST_INF, Memory, bellman_sweeps, goal_distance, memory_dist,
+from atcm_jax.memory import (DIST_INF, bellman_sweeps, goal_distance, memory_dist,
                              memory_grid, memory_init, memory_shape, memory_sub_target,
-                             memory_update, passable, store_dist)
+                             memory_update, passable, store_memory)
 from atcm_jax.reference.decision import goal_seed_ref, update_perceived_ref, wavefront_ref
 from atcm_jax.reference.memory import (bellman_sweeps_ref, goal_distance_ref, memory_shape_ref,
                                        memory_sub_target_ref, passable_ref, store_dist_ref,
@@ -94,17 +94,14 @@ def test_the_stored_memory_reads_back_within_half_a_step_of_its_fixed_point():
     d = rng.uniform(0, 2100, (7, 13)).astype(np.float32)
     d[rng.random(d.shape) < 0.2] = np.inf
     g = rng.random(d.shape) < 0.3
-    from atcm_jax.window import pack_map
-    m = Memory(grid=pack_map(g), dist=store_dist(d))
+    m = store_memory(g, d)
+    assert m.dist.dtype == np.uint16 and m.grid.dtype == np.uint8
     back = np.asarray(memory_dist(m))
     np.testing.assert_array_equal(np.asarray(memory_grid(m)), g)
     np.testing.assert_array_equal(back, store_dist_ref(d))
     inrange = d < (DIST_INF - 0.5) / 32
     assert np.all(np.abs(back[inrange] - d[inrange]) <= 1 / 64 + 1e-4)
     assert np.all(np.isinf(back[~inrange]))
-    # a memory built from bool and float32 arrays (as tests make them) reads as given
-    plain = Memory(grid=jnp.asarray(g), dist=jnp.asarray(d))
-    np.testing.assert_array_equal(np.asarray(memory_dist(plain)), d)
 
 
 def test_memory_update_matches_reference():
@@ -174,7 +171,8 @@ def test_memory_sub_target_matches_reference():
     for _ in range(8):
         fine, coarse, dist, goal = _random_case(rng)
         codes = neighbourhood_codes(jnp.asarray(fine), PF.clear_cells)
-        mem = Memory(grid=jnp.asarray(coarse), dist=jnp.asarray(dist))
+        mem = store_memory(coarse, dist)
+        dist = store_dist_ref(dist)                       # what the memory holds
         for _ in range(3):
             pose = np.array([*rng.uniform(0.3, 5.7, 2), 0.0], np.float32)
             t, ok = _target(pose, goal, codes, ORIGIN, np.float32(0.125), mem, ORIGIN, PF)
@@ -206,7 +204,7 @@ def test_u_trap_memory_leads_out_where_the_paper_rule_pushes_into_the_wall():
     dist = bellman_sweeps_ref(wavefront_ref(free, seed), free, seed, 2,
                               wall_cost_ref(coarse, PF))
     codes = neighbourhood_codes(jnp.asarray(fine), PF.clear_cells)
-    mem = Memory(grid=jnp.asarray(coarse), dist=jnp.asarray(dist))
+    mem = store_memory(coarse, dist)
     t, ok = _target(pose, goal, codes, ORIGIN, np.float32(0.125), mem, ORIGIN, PF)
     paper, _ = sub_target(pose[:2], goal, codes, ORIGIN, np.float32(0.125), PF)
     assert bool(ok) and float(t[0]) < 3.0             # toward the opening
