@@ -26,7 +26,7 @@ from .evasion import (early_lag, early_motion, escape, evade, ghosts_init, ghost
                       ghosts_on, ghosts_store, hold)
 from .morphin import morphin
 from .motion import collision_patch_ok, contact_reach_m, steer, unicycle
-from .params import same_resolution
+from .params import cells_for, same_resolution
 from .perception_quality import perception_quality
 from .placement import check_start_goal
 from .prediction import BLOCKED, CONTINUE, CROSS_SAME_TIME, MORPHIN, WAIT, predict
@@ -507,7 +507,9 @@ def turn_update(new_pose, omega, turn_dir, turn_acc, turn_xy, params):
     return jnp.where(end, 0.0, turn_dir), jnp.where(end, 0.0, acc)
 
 
-#: directions the recovery compares, and samples along each per cell of the window radius
+#: directions the recovery compares, and samples along each per reference cell (`ref_cell`,
+#: 0.5 m) of the window radius: every 0.25 m at any map resolution (on a 0.05 m map, per map
+#: cell, they were 2560 clearance tests a step, two thirds of the step's)
 RECOVER_DIRECTIONS = 16
 RECOVER_SAMPLES_PER_CELL = 2
 
@@ -515,10 +517,11 @@ RECOVER_SAMPLES_PER_CELL = 2
 def freest_heading(pose, goal, codes, origin, r, params):
     """The recovery direction: of `RECOVER_DIRECTIONS` directions evenly spaced from the one
     to the goal, the one with the most leading free samples (clearance ``R + margin`` on the
-    window map, every half cell up to ``rw r``); ties to the smaller angular offset from the
-    goal direction, counter-clockwise first (as `window.sub_target` ranks)."""
+    window map, every half reference cell up to ``rw r``); ties to the smaller angular offset
+    from the goal direction, counter-clockwise first (as `window.sub_target` ranks)."""
     f32 = jnp.float32
-    n, S = RECOVER_DIRECTIONS, RECOVER_SAMPLES_PER_CELL * params.rw
+    n = RECOVER_DIRECTIONS
+    S = RECOVER_SAMPLES_PER_CELL * cells_for(params.window_radius, params.ref_cell)
     d = jnp.asarray(goal, f32) - pose[:2]
     phi = jnp.arctan2(d[1], d[0]) + jnp.asarray(2 * np.pi * np.arange(n) / n, f32)   # [n]
     s = params.rw * jnp.asarray(r, f32) * jnp.asarray(np.arange(1, S + 1) / S, f32)  # [S]

@@ -233,20 +233,100 @@ def _near_rows(x, y, table, origin, r, clearance, reach: int):
     # clipped onto the padding, which is occupied: a point outside the map reads distance 0
     ix = jnp.clip(fu.astype(jnp.int32) + pad, 0, wp - 1)
     iy = jnp.clip(fv.astype(jnp.int32) + pad, 0, hp - 1)
-    au, av = (u - fu)[..., None], (v - fv)[..., None]
-    c2 = (clearance / r) ** 2
     # the rows iy - reach .. iy + reach of column ix: entries iy .. iy + 2 reach of the
     # column's run (a row clipped onto the padding reads 0, as the extra rows hold)
     start = (ix * hpe + iy).reshape(-1)
     flat = table.reshape(-1)
     both = jax.vmap(lambda s: jax.lax.dynamic_slice(flat, (s,), (n,)))(start)
     both = both.reshape(jnp.shape(u) + (n,)).astype(jnp.int32)
+    return _rows_hit(u, v, fu, fv, both & low, both >> bits, clearance, r, reach)
+
+#: largest reach the bit-row clearance test (`_row_bits`) serves; beyond it, `_row_distances`
+MAX_BITS_REACH = 30
+
+
+def _row_bits(grid, reach: int):
+    """Clearance table for ``2 < reach <= MAX_BITS_REACH``: the map's occupancy as bits, 32
+    cells of a row to a uint32 word (cell ``32 k + b`` of a padded row at bit ``b`` of word
+    ``k``), stored word column by word column so that the ``2 reach + 1`` rows a clearance
+    test reads around a cell are contiguous (`_near_bits`).
+
+    The map is padded by ``p = reach + 1`` occupied cells each side (the padding of
+    `_row_distances`), by ``reach + 1`` more on the left (so that a test's left window
+    never starts before column 0) and on the right up to whole words plus two; `reach` rows
+    of occupied cells more at each end of a column. Returns uint32 ``[n_words, H + 2p + 2 reach]``.
+    Building it is one pass that packs the map (one bit a cell, an eighth of the bytes of
+    `_row_distances`' table), instead of ``reach + 2`` passes over the padded map: the test
+    then finds the nearest occupied cell of each row with a count of leading zeros."""
+    g = jnp.asarray(grid, bool)
+    h, w = g.shape
+    p = reach + 1
+    left = 2 * p
+    n_words = -(-(left + w + p) // 32) + 2
+    occ = jnp.pad(g, ((p + reach, p + reach), (left, n_words * 32 - left - w)),
+                  constant_values=True)
+    occ = occ.reshape(occ.shape[0], n_words, 32).astype(jnp.uint32)
+    words = jnp.sum(occ << jnp.arange(32, dtype=jnp.uint32), -1, dtype=jnp.uint32)
+    return words.T
+
+
+def _near_bits(x, y, table, origin, r, clearance, reach: int):
+    """`near_occupied_xy` on a `_row_bits` table: the same distances as `_near_rows` (the
+    nearest occupied cell at or left of, and at or right of, the point's column in each of
+    the ``2 reach + 1`` rows, capped at ``reach + 2``), found in the row's bits.
+
+    A point's cell is clipped onto the padding as there (any point outside the map reads
+    distance 0). Its left window is the ``reach + 2`` cells ending at its column, its right
+    window the ``reach + 2`` starting there; both lie in three consecutive words of each row,
+    one look-up of a ``3 x (2 reach + 1)`` slice."""
+    n_words, hpe = table.shape
+    p = reach + 1
+    hp = hpe - 2 * reach                  # rows of the padded map
+    n = 2 * reach + 1
+    nb = reach + 2                        # the cap, and each window's width in bits
+    u = (x - origin[0]) / r + 0.5
+    v = (y - origin[1]) / r + 0.5
+    fu, fv = jnp.floor(u), jnp.floor(v)
+    # columns of the padded map (`_row_distances`' coordinates) start at bit p of a row;
+    # every column from W + p on is padding (occupied), so clipping there or at the last
+    # column whose three words exist reads the same: distance 0
+    ix = jnp.clip(fu.astype(jnp.int32) + p, 0, 32 * (n_words - 2) - p - 1)
+    iy = jnp.clip(fv.astype(jnp.int32) + p, 0, hp - 1)
+    c0 = ix                                # bit of the left window's first cell (column ix - p)
+    cx = ix + p                            # bit of the point's own column
+    w0 = c0 >> 5
+    words = jax.vmap(lambda a, b: jax.lax.dynamic_slice(table, (a, b), (3, n)))(
+        w0.reshape(-1), iy.reshape(-1)).reshape(jnp.shape(u) + (3, n))
+
+    def window(c):                        # the nb bits from bit c of each row, at bit 0
+        first = ((c >> 5) == w0)[..., None]
+        lo = jnp.where(first, words[..., 0, :], words[..., 1, :])
+        hi = jnp.where(first, words[..., 1, :], words[..., 2, :])
+        o = (c & 31).astype(jnp.uint32)[..., None]
+        val = (lo >> o) | jnp.where(o == 0, jnp.uint32(0), hi << ((32 - o) & 31))
+        return val & jnp.uint32((1 << nb) - 1)
+
+    lw, rw = window(c0), window(cx)
+    # nearest occupied at or left: the highest set bit of the left window (bit p is the
+    # point's column); at or right: the lowest set bit of the right window
+    dl = jnp.where(lw == 0, nb, p - (31 - jax.lax.clz(lw).astype(jnp.int32)))
+    lowest = rw & (~rw + jnp.uint32(1))
+    dr = jnp.where(rw == 0, nb, 31 - jax.lax.clz(lowest).astype(jnp.int32))
+    return _rows_hit(u, v, fu, fv, dl, dr, clearance, r, reach)
+
+
+def _rows_hit(u, v, fu, fv, dl, dr, clearance, r, reach: int):
+    """The exact test of both row tables: a point at ``(u, v)`` (cell units) hits where one of
+    the ``2 reach + 1`` rows around it has its nearer occupied cell (``dl`` cells at or left,
+    ``dr`` at or right of the point's column, ``[..., 2 reach + 1]``) within `clearance`."""
+    au, av = (u - fu)[..., None], (v - fv)[..., None]
+    c2 = (clearance / r) ** 2
     dy = np.arange(-reach, reach + 1)
     # distance along y to the closed square of each row (0 for the point's own row)
     ey = jnp.where(dy < 0, av - (dy + 1).astype(np.float32),
                    jnp.where(dy > 0, dy.astype(np.float32) - av, 0.0))
-    dl = (both & low).astype(u.dtype)
-    dr = (both >> bits).astype(u.dtype)
+    dl = dl.astype(u.dtype)
+    dr = dr.astype(u.dtype)
     ex = jnp.minimum(au + (dl - 1.0), dr - au)
     ex = jnp.where(dl == 0, 0.0, ex)                  # the cell itself is occupied
     d2 = ex * ex + ey * ey
@@ -264,8 +344,10 @@ def neighbourhood_codes(grid, reach: int = 1):
     doc); `near_occupied` takes either, given the same `reach`.
     """
     _max_reach_check(reach)
-    if reach > 2:
+    if reach > MAX_BITS_REACH:
         return _row_distances(grid, reach)
+    if reach > 2:
+        return _row_bits(grid, reach)
     g = jnp.asarray(grid, bool)
     h, w = g.shape
     pad = reach + 1
@@ -293,8 +375,10 @@ def near_occupied(points, codes, origin, r, clearance, reach: int = 1):
 def near_occupied_xy(x, y, codes, origin, r, clearance, reach: int = 1):
     """`near_occupied` with the coordinates as two arrays ``x, y: [...]``."""
     _max_reach_check(reach)
-    if reach > 2:
+    if reach > MAX_BITS_REACH:
         return _near_rows(x, y, codes, origin, r, clearance, reach)
+    if reach > 2:
+        return _near_bits(x, y, codes, origin, r, clearance, reach)
     hp, wp = codes.shape
     u = (x - origin[0]) / r + 0.5
     v = (y - origin[1]) / r + 0.5

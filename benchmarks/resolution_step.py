@@ -1,10 +1,12 @@
 """Full-step throughput (robot-steps/s of `rollout_batch`) of the same random worlds at several
 map resolutions (the 0.5 m worlds resampled: same geometry, finer cells; Params bound to each
-resolution, lengths in metres). Compile time is measured apart; throughput is the median of
-repeated runs.
+resolution, lengths in metres). Compile time is measured apart; every configuration is
+compiled first and then timed once a round, in turn, for ``--rounds`` rounds: throughput is
+the median over the rounds, and the ratio to the first resolution is taken within each round
+(the load of a shared machine drifts within minutes) and reported as the median of the rounds.
 
     PYTHONPATH=$PWD python benchmarks/resolution_step.py [--resolutions 0.5 0.05] [--batch 256]
-        [--steps 20] [--no-tables] [--out benchmarks/results/resolution_step.json]
+        [--steps 20] [--rounds 5] [--no-tables] [--out benchmarks/results/resolution_step.json]
 
 ``--no-tables`` also runs every fine resolution with ``Params(scan_tables=False)`` (the
 scanner testing every crossing, as before the tables were wired into the rollouts), in the
@@ -22,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from common import machine_info, time_compiled, write_json  # noqa: E402
+from common import machine_info, write_json  # noqa: E402
 from worldgen import random_world, resample_world  # noqa: E402
 
 from atcm_jax import Params, World  # noqa: E402
@@ -30,43 +32,78 @@ from atcm_jax.scan import FINE_MIN_CELLS, map_tables  # noqa: E402
 from atcm_jax.step import rollout_batch_bound  # noqa: E402
 
 
-def run(resolutions, batch, steps, out, n_unique=16, no_tables=False, window_cell=None) -> dict:
+def run(resolutions, batch, steps, out, n_unique=16, no_tables=False, window_cell=None,
+        rounds=5) -> dict:
     rng = np.random.default_rng(0)
     base = [random_world(rng, density=0.1, n_dyn=2) for _ in range(n_unique)]
     idx = np.arange(batch) % n_unique
-    rows = []
     runs = []
     for r in resolutions:
         runs.append((r, True))
         if no_tables and Params().for_resolution(r).scan_cells >= FINE_MIN_CELLS:
             runs.append((r, False))
+    # every configuration compiled first, then timed in turn, round after round: on a shared
+    # machine the load drifts within minutes, and the ratios are taken within a round
+    cases = []
     for r, tables in runs:
         worlds = base if r == 0.5 else [resample_world(w, r) for w in base]
         w = jax.tree_util.tree_map(lambda x: x[idx], World.stack(worlds))
         keys = jax.random.split(jax.random.PRNGKey(0), batch)
         p = Params(scan_tables=tables, window_cell=window_cell).for_resolution(r)
-        f = jax.jit(lambda ww, kk: rollout_batch_bound(ww, p, kk, num_steps=steps,
-                                                  record=False)[0].pose)
+        f = jax.jit(lambda ww, kk, p=p: rollout_batch_bound(ww, p, kk, num_steps=steps,
+                                                            record=False)[0].pose)
         t0 = time.perf_counter()
         compiled = f.lower(w, keys).compile()
         compile_s = time.perf_counter() - t0
-        tm = time_compiled(compiled, w, keys, repeats=3, min_time=1.0)
-        rate = batch * steps / tm["median_s"]
         # the rollout builds the scanner's tables once, before its time loop: timed alone,
         # for the rate of the steps themselves
-        build = jax.jit(lambda ww: map_tables(ww, p))
-        build_s = (time_compiled(build.lower(w).compile(), w, repeats=3)["median_s"]
-                   if p.scan_tables and p.scan_cells >= FINE_MIN_CELLS else 0.0)
-        step_rate = batch * steps / max(tm["median_s"] - build_s, 1e-9)
-        rows.append({"resolution": r, "grid": list(np.asarray(worlds[0].occupancy).shape),
-                     "scan_cells": p.scan_cells, "scan_tables": tables,
-                     "window_cell": window_cell, "batch": batch, "steps": steps,
-                     "compile_s": compile_s, **tm, "robot_steps_per_s": rate,
-                     "tables_build_s": build_s, "robot_steps_per_s_without_build": step_rate})
-        print(f"r {r:5.3f} m  tables {tables!s:5}  grid {rows[-1]['grid']}  "
-              f"{rate:10.0f} robot-steps/s ({step_rate:.0f} without the tables' build "
-              f"{build_s:.2f} s)  "
-              f"(median {tm['median_s']:.3f} s, compile {compile_s:.1f} s)", flush=True)
+        build = None
+        if p.scan_tables and p.scan_cells >= FINE_MIN_CELLS:
+            build = jax.jit(lambda ww, p=p: map_tables(ww, p)).lower(w).compile()
+        cases.append(dict(r=r, tables=tables, p=p, w=w, keys=keys, compiled=compiled,
+                          build=build, compile_s=compile_s, grid=list(
+                              np.asarray(worlds[0].occupancy).shape), call_s=[], build_s=[]))
+    def once(fn, *args):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        return time.perf_counter() - t0
+
+    for c in cases:                                   # warm-up calls
+        once(c["compiled"], c["w"], c["keys"])
+        if c["build"] is not None:
+            once(c["build"], c["w"])
+    for k in range(rounds):
+        for c in cases:
+            c["call_s"].append(once(c["compiled"], c["w"], c["keys"]))
+            c["build_s"].append(float(np.median([once(c["build"], c["w"]) for _ in range(3)]))
+                                if c["build"] is not None else 0.0)
+        print(f"round {k + 1}: " + "  ".join(
+            f"{c['r']:.3f} m {batch * steps / c['call_s'][-1]:.0f}" for c in cases), flush=True)
+    rows = []
+    ref = cases[0]
+    for c in cases:
+        call, bld = np.asarray(c["call_s"]), np.asarray(c["build_s"])
+        rate = batch * steps / call
+        step_rate = batch * steps / np.maximum(call - bld, 1e-9)
+        ratio = rate / (batch * steps / np.asarray(ref["call_s"]))
+        ratio_wo = step_rate / (batch * steps / np.asarray(ref["call_s"]))
+        rows.append({"resolution": c["r"], "grid": c["grid"], "scan_cells": c["p"].scan_cells,
+                     "scan_tables": c["tables"], "window_cell": window_cell, "batch": batch,
+                     "steps": steps, "rounds": rounds, "compile_s": c["compile_s"],
+                     "median_s": float(np.median(call)), "call_s": call.tolist(),
+                     "robot_steps_per_s": float(np.median(rate)),
+                     "tables_build_s": float(np.median(bld)),
+                     "robot_steps_per_s_without_build": float(np.median(step_rate)),
+                     "ratio_to_first": float(np.median(ratio)),
+                     "ratio_to_first_without_build": float(np.median(ratio_wo)),
+                     "ratio_to_first_rounds": ratio.tolist()})
+        print(f"r {c['r']:5.3f} m  tables {c['tables']!s:5}  grid {c['grid']}  "
+              f"{rows[-1]['robot_steps_per_s']:10.0f} robot-steps/s "
+              f"({rows[-1]['robot_steps_per_s_without_build']:.0f} without the tables' build "
+              f"{rows[-1]['tables_build_s']:.2f} s); to {ref['r']} m, median of the rounds "
+              f"{100 * rows[-1]['ratio_to_first']:.1f} % "
+              f"({100 * rows[-1]['ratio_to_first_without_build']:.1f} %) "
+              f"(compile {c['compile_s']:.1f} s)", flush=True)
     result = {"benchmark": "resolution_step", "machine": machine_info(), "rows": rows}
     write_json(out, result)
     return result
@@ -81,8 +118,10 @@ if __name__ == "__main__":
                     help="also run fine resolutions with Params(scan_tables=False)")
     ap.add_argument("--window-cell", type=float, default=None,
                     help="Params.window_cell (default None: the map's own cells)")
+    ap.add_argument("--rounds", type=int, default=5,
+                    help="rounds of timing, every configuration once a round (ratios per round)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" /
                                          "resolution_step.json"))
     a = ap.parse_args()
     run(a.resolutions, a.batch, a.steps, a.out, no_tables=a.no_tables,
-        window_cell=a.window_cell)
+        window_cell=a.window_cell, rounds=a.rounds)

@@ -80,6 +80,34 @@ def test_near_occupied_matches_reference(clearance, reach):
     assert n > 2900 and 0.2 < got.mean() < 0.95
 
 
+@pytest.mark.parametrize("reach,shape", [(3, (41, 40)), (6, (32, 31)), (10, (90, 97)),
+                                         (17, (60, 140)), (30, (160, 150))])
+def test_bit_rows_equal_the_distance_table(reach, shape):
+    """The clearance test on the map's bits (`_row_bits`, reaches 3..MAX_BITS_REACH) answers
+    exactly as the per-cell distance table (`_row_distances`, beyond): random maps, points
+    inside, on cell faces and outside the map (both exact for clearances up to `reach`
+    cells; the table is checked against the brute-force reference in test_motion.py)."""
+    from atcm_jax.window import _near_bits, _near_rows, _row_bits, _row_distances
+    rng = np.random.default_rng(reach)
+    h, w = shape
+    r = np.float32(0.5 / reach)
+    grids = rng.random((4, h, w)) < 0.02 / reach ** 2
+    grids[0, h // 2, :] = True                     # a wall across the map
+    origin = jnp.array([0.3, -0.2], jnp.float32)
+    lo, hi = -3 * reach * r, (np.array([w, h]) + 3 * reach) * r
+    pts = rng.uniform(lo, hi, (4, 3000, 2)).astype(np.float32)
+    pts[:, :400, 0] = np.round(pts[:, :400, 0] / r) * r + 0.3 - 0.5 * r      # on cell faces
+    pts[:, 400:800, 1] = np.round(pts[:, 400:800, 1] / r) * r - 0.2 - 0.5 * r
+    for clearance in (reach * r, np.float32(0.93 * reach * r), np.float32(0.3 * reach * r)):
+        def both(g, p, c=clearance):
+            x, y = p[:, 0], p[:, 1]
+            return (_near_bits(x, y, _row_bits(g, reach), origin, r, c, reach),
+                    _near_rows(x, y, _row_distances(g, reach), origin, r, c, reach))
+        got, want = (np.asarray(a) for a in jax.jit(jax.vmap(both))(grids, pts))
+        np.testing.assert_array_equal(got, want)
+        assert 0.2 < want.mean() < 0.99
+
+
 def test_near_occupied_exact_distances():
     grid = np.zeros((10, 10), bool)
     grid[5, 5] = True                          # the square [2.25, 2.75]^2 at r = 0.5

@@ -305,11 +305,11 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
 def freest_heading_ref(pose, goal, perceived, origin, r, params, n=16, per_cell=2):
     """Recovery direction (atcm_jax.step.freest_heading): of n directions evenly spaced from
     the one to the goal, the one whose straight line keeps clearance R + margin from the
-    window map for the most samples (every 1/per_cell cell up to rw r); ties to the
-    smaller angular offset from the goal direction, counter-clockwise first."""
+    window map for the most samples (every 1/per_cell reference cell, ref_cell, up to rw r);
+    ties to the smaller angular offset from the goal direction, counter-clockwise first."""
     grid = np.asarray(perceived, bool)
     clear = float(np.float32(params.robot_radius)) + float(np.float32(params.margin))
-    S = per_cell * params.rw
+    S = per_cell * max(1, math.ceil(params.window_radius / params.ref_cell - 1e-6))  # 2 x 8
     rho = params.rw * r
     phig = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
     occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
