@@ -16,6 +16,10 @@ every feasible episode that does not succeed into one class:
   `--no-approach-s` seconds than before them (by `--approach-m`);
 * ``slow``: a timeout still approaching the goal.
 
+For the collisions while standing or turning with a mover it also counts those whose nearest
+mover (true positions) was out of the scanner's field of view or range in most of the last
+2 s before contact (`evasion.in_view`): what the robot could not have seen coming.
+
 Presets: ``paper`` (`Params.paper()`: only the paper's rules) and ``default`` (`Params()`), or
 any ``NAME:field=value,field=value`` variant of the defaults (``--preset`` repeated). Paired
 comparisons (same worlds, same keys) of each preset against the first: success and collision
@@ -49,6 +53,7 @@ from common import machine_info, write_json        # noqa: E402
 from atcm_jax import Params                        # noqa: E402
 from atcm_jax.evaluate import mcnemar_exact, wilson  # noqa: E402
 from atcm_jax.prediction import ACTION_NAMES       # noqa: E402
+from atcm_jax.evasion import in_view             # noqa: E402
 from atcm_jax.step import COLLISION, SUCCESS, init_state, step  # noqa: E402
 from atcm_jax.atomic import write_bytes as atomic_write_bytes  # noqa: E402
 from atcm_jax import worldgen                      # noqa: E402
@@ -76,15 +81,24 @@ def _rollout_slim(seed, idx, params, num_steps, family=None):
     vstep = jax.vmap(step, in_axes=(0, 0, None))
     state = jax.vmap(init_state, in_axes=(0, None, 0))(worlds, params, kr)
 
+    def nearest_in_view(w, pose, t):
+        # whether the nearest present mover (true positions) lies in the scanner's field of
+        # view and range from `pose`
+        z = w.dyn_centers(t)
+        on = w.dyn_present(t)
+        d2 = jnp.where(on, jnp.sum((z - pose[:2]) ** 2, -1), jnp.inf)
+        k = jnp.argmin(d2)
+        return jnp.isfinite(d2[k]) & in_view(pose, z[k], params)
+
     def body(st, _):
         nst, rec = vstep(worlds, st, params)
-        slim = (rec.new_pose[:, :2], rec.action.astype(jnp.int8), rec.v, rec.omega, rec.active)
+        seen = jax.vmap(nearest_in_view)(worlds, rec.pose, rec.t)
+        slim = (rec.new_pose[:, :2], rec.action.astype(jnp.int8), rec.v, rec.omega, rec.active,
+                seen)
         return nst, slim
 
-    final, (xy, action, v, omega, active) = jax.lax.scan(body, state, None, length=num_steps)
-    sw = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731
-    return final, info["feasible"], worlds.goal, (sw(xy), sw(action), sw(v), sw(omega),
-                                                 sw(active))
+    final, tr = jax.lax.scan(body, state, None, length=num_steps)
+    return final, info["feasible"], worlds.goal, tuple(jnp.swapaxes(a, 0, 1) for a in tr)
 
 
 def classify(outcome, min_clear_dynamic, goal, xy, action, v, omega, active, dt, *,
@@ -137,12 +151,16 @@ def run_preset(params, seed, episodes, batch, family=None, **kw) -> dict:
         final, feas, goal, tr = jax.device_get(
             _rollout_slim(jnp.asarray(seed, jnp.uint32), jnp.asarray(idx_p), params,
                           int(params.max_steps), family=family))
-        xy, action, v, omega, active = tr
+        xy, action, v, omega, active, seen = tr
+        w_seen = max(1, int(round(2.0 / float(params.dt))))          # the last 2 s
         for j in range(len(idx)):
             cls = classify(int(final.outcome[j]), float(final.min_clear_dynamic[j]), goal[j],
                            xy[j], action[j], v[j], omega[j], active[j], float(params.dt), **kw)
+            n_run = int(active[j].sum())
+            tail = seen[j, max(0, n_run - w_seen):n_run]
             rows.append(dict(episode=int(idx[j]), feasible=bool(feas[j]),
-                             outcome=int(final.outcome[j]), cls=cls))
+                             outcome=int(final.outcome[j]), cls=cls,
+                             seen=bool(2 * int(tail.sum()) >= len(tail))))
     wall = time.perf_counter() - t0
     feas = [r for r in rows if r["feasible"]]
     n = len(feas)
@@ -158,6 +176,11 @@ def run_preset(params, seed, episodes, batch, family=None, **kw) -> dict:
     k_stand = sum(v for c, v in counts.items() if c.startswith("collision")
                   and not c.endswith("/moving"))
     out["collisions_standing_or_turning_share"] = k_stand / k_c if k_c else None
+    # of those with a mover: the nearest mover out of the field of view (or range) in most of
+    # the last 2 s before contact (a 180-degree scanner does not see what comes from behind)
+    out["collisions_standing_or_turning_unseen"] = sum(
+        1 for r in feas if r["cls"].startswith("collision/dynamic/")
+        and not r["cls"].endswith("/moving") and not r["seen"])
     out["per_episode"] = {r["episode"]: r["cls"] for r in feas}
     return out
 
@@ -223,6 +246,9 @@ def markdown(res: dict) -> str:
         "-" if p["collisions_standing_or_turning_share"] is None
         else f"{100 * p['collisions_standing_or_turning_share']:.0f} %"
         for p in res["presets"].values()) + " |")
+    lines.append("| of those with a mover, the nearest mover out of view in most of the last 2 s | "
+                 + " | ".join(str(p.get("collisions_standing_or_turning_unseen", "-"))
+                              for p in res["presets"].values()) + " |")
     lines += ["", "Paired comparisons of success (same worlds and keys; exact McNemar):", ""]
     for name, c in res["paired"].items():
         b, a = name.split(" vs ")[0], c.get("against", names[0])

@@ -6,7 +6,7 @@ the median over the rounds, and the ratio to the first resolution is taken withi
 (the load of a shared machine drifts within minutes) and reported as the median of the rounds.
 
     PYTHONPATH=$PWD python benchmarks/resolution_step.py [--resolutions 0.5 0.05] [--batch 256]
-        [--steps 20] [--rounds 5] [--no-tables] [--out benchmarks/results/resolution_step.json]
+        [--steps 20] [--rounds 5] [--variant NAME=JSON ...] [--no-tables] [--out benchmarks/results/resolution_step.json]
 
 ``--no-tables`` also runs every fine resolution with ``Params(scan_tables=False)`` (the
 scanner testing every crossing, as before the tables were wired into the rollouts), in the
@@ -15,6 +15,7 @@ same process, for a before/after pair.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -33,23 +34,29 @@ from atcm_jax.step import rollout_batch_bound  # noqa: E402
 
 
 def run(resolutions, batch, steps, out, n_unique=16, no_tables=False, window_cell=None,
-        rounds=5) -> dict:
+        rounds=5, variants=None) -> dict:
+    """`variants`: ``{name: {Params field: value}}``, each run at every resolution (default
+    ``{"defaults": {}}``); the ratios are to the first configuration (first variant, first
+    resolution)."""
+    variants = variants or {"defaults": {}}
     rng = np.random.default_rng(0)
     base = [random_world(rng, density=0.1, n_dyn=2) for _ in range(n_unique)]
     idx = np.arange(batch) % n_unique
     runs = []
-    for r in resolutions:
-        runs.append((r, True))
-        if no_tables and Params().for_resolution(r).scan_cells >= FINE_MIN_CELLS:
-            runs.append((r, False))
+    for name, fields in variants.items():
+        for r in resolutions:
+            runs.append((r, True, name, fields))
+            if no_tables and Params().for_resolution(r).scan_cells >= FINE_MIN_CELLS:
+                runs.append((r, False, name, fields))
     # every configuration compiled first, then timed in turn, round after round: on a shared
     # machine the load drifts within minutes, and the ratios are taken within a round
     cases = []
-    for r, tables in runs:
+    for r, tables, name, fields in runs:
         worlds = base if r == 0.5 else [resample_world(w, r) for w in base]
         w = jax.tree_util.tree_map(lambda x: x[idx], World.stack(worlds))
         keys = jax.random.split(jax.random.PRNGKey(0), batch)
-        p = Params(scan_tables=tables, window_cell=window_cell).for_resolution(r)
+        p = Params(scan_tables=tables, window_cell=window_cell,
+                   **fields).for_resolution(r)
         f = jax.jit(lambda ww, kk, p=p: rollout_batch_bound(ww, p, kk, num_steps=steps,
                                                             record=False)[0].pose)
         t0 = time.perf_counter()
@@ -60,7 +67,7 @@ def run(resolutions, batch, steps, out, n_unique=16, no_tables=False, window_cel
         build = None
         if p.scan_tables and p.scan_cells >= FINE_MIN_CELLS:
             build = jax.jit(lambda ww, p=p: map_tables(ww, p)).lower(w).compile()
-        cases.append(dict(r=r, tables=tables, p=p, w=w, keys=keys, compiled=compiled,
+        cases.append(dict(r=r, tables=tables, name=name, fields=fields, p=p, w=w, keys=keys, compiled=compiled,
                           build=build, compile_s=compile_s, grid=list(
                               np.asarray(worlds[0].occupancy).shape), call_s=[], build_s=[]))
     def once(fn, *args):
@@ -78,7 +85,8 @@ def run(resolutions, batch, steps, out, n_unique=16, no_tables=False, window_cel
             c["build_s"].append(float(np.median([once(c["build"], c["w"]) for _ in range(3)]))
                                 if c["build"] is not None else 0.0)
         print(f"round {k + 1}: " + "  ".join(
-            f"{c['r']:.3f} m {batch * steps / c['call_s'][-1]:.0f}" for c in cases), flush=True)
+            f"{c['name']} {c['r']:.3f} m {batch * steps / c['call_s'][-1]:.0f}" for c in cases),
+              flush=True)
     rows = []
     ref = cases[0]
     for c in cases:
@@ -87,7 +95,8 @@ def run(resolutions, batch, steps, out, n_unique=16, no_tables=False, window_cel
         step_rate = batch * steps / np.maximum(call - bld, 1e-9)
         ratio = rate / (batch * steps / np.asarray(ref["call_s"]))
         ratio_wo = step_rate / (batch * steps / np.asarray(ref["call_s"]))
-        rows.append({"resolution": c["r"], "grid": c["grid"], "scan_cells": c["p"].scan_cells,
+        rows.append({"variant": c["name"], "params": c["fields"], "resolution": c["r"],
+                     "grid": c["grid"], "scan_cells": c["p"].scan_cells,
                      "scan_tables": c["tables"], "window_cell": window_cell, "batch": batch,
                      "steps": steps, "rounds": rounds, "compile_s": c["compile_s"],
                      "median_s": float(np.median(call)), "call_s": call.tolist(),
@@ -97,10 +106,10 @@ def run(resolutions, batch, steps, out, n_unique=16, no_tables=False, window_cel
                      "ratio_to_first": float(np.median(ratio)),
                      "ratio_to_first_without_build": float(np.median(ratio_wo)),
                      "ratio_to_first_rounds": ratio.tolist()})
-        print(f"r {c['r']:5.3f} m  tables {c['tables']!s:5}  grid {c['grid']}  "
+        print(f"{c['name']}: r {c['r']:5.3f} m  tables {c['tables']!s:5}  grid {c['grid']}  "
               f"{rows[-1]['robot_steps_per_s']:10.0f} robot-steps/s "
               f"({rows[-1]['robot_steps_per_s_without_build']:.0f} without the tables' build "
-              f"{rows[-1]['tables_build_s']:.2f} s); to {ref['r']} m, median of the rounds "
+              f"{rows[-1]['tables_build_s']:.2f} s); to {ref['name']} {ref['r']} m, median of the rounds "
               f"{100 * rows[-1]['ratio_to_first']:.1f} % "
               f"({100 * rows[-1]['ratio_to_first_without_build']:.1f} %) "
               f"(compile {c['compile_s']:.1f} s)", flush=True)
@@ -118,10 +127,14 @@ if __name__ == "__main__":
                     help="also run fine resolutions with Params(scan_tables=False)")
     ap.add_argument("--window-cell", type=float, default=None,
                     help="Params.window_cell (default None: the map's own cells)")
+    ap.add_argument("--variant", action="append", default=[], metavar="NAME=JSON",
+                    help="Params fields of a variant, run at every resolution (repeatable; "
+                         "default: the defaults alone)")
     ap.add_argument("--rounds", type=int, default=5,
                     help="rounds of timing, every configuration once a round (ratios per round)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" /
                                          "resolution_step.json"))
     a = ap.parse_args()
     run(a.resolutions, a.batch, a.steps, a.out, no_tables=a.no_tables,
-        window_cell=a.window_cell, rounds=a.rounds)
+        window_cell=a.window_cell, rounds=a.rounds,
+        variants={k: json.loads(v) for k, v in (x.split("=", 1) for x in a.variant)} or None)
