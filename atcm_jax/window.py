@@ -11,12 +11,14 @@ the occupancy of the ``(2 reach + 1)^2`` cells around it (`neighbourhood_codes`,
 point-to-closed-square distance to each set bit. This is exact whenever the clearance is at
 most `reach` cells (default 1: ``R + margin <= r``; the defaults give 0.3 m vs 0.5 m); with a
 larger clearance, cells farther away than `reach` are not seen. The step uses
-``reach = params.clear_cells`` (``ceil(clearance_reach / r)``: 1 at 0.5 m, 6 at 0.05 m). Reaches
-above 2 do not fit a bit code; there each cell carries instead the distance, in cells, to the
-nearest occupied cell at or left of it and at or right of it in its row (capped at
-``reach + 2``), and a point tests, for each of the ``2 reach + 1`` rows around it, the nearer of
-those two cells: the nearest occupied cell of a row is the nearest of that row's cells to
-the point in x, so this is the same exact test (`_row_distances`). The table is stored
+``reach = params.clear_cells`` (``ceil(clearance_reach / r)``: 1 at 0.5 m, 10 at 0.05 m).
+Reaches above 2 do not fit a bit code; there a point tests, for each of the ``2 reach + 1``
+rows around it, the nearer of the row's nearest occupied cells at or left of and at or right
+of its column (capped at ``reach + 2``): the nearest occupied cell of a row is the nearest of
+that row's cells to the point in x, so this is the same exact test. Up to `MAX_BITS_REACH`
+those cells are found in the map's bits (`_row_bits`: 32 cells of a row to a word, packed
+once a step; a count of leading zeros per row, `_near_bits`); beyond it each cell carries the
+two distances (`_row_distances`, ``reach + 2`` passes over the map). Both tables are stored
 column by column, so the rows a point tests are one contiguous slice (one look-up).
 
 **Perceived map update** (`update_perceived`): cells that beams cross are cleared first (if
@@ -241,6 +243,7 @@ def _near_rows(x, y, table, origin, r, clearance, reach: int):
     both = both.reshape(jnp.shape(u) + (n,)).astype(jnp.int32)
     return _rows_hit(u, v, fu, fv, both & low, both >> bits, clearance, r, reach)
 
+
 #: largest reach the bit-row clearance test (`_row_bits`) serves; beyond it, `_row_distances`
 MAX_BITS_REACH = 30
 
@@ -292,9 +295,8 @@ def _near_bits(x, y, table, origin, r, clearance, reach: int):
     # column whose three words exist reads the same: distance 0
     ix = jnp.clip(fu.astype(jnp.int32) + p, 0, 32 * (n_words - 2) - p - 1)
     iy = jnp.clip(fv.astype(jnp.int32) + p, 0, hp - 1)
-    c0 = ix                                # bit of the left window's first cell (column ix - p)
-    cx = ix + p                            # bit of the point's own column
-    w0 = c0 >> 5
+    # bit ix holds the left window's first cell (column ix - p), bit ix + p the point's own
+    w0 = ix >> 5
     words = jax.vmap(lambda a, b: jax.lax.dynamic_slice(table, (a, b), (3, n)))(
         w0.reshape(-1), iy.reshape(-1)).reshape(jnp.shape(u) + (3, n))
 
@@ -306,7 +308,7 @@ def _near_bits(x, y, table, origin, r, clearance, reach: int):
         val = (lo >> o) | jnp.where(o == 0, jnp.uint32(0), hi << ((32 - o) & 31))
         return val & jnp.uint32((1 << nb) - 1)
 
-    lw, rw = window(c0), window(cx)
+    lw, rw = window(ix), window(ix + p)
     # nearest occupied at or left: the highest set bit of the left window (bit p is the
     # point's column); at or right: the lowest set bit of the right window
     dl = jnp.where(lw == 0, nb, p - (31 - jax.lax.clz(lw).astype(jnp.int32)))
@@ -340,8 +342,9 @@ def neighbourhood_codes(grid, reach: int = 1):
     ``(dy + reach) * (2 reach + 1) + (dx + reach)`` set iff cell ``(ix + dx, iy + dy)`` is
     occupied (outside the map: occupied). Indices beyond the ring are clipped onto it, whose
     own bit is set, so any point outside the map reads "occupied at distance 0".
-    For ``reach > 2`` it returns the row-distance table of `_row_distances` instead (module
-    doc); `near_occupied` takes either, given the same `reach`.
+    For ``reach > 2`` it returns a row table instead (module doc): the map's bits
+    (`_row_bits`) up to `MAX_BITS_REACH`, the row distances (`_row_distances`) beyond;
+    `near_occupied` takes any of them, given the same `reach`.
     """
     _max_reach_check(reach)
     if reach > MAX_BITS_REACH:
