@@ -127,6 +127,11 @@ class Params:
         "dynamic obstacle's path on all of it) and steer along its best free arc before "
         "turning in place (doors and clutter that the paper's 4 m arcs cannot pass); False: "
         "the paper's fan only (Params.paper())")
+    safety_hard_m: float = _num(
+        0.0, "hard guard of the safety layer (m): a translation that would end within R + "
+        "safety_hard_m of a perceived cell is stopped even when the robot is already within "
+        "R + margin / 2 of one (the soft guard lets such a robot move, so that it is never "
+        "pinned; without the hard guard it may then drive into the cell). 0: off")
     safety_feedback: bool = _static(
         False, "a continue / Morphin step that the safety layer stops turns in place as a "
         "blocked step (and starts a committed turn) instead of standing with its heading "
@@ -534,7 +539,7 @@ Params.__init__ = _init
 
 #: the fields that `Params.paper()` sets: the paper's rule for every option added beyond it
 PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
-                   arc_check_m=0.0, horizon_static_only=False, safety_feedback=False,
+                   arc_check_m=0.0, horizon_static_only=False, safety_feedback=False, safety_hard_m=0.0,
                    turn_commit_deg=0.0, progress_s=0.0, motion_gate=0.0, smooth_motion=False,
                    association="argmax", center_fit="polar", tracker="none",
                    reject_static_partner=False, assoc_predict=False, wait_safe=False,
@@ -709,6 +714,8 @@ def _validate(p: Params) -> None:
     check("arc_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")
     check("fallback_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")
     check("arc_check_m", nonneg, "must be >= 0 and finite (0: off)")
+    check("safety_hard_m", lambda v: 0 <= v <= 0.5 * float(p.margin) + 1e-9,
+          "must be in [0, margin / 2] (0: off)")
     check("turn_commit_deg", lambda v: 0 <= v <= 720, "must be in [0, 720]")
     check("turn_commit_m", pos, "must be positive and finite")
     check("turn_commit_creep", lambda v: 0 <= v <= 1, "must be in [0, 1]")

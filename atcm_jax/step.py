@@ -454,13 +454,19 @@ def command(pose, heading_target, dist_target, at_goal, action, arc_heading, tur
 def safety_stop(pose, v, omega, codes, origin, r, params):
     """Whether the safety layer stops this step's translation: the move ``(v, omega)`` would
     end within ``R + margin / 2`` of a perceived cell (window-map `codes`) although the robot
-    is not there now. A discrete guard: no gradient."""
+    is not there now (the soft guard), or within ``R + safety_hard_m`` of one at all (the hard
+    guard, ``params.safety_hard_m > 0``). A discrete guard: no gradient."""
     guard = params.robot_radius + 0.5 * params.margin
     cand = jax.lax.stop_gradient(unicycle(pose, v, omega, params.dt))
     here = jax.lax.stop_gradient(pose)
     reach = params.clear_cells
-    return near_occupied(cand[:2], codes, origin, r, guard, reach) & \
+    soft = near_occupied(cand[:2], codes, origin, r, guard, reach) & \
         ~near_occupied(here[:2], codes, origin, r, guard, reach)
+    # the hard guard (safety_hard_m > 0): never end a step within R + safety_hard_m of a
+    # perceived cell, wherever the robot starts (numeric: 0 makes the test empty)
+    hard = (params.safety_hard_m > 0) & near_occupied(
+        cand[:2], codes, origin, r, params.robot_radius + params.safety_hard_m, reach)
+    return soft | hard
 
 
 def livelock_rules(pose, action, v, omega, blocked_cmd, unsafe, state, params):

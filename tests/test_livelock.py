@@ -5,6 +5,7 @@ on one spot."""
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -165,3 +166,47 @@ def test_reference_agrees_with_the_rules_on(rule):
     assert n_rule >= 3, "the cases do not exercise the rules"
     assert n_recover >= 2 or not monitor, f"the cases do not exercise the rule ({rule})"
     assert n_same == n_steps, f"{n_steps - n_same} of {n_steps} steps decided differently"
+
+
+# ------------------------------------------------------------------- the hard safety guard ----
+@pytest.mark.parametrize("res", [0.5, 0.05])
+def test_hard_guard_stops_what_the_soft_guard_lets_through(res):
+    """A robot already within R + margin / 2 of a perceived cell may translate under the soft
+    guard alone, also into the cell; with safety_hard_m it never ends a step within
+    R + safety_hard_m of one, and still moves away or along. JAX and the reference agree on
+    random poses near the cell."""
+    from atcm_jax.reference.step import safety_stop_ref
+    from atcm_jax.step import safety_stop
+    from atcm_jax.window import neighbourhood_codes
+    base = Params(resolution=res)
+    n = int(round(5.0 / res))
+    grid = np.zeros((n, n), bool)
+    c = n // 2
+    grid[c, c] = True                            # one occupied cell, its centre at (c r, c r)
+    origin = np.zeros(2, np.float32)
+    reach = base.clear_cells
+    codes = neighbourhood_codes(jnp.asarray(grid), reach)
+    face = c * res - res / 2                     # the cell's west face
+    rng = np.random.default_rng(3)
+    for hard in (0.0, 0.025):
+        p = base.replace(safety_hard_m=hard)
+        # 0.01 m inside the soft guard, facing the cell: the full step ends in contact
+        pose = jnp.asarray([face - 0.24, c * res, 0.0], jnp.float32)
+        stop = bool(safety_stop(pose, p.v_max, 0.0, codes, origin, res, p))
+        assert stop == (hard > 0), (hard, stop)
+        # facing away: never stopped
+        away = pose.at[2].set(math.pi)
+        assert not bool(safety_stop(away, p.v_max, 0.0, codes, origin, res, p))
+        guard = float(p.robot_radius) + 0.5 * float(p.margin)
+        agree = stops = 0
+        for _ in range(60):
+            q = np.array([face - rng.uniform(0.15, 0.6), c * res + rng.uniform(-0.4, 0.4),
+                          rng.uniform(-math.pi, math.pi)], np.float32)
+            v = float(rng.uniform(0, p.v_max))
+            j = bool(safety_stop(jnp.asarray(q), v, 0.0, codes, origin, res, p))
+            cand = q.astype(float) + v * float(p.dt) * np.array([math.cos(q[2]),
+                                                                 math.sin(q[2]), 0.0])
+            ref = safety_stop_ref(cand, q.astype(float), grid, origin, res, guard, p)
+            agree += j == ref
+            stops += j
+        assert agree >= 59 and stops > 0, (agree, stops)   # float32 ties at the guard aside
