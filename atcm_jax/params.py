@@ -714,8 +714,7 @@ def _validate(p: Params) -> None:
     check("arc_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")
     check("fallback_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")
     check("arc_check_m", nonneg, "must be >= 0 and finite (0: off)")
-    check("safety_hard_m", lambda v: 0 <= v <= 0.5 * float(p.margin) + 1e-9,
-          "must be in [0, margin / 2] (0: off)")
+    check("safety_hard_m", nonneg, "must be >= 0 and finite (0: off)")
     check("turn_commit_deg", lambda v: 0 <= v <= 720, "must be in [0, 720]")
     check("turn_commit_m", pos, "must be positive and finite")
     check("turn_commit_creep", lambda v: 0 <= v <= 1, "must be in [0, 1]")

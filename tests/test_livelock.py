@@ -35,7 +35,8 @@ def test_paper_preset_turns_the_new_rules_off():
 
 @pytest.mark.parametrize("field,value", [("turn_commit_deg", -1.0), ("turn_commit_deg", 1e3),
                                          ("turn_commit_m", 0.0), ("turn_commit_creep", 1.5),
-                                         ("safety_feedback", 1)])
+                                         ("safety_feedback", 1), ("safety_hard_m", -0.01),
+                                         ("safety_hard_m", float("nan"))])
 def test_bad_rule_values_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         Params(**{field: value})
