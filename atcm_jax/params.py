@@ -128,10 +128,11 @@ class Params:
         "turning in place (doors and clutter that the paper's 4 m arcs cannot pass); False: "
         "the paper's fan only (Params.paper())")
     safety_hard_m: float = _num(
-        0.0, "hard guard of the safety layer (m): a translation that would end within R + "
+        0.025, "hard guard of the safety layer (m): a translation that would end within R + "
         "safety_hard_m of a perceived cell is stopped even when the robot is already within "
         "R + margin / 2 of one (the soft guard lets such a robot move, so that it is never "
-        "pinned; without the hard guard it may then drive into the cell). 0: off")
+        "pinned; without the hard guard it may then drive into the cell; default measured: "
+        "docs/failure_modes.md, Session 13). 0: off (Params.paper())")
     safety_feedback: bool = _static(
         False, "a continue / Morphin step that the safety layer stops turns in place as a "
         "blocked step (and starts a committed turn) instead of standing with its heading "
