@@ -540,8 +540,8 @@ Params.__init__ = _init
 
 #: the fields that `Params.paper()` sets: the paper's rule for every option added beyond it
 PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
-                   arc_check_m=0.0, horizon_static_only=False, safety_feedback=False, safety_hard_m=0.0,
-                   turn_commit_deg=0.0, progress_s=0.0, motion_gate=0.0, smooth_motion=False,
+                   arc_check_m=0.0, horizon_static_only=False, safety_feedback=False,
+                   safety_hard_m=0.0, turn_commit_deg=0.0, progress_s=0.0, motion_gate=0.0, smooth_motion=False,
                    association="argmax", center_fit="polar", tracker="none",
                    reject_static_partner=False, assoc_predict=False, wait_safe=False,
                    reject_present_partner=False, track_halfway=False, evade=False,

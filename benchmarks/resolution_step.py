@@ -6,7 +6,8 @@ the median over the rounds, and the ratio to the first resolution is taken withi
 (the load of a shared machine drifts within minutes) and reported as the median of the rounds.
 
     PYTHONPATH=$PWD python benchmarks/resolution_step.py [--resolutions 0.5 0.05] [--batch 256]
-        [--steps 20] [--rounds 5] [--variant NAME=JSON ...] [--no-tables] [--out benchmarks/results/resolution_step.json]
+        [--steps 20] [--rounds 5] [--variant NAME=JSON ...] [--no-tables]
+        [--out benchmarks/results/resolution_step.json]
 
 ``--no-tables`` also runs every fine resolution with ``Params(scan_tables=False)`` (the
 scanner testing every crossing, as before the tables were wired into the rollouts), in the
@@ -67,8 +68,8 @@ def run(resolutions, batch, steps, out, n_unique=16, no_tables=False, window_cel
         build = None
         if p.scan_tables and p.scan_cells >= FINE_MIN_CELLS:
             build = jax.jit(lambda ww, p=p: map_tables(ww, p)).lower(w).compile()
-        cases.append(dict(r=r, tables=tables, name=name, fields=fields, p=p, w=w, keys=keys, compiled=compiled,
-                          build=build, compile_s=compile_s, grid=list(
+        cases.append(dict(r=r, tables=tables, name=name, fields=fields, p=p, w=w, keys=keys,
+                          compiled=compiled, build=build, compile_s=compile_s, grid=list(
                               np.asarray(worlds[0].occupancy).shape), call_s=[], build_s=[]))
     def once(fn, *args):
         t0 = time.perf_counter()
@@ -109,7 +110,8 @@ def run(resolutions, batch, steps, out, n_unique=16, no_tables=False, window_cel
         print(f"{c['name']}: r {c['r']:5.3f} m  tables {c['tables']!s:5}  grid {c['grid']}  "
               f"{rows[-1]['robot_steps_per_s']:10.0f} robot-steps/s "
               f"({rows[-1]['robot_steps_per_s_without_build']:.0f} without the tables' build "
-              f"{rows[-1]['tables_build_s']:.2f} s); to {ref['name']} {ref['r']} m, median of the rounds "
+              f"{rows[-1]['tables_build_s']:.2f} s); to {ref['name']} {ref['r']} m, "
+              f"median of the rounds "
               f"{100 * rows[-1]['ratio_to_first']:.1f} % "
               f"({100 * rows[-1]['ratio_to_first_without_build']:.1f} %) "
               f"(compile {c['compile_s']:.1f} s)", flush=True)

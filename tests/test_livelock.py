@@ -176,6 +176,7 @@ def test_hard_guard_stops_what_the_soft_guard_lets_through(res):
     guard alone, also into the cell; with safety_hard_m it never ends a step within
     R + safety_hard_m of one, and still moves away or along. JAX and the reference agree on
     random poses near the cell."""
+    from atcm_jax.reference.motion import unicycle_ref
     from atcm_jax.reference.step import safety_stop_ref
     from atcm_jax.step import safety_stop
     from atcm_jax.window import neighbourhood_codes
@@ -198,16 +199,14 @@ def test_hard_guard_stops_what_the_soft_guard_lets_through(res):
         # facing away: never stopped
         away = pose.at[2].set(math.pi)
         assert not bool(safety_stop(away, p.v_max, 0.0, codes, origin, res, p))
-        guard = float(p.robot_radius) + 0.5 * float(p.margin)
-        agree = stops = 0
-        for _ in range(60):
-            q = np.array([face - rng.uniform(0.15, 0.6), c * res + rng.uniform(-0.4, 0.4),
-                          rng.uniform(-math.pi, math.pi)], np.float32)
-            v = float(rng.uniform(0, p.v_max))
-            j = bool(safety_stop(jnp.asarray(q), v, 0.0, codes, origin, res, p))
-            cand = q.astype(float) + v * float(p.dt) * np.array([math.cos(q[2]),
-                                                                 math.sin(q[2]), 0.0])
-            ref = safety_stop_ref(cand, q.astype(float), grid, origin, res, guard, p)
-            agree += j == ref
-            stops += j
-        assert agree >= 59 and stops > 0, (agree, stops)   # float32 ties at the guard aside
+        m = 200
+        q = np.stack([face - rng.uniform(0.18, 0.4, m), c * res + rng.uniform(-0.3, 0.3, m),
+                      rng.uniform(-math.pi, math.pi, m)], -1).astype(np.float32)
+        v = rng.uniform(0, p.v_max, m).astype(np.float32)
+        vstop = jax.vmap(safety_stop, in_axes=(0, 0) + (None,) * 5)
+        jax_stop = np.asarray(vstop(jnp.asarray(q), jnp.asarray(v), 0.0, codes, origin, res, p))
+        ref_stop = np.array([
+            safety_stop_ref(unicycle_ref(qi.astype(float), float(vi), 0.0, float(p.dt)),
+                            qi.astype(float), grid, origin, res, p) for qi, vi in zip(q, v)])
+        agree, stops = int(np.sum(jax_stop == ref_stop)), int(jax_stop.sum())
+        assert agree >= m - 1 and stops > 0, (agree, stops)  # float32 ties at the guard aside

@@ -92,10 +92,11 @@ def init_state_ref(world, params) -> dict:
                 progress_step=0, recover_left=0, recover_heading=0.0)
 
 
-def safety_stop_ref(cand, pose, perceived, origin, r, guard, params):
-    """The safety layer (`step.safety_stop`): the move to `cand` ends within `guard`
-    (R + margin / 2) of a perceived cell although `pose` is not (soft), or within
-    R + safety_hard_m of one at all (hard, when safety_hard_m > 0)."""
+def safety_stop_ref(cand, pose, perceived, origin, r, params):
+    """The safety layer (`step.safety_stop`): the move to `cand` ends within R + margin / 2
+    of a perceived cell although `pose` is not (soft), or within R + safety_hard_m of one at
+    all (hard, when safety_hard_m > 0)."""
+    guard = float(np.float32(params.robot_radius)) + 0.5 * float(np.float32(params.margin))
     soft = near_occupied_ref(cand[:2], perceived, origin, r, guard) and \
         not near_occupied_ref(pose[:2], perceived, origin, r, guard)
     hard_m = float(np.float32(params.safety_hard_m))
@@ -234,9 +235,8 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     if dist_target <= 1e-6 and action == CONTINUE:
         heading = pose[2]
     v, omega = steer_ref(pose, heading, speed, params)
-    guard = float(np.float32(params.robot_radius)) + 0.5 * float(np.float32(params.margin))
     cand = unicycle_ref(pose, v, omega, dt)
-    unsafe = safety_stop_ref(cand, pose, perceived, origin, r, guard, params)
+    unsafe = safety_stop_ref(cand, pose, perceived, origin, r, params)
     # livelock rule: a continue / Morphin step that cannot translate turns in place as a blocked
     # step when the safety layer stopped it (safety_feedback) or a turn is committed
     if action in (CONTINUE, MORPHIN) and (
@@ -266,7 +266,7 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
         action, arc = CONTINUE, -1
         v, omega = steer_ref(pose, rec_heading, v_max, params)
         cand = unicycle_ref(pose, v, omega, dt)
-        unsafe = safety_stop_ref(cand, pose, perceived, origin, r, guard, params)
+        unsafe = safety_stop_ref(cand, pose, perceived, origin, r, params)
         rec_left = 0 if unsafe else rec_left - 1
         turn_dir = 0.0                 # a recovery drops a committed turn
     if unsafe:
