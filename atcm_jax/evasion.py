@@ -84,12 +84,17 @@ def path_clearance(q, t, z, vz, radius, mask, params):
     """Least clearance of robot positions `q` ``[N, C, 2]`` at times `t` ``[N]`` to the
     obstacles ``z + vz t`` (``[M, 2]`` each, `mask` ``[M]``): ``min |q - z(t)| - R_s``,
     ``R_s = R + radius + margin``, per candidate ``[C]`` (+inf without obstacles)."""
-    zt = z[None, :, :] + vz[None, :, :] * t[:, None, None]                         # [N, M, 2]
-    d = q[:, :, None, :] - zt[:, None, :, :]                                       # [N, C, M]
-    dist = jnp.sqrt(jnp.sum(d * d, -1))
+    # x and y apart, the least squared distance over time first and one square root per
+    # (candidate, obstacle): the same values (sqrt is monotonic), but a trailing axis of 2
+    # keeps XLA:CPU from vectorising the [N, C, M] loop (4-5x slower, most of the step)
+    zx = z[None, :, 0] + vz[None, :, 0] * t[:, None]                              # [N, M]
+    zy = z[None, :, 1] + vz[None, :, 1] * t[:, None]
+    dx = q[:, :, 0, None] - zx[:, None, :]                                         # [N, C, M]
+    dy = q[:, :, 1, None] - zy[:, None, :]
+    d2 = jnp.min(dx * dx + dy * dy, axis=0)                                        # [C, M]
     rs = params.robot_radius + radius + params.margin
-    gap = jnp.where(mask[None, None, :], dist - rs[None, None, :], jnp.inf)
-    return jnp.min(gap, axis=(0, 2))
+    gap = jnp.where(mask[None, :], jnp.sqrt(d2) - rs[None, :], jnp.inf)
+    return jnp.min(gap, axis=1)
 
 
 def _safety_blocked(a, b, codes, origin, r, params, reach):
@@ -299,8 +304,9 @@ def escape(pose, goal, codes, origin, r, params, map_params, movers=None, unknow
         E = params.escape_steps
         t = jnp.arange(1, E + 1, dtype=f32) * params.dt
         s = jnp.asarray(params.escape_new_speed, f32)
-        d = q[:E, :, None, :] - zc[None, None, :, :]                              # [E, J, K]
-        gap = (jnp.sqrt(jnp.sum(d * d, -1)) - (params.robot_radius + zr + params.margin)
+        dx = q[:E, :, 0, None] - zc[None, None, :, 0]                            # [E, J, K]
+        dy = q[:E, :, 1, None] - zc[None, None, :, 1]
+        gap = (jnp.sqrt(dx * dx + dy * dy) - (params.robot_radius + zr + params.margin)
                - s * t[:, None, None])
         gap = jnp.min(jnp.where(zmask[None, None, :], gap, jnp.inf), axis=(0, 2))   # [J]
         ok = ok & ((s <= 0) | (gap >= params.evade_margin))
