@@ -32,7 +32,7 @@ from .placement import check_start_goal
 from .prediction import BLOCKED, CONTINUE, CROSS_SAME_TIME, MORPHIN, WAIT, predict
 from .scan import bind_params, map_tables, scan, tables_axis
 from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, contact_and_end  # noqa: F401
-from .window import (local_clear_pad, map_offset_at, map_origin, near_occupied, near_occupied_xy,
+from .window import (map_offset_at, map_origin, near_occupied, near_occupied_xy,
                      neighbourhood_codes, outside_world, pack_map, shift_map, unpack_map,
                      update_perceived, update_window, window_due, window_frame,
                      window_map_shape)
@@ -373,8 +373,7 @@ def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived
     scale = 1.0 if cell is None else cell / float(params.resolution)
     offset = jnp.zeros(2, jnp.int32) if map_offset is None else map_offset
     perceived = update_perceived(perceived, pose, ranges, beam_label,
-                                 map_origin(origin, offset, mr), mr, pm,
-                                 clear_pad=local_clear_pad(pm) if local else None)
+                                 map_origin(origin, offset, mr), mr, pm)
     if local:
         # the local map follows the window: re-centred on the robot when a window is built
         outside = outside_world(offset, perceived.shape, world_shape, scale)

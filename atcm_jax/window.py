@@ -45,7 +45,7 @@ from .prediction import NEW, STATIC
 from .geometry import DIR_EPS, beam_directions, table_dot  # noqa: F401 (re-exported)
 
 __all__ = ["window_map_shape", "window_frame", "map_offset_at", "map_origin", "shift_map", "outside_world",
-           "window_due", "local_clear_pad", "neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2",
+           "window_due", "neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2",
            "beam_directions", "table_dot", "update_perceived", "sub_target", "update_window",
            "MARK_NUDGE", "CLEAR_TOL", "free_cells", "wavefront", "goal_seed",
            "wavefront_sub_target", "DESCENT_MOVES", "descent_steps", "descent_step_fn",
@@ -148,15 +148,6 @@ def outside_world(offset, map_shape, world_shape, scale: float = 1.0):
         iy = jnp.floor(iy.astype(jnp.float32) * scale + 0.5).astype(jnp.int32)
         ix = jnp.floor(ix.astype(jnp.float32) * scale + 0.5).astype(jnp.int32)
     return ((iy < 0) | (iy >= h))[:, None] | ((ix < 0) | (ix >= w))[None, :]
-
-
-def local_clear_pad(params) -> int:
-    """Padding (cells) the cleared square of `update_perceived` needs on a local window map:
-    the robot is at most ``window_radius / 2 + contact_reach`` from the window centre, so the
-    square of ``scan_cells`` around its cell stays inside the local square but for this many
-    cells (0 at the defaults; a full map pads by ``scan_cells``)."""
-    robot = cells_for(0.5 * params.window_radius + params.contact_reach, params.resolution) + 1
-    return max(0, robot + params.scan_cells - params.local_map_half)
 
 
 def window_due(center, target, pose, params, force=False):
@@ -422,10 +413,13 @@ def fast_atan2(y, x):
     return jnp.where(y < 0, -t, t)
 
 
-def _cleared_square(pose, ranges, origin, r, params, clear_tol):
-    """Cells cleared by this scan on the ``(2L + 1)^2`` square around the robot's cell
-    (L = scan_cells): ``(bool [2L+1, 2L+1], ic, jc)``, entry ``[L + dy, L + dx]`` is cell
-    ``(ic + dx, jc + dy)``.
+def _cleared_square(pose, ranges, origin, r, params, clear_tol, corner=None):
+    """Cells cleared by this scan on a ``(2L + 1)^2`` square of cells (L = scan_cells):
+    ``(bool [2L+1, 2L+1], ic, jc)``, ``(ic, jc)`` the robot's cell. Entry ``[b, a]`` is cell
+    ``(i0 + a, j0 + b)``, ``(i0, j0)`` = `corner` (default the square centred on the robot's
+    cell, ``(ic - L, jc - L)``); any square holding every cell within L of the robot's cell
+    that lies on the map clears the same cells there (none farther can be: the free length
+    is at most ``range_m / r <= L`` cells).
 
     Rule (an approximation of "every cell a beam passes through", chosen for speed: a
     scatter of every crossing of every beam costs far more on the CPU). A cell is cleared
@@ -452,9 +446,10 @@ def _cleared_square(pose, ranges, origin, r, params, clear_tol):
     u0 = (pose[0] - origin[0]) / r + 0.5
     v0 = (pose[1] - origin[1]) / r + 0.5
     ic, jc = jnp.floor(u0).astype(jnp.int32), jnp.floor(v0).astype(jnp.int32)
-    off = jnp.arange(-L, L + 1, dtype=f32) + 0.5
-    mx = ((ic.astype(f32) + off) - u0)[None, :]         # cell centres relative to the robot
-    my = ((jc.astype(f32) + off) - v0)[:, None]         # [2L+1, 2L+1] as [row, col]
+    i0, j0 = (ic - L, jc - L) if corner is None else corner
+    off = jnp.arange(2 * L + 1, dtype=f32) + 0.5
+    mx = ((i0.astype(f32) + off) - u0)[None, :]         # cell centres relative to the robot
+    my = ((j0.astype(f32) + off) - v0)[:, None]         # [2L+1, 2L+1] as [row, col]
     dist = jnp.sqrt(mx * mx + my * my)
     fi = (fast_atan2(my * cm - mx * sm, mx * cm + my * sm) + half) / step   # beam index
     i = jnp.round(fi)
@@ -467,8 +462,7 @@ def _cleared_square(pose, ranges, origin, r, params, clear_tol):
 
 
 def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
-                     mark_nudge: float = MARK_NUDGE, clear_tol: float = CLEAR_TOL,
-                     clear_pad: int | None = None):
+                     mark_nudge: float = MARK_NUDGE, clear_tol: float = CLEAR_TOL):
     """One step of the window map (SPEC §1).
 
     perceived: bool ``[H, W]``; pose ``[3]``; ranges ``[N]`` (m; +inf no return, NaN dropped);
@@ -482,8 +476,6 @@ def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
       cell); a beam with no return counts up to the sensor range ``range_m``, a NaN
       beam clears nothing. Sound (only crossed cells are cleared); a cell whose centre is
       hidden keeps its mark. See `_cleared_square`. A robot outside the map clears nothing.
-      `clear_pad`: cells the map is padded by for the square (default ``scan_cells``, enough
-      anywhere; less where the square is known to stay inside, `local_clear_pad`).
     * marking: cell (Eq. 2) of the point of every finite beam labelled STATIC or NEW, taken
       `mark_nudge` cells beyond the range (`MARK_NUDGE`); points outside the map mark nothing.
       DYNAMIC points are not marked. All other cells keep their value.
@@ -499,17 +491,22 @@ def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
 
     if params.clearing:
         L = params.scan_cells
-        sq, ic, jc = _cleared_square(pose, ranges, origin, r, params, clear_tol)
+        S = 2 * L + 1
+        # the square is slid inside the map (padded only where the map is narrower than the
+        # square) and computed for the cells it then covers: no copy of a padded map
+        ph, pw = max(0, S - h), max(0, S - w)
+        padded = jnp.pad(grid, ((0, ph), (0, pw))) if ph or pw else grid
+        u0 = jnp.floor((pose[0] - origin[0]) / r + 0.5).astype(jnp.int32)
+        v0 = jnp.floor((pose[1] - origin[1]) / r + 0.5).astype(jnp.int32)
+        i0 = jnp.clip(u0 - L, 0, w + pw - S)
+        j0 = jnp.clip(v0 - L, 0, h + ph - S)
+        sq, ic, jc = _cleared_square(pose, ranges, origin, r, params, clear_tol,
+                                     corner=(i0, j0))
         inside = (ic >= 0) & (ic < w) & (jc >= 0) & (jc < h)
-        pad = L if clear_pad is None else clear_pad
-        padded = jnp.pad(grid, pad) if pad else grid
-        # the square's corner in the padded grid (clipped only where the robot is outside)
-        i0 = jnp.clip(ic, 0, w - 1) + (pad - L)
-        j0 = jnp.clip(jc, 0, h - 1) + (pad - L)
-        local = jax.lax.dynamic_slice(padded, (j0, i0), (2 * L + 1, 2 * L + 1))
+        local = jax.lax.dynamic_slice(padded, (j0, i0), (S, S))
         local = local & ~(sq & inside)
         grid = jax.lax.dynamic_update_slice(padded, local, (j0, i0))
-        grid = grid[pad:pad + h, pad:pad + w] if pad else grid
+        grid = grid[:h, :w] if ph or pw else grid
 
     # marking (SPEC §1): points of STATIC / NEW clusters, Eq. 1 then Eq. 2
     mark = jnp.isfinite(ranges) & ((label == STATIC) | (label == NEW))

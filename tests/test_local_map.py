@@ -125,30 +125,43 @@ def test_a_square_that_covers_the_world_is_the_full_map():
         np.testing.assert_allclose(a.new_pose, b.new_pose, atol=1e-5)
 
 
-@pytest.mark.parametrize("r", [1.0, 0.5, 0.15, 0.05])
-def test_cleared_square_without_padding_is_the_padded_one(r):
-    """On a local map the robot stays within window_radius / 2 + contact_reach of the centre,
-    so the cleared square fits with `local_clear_pad` cells of padding: the same map as with
-    the default padding, for robots anywhere in that disc (the rim included)."""
-    from atcm_jax.window import local_clear_pad, update_perceived
+@pytest.mark.parametrize("r,m", [(1.0, 15), (0.5, 31), (0.15, 95), (0.05, 283), (0.05, 120)])
+def test_the_slid_square_clears_as_the_centred_one(r, m):
+    """`update_perceived` slides the cleared square inside the map instead of padding the map
+    by its half-side: the same cells cleared as by the square centred on the robot's cell on
+    the map padded by ``scan_cells`` (as before the slide), for robots near the middle, at
+    the rim, and outside the map; an ``m x m`` map, narrower than the square in the last
+    case (120 < 161 cells). No marks (labels -1): the clearing alone."""
+    from atcm_jax.window import CLEAR_TOL, _cleared_square, update_perceived
+
+    def centred(g, pose, rg):
+        sq, ic, jc = _cleared_square(pose, rg, origin, r, p, CLEAR_TOL)
+        inside = (ic >= 0) & (ic < m) & (jc >= 0) & (jc < m)
+        i0, j0 = jnp.clip(ic, 0, m - 1), jnp.clip(jc, 0, m - 1)
+        padded = jnp.pad(g, L)
+        local = jax.lax.dynamic_slice(padded, (j0, i0), (2 * L + 1, 2 * L + 1))
+        out = jax.lax.dynamic_update_slice(padded, local & ~(sq & inside), (j0, i0))
+        return out[L:L + m, L:L + m]
     p = Params().for_resolution(r).replace(n_beams=91, beam_step_deg=2.0)
-    m, half = p.local_map_cells, p.local_map_half
-    rng = np.random.default_rng(int(r * 100))
+    L = p.scan_cells
+    rng = np.random.default_rng(int(r * 100) + m)
     grid = jnp.asarray(rng.random((m, m)) < 0.2)
     origin = jnp.zeros(2, jnp.float32)
-    centre = np.array([half * r, half * r])
-    reach = 0.5 * p.window_radius + p.contact_reach
-    f = jax.jit(lambda pose, rg, pad: update_perceived(grid, pose, rg, jnp.zeros(91, jnp.int32),
-                                                       origin, r, p, clear_pad=pad),
-                static_argnums=2)
-    for k in range(6):
-        a = rng.uniform(0, 2 * np.pi)
-        d = reach * (1.0 if k < 2 else np.sqrt(rng.random()))
-        pose = jnp.asarray([centre[0] + d * np.cos(a), centre[1] + d * np.sin(a),
+    label = jnp.full(91, -1, jnp.int32)
+    f = jax.jit(lambda g, pose, rg: update_perceived(g, pose, rg, label, origin, r, p))
+    g_ref = jax.jit(centred)
+    cleared = 0
+    for k in range(8):
+        # the middle, the rim and up to 3 cells outside the map
+        lo, hi = (-3 * r, (m + 3) * r) if k >= 4 else (0.3 * m * r, 0.7 * m * r)
+        pose = jnp.asarray([rng.uniform(lo, hi), rng.uniform(lo, hi),
                             rng.uniform(-np.pi, np.pi)], jnp.float32)
         rg = jnp.asarray(rng.uniform(0.2, p.range_m * 1.2, 91), jnp.float32)
-        np.testing.assert_array_equal(np.asarray(f(pose, rg, local_clear_pad(p))),
-                                      np.asarray(f(pose, rg, None)))
+        got = np.asarray(f(grid, pose, rg))
+        want = np.asarray(g_ref(grid, pose, rg))
+        np.testing.assert_array_equal(got, want)
+        cleared += int((np.asarray(grid) & ~got).sum())
+    assert cleared > 0
 
 
 def test_a_shared_grid_is_the_stacked_one():
