@@ -43,12 +43,16 @@ def greedy_one_to_one(s):
     K2, K = s.shape
     rows = jnp.arange(K2, dtype=jnp.int32)[:, None]
     cols = jnp.arange(K, dtype=jnp.int32)[None, :]
+    flat_idx = jnp.arange(K2 * K, dtype=jnp.int32).reshape(K2, K)
 
     def body(_, carry):
         s, assoc = carry
-        flat = jnp.argmax(s.reshape(-1)).astype(jnp.int32)
+        # argmax as a max and a min over the indices of the maxima (the first in row-major
+        # order): two plain reductions, which XLA:CPU vectorises; its argmax is not
+        top = jnp.max(s)
+        flat = jnp.min(jnp.where(s == top, flat_idx, K2 * K))
         j, k = flat // K, flat % K
-        ok = s[j, k] > -jnp.inf
+        ok = top > -jnp.inf
         assoc = jnp.where(ok & (cols[0] == k), j, assoc)
         s = jnp.where(ok & ((rows == j) | (cols == k)), -jnp.inf, s)
         return s, assoc

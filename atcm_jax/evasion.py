@@ -66,8 +66,9 @@ def early_motion(center, label, mask, prev, prev_valid, params, speed=None):
     f32 = jnp.float32
     speed = jnp.asarray(params.early_speed if speed is None else speed, f32)
     dt_e = early_lag(params).astype(f32) * jnp.asarray(params.dt, f32)
-    d = center[:, None, :] - prev.center[None, :, :]                              # [K, K']
-    d2 = jnp.sum(d * d, -1)
+    dx = center[:, 0, None] - prev.center[None, :, 0]                            # [K, K']
+    dy = center[:, 1, None] - prev.center[None, :, 1]
+    d2 = dx * dx + dy * dy              # x and y apart: vectorises (see `path_clearance`)
     ok = prev.mask & ~prev.static
     d2 = jnp.where(ok[None, :], d2, jnp.inf)
     j = jnp.argmin(d2, axis=1)
