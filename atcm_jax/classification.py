@@ -442,7 +442,7 @@ def track_supported(center, prev_center, middle, middle_valid, params):
 
 
 def classify(current: Clusters, previous, prev_valid, params, middle=None,
-             middle_valid=False, chain=None) -> Perception:
+             middle_valid=False, chain=None, chain_past=None) -> Perception:
     """Classify the clusters of a scan and estimate their motion (SPEC §4-5, Fig. 4,
     Eqs. 9-15).
 
@@ -456,7 +456,11 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
         contradicts (`track_supported`) is NEW.
       middle_valid: bool ``[]``, whether `middle` holds a scan.
       chain: optional int32 ``[K]``, the current clusters' chain ids (`chain_ids`); a DYNAMIC
-        cluster whose partner's chain (``previous.chain``) differs is NEW.
+        cluster whose partner's chain (``previous.chain``) differs is NEW
+        (``Params.chain_young``: where its chain reaches back T).
+      chain_past: optional ``(age int32 [K], center float32 [K, 2])``, the oldest cluster of
+        each current cluster's chain less than T back (`chain_past`; ``chain_young =
+        'chain'``).
     Returns:
       `Perception`: labels, association, Eq. 9-12 terms and velocities, ``[K]`` each.
 
@@ -474,6 +478,10 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     chain_ok = None
     if chain is not None and p_chain is not None:
         chain_ok = p_chain[:, None] == chain[None, :]                        # [K2, K]
+        if params.chain_young in ("paper", "chain"):
+            # a chain with no cluster T back binds nothing: the paper's partner choice
+            reaches = jnp.any(chain_ok & previous.mask[:, None], axis=0) & prev_valid  # [K]
+            chain_ok = chain_ok | ~reaches[None, :]
     sigma_max, assoc, delta = associate(current, previous, prev_valid, params, xi=xi,
                                         evidence=n_obs > 0, track_ok=track_ok, present=present,
                                         chain_ok=chain_ok)
@@ -492,14 +500,28 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
         label = jnp.where((label == DYNAMIC) & present[a, jnp.arange(a.shape[0])], NEW, label)
     if chain_ok is not None:
         # the partner lies on another chain of step-to-step associations: another object
-        label = jnp.where((label == DYNAMIC) & (p_chain[a] != chain), NEW, label)
+        on_chain = chain_ok[a, jnp.arange(a.shape[0])]
+        label = jnp.where((label == DYNAMIC) & ~on_chain, NEW, label)
     dyn = label == DYNAMIC
 
     T = jnp.asarray(params.T, jnp.float32)
     disp = current.center - partner                                         # Eq. 13 (vector)
     if params.center_fit != "polar":
         disp = _fit_center(current) - _fit_center(previous)[a]
-    v_raw = jnp.where(dyn[:, None], disp / T, 0.0)                          # Eq. 14
+    v_est = disp / T                                                        # Eq. 14
+    if chain_past is not None and chain_ok is not None:
+        # chain_young = 'chain': a DYNAMIC cluster whose chain does not reach back T moves
+        # as its own chain does, over the chain's age (at least T/2), else it is NEW
+        age, old = chain_past
+        young = dyn & ~reaches
+        long_enough = age >= middle_lag(params)
+        span = jnp.maximum(age, 1).astype(jnp.float32) * jnp.asarray(params.dt, jnp.float32)
+        now = current.center if params.center_fit == "polar" else _fit_center(current)
+        v_chain = (now - old) / span[:, None]
+        v_est = jnp.where((young & long_enough)[:, None], v_chain, v_est)
+        label = jnp.where(young & ~long_enough, NEW, label)
+        dyn = label == DYNAMIC
+    v_raw = jnp.where(dyn[:, None], v_est, 0.0)                             # Eq. 14
     if params.smooth_motion:
         # along the track: average with the comparison cluster's own estimate when it was
         # dynamic too (an exponential filter with weight 1/2 at interval T)
@@ -528,10 +550,32 @@ def classify_from_history(current: Clusters, history: History, params):
     existed)``; the buffer is not pushed."""
     prev, prev_ok = history_get(history, comparison_lag(params))
     mid, mid_ok = history_get(history, middle_lag(params))
-    chain = None
+    chain = past = None
     if params.assoc_chain:
         last, last_ok = history_get(history, 1)
         older = tuple(history_get(history, g) for g in range(2, params.chain_gap + 1))
         chain = chain_ids(current, last, last_ok, history.count, params, older=older)
+        if params.chain_young == "chain":
+            past = chain_past(current.mask, chain, history, params)
     return classify(current, prev, prev_ok, params, middle=mid, middle_valid=mid_ok,
-                    chain=chain), prev_ok
+                    chain=chain, chain_past=past), prev_ok
+
+
+def chain_past(mask, chain, history: History, params):
+    """The oldest cluster of each current cluster's chain among the scans 1 .. T/dt - 1 steps
+    back: ``(age int32 [K], center float32 [K, 2])`` (age in steps, 0 and centre 0 where
+    the chain has no earlier cluster; centre: the one motion is measured between, Eq. 6 or
+    the fitted one). `mask`, `chain`: the current clusters' ``[K]``."""
+    lag = comparison_lag(params)
+    K = mask.shape[0]
+    age = jnp.zeros(K, jnp.int32)
+    old = jnp.zeros((K, 2), jnp.float32)
+    for g in range(1, history.filled.shape[0] + 1):      # static; g < lag masks the rest
+        snap, ok = history_get(history, g)
+        m = ((snap.chain[None, :] == chain[:, None]) & snap.mask[None, :] & mask[:, None]
+             & ok & (g < lag))                                              # [K, K2]
+        hit = jnp.any(m, axis=1)
+        c = snap.center if params.center_fit == "polar" else _fit_center(snap)
+        age = jnp.where(hit, g, age)                      # g increasing: the last is oldest
+        old = jnp.where(hit[:, None], c[jnp.argmax(m, axis=1)], old)
+    return age, old

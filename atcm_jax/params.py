@@ -327,6 +327,13 @@ class Params:
                              "step may continue a chain last seen up to chain_gap steps back "
                              "(gate chain_gate + (g - 1) obstacle_v_max dt for g steps); 1: "
                              "only the previous step")
+    chain_young: str = _static(
+        "new", "assoc_chain: a cluster whose chain has no cluster in the comparison scan (a "
+        "chain younger than T, or one broken by a split or an occlusion): 'new' (it cannot be "
+        "DYNAMIC: no partner on its chain), 'paper' (its partner is chosen as without "
+        "chains; the chain rule binds only chains that reach back T) or 'chain' (as 'paper', "
+        "but a DYNAMIC outcome takes its velocity from its own chain, over the chain's age, "
+        "where the chain is at least T/2 old, and is NEW where it is younger)")
     tracker: str = _static("none", "velocity of dynamic clusters: 'none' (Eqs. 13-15) or "
                            "'kalman' (a constant-velocity Kalman filter per track, atcm_jax."
                            "tracker; Eq. 13 until a track has track_min_updates updates)")
@@ -669,6 +676,8 @@ def _validate(p: Params) -> None:
         err("ghost_from", "must be 'movers' or 'dynamic'")
     if p.evade_plan not in ("held", "steered"):
         err("evade_plan", "must be 'held' or 'steered'")
+    if p.chain_young not in ("new", "paper", "chain"):
+        err("chain_young", "must be 'new', 'paper' or 'chain'")
     if p.tracker not in ("none", "kalman"):
         err("tracker", "must be 'none' or 'kalman'")
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",

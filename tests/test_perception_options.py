@@ -329,18 +329,21 @@ def test_fig4_accuracy_hand_made():
     assert pc.fig4_accuracy(conf, past) == pytest.approx(6 / 7)
 
 
-def test_chain_matches_reference():
+@pytest.mark.parametrize("young", ["new", "paper", "chain"])
+def test_chain_matches_reference(young):
     """``assoc_chain``: the chain ids (step to step) and the labels, partners and velocities
     with the chain rule equal the reference's on random worlds with moving robots; the rule
     does reject pairs there (a DYNAMIC outcome without it is NEW with it), and every slot
     that keeps its chain is paired with a slot of the step before, or (``chain_gap`` 2)
     continues a chain across a one-step gap, which happens there too. (The partner rules that
-    already refuse most wrong pairs are off, so that the chain rule has pairs to refuse.)"""
+    already refuse most wrong pairs are off, so that the chain rule has pairs to refuse.)
+    ``chain_young``: a cluster whose chain has no cluster T back is DYNAMIC only with
+    'paper' or 'chain' (and is, on these worlds), with 'chain' at its chain's velocity."""
     from atcm_jax.classification import STATIC
-    from atcm_jax.reference import chain_ids_ref
+    from atcm_jax.reference import chain_ids_ref, chain_past_ref
     p = Params(assoc_chain=True, reject_present_partner=False, reject_static_partner=False,
-               motion_gate=0.0)
-    checked = dyn = ties = rejected = ids = kept = bridged = 0
+               motion_gate=0.0, chain_young=young)
+    checked = dyn = ties = rejected = ids = kept = bridged = young_dyn = 0
     for _, run in _runs(p, 5, n_batches=2, steps=2 * LAG + 1):
         cl, per = run[1], run[2]
         for i in range(B):
@@ -366,7 +369,10 @@ def test_chain_matches_reference():
                             velocity=np.asarray(per.velocity[s - LAG, i]), chain=ch(s - LAG))
                 cur = dict(at(s), chain=ch(s))
                 mid = at(s - LAG // 2)
-                ref = classify_ref(cur, prev, True, p, mid=mid)
+                past = chain_past_ref(cur, [dict(at(s - g), chain=ch(s - g))
+                                            for g in range(LAG - 1, 0, -1)], p) \
+                    if young == "chain" else None
+                ref = classify_ref(cur, prev, True, p, mid=mid, chain_past=past)
                 bare = classify_ref(cur, prev, True, p.replace(assoc_chain=False), mid=mid)
                 rejected += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))
                 pi = take(take(per, s), i)
@@ -378,6 +384,9 @@ def test_chain_matches_reference():
                 np.testing.assert_allclose(pi.velocity[ok], ref["velocity"][ok], atol=1e-4)
                 checked += int(ok.sum())
                 dyn += int(np.sum(ok & (ref["label"] == DYNAMIC)))
+                fresh = ~np.isin(cur["chain"], prev["chain"][prev["mask"]])
+                young_dyn += int(np.sum(ok & fresh & (pi.label == DYNAMIC)))
+    assert (young_dyn > 0) == (young != "new"), young_dyn
     assert checked > 360 and dyn > 5 and ties <= 0.02 * checked, (checked, dyn, ties)
     assert ids > 2000 and 0.5 * ids < kept < ids, (ids, kept)
     assert p.chain_gap == 2 and bridged > 0, bridged

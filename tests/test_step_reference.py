@@ -91,11 +91,16 @@ def test_free_running_episodes_agree(r):
             np.testing.assert_allclose(rec["new_pose"][:2], traj.new_pose[i][:2], atol=1e-4)
 
 
-def test_teacher_forced_steps_agree_with_the_issue17_options():
-    """The same with every perception option beyond the paper on (gated one-to-one
-    association, circle-fit centres, the static-partner rule, the Kalman tracker)."""
-    p = P.replace(association="gated_one_to_one", center_fit="circle",
-                  reject_static_partner=True, tracker="kalman")
+@pytest.mark.parametrize("options", [
+    dict(association="gated_one_to_one", center_fit="circle", reject_static_partner=True,
+         tracker="kalman"),
+    dict(association="gated_one_to_one", center_fit="circle", reject_static_partner=True,
+         assoc_chain=True, chain_young="chain")])
+def test_teacher_forced_steps_agree_with_the_issue17_options(options):
+    """The same with the perception options beyond the paper on (gated one-to-one
+    association, circle-fit centres, the static-partner rule, and the Kalman tracker or the
+    chains of associations with young chains moving as their own chain)."""
+    p = P.replace(**options)
     n_steps = n_same = 0
     for w in CASES[:2]:
         _, traj = jax.device_get(rollout(w, p, jax.random.PRNGKey(0), num_steps=STEPS))

@@ -8,7 +8,7 @@ from .scan import scan_ref, beam_angles_ref, beam_to_world_ref, world_to_cell_re
 
 __all__ = ["scan_ref", "beam_angles_ref", "beam_to_world_ref", "world_to_cell_ref"]
 from .perception import (cluster_scan_ref, coincidence_tau_ref, coincidence_ref,  # noqa: E402
-                         spatial_correlation_ref, classify_ref, chain_ids_ref,
+                         spatial_correlation_ref, classify_ref, chain_ids_ref, chain_past_ref,
                          robot_motion_ref,
                          cluster_truth_ref, perception_quality_ref)
 from .decision import (predict_ref, ttc_ref, morphin_ref, arc_ref, near_occupied_ref,  # noqa: E402

@@ -23,7 +23,7 @@ import numpy as np
 from .scan import beam_angles_ref, beam_to_world_ref
 
 __all__ = ["cluster_scan_ref", "coincidence_tau_ref", "coincidence_ref", "spatial_correlation_ref",
-           "classify_ref", "chain_ids_ref", "robot_motion_ref", "cluster_truth_ref", "perception_quality_ref",
+           "classify_ref", "chain_ids_ref", "chain_past_ref", "robot_motion_ref", "cluster_truth_ref", "perception_quality_ref",
            "CELL_NUDGE_REF", "TIE_TOL", "STATIC_REF", "NEW_REF", "DYNAMIC_REF", "NONE_REF"]
 
 CELL_NUDGE_REF = 1e-2     # Eq. 2 evaluated this many cells beyond the hit along the beam
@@ -349,6 +349,19 @@ def chain_ids_ref(cur, last, last_valid, count, params, older=()):
     return out, tie
 
 
+def _off_chain_ref(cur, prev, k, k2, params) -> bool:
+    """Whether the pair (comparison `k2`, current `k`) breaks ``assoc_chain``'s rule: the
+    partner lies on another chain, and (``chain_young = 'paper'``) the current cluster's
+    chain has a cluster in the comparison scan at all."""
+    if not (getattr(params, "assoc_chain", False) and cur is not None and "chain" in cur
+            and "chain" in prev) or cur["chain"][k] == prev["chain"][k2]:
+        return False
+    if getattr(params, "chain_young", "new") in ("paper", "chain"):
+        return any(prev["mask"][j] and prev["chain"][j] == cur["chain"][k]
+                   for j in range(len(prev["mask"])))
+    return True
+
+
 def _pair_label_ref(s, d, k2, k, xi_exact, n_obs, prev, params, cur=None, mid=None, r=None):
     """The label pair (k2, k) would give cluster k (`classification.pair_labels`): Fig. 4,
     then the track check against `mid` and the static-partner rule. Returns (label, whether
@@ -377,8 +390,7 @@ def _pair_label_ref(s, d, k2, k, xi_exact, n_obs, prev, params, cur=None, mid=No
         if pres:
             return NEW_REF, near or pnear
         near |= pnear
-    if getattr(params, "assoc_chain", False) and cur is not None and "chain" in cur \
-            and "chain" in prev and cur["chain"][k] != prev["chain"][k2]:
+    if _off_chain_ref(cur, prev, k, k2, params):
         return NEW_REF, near         # the partner lies on another chain
     return DYNAMIC_REF, near
 
@@ -460,11 +472,32 @@ def robot_motion_ref(pose, prev_pose, T):
     return (dx / T, dy / T), math.hypot(dx, dy) / T, math.atan2(dy, dx)
 
 
-def classify_ref(cur, prev, prev_valid, params, mid=None):
+def chain_past_ref(cur, hist, params):
+    """`classification.chain_past`: for each used slot of `cur` (with its ``chain``), the
+    oldest cluster of its chain among the scans 1 .. T/dt - 1 back (`hist`: the snapshots,
+    oldest first): ``(age [K] in steps, centre [K, 2])``, 0 where none."""
+    lag = int(round(float(np.float32(params.T)) / float(np.float32(params.dt))))
+    K = len(cur["mask"])
+    age, old = np.zeros(K, np.int64), np.zeros((K, 2))
+    polar = getattr(params, "center_fit", "polar") == "polar"
+    for k in range(K):
+        if not cur["mask"][k]:
+            continue
+        for g in range(1, min(lag - 1, len(hist)) + 1):
+            snap = hist[-g]
+            for j in range(len(snap["mask"])):
+                if snap["mask"][j] and snap["chain"][j] == cur["chain"][k]:
+                    age[k] = g
+                    old[k] = (snap["center"] if polar else snap["fit_center"])[j]
+    return age, old
+
+
+def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
     """Eq. 12, the Fig. 4 tree and Eqs. 13-15 for each used slot of `cur`.
 
     `prev` may carry ``velocity`` / ``dynamic`` (for ``smooth_motion``); `mid`: the scan T/2
-    earlier, for the track check (``motion_gate``), or None."""
+    earlier, for the track check (``motion_gate``), or None; `chain_past`: `chain_past_ref`
+    (``chain_young = 'chain'``)."""
     K = len(cur["mask"])
     T = _f(params.T)
     s1, s2 = _f(params.theta_s1), _f(params.theta_s2)
@@ -535,9 +568,7 @@ def classify_ref(cur, prev, prev_valid, params, mid=None):
                 tie |= pnear
                 if pres:
                     label = NEW_REF  # what was at the partner's place is still there
-            if label == DYNAMIC_REF and getattr(params, "assoc_chain", False) \
-                    and "chain" in cur and "chain" in prev \
-                    and cur["chain"][k] != prev["chain"][best_k]:
+            if label == DYNAMIC_REF and _off_chain_ref(cur, prev, k, best_k, params):
                 label = NEW_REF      # the partner lies on another chain of associations
         if best_k >= 0:
             tie |= (abs(best - s2) < TIE_TOL or abs(best - s1) < TIE_TOL
@@ -561,6 +592,29 @@ def classify_ref(cur, prev, prev_valid, params, mid=None):
             out["velocity"][k] = v
             out["speed"][k] = math.hypot(v[0], v[1])
             out["heading"][k] = math.atan2(v[1], v[0])                         # Eq. 15
+    if chain_past is not None and getattr(params, "assoc_chain", False):
+        # chain_young = 'chain': a DYNAMIC slot whose chain has no cluster T back moves as its
+        # chain does over the chain's age, or is NEW where the chain is younger than T/2
+        lag = int(round(float(np.float32(params.T)) / float(np.float32(params.dt))))
+        age, old = chain_past
+        polar = getattr(params, "center_fit", "polar") == "polar"
+        for k in range(K):
+            if out["label"][k] != DYNAMIC_REF or any(
+                    prev["mask"][j] and prev["chain"][j] == cur["chain"][k]
+                    for j in range(len(prev["mask"]))):
+                continue
+            if age[k] < lag // 2:
+                out["label"][k] = NEW_REF
+                for f in ("velocity_raw", "velocity"):
+                    out[f][k] = 0.0
+                out["speed"][k] = out["heading"][k] = 0.0
+                continue
+            span = float(np.float32(np.float32(age[k]) * np.float32(params.dt)))
+            c1 = (cur["center"] if polar else cur["fit_center"])[k]
+            v = np.array([(c1[0] - old[k][0]) / span, (c1[1] - old[k][1]) / span])
+            out["velocity_raw"][k] = out["velocity"][k] = v
+            out["speed"][k] = math.hypot(v[0], v[1])
+            out["heading"][k] = math.atan2(v[1], v[0])
     if prev_valid:
         v, s, h = robot_motion_ref(cur["pose"], prev["pose"], T)
         out["robot_velocity"], out["robot_speed"], out["robot_heading"] = np.array(v), s, h

@@ -14,8 +14,8 @@ import numpy as np
 from .decision import (morphin_ref, near_occupied_ref, predict_ref, update_perceived_ref,
                        update_window_ref)
 from .motion import dynamic_distance_ref, static_distance_ref, steer_ref, unicycle_ref
-from .perception import (DYNAMIC_REF, NEW_REF, STATIC_REF, chain_ids_ref, classify_ref,
-                         cluster_scan_ref)
+from .perception import (DYNAMIC_REF, NEW_REF, STATIC_REF, chain_ids_ref, chain_past_ref,
+                         classify_ref, cluster_scan_ref)
 from .scan import scan_ref
 from .tracker import track_step_ref, tracks_init_ref
 
@@ -126,7 +126,10 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
         ids, _ = chain_ids_ref(cur, last, bool(hist), state.get("pushes", 0), params,
                                older=older)
         cur = dict(cur, chain=ids)
-    perc = classify_ref(cur, prev, prev is not None, params, mid=mid)
+    past = None
+    if getattr(params, "assoc_chain", False) and getattr(params, "chain_young", "new") == "chain":
+        past = chain_past_ref(cur, hist, params)
+    perc = classify_ref(cur, prev, prev is not None, params, mid=mid, chain_past=past)
     tracks = state.get("tracks")
     if getattr(params, "tracker", "none") != "none":              # the Kalman tracker
         if tracks is None:
