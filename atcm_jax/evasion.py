@@ -115,26 +115,30 @@ def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_step
     reach = map_params.clear_cells
     guard = params.robot_radius + 0.5 * params.margin
 
-    def near(p):
-        return near_occupied_xy(p[..., 0], p[..., 1], codes, origin, r, guard, reach)
+    def near(px, py):
+        return near_occupied_xy(px, py, codes, origin, r, guard, reach)
 
     def body(c, _):
         # near_x: the safety layer's test at x, carried from the step before (x is either
-        # that step's end or, once stopped, its start), so each step tests one point
-        x, th, stopped, near_x = c
-        v, om = steer(jnp.concatenate([x, th[:, None]], -1), headings, params.v_max, params)
+        # that step's end or, once stopped, its start), so each step tests one point; x and
+        # y apart (a trailing axis of 2 does not vectorise, see `path_clearance`)
+        px, py, th, stopped, near_x = c
+        v, om = steer(jnp.stack([px, py, th], -1), headings, params.v_max, params)
         th1 = wrap_angle(th + om * params.dt)
-        x1 = x + (v * params.dt)[:, None] * jnp.stack([jnp.cos(th1), jnp.sin(th1)], -1)
-        near_x1 = near(x1)
+        px1 = px + (v * params.dt) * jnp.cos(th1)
+        py1 = py + (v * params.dt) * jnp.sin(th1)
+        near_x1 = near(px1, py1)
         stopped = stopped | (near_x1 & ~near_x)          # `_safety_blocked(x, x1)`
-        x1 = jnp.where(stopped[:, None], x, x1)
+        px1 = jnp.where(stopped, px, px1)
+        py1 = jnp.where(stopped, py, py1)
         near_x = jnp.where(stopped, near_x, near_x1)
-        return (x1, th1, stopped, near_x), x1
+        return (px1, py1, th1, stopped, near_x), (px1, py1)
 
-    init = (jnp.broadcast_to(pose[:2], (C, 2)), jnp.broadcast_to(pose[2], (C,)),
-            jnp.zeros(C, bool), jnp.broadcast_to(near(pose[:2]), (C,)))
-    _, q = jax.lax.scan(body, init, None, length=n_steps)
-    return q
+    init = (jnp.broadcast_to(pose[0], (C,)), jnp.broadcast_to(pose[1], (C,)),
+            jnp.broadcast_to(pose[2], (C,)), jnp.zeros(C, bool),
+            jnp.broadcast_to(near(pose[0], pose[1]), (C,)))
+    _, (qx, qy) = jax.lax.scan(body, init, None, length=n_steps)
+    return jnp.stack([qx, qy], -1)
 
 
 def planned_path(pose, v, omega, params, n_steps: int):
