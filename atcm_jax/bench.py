@@ -111,6 +111,8 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
     """Median time of each stage of the step, vmapped over `batch` robots mid-episode."""
     from . import classification as cls
     from .clustering import cluster_scan
+    from .evasion import evade
+    from .memory import memory_sub_target, memory_update
     from .morphin import morphin
     from .motion import dynamic_distance, static_distance, steer, unicycle
     from .perception_quality import perception_quality
@@ -138,13 +140,23 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
     pc, _ = run("classification", classify, st, cl)
 
     def window(w, x, rg, c, p):
+        # the window map, its codes and the sub-target (with the coarse memory's update and
+        # path where Params.subtarget is 'memory', as `step.perceive_scan`)
         bl = jnp.where(c.beam_cluster >= 0, p.label[jnp.clip(c.beam_cluster, 0, K - 1)], -1)
         org = map_origin(w.origin, x.map_offset, w.resolution)     # the window map's frame
         pm = update_perceived(window_map(x, w.occupancy.shape[-2:], params), x.pose, rg, bl,
                               org, w.resolution, params)
-        codes = neighbourhood_codes(pm)
+        codes = neighbourhood_codes(pm, params.clear_cells)
+        chooser = None
+        if x.memory is not None:
+            mem = memory_update(x.memory, x.pose, rg, bl, w.goal, w.origin, params)
+            follow = memory_sub_target(x.pose, w.goal, codes, org, w.resolution, mem,
+                                       w.origin, params, reach=params.clear_cells,
+                                       memory_of=params)
+            chooser = lambda _c: follow  # noqa: E731
         ce, tg, _ = update_window(x.window_center, x.sub_target, x.pose, w.goal, pm, org,
-                                  w.resolution, params, codes=codes)
+                                  w.resolution, params, codes=codes, reach=params.clear_cells,
+                                  chooser=chooser)
         return pm, codes, tg
     pm, codes, tg = run("window", window, worlds, st, s.ranges, cl, pc)
     run("prediction", lambda x, c, p, t: predict(x.pose, t, c.center, c.radius, p.velocity,
@@ -154,6 +166,14 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
         w.resolution, c.center, c.radius, p.velocity,
         c.mask & (p.label == cls.DYNAMIC), params, codes=co, max_dynamic=params.max_dynamic),
         worlds, st, cl, pc, pm, codes, tg)
+
+    if params.evade:
+        def evasion(w, x, c, p, co):
+            moving = c.mask & (p.label == cls.DYNAMIC)
+            org = map_origin(w.origin, x.map_offset, w.resolution)
+            return evade(x.pose, params.v_max, 0.0, w.goal, c.center, c.radius, p.velocity,
+                         moving, co, org, w.resolution, params, params)[1]
+        run("evasion", evasion, worlds, st, cl, pc, codes)
 
     def motion(w, x):
         v, om = steer(x.pose, x.pose[2] + 0.1, params.v_max, params)

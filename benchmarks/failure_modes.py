@@ -26,10 +26,13 @@ comparisons (same worlds, same keys) of each preset against the first: success a
 rates with Wilson 95 % intervals and the exact McNemar p of success.
 
 ``--family NAME`` runs the worlds of ``atcm-jax evaluate --family NAME`` instead (e.g.
-``clutter``; the presets bound to that family's resolution).
+``clutter``; the presets bound to that family's resolution); ``--worlds DIR [--pairs N]``
+those of ``atcm-jax evaluate --worlds DIR --pairs N`` (ROS maps, the presets bound to each
+map's resolution, the same start/goal pairs and robot keys).
 
     PYTHONPATH=$PWD python benchmarks/failure_modes.py [--episodes 512] [--seed 0] [--family F]
-        [--preset paper --preset default] [--out benchmarks/results/failure_modes.json]
+        [--worlds DIR [--pairs N]] [--preset paper --preset default]
+        [--out benchmarks/results/failure_modes.json]
         [--md TABLE.md]
 """
 from __future__ import annotations
@@ -78,6 +81,18 @@ def _rollout_slim(seed, idx, params, num_steps, family=None):
         o = _FAMILY_OPTS[family]
         worlds, info = jax.vmap(lambda k: families.family_world_checked(family, k, params,
                                                                         o))(kw)
+    return _slim(worlds, kr, info["feasible"], params, num_steps)
+
+
+@functools.partial(jax.jit, static_argnames=("num_steps",))
+def _rollout_slim_maps(worlds, seed, members, params, num_steps):
+    """`_rollout_slim` on the worlds of a map set (``atcm-jax evaluate --worlds DIR``): world
+    `members` ``[B]`` (their global indices) with the robot keys `evaluate` gives them."""
+    _, kr = jax.vmap(lambda i: worldgen.episode_keys(seed, i))(members)
+    return _slim(worlds, kr, jnp.ones(members.shape, bool), params, num_steps)
+
+
+def _slim(worlds, kr, feasible, params, num_steps):
     vstep = jax.vmap(step, in_axes=(0, 0, None))
     state = jax.vmap(init_state, in_axes=(0, None, 0))(worlds, params, kr)
 
@@ -98,7 +113,7 @@ def _rollout_slim(seed, idx, params, num_steps, family=None):
         return nst, slim
 
     final, tr = jax.lax.scan(body, state, None, length=num_steps)
-    return final, info["feasible"], worlds.goal, tuple(jnp.swapaxes(a, 0, 1) for a in tr)
+    return final, feasible, worlds.goal, tuple(jnp.swapaxes(a, 0, 1) for a in tr)
 
 
 def classify(outcome, min_clear_dynamic, goal, xy, action, v, omega, active, dt, *,
@@ -137,20 +152,46 @@ def family_params(params, family):
     return params.for_resolution(o["resolution"]) if o.get("resolution") else params
 
 
-def run_preset(params, seed, episodes, batch, family=None, **kw) -> dict:
-    params = family_params(params, family)
-    if family is not None:
-        _FAMILY_OPTS[family] = families.check_family(family, params)
+def _map_batches(worlds, pairs, seed, params, episodes, batch):
+    """(params, idx, rollout) per batch of a map set's worlds, the first `episodes` of them in
+    world order (`worldsets.load_map_set`, as `evaluate --worlds DIR --pairs N`)."""
+    from atcm_jax.worldsets import group_worlds, load_map_set
+    groups, _, _ = load_map_set(worlds, params, pairs=pairs, seed=seed)
+    for g in groups:
+        pg = params.for_resolution(g["key"][1])
+        w_all = group_worlds(g)
+        members = np.asarray(g["members"], np.int32)
+        keep = members < episodes
+        for b0 in range(0, int(keep.sum()), batch):
+            sel = np.nonzero(keep)[0][b0:b0 + batch]
+            pad = np.concatenate([sel, np.full(batch - len(sel), sel[-1])])
+            wb = jax.tree_util.tree_map(lambda x: x[pad], w_all)
+            yield pg, members[sel], (lambda wb=wb, m=members[pad], pg=pg: _rollout_slim_maps(
+                wb, jnp.asarray(seed, jnp.uint32), jnp.asarray(m), pg, int(pg.max_steps)))
+
+
+def _random_batches(seed, params, episodes, batch, family):
     idx_all = np.arange(episodes, dtype=np.int32)
-    rows = []
-    t0 = time.perf_counter()
     for b0 in range(0, episodes, batch):
         idx = idx_all[b0:b0 + batch]
         pad = batch - len(idx)
         idx_p = np.concatenate([idx, np.full(pad, idx[-1], np.int32)])
-        final, feas, goal, tr = jax.device_get(
-            _rollout_slim(jnp.asarray(seed, jnp.uint32), jnp.asarray(idx_p), params,
-                          int(params.max_steps), family=family))
+        yield params, idx, (lambda idx_p=idx_p: _rollout_slim(
+            jnp.asarray(seed, jnp.uint32), jnp.asarray(idx_p), params, int(params.max_steps),
+            family=family))
+
+
+def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=None,
+               **kw) -> dict:
+    params = family_params(params, family)
+    if family is not None:
+        _FAMILY_OPTS[family] = families.check_family(family, params)
+    rows = []
+    t0 = time.perf_counter()
+    batches = (_map_batches(worlds, pairs, seed, params, episodes, batch) if worlds else
+               _random_batches(seed, params, episodes, batch, family))
+    for params, idx, run in batches:
+        final, feas, goal, tr = jax.device_get(run())
         xy, action, v, omega, active, seen = tr
         w_seen = max(1, int(round(2.0 / float(params.dt))))          # the last 2 s
         for j in range(len(idx)):
@@ -276,6 +317,11 @@ def main(argv=None):
                     help="paper, default or NAME:field=value,... (repeatable)")
     ap.add_argument("--family", default=None,
                     help="world family (atcm_jax.families.FAMILIES; default the random worlds)")
+    ap.add_argument("--worlds", default=None, metavar="DIR",
+                    help="a directory of ROS maps (or one .yaml), as atcm-jax evaluate "
+                         "--worlds: its first --episodes worlds")
+    ap.add_argument("--pairs", type=int, default=None,
+                    help="random start/goal pairs per map without its own (--worlds)")
     ap.add_argument("--still-s", type=float, default=10.0)
     ap.add_argument("--still-m", type=float, default=0.1)
     ap.add_argument("--no-approach-s", type=float, default=20.0)
@@ -296,9 +342,11 @@ def main(argv=None):
     base = Params().to_dict()
     res = dict(command="python benchmarks/failure_modes.py " + " ".join(
         argv if argv is not None else sys.argv[1:]), episodes=a.episodes, seed=a.seed,
-        family=a.family, thresholds=kw, presets={}, preset_fields={}, paired={})
+        family=a.family, worlds=a.worlds, pairs=a.pairs, thresholds=kw, presets={},
+        preset_fields={}, paired={})
     for name, p in presets:
-        r = run_preset(p, a.seed, a.episodes, a.batch, family=a.family, **kw)
+        r = run_preset(p, a.seed, a.episodes, a.batch, family=a.family, worlds=a.worlds,
+                       pairs=a.pairs, **kw)
         res["presets"][name] = r
         res["preset_fields"][name] = {k: v for k, v in p.to_dict().items() if base[k] != v}
         print(name, {k: r[k] for k in ("success", "collision", "timeout", "wall_s")},

@@ -132,12 +132,13 @@ def _cases():
     return out
 
 
-@pytest.mark.parametrize("rule", ["commit", "monitor", "fallback"])
+@pytest.mark.parametrize("rule", ["commit", "monitor", "fallback", "fallback_cheaper"])
 def test_reference_agrees_with_the_rules_on(rule):
     # the progress monitor with a short patience, so that recoveries happen within the cases;
-    # the fallback fan of arcs (Params.arc_fallback)
+    # the fallback fan of arcs (Params.arc_fallback; with fallback_rule 'cheaper' too)
     p = {"commit": P, "monitor": P.replace(progress_s=3.0, recover_s=2.0),
-         "fallback": P.replace(arc_fallback=True)}[rule]
+         "fallback": P.replace(arc_fallback=True),
+         "fallback_cheaper": P.replace(arc_fallback=True, fallback_rule="cheaper")}[rule]
     monitor = rule != "commit"
     cases = _cases()
     n_steps = n_same = n_rule = n_recover = 0

@@ -202,10 +202,13 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
                                max_dynamic=params.max_dynamic,
                                check_dist=dist_target if at_goal else None)
         m = fan(params)
-        if params.arc_fallback and m["blocked"]:
-            # Params.arc_fallback: the paper's fan blocked, a tighter one checked nearer
+        cheaper = getattr(params, "fallback_rule", "blocked") == "cheaper"
+        if params.arc_fallback and (m["blocked"] or cheaper):
+            # Params.arc_fallback: the paper's fan blocked (or, 'cheaper', costlier than the
+            # second fan's best), a tighter one checked nearer
             m2 = fan(params.fallback_fan())
-            if not m2["blocked"]:
+            best = lambda f: min(f["cost"])                          # noqa: E731
+            if not m2["blocked"] and (m["blocked"] or best(m2) < best(m)):
                 m = m2
         return m
 
