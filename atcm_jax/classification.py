@@ -160,6 +160,12 @@ def _fit_center(c):
     return c.center if f is None else f
 
 
+def _motion_center(c, params):
+    """The centres Eq. 13 measures motion between: Eq. 6's (``center_fit = 'polar'``) or the
+    fitted ones."""
+    return c.center if params.center_fit == "polar" else _fit_center(c)
+
+
 def history_init(params) -> History:
     """An empty ring buffer of ``history_len`` snapshots."""
     L = params.history_len
@@ -505,19 +511,16 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     dyn = label == DYNAMIC
 
     T = jnp.asarray(params.T, jnp.float32)
-    disp = current.center - partner                                         # Eq. 13 (vector)
-    if params.center_fit != "polar":
-        disp = _fit_center(current) - _fit_center(previous)[a]
+    disp = _motion_center(current, params) - _motion_center(previous, params)[a]  # Eq. 13
     v_est = disp / T                                                        # Eq. 14
-    if chain_past is not None and chain_ok is not None:
+    if params.chain_young == "chain" and chain_past is not None and chain_ok is not None:
         # chain_young = 'chain': a DYNAMIC cluster whose chain does not reach back T moves
         # as its own chain does, over the chain's age (at least T/2), else it is NEW
         age, old = chain_past
         young = dyn & ~reaches
         long_enough = age >= middle_lag(params)
         span = jnp.maximum(age, 1).astype(jnp.float32) * jnp.asarray(params.dt, jnp.float32)
-        now = current.center if params.center_fit == "polar" else _fit_center(current)
-        v_chain = (now - old) / span[:, None]
+        v_chain = (_motion_center(current, params) - old) / span[:, None]
         v_est = jnp.where((young & long_enough)[:, None], v_chain, v_est)
         label = jnp.where(young & ~long_enough, NEW, label)
         dyn = label == DYNAMIC
@@ -575,7 +578,7 @@ def chain_past(mask, chain, history: History, params):
         m = ((snap.chain[None, :] == chain[:, None]) & snap.mask[None, :] & mask[:, None]
              & ok & (g < lag))                                              # [K, K2]
         hit = jnp.any(m, axis=1)
-        c = snap.center if params.center_fit == "polar" else _fit_center(snap)
         age = jnp.where(hit, g, age)                      # g increasing: the last is oldest
-        old = jnp.where(hit[:, None], c[jnp.argmax(m, axis=1)], old)
+        old = jnp.where(hit[:, None], _motion_center(snap, params)[jnp.argmax(m, axis=1)],
+                        old)
     return age, old

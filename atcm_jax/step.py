@@ -647,10 +647,11 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
         # every arc of the paper's fan blocked: a tighter fan checked nearer the robot
         # against the window map (a door the 4 m arcs cannot pass), movers on all of it
         arcs_f = fan(pm.fallback_fan())
-        use_f = arcs.blocked & ~arcs_f.blocked
         if params.fallback_rule == "cheaper":
             # also where its best free arc costs less (Eq. 16; a blocked fan's best is +inf)
             use_f = ~arcs_f.blocked & (arcs_f.cost[arcs_f.best] < arcs.cost[arcs.best])
+        else:
+            use_f = arcs.blocked & ~arcs_f.blocked
         arcs = jax.tree_util.tree_map(lambda a, b: jnp.where(use_f, b, a), arcs, arcs_f)
     action = pred.step_action
     action = jnp.where((action == MORPHIN) & arcs.blocked, BLOCKED, action).astype(i32)

@@ -413,6 +413,14 @@ def fast_atan2(y, x):
     return jnp.where(y < 0, -t, t)
 
 
+def _robot_cell(pose, origin, r):
+    """The cell ``(ic, jc)`` (int32) of the robot's position (Eq. 2) and its position in cell
+    units ``(u0, v0)``, cell ``i`` spanning ``[i, i + 1)``."""
+    u0 = (pose[0] - origin[0]) / r + 0.5
+    v0 = (pose[1] - origin[1]) / r + 0.5
+    return jnp.floor(u0).astype(jnp.int32), jnp.floor(v0).astype(jnp.int32), u0, v0
+
+
 def _cleared_square(pose, ranges, origin, r, params, clear_tol, corner=None):
     """Cells cleared by this scan on a ``(2L + 1)^2`` square of cells (L = scan_cells):
     ``(bool [2L+1, 2L+1], ic, jc)``, ``(ic, jc)`` the robot's cell. Entry ``[b, a]`` is cell
@@ -443,9 +451,7 @@ def _cleared_square(pose, ranges, origin, r, params, clear_tol, corner=None):
 
     mid = pose[2] + jnp.deg2rad(jnp.asarray(params.fov_start_deg, f32)) + half
     cm, sm = jnp.cos(mid), jnp.sin(mid)                 # scan centre direction
-    u0 = (pose[0] - origin[0]) / r + 0.5
-    v0 = (pose[1] - origin[1]) / r + 0.5
-    ic, jc = jnp.floor(u0).astype(jnp.int32), jnp.floor(v0).astype(jnp.int32)
+    ic, jc, u0, v0 = _robot_cell(pose, origin, r)
     i0, j0 = (ic - L, jc - L) if corner is None else corner
     off = jnp.arange(2 * L + 1, dtype=f32) + 0.5
     mx = ((i0.astype(f32) + off) - u0)[None, :]         # cell centres relative to the robot
@@ -496,12 +502,11 @@ def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
         # square) and computed for the cells it then covers: no copy of a padded map
         ph, pw = max(0, S - h), max(0, S - w)
         padded = jnp.pad(grid, ((0, ph), (0, pw))) if ph or pw else grid
-        u0 = jnp.floor((pose[0] - origin[0]) / r + 0.5).astype(jnp.int32)
-        v0 = jnp.floor((pose[1] - origin[1]) / r + 0.5).astype(jnp.int32)
-        i0 = jnp.clip(u0 - L, 0, w + pw - S)
-        j0 = jnp.clip(v0 - L, 0, h + ph - S)
-        sq, ic, jc = _cleared_square(pose, ranges, origin, r, params, clear_tol,
-                                     corner=(i0, j0))
+        ic, jc, _, _ = _robot_cell(pose, origin, r)
+        i0 = jnp.clip(ic - L, 0, w + pw - S)
+        j0 = jnp.clip(jc - L, 0, h + ph - S)
+        sq, _, _ = _cleared_square(pose, ranges, origin, r, params, clear_tol,
+                                   corner=(i0, j0))
         inside = (ic >= 0) & (ic < w) & (jc >= 0) & (jc < h)
         local = jax.lax.dynamic_slice(padded, (j0, i0), (S, S))
         local = local & ~(sq & inside)

@@ -349,17 +349,27 @@ def chain_ids_ref(cur, last, last_valid, count, params, older=()):
     return out, tie
 
 
+def _chain_reaches_ref(cur, prev, k) -> bool:
+    """Whether current slot `k`'s chain has a cluster in the comparison scan `prev`."""
+    return any(prev["mask"][j] and prev["chain"][j] == cur["chain"][k]
+               for j in range(len(prev["mask"])))
+
+
 def _off_chain_ref(cur, prev, k, k2, params) -> bool:
     """Whether the pair (comparison `k2`, current `k`) breaks ``assoc_chain``'s rule: the
-    partner lies on another chain, and (``chain_young = 'paper'``) the current cluster's
-    chain has a cluster in the comparison scan at all."""
+    partner lies on another chain, and (``chain_young`` 'paper' or 'chain') the current
+    cluster's chain has a cluster in the comparison scan at all."""
     if not (getattr(params, "assoc_chain", False) and cur is not None and "chain" in cur
             and "chain" in prev) or cur["chain"][k] == prev["chain"][k2]:
         return False
     if getattr(params, "chain_young", "new") in ("paper", "chain"):
-        return any(prev["mask"][j] and prev["chain"][j] == cur["chain"][k]
-                   for j in range(len(prev["mask"])))
+        return _chain_reaches_ref(cur, prev, k)
     return True
+
+
+def _lag_ref(params) -> int:
+    """Steps between the current and the comparison scan, ``round(T / dt)``."""
+    return int(round(float(np.float32(params.T)) / float(np.float32(params.dt))))
 
 
 def _pair_label_ref(s, d, k2, k, xi_exact, n_obs, prev, params, cur=None, mid=None, r=None):
@@ -476,7 +486,7 @@ def chain_past_ref(cur, hist, params):
     """`classification.chain_past`: for each used slot of `cur` (with its ``chain``), the
     oldest cluster of its chain among the scans 1 .. T/dt - 1 back (`hist`: the snapshots,
     oldest first): ``(age [K] in steps, centre [K, 2])``, 0 where none."""
-    lag = int(round(float(np.float32(params.T)) / float(np.float32(params.dt))))
+    lag = _lag_ref(params)
     K = len(cur["mask"])
     age, old = np.zeros(K, np.int64), np.zeros((K, 2))
     polar = getattr(params, "center_fit", "polar") == "polar"
@@ -595,13 +605,11 @@ def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
     if chain_past is not None and getattr(params, "assoc_chain", False):
         # chain_young = 'chain': a DYNAMIC slot whose chain has no cluster T back moves as its
         # chain does over the chain's age, or is NEW where the chain is younger than T/2
-        lag = int(round(float(np.float32(params.T)) / float(np.float32(params.dt))))
+        lag = _lag_ref(params)
         age, old = chain_past
         polar = getattr(params, "center_fit", "polar") == "polar"
         for k in range(K):
-            if out["label"][k] != DYNAMIC_REF or any(
-                    prev["mask"][j] and prev["chain"][j] == cur["chain"][k]
-                    for j in range(len(prev["mask"]))):
+            if out["label"][k] != DYNAMIC_REF or _chain_reaches_ref(cur, prev, k):
                 continue
             if age[k] < lag // 2:
                 out["label"][k] = NEW_REF
