@@ -56,8 +56,8 @@ def run(resolutions, batch, steps, out, n_unique=16, no_tables=False, window_cel
         worlds = base if r == 0.5 else [resample_world(w, r) for w in base]
         w = jax.tree_util.tree_map(lambda x: x[idx], World.stack(worlds))
         keys = jax.random.split(jax.random.PRNGKey(0), batch)
-        p = Params(scan_tables=tables, window_cell=window_cell,
-                   **fields).for_resolution(r)
+        p = Params(**{"scan_tables": tables, "window_cell": window_cell,
+                      **fields}).for_resolution(r)
         f = jax.jit(lambda ww, kk, p=p: rollout_batch_bound(ww, p, kk, num_steps=steps,
                                                             record=False)[0].pose)
         t0 = time.perf_counter()
