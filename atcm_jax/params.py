@@ -128,9 +128,11 @@ class Params:
         "turning in place (doors and clutter that the paper's 4 m arcs cannot pass); False: "
         "the paper's fan only (Params.paper())")
     fallback_rule: str = _static(
-        "blocked", "arc_fallback: when the second fan steers: 'blocked' (only when every arc "
-        "of the paper's fan is blocked) or 'cheaper' (also when its best free arc costs less, "
-        "Eq. 16, than the paper's best)")
+        "cheaper_calm", "arc_fallback: when the second fan steers: 'blocked' (only when every "
+        "arc of the paper's fan is blocked), 'cheaper' (also when its best free arc costs "
+        "less, Eq. 16, than the paper's best) or 'cheaper_calm' (default, measured: "
+        "docs/failure_modes.md, Session 15: as 'cheaper' while no cluster of the last "
+        "history_len scans was DYNAMIC, else as 'blocked')")
     safety_hard_m: float = _num(
         0.025, "hard guard of the safety layer (m): a translation that would end within R + "
         "safety_hard_m of a perceived cell is stopped even when the robot is already within "
@@ -680,8 +682,8 @@ def _validate(p: Params) -> None:
         err("ghost_from", "must be 'movers' or 'dynamic'")
     if p.evade_plan not in ("held", "steered"):
         err("evade_plan", "must be 'held' or 'steered'")
-    if p.fallback_rule not in ("blocked", "cheaper"):
-        err("fallback_rule", "must be 'blocked' or 'cheaper'")
+    if p.fallback_rule not in ("blocked", "cheaper", "cheaper_calm"):
+        err("fallback_rule", "must be 'blocked', 'cheaper' or 'cheaper_calm'")
     if p.chain_young not in ("new", "paper", "chain"):
         err("chain_young", "must be 'new', 'paper' or 'chain'")
     if p.tracker not in ("none", "kalman"):

@@ -647,11 +647,18 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
         # every arc of the paper's fan blocked: a tighter fan checked nearer the robot
         # against the window map (a door the 4 m arcs cannot pass), movers on all of it
         arcs_f = fan(pm.fallback_fan())
-        if params.fallback_rule == "cheaper":
-            # also where its best free arc costs less (Eq. 16; a blocked fan's best is +inf)
-            use_f = ~arcs_f.blocked & (arcs_f.cost[arcs_f.best] < arcs.cost[arcs.best])
-        else:
-            use_f = arcs.blocked & ~arcs_f.blocked
+        use_f = arcs.blocked & ~arcs_f.blocked
+        if params.fallback_rule in ("cheaper", "cheaper_calm"):
+            # also where its best free arc costs less (Eq. 16); 'cheaper_calm' only while no
+            # cluster of the buffer's scans (this one's too) was DYNAMIC: with movers about,
+            # the paper's fan, checked to the window boundary, keeps its wider berth (a
+            # mover hidden behind an obstacle the tight arcs pass close to, docs/failure_modes.md)
+            cheaper = ~arcs_f.blocked & (arcs_f.cost[arcs_f.best] < arcs.cost[arcs.best])
+            if params.fallback_rule == "cheaper_calm":
+                snaps = pc.history.snaps
+                cheaper = cheaper & ~jnp.any(snaps.dynamic & snaps.mask
+                                             & pc.history.filled[:, None])
+            use_f = use_f | cheaper
         arcs = jax.tree_util.tree_map(lambda a, b: jnp.where(use_f, b, a), arcs, arcs_f)
     action = pred.step_action
     action = jnp.where((action == MORPHIN) & arcs.blocked, BLOCKED, action).astype(i32)

@@ -1,8 +1,13 @@
-"""Trace of D4 in the mixed experiment (issue 17, session 9): per step the robot pose and D4's
-clusters (centre, label, points, Eq. 12 partner and its truth). The printed chain ids ("ch") are
-rebuilt offline from the previous step only (session 8's rule), not the step's own.
+"""Trace of D4 (or another obstacle) in the mixed experiment (issue 17, session 9): per step
+the robot pose and the obstacle's clusters (centre, label, points, Eq. 12 partner and its
+truth). The printed chain ids ("ch") are rebuilt offline from the previous step only (session
+8's rule), not the step's own.
 
+    PYTHONPATH=$PWD python benchmarks/d4_chain_trace.py PARAMS_JSON [FIRST LAST [OBSTACLE]]
     PYTHONPATH=$PWD python benchmarks/d4_chain_trace.py '{"assoc_chain": true, "chain_gap": 1}' 44 64
+    PYTHONPATH=$PWD python benchmarks/d4_chain_trace.py '{"fallback_rule": "cheaper"}' 40 80 3
+
+OBSTACLE: the ground-truth id of the traced obstacle (default 4, D4; 3 is D3).
 """
 import sys, json, numpy as np, jax
 from atcm_jax import Params
@@ -39,8 +44,9 @@ for i in range(n):
         if m[k] and chains[i, k] == 0:
             chains[i, k] = nxt; nxt += 1
 lo, hi = int(sys.argv[2]) if len(sys.argv) > 2 else 0, int(sys.argv[3]) if len(sys.argv) > 3 else n
+TID = int(sys.argv[4]) if len(sys.argv) > 4 else 4
 for i in range(lo, min(hi, n)):
-    ks = [k for k in range(K) if traj.mask[i][k] and traj.truth[i][k] == 4]
+    ks = [k for k in range(K) if traj.mask[i][k] and traj.truth[i][k] == TID]
     if not ks: continue
     row = []
     for k in ks:

@@ -1,6 +1,7 @@
-"""Large-scale evaluation (atcm_jax.evaluate): records identical whatever the batch size, engine,
-resume, device count (4 forced host devices) or process count (two jax.distributed processes on
-127.0.0.1, then merge); a run killed with SIGKILL and resumed equals an uninterrupted one;
+"""Large-scale evaluation (atcm_jax.evaluate): records identical whatever the batch size, engine
+or resume, and (decisions and counts exactly, float metrics to 1e-5) whatever the device count
+(4 forced host devices) or process count (two jax.distributed processes on 127.0.0.1, then
+merge); a run killed with SIGKILL and resumed equals an uninterrupted one;
 mismatched resumes and corrupt stores are refused; Wilson intervals; figures; CLI.
 
 Small on purpose: `P` (40 steps, a cheap program: the evaluation machinery, not the planner's
@@ -56,6 +57,21 @@ ENV["JAX_PLATFORMS"] = "cpu"
 def records(path):
     with Store.open(path, readonly=True) as st:
         return list(st.records())
+
+
+def assert_same_records(got, want, rel=1e-5):
+    """Records of runs on other device / process counts: every decision, outcome and count
+    identical, float metrics to `rel` (XLA partitions such a program differently, and the
+    clearances and errors can differ in their last digits: docs/evaluation.md)."""
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        assert g.keys() == w.keys()
+        exact = {k: v for k, v in w.items() if not isinstance(v, float)}
+        assert {k: g[k] for k in exact} == exact, g["episode"]
+        for k, v in w.items():
+            if isinstance(v, float):
+                assert isinstance(g[k], float) and g[k] == pytest.approx(v, rel=rel, abs=1e-9, nan_ok=True), \
+                    (g["episode"], k)
 
 
 def params_file(tmp):
@@ -309,7 +325,7 @@ def test_four_devices_identical(ref, four_devices):
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 0, stderr[-2000:]
     assert json.loads(stdout.strip().splitlines()[-1]) == {"devices": 4, "batch": 4}
-    assert records(os.path.join(out, "results.sqlite")) == ref[1][:N_SMALL]
+    assert_same_records(records(os.path.join(out, "results.sqlite")), ref[1][:N_SMALL])
 
 
 def test_two_processes_then_merge_identical(ref, work, two_processes):
@@ -322,7 +338,7 @@ def test_two_processes_then_merge_identical(ref, work, two_processes):
     assert sum(o["episodes_run"] for o in outs) == N_SMALL
     assert min(o["episodes_run"] for o in outs) > 0          # both did a share
     merged = merge(os.path.join(work, "two-merged"), [out])
-    assert records(merged) == ref[1][:N_SMALL]
+    assert_same_records(records(merged), ref[1][:N_SMALL])
     with Store.open(merged) as st:
         assert st.run_info()["n_episodes"] == N_SMALL
 
@@ -343,7 +359,7 @@ def test_sigkill_then_resume_equals_uninterrupted(ref, killed):
         assert k in js
     assert js["episodes"] == N_REF and js["episodes_run"] == N_REF - stored
     assert js["out"] == res["out"] and len(js["success_ci95"]) == 2
-    assert records(res["db"]) == ref[1]          # kill + resume == one straight run
+    assert_same_records(records(res["db"]), ref[1])   # kill + resume == one straight run
 
 
 # ------------------------------------------------------------------------ CLI, plots -------

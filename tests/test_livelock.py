@@ -82,8 +82,9 @@ def test_no_in_place_oscillation_in_front_of_a_wall():
     per = math.ceil(math.radians(RULES["turn_commit_deg"]) / (Params().omega_max * Params().dt))
     assert len(rev) <= steps // per
     assert all(b - a >= per - 1 for a, b in zip(rev, rev[1:]))
-    xy = new.new_pose[:, :2]
-    assert np.max(np.hypot(*(xy[-50:] - xy[-1]).T)) > 0.5       # it keeps moving
+    # it keeps moving: over the last 50 steps of its episode (which may end at the goal)
+    xy = new.new_pose[:int(np.sum(new.active)), :2]
+    assert len(xy) >= 50 and np.max(np.hypot(*(xy[-50:] - xy[-1]).T)) > 0.5
 
 
 def _escape_pattern(traj):
@@ -132,13 +133,15 @@ def _cases():
     return out
 
 
-@pytest.mark.parametrize("rule", ["commit", "monitor", "fallback", "fallback_cheaper"])
+@pytest.mark.parametrize("rule", ["commit", "monitor", "fallback", "fallback_cheaper",
+                                  "fallback_cheaper_calm"])
 def test_reference_agrees_with_the_rules_on(rule):
     # the progress monitor with a short patience, so that recoveries happen within the cases;
-    # the fallback fan of arcs (Params.arc_fallback; with fallback_rule 'cheaper' too)
+    # the fallback fan of arcs (Params.arc_fallback; with each fallback_rule)
     p = {"commit": P, "monitor": P.replace(progress_s=3.0, recover_s=2.0),
-         "fallback": P.replace(arc_fallback=True),
-         "fallback_cheaper": P.replace(arc_fallback=True, fallback_rule="cheaper")}[rule]
+         "fallback": P.replace(arc_fallback=True, fallback_rule="blocked"),
+         "fallback_cheaper": P.replace(arc_fallback=True, fallback_rule="cheaper"),
+         "fallback_cheaper_calm": P.replace(arc_fallback=True, fallback_rule="cheaper_calm")}[rule]
     monitor = rule != "commit"
     cases = _cases()
     n_steps = n_same = n_rule = n_recover = 0

@@ -202,7 +202,12 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
                                max_dynamic=params.max_dynamic,
                                check_dist=dist_target if at_goal else None)
         m = fan(params)
-        cheaper = getattr(params, "fallback_rule", "blocked") == "cheaper"
+        rule = getattr(params, "fallback_rule", "blocked")
+        cheaper = (rule == "cheaper"
+                   # 'cheaper_calm': no cluster DYNAMIC in the buffer's scans, this one's too
+                   or (rule == "cheaper_calm" and not any(
+                       bool(np.any(np.asarray(s["dynamic"]) & np.asarray(s["mask"])))
+                       for s in history)))
         if params.arc_fallback and (m["blocked"] or cheaper):
             # Params.arc_fallback: the paper's fan blocked (or, 'cheaper', costlier than the
             # second fan's best), a tighter one checked nearer
