@@ -70,8 +70,8 @@ def assert_same_records(got, want, rel=1e-5):
         assert {k: g[k] for k in exact} == exact, g["episode"]
         for k, v in w.items():
             if isinstance(v, float):
-                assert isinstance(g[k], float) and g[k] == pytest.approx(v, rel=rel, abs=1e-9, nan_ok=True), \
-                    (g["episode"], k)
+                near = pytest.approx(v, rel=rel, abs=1e-9, nan_ok=True)
+                assert isinstance(g[k], float) and g[k] == near, (g["episode"], k)
 
 
 def params_file(tmp):

@@ -209,8 +209,9 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
                        bool(np.any(np.asarray(s["dynamic"]) & np.asarray(s["mask"])))
                        for s in history)))
         if params.arc_fallback and (m["blocked"] or cheaper):
-            # Params.arc_fallback: the paper's fan blocked (or, 'cheaper', costlier than the
-            # second fan's best), a tighter one checked nearer
+            # Params.arc_fallback: the paper's fan blocked (or, fallback_rule 'cheaper' or a
+            # calm 'cheaper_calm', costlier than the second fan's best), a tighter one checked
+            # nearer
             m2 = fan(params.fallback_fan())
             best = lambda f: min(f["cost"])                          # noqa: E731
             if not m2["blocked"] and (m["blocked"] or best(m2) < best(m)):
