@@ -110,13 +110,21 @@ def _safety_blocked(a, b, codes, origin, r, params, reach):
 def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_steps: int):
     """Positions ``[n_steps, C, 2]`` of the robot steering to each heading ``[C]`` (the
     controller's `steer` at v_max, `unicycle` moves), each path stopping for good where the
-    safety layer would stop it on the window map (`codes`, of `map_params`' grid)."""
+    safety layer would stop it on the window map (`codes`, of `map_params`' grid): its soft
+    guard, and with ``params.evade_guard == "hard"`` its hard guard too."""
     C = headings.shape[0]
     reach = map_params.clear_cells
     guard = params.robot_radius + 0.5 * params.margin
+    hard = params.evade_guard == "hard"
 
     def near(px, py):
         return near_occupied_xy(px, py, codes, origin, r, guard, reach)
+
+    def near_hard(px, py):
+        # the hard guard (`step.safety_stop`): a step ending this near is stopped wherever
+        # it began (safety_hard_m numeric: 0 makes the test empty)
+        return (params.safety_hard_m > 0) & near_occupied_xy(
+            px, py, codes, origin, r, params.robot_radius + params.safety_hard_m, reach)
 
     def body(c, _):
         # near_x: the safety layer's test at x, carried from the step before (x is either
@@ -129,6 +137,8 @@ def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_step
         py1 = py + (v * params.dt) * jnp.sin(th1)
         near_x1 = near(px1, py1)
         stopped = stopped | (near_x1 & ~near_x)          # `_safety_blocked(x, x1)`
+        if hard:
+            stopped = stopped | near_hard(px1, py1)
         px1 = jnp.where(stopped, px, px1)
         py1 = jnp.where(stopped, py, py1)
         near_x = jnp.where(stopped, near_x, near_x1)
@@ -239,12 +249,20 @@ def in_view(pose, z, params):
     return (a <= span) & (jnp.sum(d * d, -1) <= params.range_m ** 2)
 
 
-def ghosts_now(ghosts: Ghosts, pose, params):
+def ghosts_now(ghosts: Ghosts, pose, params, center=None, mask=None):
     """The stored movers extrapolated one step on, those still persisting and out of the
-    field of view from `pose` (one in view would be in the scan if it were there):
-    ``(center [G, 2], velocity, radius, valid bool [G])``."""
+    field of view from `pose` (one in view would be in the scan if it were there), or, with
+    ``params.ghost_view == "near"``, in view with a cluster of this scan (`center` ``[K, 2]``,
+    `mask` ``[K]``) within ``ghost_gate`` of it (the scan shows it but no longer calls it a
+    mover): ``(center [G, 2], velocity, radius, valid bool [G])``."""
     c = ghosts.center + ghosts.velocity * params.dt
-    valid = (ghosts.left > 0) & ~in_view(pose, c, params)
+    keep = ~in_view(pose, c, params)
+    if params.ghost_view == "near" and center is not None:
+        dx = c[:, 0, None] - center[None, :, 0]                                    # [G, K]
+        dy = c[:, 1, None] - center[None, :, 1]
+        near = jnp.any(mask[None, :] & (dx * dx + dy * dy <= params.ghost_gate ** 2), axis=1)
+        keep = keep | near
+    valid = (ghosts.left > 0) & keep
     return c, ghosts.velocity, ghosts.radius, valid
 
 

@@ -157,8 +157,19 @@ class Params:
         "held", "evasion: the path the step's plan is scored on: 'held' (its command held for "
         "evade_steps) or 'steered' (the controller steering to the plan's heading, as the "
         "candidates are driven: a turn toward a mover's path counts as the path it leads to)")
+    evade_guard: str = _static(
+        "soft", "evasion / blocked escape: the safety layer their candidate paths are "
+        "driven under: 'soft' (the soft guard only: a step ending within R + margin / 2 of "
+        "a perceived cell stops the path when it began outside that band) or 'hard' (also "
+        "the hard guard: a step ending within R + safety_hard_m of one, as step.safety_stop)")
     ghost_slots: int = _static(0, "evasion: slots for movers out of view (evade_persist_s); "
                                "0: none, the rule is not compiled (8 measured)")
+    ghost_view: str = _static(
+        "drop", "evasion: a remembered mover (evade_persist_s) whose extrapolated centre the "
+        "field of view now covers: 'drop' (it would be in the scan if it were there) or "
+        "'near' (kept while a cluster of this scan, of any label, lies within ghost_gate of "
+        "it: a mover that the scan shows but no longer calls a mover, STATIC or NEW without "
+        "early motion, is still evaded)")
     ghost_from: str = _static("movers", "evasion: which movers persist out of view: 'movers' "
                               "(DYNAMIC clusters and NEW ones with early motion) or 'dynamic'")
     escape_steps: int = _static(5, "blocked escape: control steps a candidate heading is "
@@ -279,6 +290,9 @@ class Params:
                                    "move or stand) may be anywhere within this speed (m/s) "
                                    "times t of where it was seen; an escape heading must keep "
                                    "evade_margin from that disc over escape_steps (0: off)")
+    ghost_gate: float = _num(0.5, "evasion, ghost_view 'near': greatest distance (m) from "
+                             "a remembered mover's extrapolated centre to a cluster centre "
+                             "of this scan that keeps it")
     evade_margin: float = _num(0.1, "evasion: clearance (m) beyond R_s that makes a candidate "
                                "path safe")
     tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
@@ -678,8 +692,12 @@ def _validate(p: Params) -> None:
         err("window_map", "must be 'auto', 'full' or 'local'")
     if p.subtarget not in ("euclid", "wavefront", "memory"):
         err("subtarget", "must be 'euclid', 'wavefront' or 'memory'")
+    if p.ghost_view not in ("drop", "near"):
+        err("ghost_view", "must be 'drop' or 'near'")
     if p.ghost_from not in ("movers", "dynamic"):
         err("ghost_from", "must be 'movers' or 'dynamic'")
+    if p.evade_guard not in ("soft", "hard"):
+        err("evade_guard", "must be 'soft' or 'hard'")
     if p.evade_plan not in ("held", "steered"):
         err("evade_plan", "must be 'held' or 'steered'")
     if p.fallback_rule not in ("blocked", "cheaper", "cheaper_calm"):

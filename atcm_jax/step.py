@@ -704,7 +704,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
         prev, prev_ok = cls.history_get(pc.history, early_lag(params) + 1)
     if ghosts_on(params):
         # movers out of view (evade_persist_s), extrapolated to this step
-        g_now = ghosts_now(memory.ghosts, pose, params)
+        g_now = ghosts_now(memory.ghosts, pose, params, clusters.center, clusters.mask)
     if params.blocked_escape:
         # every arc blocked by the window map and no mover deciding: drive out along the
         # free heading nearest the goal's instead of turning on in place (atcm_jax.evasion);

@@ -256,3 +256,97 @@ def test_blocked_escape_matches_reference_on_random_cases():
         aside += want[0] and not np.allclose(want[1:], direct, atol=1e-4)
     assert aside >= 5                        # the goal's own heading is shut in some cases
     assert ruled_out >= 2                    # and NEW clusters' reach shuts others
+
+
+PH = P.replace(evade_guard="hard")
+
+
+def _near_wall_case(rng):
+    """A `_case` whose robot starts inside the soft guard's band of a perceived cell (within
+    R + margin / 2, outside R + safety_hard_m): where only the hard guard stops some moves."""
+    from atcm_jax.reference.decision import near_occupied_ref
+    R = float(P.robot_radius)
+    while True:
+        pose, v, om, goal, center, radius, vel, moving, grid = _case(rng)
+        a = rng.uniform(-math.pi, math.pi)
+        q = pose[:2] + rng.uniform(0.22, 0.3) * np.array([math.cos(a), math.sin(a)])
+        grid[int(q[1] / 0.5 + 0.5), int(q[0] / 0.5 + 0.5)] = True
+        soft = near_occupied_ref(pose[:2], grid, np.zeros(2), 0.5, R + 0.5 * float(P.margin))
+        hard = near_occupied_ref(pose[:2], grid, np.zeros(2), 0.5, R + float(P.safety_hard_m))
+        if soft and not hard:
+            moving[:] = moving | (rng.random(K) < 0.3)
+            return pose, v, om, goal, center, radius, vel, moving, grid
+
+
+def test_hard_guard_paths_match_reference_and_change_decisions():
+    """``evade_guard = "hard"``: the evasion's and the escape's candidate paths also stop where
+    the hard guard would (`step.safety_stop`); JAX against the reference, robots next to a
+    wall, and the guard changes some decisions (so the soft-guard paths predicted moves the
+    safety layer then stopped)."""
+    rng = np.random.default_rng(11)
+    origin = np.zeros(2, np.float32)
+    ev = jax.jit(lambda *a: evade(*a, PH, PH)[:3])
+    es = jax.jit(lambda pose, goal, codes, c, rad, vel, mov: escape(
+        pose, goal, codes, origin, np.float32(0.5), PH, PH, movers=(c, rad, vel, mov)))
+    changed = 0
+    for _ in range(30):
+        pose, v, om, goal, center, radius, vel, moving, grid = _near_wall_case(rng)
+        codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
+        got = jax.device_get(ev(pose, v, om, goal, center, radius, vel, moving, codes, origin,
+                                np.float32(0.5)))
+        want = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
+                         origin, 0.5, PH)
+        assert bool(got[0]) == want[0]
+        np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
+        soft = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
+                         origin, 0.5, P)
+        got = jax.device_get(es(pose, goal, codes, center, radius, vel, moving))
+        want_e = escape_ref(pose, goal, grid, origin, 0.5, PH,
+                            movers=(center, radius, vel, moving))
+        assert bool(got[0]) == want_e[0]
+        np.testing.assert_allclose([float(got[1]), float(got[2])], want_e[1:], atol=1e-4)
+        soft_e = escape_ref(pose, goal, grid, origin, 0.5, P,
+                            movers=(center, radius, vel, moving))
+        changed += (not np.allclose(want[1:], soft[1:], atol=1e-4)) + \
+            (not np.allclose(want_e[1:], soft_e[1:], atol=1e-4))
+    assert changed >= 3
+
+
+PGN = PG.replace(ghost_view="near", ghost_gate=0.5)
+
+
+@jax.jit
+def _ghosts_near(g, pose, center, vel, radius, moving, mask):
+    now = ghosts_now(g, pose, PGN, center, mask)
+    return now, ghosts_store(center, vel, radius, moving, g, now, PGN)
+
+
+def test_ghosts_near_a_cluster_in_view_are_kept():
+    """``ghost_view = "near"``: a remembered mover the field of view covers is kept while a
+    cluster of this scan (any label) lies within ghost_gate of its extrapolated centre, and
+    dropped otherwise; JAX against the reference."""
+    from atcm_jax.reference.evasion import in_view_ref
+    rng = np.random.default_rng(13)
+    G = PGN.ghost_slots
+    kept_near = dropped = 0
+    for _ in range(40):
+        pose, _, _, _, center, radius, vel, moving, _ = _case(rng)
+        mask = rng.random(K) < 0.8
+        gc = (pose[:2] + rng.uniform(-4, 4, (G, 2))).astype(np.float32)
+        gv = rng.uniform(-1, 1, (G, 2)).astype(np.float32)
+        # half the ghosts lie (after one step) beside a cluster of the scan
+        near = rng.random(G) < 0.5
+        pick = rng.integers(0, K, G)
+        gc = np.where(near[:, None], center[pick] - gv * PGN.dt + rng.uniform(-0.3, 0.3, (G, 2)),
+                      gc).astype(np.float32)
+        g = Ghosts(center=gc, velocity=gv, radius=rng.uniform(0.1, 0.4, G).astype(np.float32),
+                   left=rng.integers(0, 6, G).astype(np.int32))
+        now, stored = jax.device_get(_ghosts_near(g, pose, center, vel, radius, moving, mask))
+        want_now, want_stored = ghosts_ref(tuple(g), pose, center, vel, radius, moving, PGN,
+                                           mask=mask)
+        np.testing.assert_array_equal(now[3], want_now[3])
+        np.testing.assert_array_equal(stored.left, want_stored[3])
+        seen = np.array([in_view_ref(pose, c, PGN) for c in want_now[0]])
+        kept_near += int(np.sum(want_now[3] & seen))
+        dropped += int(np.sum((g.left > 0) & seen & ~want_now[3]))
+    assert kept_near >= 10 and dropped >= 10        # both branches in view are exercised

@@ -60,22 +60,31 @@ def _safety_near(grid, origin, r, params):
     occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
                 if grid[iy, ix]]
     guard = float(params.robot_radius) + 0.5 * float(params.margin)
+    hard_m = float(params.safety_hard_m)
 
     def near(p):
         return near_occupied_ref(p, grid, origin, r, guard, occupied)
+
+    def near_hard(p):
+        # the hard guard, where evade_guard = "hard" models it (step.safety_stop)
+        return (params.evade_guard == "hard" and hard_m > 0 and near_occupied_ref(
+            p, grid, origin, r, float(params.robot_radius) + hard_m, occupied))
+    near.hard = near_hard
     return near
 
 
 def _drive_ref(pose, h, n, near, params):
     """Positions of the n steps of the controller steering to heading `h` at v_max, stopped
-    for good where the safety layer (`near`: within R + margin / 2 of a cell) stops it."""
+    for good where the safety layer (`near`: within R + margin / 2 of a cell) stops it, or
+    its hard guard (`near.hard`, with ``evade_guard == "hard"``)."""
     dt = float(params.dt)
     x, th, stopped, path = np.asarray(pose[:2], float), float(pose[2]), False, []
     for _ in range(n):
         vv, om = steer_ref(np.array([x[0], x[1], th]), h, float(params.v_max), params)
         th = wrap(th + om * dt)
         x1 = x + vv * dt * np.array([math.cos(th), math.sin(th)])
-        if not stopped and near(x1) and not near(x):
+        if not stopped and ((near(x1) and not near(x)) or
+                            (getattr(near, "hard", None) is not None and near.hard(x1))):
             stopped = True
         if not stopped:
             x = x1
@@ -151,7 +160,7 @@ def in_view_ref(pose, z, params) -> bool:
     return a <= span and dx * dx + dy * dy <= float(params.range_m) ** 2
 
 
-def ghosts_ref(ghosts, pose, center, velocity, radius, moving, params):
+def ghosts_ref(ghosts, pose, center, velocity, radius, moving, params, mask=None):
     """One step of the movers out of view: `ghosts` ``(center, velocity, radius, left)`` as
     stored last step; returns ``(now, stored)``: ``now`` = ``(center, velocity, radius,
     valid)`` extrapolated by dt, valid while left > 0 and out of view from `pose`; ``stored``
@@ -160,7 +169,14 @@ def ghosts_ref(ghosts, pose, center, velocity, radius, moving, params):
     gc, gv, gr, gl = (np.asarray(a) for a in ghosts)
     dt = float(params.dt)
     now_c = [gc[g] + gv[g] * dt for g in range(len(gl))]
-    valid = [bool(gl[g] > 0) and not in_view_ref(pose, now_c[g], params)
+    gate = float(params.ghost_gate)
+
+    def near(c):
+        # ghost_view "near": a cluster of this scan (`mask`) within ghost_gate of it
+        return params.ghost_view == "near" and mask is not None and any(
+            mask[k] and math.hypot(c[0] - center[k][0], c[1] - center[k][1]) <= gate
+            for k in range(len(mask)))
+    valid = [bool(gl[g] > 0) and (not in_view_ref(pose, now_c[g], params) or near(now_c[g]))
              for g in range(len(gl))]
     n = int(round(float(params.evade_persist_s) / dt))
     cands = [(n if moving[k] else 0, center[k], velocity[k], radius[k])
