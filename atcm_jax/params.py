@@ -171,7 +171,11 @@ class Params:
         "it: a mover that the scan shows but no longer calls a mover, STATIC or NEW without "
         "early motion, is still evaded)")
     ghost_from: str = _static("movers", "evasion: which movers persist out of view: 'movers' "
-                              "(DYNAMIC clusters and NEW ones with early motion) or 'dynamic'")
+                              "(DYNAMIC clusters and NEW ones with early motion), 'dynamic', "
+                              "or 'movers_busy' ('movers' while a cluster of the last "
+                              "history_len scans was DYNAMIC, else 'dynamic': early motion "
+                              "alone, as of a newly seen wall, is not remembered where nothing "
+                              "has been seen to move)")
     escape_steps: int = _static(5, "blocked escape: control steps a candidate heading is "
                                 "driven (1 s at dt 0.2 s)")
     evade_steps: int = _static(20, "control steps the evasion rule looks ahead (4 s at dt "
@@ -694,8 +698,8 @@ def _validate(p: Params) -> None:
         err("subtarget", "must be 'euclid', 'wavefront' or 'memory'")
     if p.ghost_view not in ("drop", "near"):
         err("ghost_view", "must be 'drop' or 'near'")
-    if p.ghost_from not in ("movers", "dynamic"):
-        err("ghost_from", "must be 'movers' or 'dynamic'")
+    if p.ghost_from not in ("movers", "dynamic", "movers_busy"):
+        err("ghost_from", "must be 'movers', 'dynamic' or 'movers_busy'")
     if p.evade_guard not in ("soft", "hard"):
         err("evade_guard", "must be 'soft' or 'hard'")
     if p.evade_plan not in ("held", "steered"):

@@ -609,6 +609,24 @@ class Decision(NamedTuple):
     escape_left: Any = None
 
 
+def busy(history):
+    """bool ``[]``: a cluster of the ring buffer's scans (this step's included) was DYNAMIC
+    (``fallback_rule = "cheaper_calm"``, ``ghost_from = "movers_busy"``)."""
+    snaps = history.snaps
+    return jnp.any(snaps.dynamic & snaps.mask & history.filled[:, None])
+
+
+def ghost_sources(dynamic, movers, history, params):
+    """bool ``[K]``: the clusters the evasion remembers out of view (``params.ghost_from``):
+    the DYNAMIC ones, every mover (DYNAMIC or early-moving NEW), or every mover only while
+    the buffer is `busy`."""
+    if params.ghost_from == "dynamic":
+        return dynamic
+    if params.ghost_from == "movers_busy":
+        return jnp.where(busy(history), movers, dynamic)
+    return movers
+
+
 def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, world_shape,
            r) -> Decision:
     """The step's decisions on what was perceived (`perceive` / `perceive_scan`): Morphin
@@ -655,9 +673,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
             # mover hidden behind an obstacle the tight arcs pass close to, docs/failure_modes.md)
             cheaper = ~arcs_f.blocked & (arcs_f.cost[arcs_f.best] < arcs.cost[arcs.best])
             if params.fallback_rule == "cheaper_calm":
-                snaps = pc.history.snaps
-                cheaper = cheaper & ~jnp.any(snaps.dynamic & snaps.mask
-                                             & pc.history.filled[:, None])
+                cheaper = cheaper & ~busy(pc.history)
             use_f = use_f | cheaper
         arcs = jax.tree_util.tree_map(lambda a, b: jnp.where(use_f, b, a), arcs, arcs_f)
     action = pred.step_action
@@ -750,7 +766,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
         a_center, a_radius = clusters.center, clusters.radius
         if ghosts_on(params):
             ghosts = ghosts_store(clusters.center, vel, clusters.radius,
-                                  dynamic if params.ghost_from == "dynamic" else movers,
+                                  ghost_sources(dynamic, movers, pc.history, params),
                                   memory.ghosts, g_now, params)
             # the movers in view and those out of it
             gc, gv, gr, gvalid = g_now

@@ -350,3 +350,32 @@ def test_ghosts_near_a_cluster_in_view_are_kept():
         kept_near += int(np.sum(want_now[3] & seen))
         dropped += int(np.sum((g.left > 0) & seen & ~want_now[3]))
     assert kept_near >= 10 and dropped >= 10        # both branches in view are exercised
+
+
+def test_ghost_sources_follow_ghost_from():
+    """`step.ghost_sources`: 'movers_busy' remembers every mover only while a cluster of the
+    ring buffer's filled scans was DYNAMIC (`step.busy`, the gate of fallback_rule
+    'cheaper_calm'), else the DYNAMIC ones; 'movers' and 'dynamic' as named."""
+    from atcm_jax.step import busy, ghost_sources
+    rng = np.random.default_rng(5)
+    base = cls.history_init(P)
+    L, Kc = base.filled.shape[0], P.max_clusters
+    n_busy = 0
+    for _ in range(12):
+        dyn_h = rng.random((L, Kc)) < 0.004
+        mask_h = rng.random((L, Kc)) < 0.5
+        filled = rng.random(L) < 0.7
+        h = base.replace(snaps=base.snaps.replace(dynamic=jnp.asarray(dyn_h),
+                                                  mask=jnp.asarray(mask_h)),
+                         filled=jnp.asarray(filled))
+        want_busy = bool(np.any(dyn_h & mask_h & filled[:, None]))
+        assert bool(busy(h)) == want_busy
+        n_busy += want_busy
+        dynamic = rng.random(Kc) < 0.2
+        movers = dynamic | (rng.random(Kc) < 0.3)
+        for mode, want in (("movers", movers), ("dynamic", dynamic),
+                           ("movers_busy", movers if want_busy else dynamic)):
+            got = ghost_sources(jnp.asarray(dynamic), jnp.asarray(movers), h,
+                                P.replace(ghost_from=mode))
+            np.testing.assert_array_equal(np.asarray(got), want)
+    assert 2 <= n_busy <= 10                      # both sides of the gate
