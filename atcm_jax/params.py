@@ -686,30 +686,24 @@ def _validate(p: Params) -> None:
             or not all(isinstance(g, (int, np.integer)) and not isinstance(g, bool) and g >= 2
                        for g in gs)):
         err("grid_shape", "must be a pair of integers >= 2")
-    if p.arc_axis not in ("heading", "obstacle"):
-        err("arc_axis", "must be 'heading' or 'obstacle'")
-    if p.association not in ("argmax", "gated", "gated_one_to_one"):
-        err("association", "must be 'argmax', 'gated' or 'gated_one_to_one'")
-    if p.center_fit not in ("polar", "circle"):
-        err("center_fit", "must be 'polar' or 'circle'")
-    if p.window_map not in ("auto", "full", "local"):
-        err("window_map", "must be 'auto', 'full' or 'local'")
-    if p.subtarget not in ("euclid", "wavefront", "memory"):
-        err("subtarget", "must be 'euclid', 'wavefront' or 'memory'")
-    if p.ghost_view not in ("drop", "near"):
-        err("ghost_view", "must be 'drop' or 'near'")
-    if p.ghost_from not in ("movers", "dynamic", "movers_busy"):
-        err("ghost_from", "must be 'movers', 'dynamic' or 'movers_busy'")
-    if p.evade_guard not in ("soft", "hard"):
-        err("evade_guard", "must be 'soft' or 'hard'")
-    if p.evade_plan not in ("held", "steered"):
-        err("evade_plan", "must be 'held' or 'steered'")
-    if p.fallback_rule not in ("blocked", "cheaper", "cheaper_calm"):
-        err("fallback_rule", "must be 'blocked', 'cheaper' or 'cheaper_calm'")
-    if p.chain_young not in ("new", "paper", "chain"):
-        err("chain_young", "must be 'new', 'paper' or 'chain'")
-    if p.tracker not in ("none", "kalman"):
-        err("tracker", "must be 'none' or 'kalman'")
+    # the static options' choices; the message lists them as 'a', 'b' or 'c'
+    for name, choices in (
+            ("arc_axis", ("heading", "obstacle")),
+            ("association", ("argmax", "gated", "gated_one_to_one")),
+            ("center_fit", ("polar", "circle")),
+            ("window_map", ("auto", "full", "local")),
+            ("subtarget", ("euclid", "wavefront", "memory")),
+            ("ghost_view", ("drop", "near")),
+            ("ghost_from", ("movers", "dynamic", "movers_busy")),
+            ("evade_guard", ("soft", "hard")),
+            ("evade_plan", ("held", "steered")),
+            ("fallback_rule", ("blocked", "cheaper", "cheaper_calm")),
+            ("chain_young", ("new", "paper", "chain")),
+            ("tracker", ("none", "kalman")),
+    ):
+        if getattr(p, name) not in choices:
+            listed = [repr(c) for c in choices]
+            err(name, "must be " + ", ".join(listed[:-1]) + " or " + listed[-1])
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
                  "assoc_predict", "assoc_decisive", "wait_safe", "reject_present_partner",
                  "track_halfway", "evade", "blocked_escape", "assoc_chain"):
