@@ -37,7 +37,7 @@ import numpy as np
 from . import classification as cls
 from .geometry import wrap_angle
 from .motion import steer
-from .window import near_occupied_xy
+from .window import near_hard_guard, near_occupied_xy
 
 __all__ = ["IMPROVE_M", "early_lag", "early_motion", "path_clearance", "candidate_paths",
            "planned_path", "evade", "hold", "escape", "Ghosts", "ghosts_on", "ghosts_init", "in_view",
@@ -98,15 +98,6 @@ def path_clearance(q, t, z, vz, radius, mask, params):
     return jnp.min(gap, axis=1)
 
 
-def _safety_blocked(a, b, codes, origin, r, params, reach):
-    """The safety layer's stop of a move ``a -> b`` (``[..., 2]``): `b` within ``R +
-    margin / 2`` of a perceived cell while `a` is not (`step.safety_stop`)."""
-    guard = params.robot_radius + 0.5 * params.margin
-    near_b = near_occupied_xy(b[..., 0], b[..., 1], codes, origin, r, guard, reach)
-    near_a = near_occupied_xy(a[..., 0], a[..., 1], codes, origin, r, guard, reach)
-    return near_b & ~near_a
-
-
 def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_steps: int):
     """Positions ``[n_steps, C, 2]`` of the robot steering to each heading ``[C]`` (the
     controller's `steer` at v_max, `unicycle` moves), each path stopping for good where the
@@ -115,16 +106,9 @@ def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_step
     C = headings.shape[0]
     reach = map_params.clear_cells
     guard = params.robot_radius + 0.5 * params.margin
-    hard = params.evade_guard == "hard"
 
     def near(px, py):
         return near_occupied_xy(px, py, codes, origin, r, guard, reach)
-
-    def near_hard(px, py):
-        # the hard guard (`step.safety_stop`): a step ending this near is stopped wherever
-        # it began (safety_hard_m numeric: 0 makes the test empty)
-        return (params.safety_hard_m > 0) & near_occupied_xy(
-            px, py, codes, origin, r, params.robot_radius + params.safety_hard_m, reach)
 
     def body(c, _):
         # near_x: the safety layer's test at x, carried from the step before (x is either
@@ -136,9 +120,11 @@ def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_step
         px1 = px + (v * params.dt) * jnp.cos(th1)
         py1 = py + (v * params.dt) * jnp.sin(th1)
         near_x1 = near(px1, py1)
-        stopped = stopped | (near_x1 & ~near_x)          # `_safety_blocked(x, x1)`
-        if hard:
-            stopped = stopped | near_hard(px1, py1)
+        # `step.safety_stop` of the move x -> x1: the soft guard, and the hard one (which
+        # stops a step ending in its band wherever it began) where evade_guard models it
+        stopped = stopped | (near_x1 & ~near_x)
+        if params.evade_guard == "hard":
+            stopped = stopped | near_hard_guard(px1, py1, codes, origin, r, params, reach)
         px1 = jnp.where(stopped, px, px1)
         py1 = jnp.where(stopped, py, py1)
         near_x = jnp.where(stopped, near_x, near_x1)

@@ -32,10 +32,10 @@ from .placement import check_start_goal
 from .prediction import BLOCKED, CONTINUE, CROSS_SAME_TIME, MORPHIN, WAIT, predict
 from .scan import bind_params, map_tables, scan, tables_axis
 from .sim import COLLISION, OUTCOME_NAMES, RUNNING, SUCCESS, TIMEOUT, contact_and_end  # noqa: F401
-from .window import (map_offset_at, map_origin, near_occupied, near_occupied_xy,
-                     neighbourhood_codes, outside_world, pack_map, shift_map, unpack_map,
-                     update_perceived, update_window, window_due, window_frame,
-                     window_map_shape)
+from .window import (map_offset_at, map_origin, near_hard_guard, near_occupied,
+                     near_occupied_xy, neighbourhood_codes, outside_world, pack_map,
+                     shift_map, unpack_map, update_perceived, update_window, window_due,
+                     window_frame, window_map_shape)
 from .memory import goal_distance, memory_init, memory_sub_target, memory_update
 from .tracker import track_step, tracks_init
 from .world import World
@@ -463,8 +463,7 @@ def safety_stop(pose, v, omega, codes, origin, r, params):
         ~near_occupied(here[:2], codes, origin, r, guard, reach)
     # the hard guard (safety_hard_m > 0): never end a step within R + safety_hard_m of a
     # perceived cell, wherever the robot starts (numeric: 0 makes the test empty)
-    hard = (params.safety_hard_m > 0) & near_occupied(
-        cand[:2], codes, origin, r, params.robot_radius + params.safety_hard_m, reach)
+    hard = near_hard_guard(cand[0], cand[1], codes, origin, r, params, reach)
     return soft | hard
 
 

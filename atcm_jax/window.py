@@ -45,7 +45,8 @@ from .prediction import NEW, STATIC
 from .geometry import DIR_EPS, beam_directions, table_dot  # noqa: F401 (re-exported)
 
 __all__ = ["window_map_shape", "window_frame", "map_offset_at", "map_origin", "shift_map", "outside_world",
-           "window_due", "neighbourhood_codes", "near_occupied", "near_occupied_xy", "fast_atan2",
+           "window_due", "neighbourhood_codes", "near_occupied", "near_occupied_xy",
+           "near_hard_guard", "fast_atan2",
            "beam_directions", "table_dot", "update_perceived", "sub_target", "update_window",
            "MARK_NUDGE", "CLEAR_TOL", "free_cells", "wavefront", "goal_seed",
            "wavefront_sub_target", "DESCENT_MOVES", "descent_steps", "descent_step_fn",
@@ -364,6 +365,14 @@ def near_occupied(points, codes, origin, r, clearance, reach: int = 1):
     """
     points = jnp.asarray(points)
     return near_occupied_xy(points[..., 0], points[..., 1], codes, origin, r, clearance, reach)
+
+
+def near_hard_guard(x, y, codes, origin, r, params, reach: int = 1):
+    """The safety layer's hard guard (``params.safety_hard_m``, `step.safety_stop`): whether
+    points ``x, y: [...]`` lie within ``R + safety_hard_m`` of a perceived cell (False
+    everywhere when it is 0; numeric, so a traced value does not recompile)."""
+    return (params.safety_hard_m > 0) & near_occupied_xy(
+        x, y, codes, origin, r, params.robot_radius + params.safety_hard_m, reach)
 
 
 def near_occupied_xy(x, y, codes, origin, r, clearance, reach: int = 1):

@@ -54,37 +54,36 @@ def _clearance(path, center, radius, velocity, moving, params):
     return out
 
 
-def _safety_near(grid, origin, r, params):
-    """The safety layer's test on `grid` (outside it occupied): whether a position lies
-    within R + margin / 2 of an occupied cell."""
+def _safety_stops(grid, origin, r, params):
+    """The safety layer's stop of a move ``x -> x1`` on `grid` (outside it occupied), as the
+    evasion's paths model it: `x1` within R + margin / 2 of an occupied cell while `x` is
+    not (the soft guard), or, with ``evade_guard == "hard"``, `x1` within R + safety_hard_m
+    of one (the hard guard, `step.safety_stop`)."""
     occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
                 if grid[iy, ix]]
-    guard = float(params.robot_radius) + 0.5 * float(params.margin)
-    hard_m = float(params.safety_hard_m)
+    R = float(params.robot_radius)
+    guard = R + 0.5 * float(params.margin)
+    hard_m = float(params.safety_hard_m) if params.evade_guard == "hard" else 0.0
 
-    def near(p):
-        return near_occupied_ref(p, grid, origin, r, guard, occupied)
+    def near(p, clearance):
+        return near_occupied_ref(p, grid, origin, r, clearance, occupied)
 
-    def near_hard(p):
-        # the hard guard, where evade_guard = "hard" models it (step.safety_stop)
-        return (params.evade_guard == "hard" and hard_m > 0 and near_occupied_ref(
-            p, grid, origin, r, float(params.robot_radius) + hard_m, occupied))
-    near.hard = near_hard
-    return near
+    def stops(x, x1):
+        return ((near(x1, guard) and not near(x, guard))
+                or (hard_m > 0 and near(x1, R + hard_m)))
+    return stops
 
 
-def _drive_ref(pose, h, n, near, params):
+def _drive_ref(pose, h, n, stops, params):
     """Positions of the n steps of the controller steering to heading `h` at v_max, stopped
-    for good where the safety layer (`near`: within R + margin / 2 of a cell) stops it, or
-    its hard guard (`near.hard`, with ``evade_guard == "hard"``)."""
+    for good where the safety layer (`stops(x, x1)`, `_safety_stops`) stops a move."""
     dt = float(params.dt)
     x, th, stopped, path = np.asarray(pose[:2], float), float(pose[2]), False, []
     for _ in range(n):
         vv, om = steer_ref(np.array([x[0], x[1], th]), h, float(params.v_max), params)
         th = wrap(th + om * dt)
         x1 = x + vv * dt * np.array([math.cos(th), math.sin(th)])
-        if not stopped and ((near(x1) and not near(x)) or
-                            (getattr(near, "hard", None) is not None and near.hard(x1))):
+        if not stopped and stops(x, x1):
             stopped = True
         if not stopped:
             x = x1
@@ -99,7 +98,7 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
     ``evade_plan == "steered"``): the plan is driven to that heading instead of held."""
     N, J = int(params.evade_steps), int(params.evade_directions)
     dt = float(params.dt)
-    near = _safety_near(grid, origin, r, params)
+    stops = _safety_stops(grid, origin, r, params)
 
     plan, p, th = [], np.asarray(pose[:2], float), float(pose[2])
     for i in range(N):                               # the planned command, held
@@ -108,13 +107,13 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
         plan.append(p.copy())
     if params.evade_plan == "steered" and plan_heading is not None and \
             math.isfinite(plan_heading):
-        plan = _drive_ref(pose, plan_heading, N, near, params)
+        plan = _drive_ref(pose, plan_heading, N, stops, params)
     c_plan = _clearance(plan, center, radius, velocity, moving, params)
     phi_goal = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
     scores, headings = [], []
     for j in range(J):
         h = phi_goal + 2 * math.pi * j / J
-        path = _drive_ref(pose, h, N, near, params)
+        path = _drive_ref(pose, h, N, stops, params)
         headings.append(h)
         scores.append(_clearance(path, center, radius, velocity, moving, params))
     stand = _clearance([np.asarray(pose[:2], float)] * N, center, radius, velocity, moving,
@@ -142,9 +141,9 @@ def hold_ref(pose, heading, center, radius, velocity, moving, grid, origin, r, p
     """``(ok, v, omega)`` of the evasion hold: steering on to `heading` keeps evade_margin
     from the movers over evade_steps and the safety layer does not stop its first step."""
     N = int(params.evade_steps)
-    near = _safety_near(grid, origin, r, params)
+    stops = _safety_stops(grid, origin, r, params)
 
-    path = _drive_ref(pose, heading, N, near, params)
+    path = _drive_ref(pose, heading, N, stops, params)
     ok = (_clearance(path, center, radius, velocity, moving, params) >=
           float(params.evade_margin)) and not np.allclose(path[0], pose[:2], rtol=0, atol=0)
     v, om = steer_ref(pose, heading, float(params.v_max), params)
@@ -205,14 +204,14 @@ def escape_ref(pose, goal, grid, origin, r, params, movers=None, unknown=None):
     + escape_new_speed t) over the first escape_steps steps."""
     J, E = int(params.evade_directions), int(params.escape_steps)
     N = max(E, int(params.evade_steps)) if movers is not None else E
-    near = _safety_near(grid, origin, r, params)
+    stops = _safety_stops(grid, origin, r, params)
 
     phi_goal = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
     rank = [2 * min(j, J - j) + (1 if j > J // 2 else 0) for j in range(J)]
     best = None
     for j in sorted(range(J), key=lambda j: rank[j]):
         h = phi_goal + 2 * math.pi * j / J
-        path = _drive_ref(pose, h, N, near, params)
+        path = _drive_ref(pose, h, N, stops, params)
         ok = math.hypot(path[E - 1][0] - pose[0], path[E - 1][1] - pose[1]) >= \
             float(params.escape_m)
         if ok and movers is not None:
