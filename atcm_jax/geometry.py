@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 
 __all__ = ["beam_angles", "beam_to_world", "world_to_cell", "cell_center", "wrap_angle",
-           "beam_directions", "table_dot", "DIR_EPS"]
+           "beam_directions", "table_dot", "materialise", "DIR_EPS"]
 
 #: direction components smaller than this are taken as exactly 0, so that beams meant to run
 #: along a grid axis do (cos(pi/2) is 6e-17, or -4e-8 in float32); the reference does the same.
@@ -72,3 +72,16 @@ def beam_directions(pose, params):
     c = jnp.where(jnp.abs(c) < DIR_EPS, 0.0, c)
     s = jnp.where(jnp.abs(s) < DIR_EPS, 0.0, s)
     return c, s
+
+
+def materialise(*xs):
+    """Each of `xs` computed once, into a buffer of its own, by writing it into one (a
+    scatter, which XLA:CPU fuses into nothing that reads it). Otherwise XLA fuses an
+    elementwise producer (a transpose, a reduction) into each of its consumers and recomputes
+    it there for every element read; an optimization_barrier does not stop that (the
+    compiled program keeps none). Returns a tuple, one array per argument."""
+    def one(x):
+        flat = x.reshape(-1)
+        return jnp.zeros_like(flat).at[jnp.arange(flat.shape[0])].set(
+            flat, indices_are_sorted=True, unique_indices=True).reshape(x.shape)
+    return tuple(one(x) for x in xs)

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import DIR_EPS, beam_directions
+from .geometry import DIR_EPS, beam_directions, materialise
 from .world import BOX, World
 
 __all__ = ["Scan", "scan", "scan_batch", "grid_tables", "fine_tables", "map_tables",
@@ -260,17 +260,6 @@ def _take(flat, idx):
         mode=jax.lax.GatherScatterMode.CLIP)
 
 
-def _materialise(*xs):
-    """Each of `xs` computed once into a buffer of its own (see `planners.dwa._materialise`):
-    XLA:CPU otherwise fuses a gather's elementwise producers into it and recomputes them for
-    every gather, here the whole per-beam set-up once per segment."""
-    def one(x):
-        flat = x.reshape(-1)
-        return jnp.zeros_like(flat).at[jnp.arange(flat.shape[0])].set(
-            flat, indices_are_sorted=True, unique_indices=True).reshape(x.shape)
-    return tuple(one(x) for x in xs)
-
-
 def _segment(tables, a0m, A, A_next, off):
     """One row (band) segment of the beams: the part between the minor-axis lines where its
     mirrored major coordinate is `A` and `A_next` (from the start `a0m` on), looked up in the
@@ -341,7 +330,7 @@ def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
         A = AB0 + k * dAB
         may, _ = _segment(tables, a0m, A, A + dAB, boff0 + k * dboff)
         mask = mask | (may.astype(jnp.int32) << k)
-    mask, = _materialise(mask)
+    mask, = materialise(mask)
 
     def lowest(m):                           # index of the lowest set bit, -1 for none
         return jnp.where(m == 0, -1, 31 - jax.lax.clz(m & -m))
@@ -362,7 +351,7 @@ def _fine_ray_cells(tables, shape, u0, v0, c, s, n_cells):
     for off in (flat_off0, flat_off1):
         may, ah = _segment(tables, a0m, a0m, jnp.full_like(a0m, _BIG), jnp.maximum(off, 0))
         best = jnp.minimum(best, jnp.where(may & (off >= 0), ah, jnp.inf))
-    best, = _materialise(best)
+    best, = materialise(best)
     left = jnp.isinf(best) & more
     best = _fine_fallback(tables, (a0m, AB0, dAB, dA, roff0, dboff), best, left, mask, B)
     # the start point itself, once per scan: every closed cell containing it (up to four;

@@ -24,6 +24,7 @@ from . import classification as cls
 from .clustering import cluster_scan
 from .evasion import (early_lag, early_motion, escape, evade, ghosts_init, ghosts_now,
                       ghosts_on, ghosts_store, hold)
+from .geometry import materialise
 from .morphin import morphin
 from .motion import collision_patch_ok, contact_reach_m, steer, unicycle
 from .params import cells_for, same_resolution
@@ -382,6 +383,10 @@ def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived
         perceived = shift_map(perceived & ~outside, offset, new_offset)
         offset = new_offset
         known = perceived | outside_world(offset, perceived.shape, world_shape, scale)
+        # both written once: XLA would fuse the shift's gathers (a transpose) into each of
+        # their consumers (the clearance table, Morphin's tables, the packed state) and
+        # recompute them there (0.05 m, window_cell 0.1: 3 x 26 ms a step at batch 256)
+        perceived, known = materialise(perceived, known)
     else:
         known = perceived
     m_origin = map_origin(origin, offset, mr)

@@ -27,6 +27,14 @@ def test_window_map_shape_rule():
     assert window_map_shape(p, (400, 400)) == ((m, m), True)
     assert window_map_shape(p.replace(window_map="full"), (400, 400)) == ((400, 400), False)
     assert window_map_shape(p.replace(window_map="local"), (10, 10)) == ((m, m), True)
+    # auto counts cells: on coarser cells (window_cell) the square is local where its cells,
+    # not its area, are fewer than the world's
+    q = p.for_resolution(0.05).replace(window_cell=0.1)
+    mq = q.window_params.local_map_cells
+    side = mq + 2                       # more cells than the square, less area
+    assert (side * 0.05) ** 2 < (mq * 0.1) ** 2
+    assert window_map_shape(q, (side, side)) == ((mq, mq), True)
+    assert window_map_shape(q, (mq - 2, mq - 2)) == ((mq - 2, mq - 2), False)
     # the square covers what the step reads: window / 2 + contact + max(window, range) + reach
     for r in (0.5, 0.15, 0.05, 0.03):
         q = p.for_resolution(r)

@@ -63,6 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..geometry import materialise
 from ..motion import segment_point_distance
 from ..prediction import STATIC
 from ..window import (near_occupied, near_occupied_xy, neighbourhood_codes,
@@ -679,24 +680,12 @@ def oscillation_update(osc_sign, rot_prev, osc_pose, pose, v, w, valid, pp: DWAP
             jnp.where(valid, opose, osc_pose).astype(f32))
 
 
-def _materialise(x):
-    """`x` computed once, into a buffer of its own, by writing it into one (a scatter, which
-    XLA:CPU fuses into nothing that reads it). Otherwise XLA fuses an elementwise producer
-    (even a reduction, into a gather) into each of its consumers and recomputes it there for
-    every element read; an optimization_barrier did not stop that here (the compiled
-    program keeps none)."""
-    flat = x.reshape(-1)
-    out = jnp.zeros_like(flat).at[jnp.arange(flat.shape[0])].set(
-        flat, indices_are_sorted=True, unique_indices=True)
-    return out.reshape(x.shape)
-
-
 def plan(obs, st: DWAState, pp: DWAParams, params):
     """One DWA step (module docstring): ``(v, omega, state, record)``."""
     origin, r, pose, goal = obs.origin, obs.resolution, obs.pose, obs.goal
     # the scan materialised once: XLA otherwise fuses the ray cast's last (elementwise)
     # stage into each consumer of the ranges in the map update and recomputes it there
-    ranges = _materialise(obs.ranges)
+    ranges, = materialise(obs.ranges)
     labels = jnp.where(jnp.isfinite(ranges), STATIC, -1)
     perceived = update_perceived(st.perceived, pose, ranges, labels, origin, r, params)
     # the maps are materialised once each (XLA would otherwise fuse them into every consumer)
@@ -711,14 +700,14 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
         # the global plan on the coarse grid, the local plan on a rolling window of the map
         occ_c, po, pr = coarse_grid(perceived, origin, r, f)
         pr_static = params.resolution * f
-        plan_cost = _materialise(inflation_costs(occ_c, po, pr, pp, params,
-                                                 cells=pp.search_cells(pr_static)))
+        plan_cost, = materialise(inflation_costs(occ_c, po, pr, pp, params,
+                                                  cells=pp.search_cells(pr_static)))
         half = window_half(pp, params)
         if (2 * half + 1) ** 2 < perceived.shape[0] * perceived.shape[1]:
             local_occ, lo = local_window(perceived, pose[:2], origin, r, half)
         else:                                   # a map smaller than the window: all of it
             local_occ, lo = perceived, origin
-        cost = _materialise(inflation_costs(local_occ, lo, r, pp, params))
+        cost, = materialise(inflation_costs(local_occ, lo, r, pp, params))
 
     # global plan (amortised): the potential `work` is relaxed `wave_cycles` cycles a step on
     # the current costmap from the goal's seed; once it reaches the robot's cell, at the
@@ -739,14 +728,14 @@ def plan(obs, st: DWAState, pp: DWAParams, params):
     new_nav, new_path, new_n = global_plan(plan_cost, pose[:2], goal, po, pr, pp, nav=work,
                                            n_cells=st.path.shape[0])
     nav = jnp.where(replan, new_nav, st.nav)
-    nav = _materialise(nav)
+    nav, = materialise(nav)
     path = jnp.where(replan, new_path, st.path)
     path_n = jnp.where(replan, new_n, st.path_n)
     work = jnp.where(replan, d0, work)
 
     vx, vth = samples(obs.velocity, pp, params)
     codes = neighbourhood_codes(local_occ, params.clear_cells)
-    codes = _materialise(codes)
+    codes, = materialise(codes)
     total = score(pose, vx, vth, codes, cost, nav, path, path_n, goal, st.osc_sign, lo, r,
                   pp, params, nav_origin=po, nav_r=pr)
     best = jnp.argmin(total)

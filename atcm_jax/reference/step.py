@@ -32,9 +32,8 @@ def window_map_ref(params, world_shape):
         params.resolution)
     pm = params.for_resolution(float(params.window_cell)) if coarse else params
     m = 2 * pm.local_map_half + 1
-    local = params.window_map == "local" or (
-        params.window_map == "auto"
-        and (m * float(pm.resolution)) ** 2 < h * w * float(params.resolution) ** 2)
+    # 'auto': local where the square has fewer cells (its own) than the world
+    local = params.window_map == "local" or (params.window_map == "auto" and m * m < h * w)
     if not local:
         return (h, w), False, params, None
     return (m, m), True, pm, (float(pm.resolution) if coarse else None)
