@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import worldgen
+from .runtime import release_freed_memory
 from .scan import map_tables, tables_axis
 from .step import check_params_at
 from .store import Store
@@ -391,6 +392,7 @@ class _Engine:
         if c is None:
             t0 = time.perf_counter()
             c = getattr(self, name).lower(*args).compile()
+            release_freed_memory()          # the compiler's heap, before the run allocates
             self.compile_s += time.perf_counter() - t0
             self._compiled[name] = c
         return c(*args)
@@ -467,6 +469,7 @@ class _Engine:
                 t0 = time.perf_counter()
                 self._compiled["rollout"] = rollout_batch.lower(
                     world, params, pool["key"], num_steps=num_steps).compile()
+                release_freed_memory()
                 self.compile_s += time.perf_counter() - t0
             final, _ = self._compiled["rollout"](world, params, pool["key"])
             rec = jax.device_get(self.call("final_records", params, pool, final, lim))

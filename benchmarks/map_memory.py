@@ -5,7 +5,8 @@ written as a ROS map; `step.rollout_batch` runs `--episodes` episodes on it in o
 (random start and goal cells free for the inflated robot, the map's grid shared,
 `World.share_grid`), for `--steps` control steps each (memory does not grow with the steps).
 Each configuration runs in a fresh process, which reports its peak resident memory
-(``ru_maxrss``, compilation included), the state bytes per robot and the time of the run:
+(``ru_maxrss``, compilation included; the compiler's freed heap is given back before the run,
+as `evaluate` does, unless ``--keep-heap``), the state bytes per robot and the time of the run:
 
 * ``local``: the defaults (``window_map="auto"``: the local window map on such a map);
 * ``coarse``: the local window map on cells of ``--window-cell`` m (``Params.window_cell``);
@@ -77,6 +78,12 @@ if cfg["mode"] != "baseline":
                                     robots_per_call=cfg.get("robots_per_call")).compile()
     out["compile_s"] = time.perf_counter() - t0
     out["compile_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if not cfg.get("keep_heap"):
+        # as `evaluate` does after compiling: the compiler's freed heap given back first
+        from atcm_jax.runtime import release_freed_memory
+        release_freed_memory()
+    out["rss_after_compile_mib"] = (int(open("/proc/self/statm").read().split()[1])
+                                    * resource.getpagesize() / 2 ** 20)
     final, _ = run(worlds, p, keys)
     jax.block_until_ready(final)
     t0 = time.perf_counter()
@@ -107,6 +114,9 @@ def main(argv=None):
     ap.add_argument("--window-cell", type=float, default=0.1)
     ap.add_argument("--set", default="{}", help="JSON object of Params fields for every mode "
                     "(e.g. '{\"subtarget\": \"memory\"}')")
+    ap.add_argument("--keep-heap", action="store_true",
+                    help="do not give the compiler's freed heap back before the run (as "
+                    "before `runtime.release_freed_memory`; evaluate gives it back)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "map_memory.json"))
     a = ap.parse_args(argv)
     from atcm_jax.families import office_grid
@@ -121,7 +131,7 @@ def main(argv=None):
                        window_map="full" if mode == "full" else "auto",
                        window_cell=a.window_cell if mode == "coarse" else None,
                        robots_per_call=a.robots_per_call if mode == "chunked" else None,
-                       set=json.loads(a.set))
+                       set=json.loads(a.set), keep_heap=a.keep_heap)
             r = subprocess.run([sys.executable, "-c", _CHILD, json.dumps(cfg)],
                                capture_output=True, text=True)
             line = [x for x in r.stdout.splitlines() if x.startswith("RESULT ")]
