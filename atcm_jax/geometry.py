@@ -74,14 +74,38 @@ def beam_directions(pose, params):
     return c, s
 
 
+@jax.custom_batching.custom_vmap
+def _materialise_one(x):
+    flat = x.reshape(-1)
+    return jnp.zeros_like(flat).at[jnp.arange(flat.shape[0])].set(
+        flat, indices_are_sorted=True, unique_indices=True).reshape(x.shape)
+
+
+@_materialise_one.def_vmap
+def _materialise_batched(axis_size, in_batched, x):
+    # one window per batch element (the batch axis leading): a flat scatter of the batched
+    # array would be laid out batch-minor, and its producer computed so, without vector loads
+    if not in_batched[0]:
+        return _materialise_one(x), False
+    return jnp.zeros_like(x).at[jnp.arange(x.shape[0])].set(
+        x, indices_are_sorted=True, unique_indices=True), True
+
+
+@jax.custom_jvp
+def _materialise_diff(x):
+    return _materialise_one(x)
+
+
+@_materialise_diff.defjvp
+def _materialise_jvp(primals, tangents):
+    # the identity: its tangent passes through (custom_vmap alone is not differentiable)
+    return _materialise_diff(primals[0]), tangents[0]
+
+
 def materialise(*xs):
     """Each of `xs` computed once, into a buffer of its own, by writing it into one (a
     scatter, which XLA:CPU fuses into nothing that reads it). Otherwise XLA fuses an
     elementwise producer (a transpose, a reduction) into each of its consumers and recomputes
     it there for every element read; an optimization_barrier does not stop that (the
     compiled program keeps none). Returns a tuple, one array per argument."""
-    def one(x):
-        flat = x.reshape(-1)
-        return jnp.zeros_like(flat).at[jnp.arange(flat.shape[0])].set(
-            flat, indices_are_sorted=True, unique_indices=True).reshape(x.shape)
-    return tuple(one(x) for x in xs)
+    return tuple(_materialise_diff(x) for x in xs)
