@@ -40,7 +40,7 @@ import numpy as np
 
 from .clustering import CELL_NUDGE
 from .params import cells_for
-from .geometry import beam_angles, world_to_cell
+from .geometry import beam_angles, materialise, world_to_cell
 from .prediction import NEW, STATIC
 from .geometry import DIR_EPS, beam_directions, table_dot  # noqa: F401 (re-exported)
 
@@ -519,9 +519,14 @@ def update_perceived(perceived, pose, ranges, beam_label, origin, r, params, *,
         sq, _, _ = _cleared_square(pose, ranges, origin, r, params, clear_tol,
                                    corner=(i0, j0))
         inside = (ic >= 0) & (ic < w) & (jc >= 0) & (jc < h)
-        local = jax.lax.dynamic_slice(padded, (j0, i0), (S, S))
-        local = local & ~(sq & inside)
-        grid = jax.lax.dynamic_update_slice(padded, local, (j0, i0))
+        # the square written once, padded to the map's shape and rolled to (j0, i0) (it ends
+        # inside the map, so nothing wraps): under vmap a roll is a contiguous slice, where a
+        # slice and update at a per-robot corner are a gather and a scatter
+        hp, wp = padded.shape
+        clear, = materialise(sq & inside)
+        clear = jnp.pad(clear, ((0, hp - S), (0, wp - S)))
+        clear = jnp.roll(jnp.roll(clear, j0, axis=0), i0, axis=1)
+        grid = padded & ~clear
         grid = grid[:h, :w] if ph or pw else grid
 
     # marking (SPEC §1): points of STATIC / NEW clusters, Eq. 1 then Eq. 2
