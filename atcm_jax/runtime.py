@@ -4,8 +4,8 @@
 the C heap (glibc keeps freed pages for reuse), and the arrays of the run that follows are
 allocated elsewhere, so the process's peak resident memory is the compiler's retained heap
 *plus* the run's. Returning the freed pages once after compiling makes the peak the larger of
-the two instead (1024 episodes on a 1.7 M-cell map at 0.03 m: 2037-2172 -> 1612 MiB peak,
-`benchmarks/map_memory.py`, docs/performance.md).
+the two instead (1024 episodes on a 1.7 M-cell map at 0.03 m: 2037-2120 -> 1487-1557 MiB
+peak, `benchmarks/map_memory.py`, docs/performance.md).
 """
 from __future__ import annotations
 

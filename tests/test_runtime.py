@@ -4,8 +4,6 @@ import ctypes.util
 import platform
 import resource
 
-import pytest
-
 from atcm_jax.runtime import release_freed_memory
 
 
@@ -14,9 +12,11 @@ def _rss_mib():
         return int(f.read().split()[1]) * resource.getpagesize() / 2 ** 20
 
 
-@pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc",
-                    reason="malloc_trim is glibc's")
 def test_freed_heap_is_given_back():
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        # no malloc_trim: the call says so and does nothing
+        assert release_freed_memory() is False
+        return
     libc = ctypes.CDLL(ctypes.util.find_library("c"))
     libc.malloc.restype = ctypes.c_void_p
     libc.malloc.argtypes = [ctypes.c_size_t]
