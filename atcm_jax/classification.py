@@ -484,7 +484,7 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     chain_ok = None
     if chain is not None and p_chain is not None:
         chain_ok = p_chain[:, None] == chain[None, :]                        # [K2, K]
-        if params.chain_young in ("paper", "chain"):
+        if params.chain_young in ("paper", "chain", "own"):
             # a chain with no cluster T back binds nothing: the paper's partner choice
             reaches = jnp.any(chain_ok & previous.mask[:, None], axis=0) & prev_valid  # [K]
             chain_ok = chain_ok | ~reaches[None, :]
@@ -524,13 +524,52 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
         v_est = jnp.where((young & long_enough)[:, None], v_chain, v_est)
         label = jnp.where(young & ~long_enough, NEW, label)
         dyn = label == DYNAMIC
+    own = jnp.zeros(label.shape, bool)
+    if params.chain_young == "own" and chain_past is not None and chain_ok is not None:
+        # chain_young = 'own': a cluster whose chain does not reach back T is judged by its own
+        # chain: DYNAMIC once the chain is chain_min_age old and has moved theta_delta (the
+        # Eq. 12 threshold, here along the chain) at a feasible speed; else NEW (or STATIC
+        # where Fig. 4 says so: its points lie on the comparison scan's)
+        age, old = chain_past
+        dt = jnp.asarray(params.dt, jnp.float32)
+        young = current.mask & ~reaches & prev_valid
+        min_steps = jnp.maximum(jnp.round(jnp.asarray(params.chain_min_age, jnp.float32) / dt),
+                                1.0)
+        span = jnp.maximum(age, 1).astype(jnp.float32) * dt
+        d_chain = _motion_center(current, params) - old
+        moved = jnp.linalg.norm(d_chain, axis=-1)
+        v_chain = d_chain / span[:, None]
+        # only what could be one obstacle, wholly inside the sensor's reach: a cluster cut
+        # by the range limit (or a long stretch of wall) slides as its visible part changes
+        K = current.mask.shape[0]
+        d_pt = jnp.linalg.norm(current.points - current.pose[None, :2], axis=-1)     # [N]
+        seg = jnp.where(current.beam_cluster >= 0, current.beam_cluster, K)
+        far = jax.ops.segment_max(jnp.where(current.valid, d_pt, 0.0), seg,
+                                  num_segments=K + 1)[:K]
+        whole = ((current.radius <= jnp.asarray(params.chain_max_radius, jnp.float32))
+                 & (far < jnp.asarray(params.window_radius, jnp.float32)
+                    - jnp.asarray(params.chain_edge_m, jnp.float32)))
+        whole = whole & (current.n_points >= params.chain_min_points)
+        # what was at the chain's old centre is still there (a point of this scan within
+        # present_radius of it, as `partner_present` for the comparison partner): the chain
+        # slid along structure (a wall's fragment), it did not move
+        ex = current.points[:, None, 0] - old[None, :, 0]
+        ey = current.points[:, None, 1] - old[None, :, 1]
+        pr = jnp.asarray(params.present_radius, jnp.float32)
+        still = jnp.any(current.valid[:, None] & (ex * ex + ey * ey < pr * pr), axis=0)  # [K]
+        own = (young & whole & ~still & (age >= min_steps) & (label != STATIC)
+               & (moved >= jnp.asarray(params.theta_delta, jnp.float32))
+               & (moved <= jnp.asarray(params.obstacle_v_max, jnp.float32) * span))
+        label = jnp.where(young & (label != STATIC), jnp.where(own, DYNAMIC, NEW), label)
+        v_est = jnp.where(own[:, None], v_chain, v_est)
+        dyn = label == DYNAMIC
     v_raw = jnp.where(dyn[:, None], v_est, 0.0)                             # Eq. 14
     if params.smooth_motion:
         # along the track: average with the comparison cluster's own estimate when it was
         # dynamic too (an exponential filter with weight 1/2 at interval T)
         p_vel = getattr(previous, "velocity", jnp.zeros_like(previous.center))
         p_dyn = getattr(previous, "dynamic", jnp.zeros(previous.center.shape[:1], bool))
-        use = dyn & p_dyn[a]
+        use = dyn & ~own & p_dyn[a]          # an 'own' chain's partner is not its past
         vel = jnp.where(use[:, None], 0.5 * (v_raw + p_vel[a]), v_raw)
     else:
         vel = v_raw
@@ -558,7 +597,7 @@ def classify_from_history(current: Clusters, history: History, params):
         last, last_ok = history_get(history, 1)
         older = tuple(history_get(history, g) for g in range(2, params.chain_gap + 1))
         chain = chain_ids(current, last, last_ok, history.count, params, older=older)
-        if params.chain_young == "chain":
+        if params.chain_young in ("chain", "own"):
             past = chain_past(current.mask, chain, history, params)
     return classify(current, prev, prev_ok, params, middle=mid, middle_valid=mid_ok,
                     chain=chain, chain_past=past), prev_ok

@@ -357,7 +357,20 @@ class Params:
         "DYNAMIC: no partner on its chain), 'paper' (its partner is chosen as without "
         "chains; the chain rule binds only chains that reach back T) or 'chain' (as 'paper', "
         "but a DYNAMIC outcome takes its velocity from its own chain, over the chain's age, "
-        "where the chain is at least T/2 old, and is NEW where it is younger)")
+        "where the chain is at least T/2 old, and is NEW where it is younger) or 'own' (by "
+        "its own chain alone: DYNAMIC once the chain is chain_min_age old and its centre has "
+        "moved theta_delta or more since the chain's oldest cluster less than T back, at no "
+        "more than obstacle_v_max, with the chain's velocity; else NEW, or STATIC where "
+        "Fig. 4 says so)")
+    chain_min_age: float = _num(0.5, "assoc_chain, chain_young 'own': the youngest chain (s) "
+                                "whose own motion may call it DYNAMIC")
+    chain_max_radius: float = _num(0.6, "chain_young 'own': the largest cluster (its radius, "
+                                   "m) judged by its own chain (larger: structure)")
+    chain_min_points: int = _num(3, "chain_young 'own': the fewest points of a cluster judged "
+                                 "by its own chain")
+    chain_edge_m: float = _num(0.3, "chain_young 'own': a cluster with a point within this of "
+                               "the window radius (the sensor's reach) is not judged by its "
+                               "own chain (its visible part slides as the robot moves)")
     tracker: str = _static("none", "velocity of dynamic clusters: 'none' (Eqs. 13-15) or "
                            "'kalman' (a constant-velocity Kalman filter per track, atcm_jax."
                            "tracker; Eq. 13 until a track has track_min_updates updates)")
@@ -698,7 +711,7 @@ def _validate(p: Params) -> None:
             ("evade_guard", ("soft", "hard")),
             ("evade_plan", ("held", "steered")),
             ("fallback_rule", ("blocked", "cheaper", "cheaper_calm")),
-            ("chain_young", ("new", "paper", "chain")),
+            ("chain_young", ("new", "paper", "chain", "own")),
             ("tracker", ("none", "kalman")),
     ):
         if getattr(p, name) not in choices:
@@ -741,7 +754,8 @@ def _validate(p: Params) -> None:
         check(n, pos, "must be positive and finite")
     for n in ("noise_std", "theta0", "margin", "gamma_delta", "gamma_eta", "theta_delta",
               "motion_gate", "eps1", "eps2", "eps3", "eps4", "assoc_slack", "track_q",
-              "escape_new_speed", "escape_early_speed"):
+              "escape_new_speed", "escape_early_speed", "chain_min_age", "chain_max_radius",
+              "chain_edge_m"):
         check(n, nonneg, "must be >= 0 and finite")
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
@@ -764,6 +778,7 @@ def _validate(p: Params) -> None:
     check("head_on_deg", lambda v: 0 <= v < 90, "must be in [0, 90)")
     check("inf_penalty", pos, "must be positive and finite")
     check("min_points", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
+    check("chain_min_points", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
     check("fit_min_points", lambda v: v >= 3 and float(v).is_integer(),
           "must be an integer >= 3")
     for n in ("track_max_misses", "track_min_updates"):

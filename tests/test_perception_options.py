@@ -329,7 +329,7 @@ def test_fig4_accuracy_hand_made():
     assert pc.fig4_accuracy(conf, past) == pytest.approx(6 / 7)
 
 
-@pytest.mark.parametrize("young", ["new", "paper", "chain"])
+@pytest.mark.parametrize("young", ["new", "paper", "chain", "own"])
 def test_chain_matches_reference(young):
     """``assoc_chain``: the chain ids (step to step) and the labels, partners and velocities
     with the chain rule equal the reference's on random worlds with moving robots; the rule
@@ -338,7 +338,8 @@ def test_chain_matches_reference(young):
     continues a chain across a one-step gap, which happens there too. (The partner rules that
     already refuse most wrong pairs are off, so that the chain rule has pairs to refuse.)
     ``chain_young``: a cluster whose chain has no cluster T back is DYNAMIC only with
-    'paper' or 'chain' (and is, on these worlds), with 'chain' at its chain's velocity."""
+    'paper', 'chain' or 'own' (and is, on these worlds), with 'chain' and 'own' at its
+    chain's velocity."""
     from atcm_jax.classification import STATIC
     from atcm_jax.reference import chain_ids_ref, chain_past_ref
     p = Params(assoc_chain=True, reject_present_partner=False, reject_static_partner=False,
@@ -371,7 +372,7 @@ def test_chain_matches_reference(young):
                 mid = at(s - LAG // 2)
                 past = chain_past_ref(cur, [dict(at(s - g), chain=ch(s - g))
                                             for g in range(LAG - 1, 0, -1)], p) \
-                    if young == "chain" else None
+                    if young in ("chain", "own") else None
                 ref = classify_ref(cur, prev, True, p, mid=mid, chain_past=past)
                 bare = classify_ref(cur, prev, True, p.replace(assoc_chain=False), mid=mid)
                 rejected += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))

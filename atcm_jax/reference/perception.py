@@ -362,7 +362,7 @@ def _off_chain_ref(cur, prev, k, k2, params) -> bool:
     if not (getattr(params, "assoc_chain", False) and cur is not None and "chain" in cur
             and "chain" in prev) or cur["chain"][k] == prev["chain"][k2]:
         return False
-    if getattr(params, "chain_young", "new") in ("paper", "chain"):
+    if getattr(params, "chain_young", "new") in ("paper", "chain", "own"):
         return _chain_reaches_ref(cur, prev, k)
     return True
 
@@ -602,7 +602,57 @@ def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
             out["velocity"][k] = v
             out["speed"][k] = math.hypot(v[0], v[1])
             out["heading"][k] = math.atan2(v[1], v[0])                         # Eq. 15
-    if chain_past is not None and getattr(params, "assoc_chain", False):
+    own_rule = getattr(params, "chain_young", "new") == "own"
+    if chain_past is not None and getattr(params, "assoc_chain", False) and own_rule:
+        # chain_young = 'own': a slot whose chain has no cluster T back is judged by its own
+        # chain alone (unless Fig. 4 calls it STATIC)
+        age, old = chain_past
+        dt = np.float32(params.dt)
+        min_steps = max(float(np.round(np.float32(params.chain_min_age) / dt)), 1.0)
+        polar = getattr(params, "center_fit", "polar") == "polar"
+        t_move = _f(params.theta_delta)
+        for k in range(K):
+            if not cur["mask"][k] or out["label"][k] == STATIC_REF:
+                continue
+            if prev_valid and _chain_reaches_ref(cur, prev, k):
+                continue
+            span = float(np.float32(np.float32(max(age[k], 1)) * dt))
+            c1 = (cur["center"] if polar else cur["fit_center"])[k]
+            d = (c1[0] - old[k][0], c1[1] - old[k][1])
+            moved = math.hypot(d[0], d[1])
+            v_lim = float(np.float32(params.obstacle_v_max)) * span
+            # one obstacle wholly in reach: small, enough points, no point near the range limit
+            members = [i for i in range(len(cur["beam_cluster"]))
+                       if cur["beam_cluster"][i] == k and cur["valid"][i]]
+            far = max((math.hypot(float(cur["points"][i][0]) - float(cur["pose"][0]),
+                                  float(cur["points"][i][1]) - float(cur["pose"][1]))
+                       for i in members), default=0.0)
+            reach = _f(params.window_radius) - _f(params.chain_edge_m)
+            whole = (float(cur["radius"][k]) <= _f(params.chain_max_radius) and far < reach
+                     and cur["n_points"][k] >= params.chain_min_points)
+            # still there: a point of this scan within present_radius of the chain's old centre
+            pr = _f(params.present_radius)
+            gaps = [math.hypot(float(cur["points"][i][0]) - float(old[k][0]),
+                               float(cur["points"][i][1]) - float(old[k][1]))
+                    for i in range(len(cur["valid"])) if cur["valid"][i]]
+            still = any(g < pr for g in gaps)
+            if age[k] >= min_steps:
+                out["tie"][k] |= (abs(moved - t_move) < TIE_TOL or abs(moved - v_lim) < TIE_TOL
+                                  or abs(far - reach) < TIE_TOL
+                                  or abs(float(cur["radius"][k]) - _f(params.chain_max_radius))
+                                  < TIE_TOL or any(abs(g - pr) < TIE_TOL for g in gaps))
+            for f in ("velocity_raw", "velocity"):
+                out[f][k] = 0.0
+            out["speed"][k] = out["heading"][k] = 0.0
+            if age[k] >= min_steps and whole and not still and t_move <= moved <= v_lim:
+                v = np.array([d[0] / span, d[1] / span])
+                out["label"][k] = DYNAMIC_REF
+                out["velocity_raw"][k] = out["velocity"][k] = v
+                out["speed"][k] = math.hypot(v[0], v[1])
+                out["heading"][k] = math.atan2(v[1], v[0])
+            else:
+                out["label"][k] = NEW_REF
+    elif chain_past is not None and getattr(params, "assoc_chain", False):
         # chain_young = 'chain': a DYNAMIC slot whose chain has no cluster T back moves as its
         # chain does over the chain's age, or is NEW where the chain is younger than T/2
         lag = _lag_ref(params)

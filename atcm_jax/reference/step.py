@@ -126,7 +126,8 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
                                older=older)
         cur = dict(cur, chain=ids)
     past = None
-    if getattr(params, "assoc_chain", False) and getattr(params, "chain_young", "new") == "chain":
+    if getattr(params, "assoc_chain", False) and getattr(params, "chain_young", "new") in ("chain",
+                                                                                       "own"):
         past = chain_past_ref(cur, hist, params)
     perc = classify_ref(cur, prev, prev is not None, params, mid=mid, chain_past=past)
     tracks = state.get("tracks")
