@@ -37,7 +37,7 @@ class Snapshot:
     anchor ``[2]``, raster (as in `Clusters`), velocity ``[K, 2]`` (estimate at that step,
     zero unless dynamic), dynamic bool ``[K]``, fit_center ``[K, 2]`` (`Clusters.fit_center`),
     static bool ``[K]`` (labelled STATIC at that step), chain int32 ``[K]`` (`chain_ids`,
-    0 without ``Params.assoc_chain``).
+    0 without ``Params.assoc_chain``), n_points int32 ``[K]``.
     """
 
     pose: chex.Array
@@ -55,6 +55,8 @@ class Snapshot:
     static: chex.Array = None
     # the step-to-step chain of each cluster (``Params.assoc_chain``)
     chain: chex.Array = None
+    # points per cluster (``chain_young = 'own'``: views of comparable size)
+    n_points: chex.Array = None
 
 
 @chex.dataclass(frozen=True)
@@ -107,6 +109,7 @@ class Perception:
     robot_speed: chex.Array
     robot_heading: chex.Array
     chain: chex.Array = None
+    own: chex.Array = None
 
 
 # ------------------------------------------------------------------------ ring buffer ----
@@ -139,7 +142,8 @@ def snapshot(clusters: Clusters, perception: "Perception | None" = None) -> Snap
     return Snapshot(pose=clusters.pose, resolution=clusters.resolution, mask=clusters.mask,
                     center=clusters.center, bbox=clusters.bbox, anchor=clusters.anchor,
                     raster=clusters.raster, velocity=vel, dynamic=dyn,
-                    fit_center=_fit_center(clusters), static=stat, chain=chain)
+                    fit_center=_fit_center(clusters), static=stat, chain=chain,
+                    n_points=clusters.n_points.astype(jnp.int32))
 
 
 def _empty_snapshot(params) -> Snapshot:
@@ -151,7 +155,8 @@ def _empty_snapshot(params) -> Snapshot:
                     bbox=jnp.zeros((K, 4), jnp.int32), anchor=jnp.zeros(2, jnp.int32),
                     raster=raster, velocity=jnp.zeros((K, 2), jnp.float32),
                     dynamic=jnp.zeros(K, bool), fit_center=jnp.zeros((K, 2), jnp.float32),
-                    static=jnp.zeros(K, bool), chain=jnp.zeros(K, jnp.int32))
+                    static=jnp.zeros(K, bool), chain=jnp.zeros(K, jnp.int32),
+                    n_points=jnp.zeros(K, jnp.int32))
 
 
 def _fit_center(c):
@@ -583,7 +588,7 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
                       robot_velocity=jnp.where(prev_valid, rv, 0.0).astype(jnp.float32),
                       robot_speed=jnp.where(prev_valid, rs, 0.0).astype(jnp.float32),
                       robot_heading=jnp.where(prev_valid, rh, 0.0).astype(jnp.float32),
-                      chain=chain)
+                      chain=chain, own=own)
 
 
 def classify_from_history(current: Clusters, history: History, params):
@@ -598,16 +603,21 @@ def classify_from_history(current: Clusters, history: History, params):
         older = tuple(history_get(history, g) for g in range(2, params.chain_gap + 1))
         chain = chain_ids(current, last, last_ok, history.count, params, older=older)
         if params.chain_young in ("chain", "own"):
-            past = chain_past(current.mask, chain, history, params)
+            past = chain_past(current.mask, chain, history, params,
+                              n_points=current.n_points if params.chain_young == "own"
+                              else None)
     return classify(current, prev, prev_ok, params, middle=mid, middle_valid=mid_ok,
                     chain=chain, chain_past=past), prev_ok
 
 
-def chain_past(mask, chain, history: History, params):
+def chain_past(mask, chain, history: History, params, n_points=None):
     """The oldest cluster of each current cluster's chain among the scans 1 .. T/dt - 1 steps
     back: ``(age int32 [K], center float32 [K, 2])`` (age in steps, 0 and centre 0 where
     the chain has no earlier cluster; centre: the one motion is measured between, Eq. 6 or
-    the fitted one). `mask`, `chain`: the current clusters' ``[K]``."""
+    the fitted one). `mask`, `chain`: the current clusters' ``[K]``. With `n_points` (the
+    current clusters' ``[K]``), only a view of comparable size counts: at least
+    ``n_points / chain_view_ratio`` points (an obstacle coming into view shows a growing
+    part of itself, whose centre is not yet its centre)."""
     lag = comparison_lag(params)
     K = mask.shape[0]
     age = jnp.zeros(K, jnp.int32)
@@ -616,6 +626,10 @@ def chain_past(mask, chain, history: History, params):
         snap, ok = history_get(history, g)
         m = ((snap.chain[None, :] == chain[:, None]) & snap.mask[None, :] & mask[:, None]
              & ok & (g < lag))                                              # [K, K2]
+        if n_points is not None:
+            ratio = jnp.asarray(params.chain_view_ratio, jnp.float32)
+            m = m & (snap.n_points[None, :].astype(jnp.float32) * ratio
+                     >= n_points[:, None].astype(jnp.float32))
         hit = jnp.any(m, axis=1)
         age = jnp.where(hit, g, age)                      # g increasing: the last is oldest
         old = jnp.where(hit[:, None], _motion_center(snap, params)[jnp.argmax(m, axis=1)],

@@ -368,6 +368,9 @@ class Params:
                                    "m) judged by its own chain (larger: structure)")
     chain_min_points: int = _num(3, "chain_young 'own': the fewest points of a cluster judged "
                                  "by its own chain")
+    chain_view_ratio: float = _num(1.5, "chain_young 'own': the chain's velocity is taken from "
+                                   "its oldest view with at least 1 / chain_view_ratio of the "
+                                   "current cluster's points")
     chain_edge_m: float = _num(0.3, "chain_young 'own': a cluster with a point within this of "
                                "the window radius (the sensor's reach) is not judged by its "
                                "own chain (its visible part slides as the robot moves)")
@@ -757,6 +760,7 @@ def _validate(p: Params) -> None:
               "escape_new_speed", "escape_early_speed", "chain_min_age", "chain_max_radius",
               "chain_edge_m"):
         check(n, nonneg, "must be >= 0 and finite")
+    check("chain_view_ratio", lambda v: v >= 1 and math.isfinite(v), "must be >= 1 and finite")
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
     check("arc_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")

@@ -134,7 +134,11 @@ def _perceive_one(world, pose, t, key, hist, perceived, wc, st, first, p, tracks
 def run_case(world, p: Params, steps: int = 40, robot_speed: float = ROBOT_SPEED):
     """Open loop: the robot drives straight at `robot_speed`; the step's perception (the same
     `perceive` as the closed loop) every dt. Returns the record dict (attribution input) and
-    the main cluster's estimates per step."""
+    the main cluster's estimates per step. (The robot's motion is scripted, so its
+    sub-target is not used: with ``subtarget='memory'``, which `perceive` cannot follow
+    without the step's coarse memory, the window's own rule is taken instead.)"""
+    if p.subtarget == "memory":
+        p = p.replace(subtarget="euclid")
     st = init_state(world, p, jax.random.PRNGKey(0))
     f = jax.jit(_perceive_one)
     hist, wc, sub = st.history, st.window_center, st.sub_target

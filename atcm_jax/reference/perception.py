@@ -485,17 +485,23 @@ def robot_motion_ref(pose, prev_pose, T):
 def chain_past_ref(cur, hist, params):
     """`classification.chain_past`: for each used slot of `cur` (with its ``chain``), the
     oldest cluster of its chain among the scans 1 .. T/dt - 1 back (`hist`: the snapshots,
-    oldest first): ``(age [K] in steps, centre [K, 2])``, 0 where none."""
+    oldest first): ``(age [K] in steps, centre [K, 2])``, 0 where none. With ``chain_young
+    = 'own'`` only clusters with at least ``n_points / chain_view_ratio`` points count."""
     lag = _lag_ref(params)
     K = len(cur["mask"])
     age, old = np.zeros(K, np.int64), np.zeros((K, 2))
     polar = getattr(params, "center_fit", "polar") == "polar"
+    own = getattr(params, "chain_young", "new") == "own"
+    ratio = float(np.float32(getattr(params, "chain_view_ratio", 1.0)))
     for k in range(K):
         if not cur["mask"][k]:
             continue
         for g in range(1, min(lag - 1, len(hist)) + 1):
             snap = hist[-g]
             for j in range(len(snap["mask"])):
+                if own and float(np.float32(float(snap["n_points"][j]) * ratio)) \
+                        < float(cur["n_points"][k]):
+                    continue     # 'own': only a view of comparable size
                 if snap["mask"][j] and snap["chain"][j] == cur["chain"][k]:
                     age[k] = g
                     old[k] = (snap["center"] if polar else snap["fit_center"])[j]
