@@ -344,7 +344,7 @@ def test_chain_matches_reference(young):
     from atcm_jax.reference import chain_ids_ref, chain_past_ref
     p = Params(assoc_chain=True, reject_present_partner=False, reject_static_partner=False,
                motion_gate=0.0, chain_young=young)
-    checked = dyn = ties = rejected = ids = kept = bridged = young_dyn = 0
+    checked = dyn = ties = rejected = ids = kept = bridged = young_dyn = early = 0
     for _, run in _runs(p, 5, n_batches=2, steps=2 * LAG + 1):
         cl, per = run[1], run[2]
         for i in range(B):
@@ -387,6 +387,17 @@ def test_chain_matches_reference(young):
                 dyn += int(np.sum(ok & (ref["label"] == DYNAMIC)))
                 fresh = ~np.isin(cur["chain"], prev["chain"][prev["mask"]])
                 young_dyn += int(np.sum(ok & fresh & (pi.label == DYNAMIC)))
+            for s in (LAG // 2, LAG - 1):     # no comparison scan yet: Fig. 4's NEW, no chain rule
+                cur = dict(at(s), chain=ch(s))
+                past = chain_past_ref(cur, [dict(at(s - g), chain=ch(s - g))
+                                            for g in range(s, 0, -1)], p) \
+                    if young in ("chain", "own") else None
+                ref = classify_ref(cur, None, False, p, chain_past=past)
+                m = cur["mask"]
+                np.testing.assert_array_equal(np.asarray(per.label[s, i])[m], ref["label"][m])
+                early += int(m.sum())
+                assert not np.any(ref["label"][m] == DYNAMIC)
+    assert early > 100, early
     assert (young_dyn > 0) == (young != "new"), young_dyn
     assert checked > 360 and dyn > 5 and ties <= 0.02 * checked, (checked, dyn, ties)
     assert ids > 2000 and 0.5 * ids < kept < ids, (ids, kept)

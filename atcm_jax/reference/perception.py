@@ -620,8 +620,8 @@ def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
         for k in range(K):
             if not cur["mask"][k] or out["label"][k] == STATIC_REF:
                 continue
-            if prev_valid and _chain_reaches_ref(cur, prev, k):
-                continue
+            if not prev_valid or _chain_reaches_ref(cur, prev, k):
+                continue     # judged by Fig. 4 (no comparison scan yet: the paper's NEW)
             span = float(np.float32(np.float32(max(age[k], 1)) * dt))
             c1 = (cur["center"] if polar else cur["fit_center"])[k]
             d = (c1[0] - old[k][0], c1[1] - old[k][1])
