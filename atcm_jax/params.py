@@ -162,15 +162,15 @@ class Params:
         "driven under: 'soft' (the soft guard only: a step ending within R + margin / 2 of "
         "a perceived cell stops the path when it began outside that band) or 'hard' (also "
         "the hard guard: a step ending within R + safety_hard_m of one, as step.safety_stop)")
-    ghost_slots: int = _static(0, "evasion: slots for movers out of view (evade_persist_s); "
+    ghost_slots: int = _static(8, "evasion: slots for movers out of view (evade_persist_s); "
                                "0: none, the rule is not compiled (8 measured)")
     ghost_view: str = _static(
-        "drop", "evasion: a remembered mover (evade_persist_s) whose extrapolated centre the "
+        "near", "evasion: a remembered mover (evade_persist_s) whose extrapolated centre the "
         "field of view now covers: 'drop' (it would be in the scan if it were there) or "
         "'near' (kept while a cluster of this scan, of any label, lies within ghost_gate of "
         "it: a mover that the scan shows but no longer calls a mover, STATIC or NEW without "
         "early motion, is still evaded)")
-    ghost_from: str = _static("movers", "evasion: which movers persist out of view: 'movers' "
+    ghost_from: str = _static("movers_busy", "evasion: which movers persist out of view: 'movers' "
                               "(DYNAMIC clusters and NEW ones with early motion), 'dynamic', "
                               "or 'movers_busy' ('movers' while a cluster of the last "
                               "history_len scans was DYNAMIC, else 'dynamic': early motion "
@@ -272,7 +272,7 @@ class Params:
                                "keeps evade_margin from the movers in view and the safety "
                                "layer lets it move (a mover that the turn put out of the field "
                                "of view is not forgotten at once); 0: off")
-    evade_persist_s: float = _num(0.0, "evasion: a mover (DYNAMIC, or NEW with early motion) "
+    evade_persist_s: float = _num(2.0, "evasion: a mover (DYNAMIC, or NEW with early motion) "
                                   "that leaves the field of view is extrapolated at its last "
                                   "velocity for this long (s) and evaded as if seen; dropped "
                                   "once the field of view should show it again; 0: off")
@@ -294,6 +294,10 @@ class Params:
                                    "move or stand) may be anywhere within this speed (m/s) "
                                    "times t of where it was seen; an escape heading must keep "
                                    "evade_margin from that disc over escape_steps (0: off)")
+    ghost_busy_scans: int = _num(3, "evasion, ghost_from 'movers_busy': the fewest scans of "
+                                 "the last history_len with a DYNAMIC cluster that make the "
+                                 "buffer busy (every mover remembered; 1: any one, as "
+                                 "fallback_rule 'cheaper_calm' has it)")
     ghost_gate: float = _num(0.5, "evasion, ghost_view 'near': greatest distance (m) from "
                              "a remembered mover's extrapolated centre to a cluster centre "
                              "of this scan that keeps it")
@@ -340,7 +344,7 @@ class Params:
     present_radius: float = _num(0.15, "reject_present_partner: a current point this close "
                                  "to the partner's centre (Eq. 6) means it is still there (m)")
     assoc_chain: bool = _static(
-        False, "a DYNAMIC pair must lie on one chain of step-to-step associations: each "
+        True, "a DYNAMIC pair must lie on one chain of step-to-step associations: each "
         "cluster takes the chain id of the cluster of the previous control step whose centre "
         "is nearest (greedy one-to-one, within chain_gate), else a fresh one; a cluster whose "
         "comparison partner is on another chain is NEW, not DYNAMIC (a mover that has just come "
@@ -352,7 +356,7 @@ class Params:
                              "(gate chain_gate + (g - 1) obstacle_v_max dt for g steps); 1: "
                              "only the previous step")
     chain_young: str = _static(
-        "new", "assoc_chain: a cluster whose chain has no cluster in the comparison scan (a "
+        "own", "assoc_chain: a cluster whose chain has no cluster in the comparison scan (a "
         "chain younger than T, or one broken by a split or an occlusion): 'new' (it cannot be "
         "DYNAMIC: no partner on its chain), 'paper' (its partner is chosen as without "
         "chains; the chain rule binds only chains that reach back T) or 'chain' (as 'paper', "
@@ -783,6 +787,7 @@ def _validate(p: Params) -> None:
     check("inf_penalty", pos, "must be positive and finite")
     check("min_points", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
     check("chain_min_points", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
+    check("ghost_busy_scans", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
     check("fit_min_points", lambda v: v >= 3 and float(v).is_integer(),
           "must be an integer >= 3")
     for n in ("track_max_misses", "track_min_updates"):

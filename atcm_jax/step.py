@@ -613,11 +613,14 @@ class Decision(NamedTuple):
     escape_left: Any = None
 
 
-def busy(history):
-    """bool ``[]``: a cluster of the ring buffer's scans (this step's included) was DYNAMIC
-    (``fallback_rule = "cheaper_calm"``, ``ghost_from = "movers_busy"``)."""
+def busy(history, min_scans=1):
+    """bool ``[]``: a cluster was DYNAMIC in at least `min_scans` of the ring buffer's scans
+    (this step's included) (``fallback_rule = "cheaper_calm"``: 1; ``ghost_from =
+    "movers_busy"``: ``ghost_busy_scans``, so that one stray DYNAMIC label on a wall does not
+    make every early-moving NEW cluster a remembered mover)."""
     snaps = history.snaps
-    return jnp.any(snaps.dynamic & snaps.mask & history.filled[:, None])
+    scans = jnp.any(snaps.dynamic & snaps.mask, axis=-1) & history.filled
+    return jnp.sum(scans.astype(jnp.int32)) >= min_scans
 
 
 def ghost_sources(dynamic, movers, history, params):
@@ -627,7 +630,7 @@ def ghost_sources(dynamic, movers, history, params):
     if params.ghost_from == "dynamic":
         return dynamic
     if params.ghost_from == "movers_busy":
-        return jnp.where(busy(history), movers, dynamic)
+        return jnp.where(busy(history, params.ghost_busy_scans), movers, dynamic)
     return movers
 
 

@@ -355,12 +355,13 @@ def test_ghosts_near_a_cluster_in_view_are_kept():
 def test_ghost_sources_follow_ghost_from():
     """`step.ghost_sources`: 'movers_busy' remembers every mover only while a cluster of the
     ring buffer's filled scans was DYNAMIC (`step.busy`, the gate of fallback_rule
-    'cheaper_calm'), else the DYNAMIC ones; 'movers' and 'dynamic' as named."""
+    'cheaper_calm'), or in at least ``ghost_busy_scans`` of them, else the DYNAMIC ones;
+    'movers' and 'dynamic' as named."""
     from atcm_jax.step import busy, ghost_sources
     rng = np.random.default_rng(5)
     base = cls.history_init(P)
     L, Kc = base.filled.shape[0], P.max_clusters
-    n_busy = 0
+    n_busy = n_two = n_many = 0
     for _ in range(12):
         dyn_h = rng.random((L, Kc)) < 0.004
         mask_h = rng.random((L, Kc)) < 0.5
@@ -371,11 +372,20 @@ def test_ghost_sources_follow_ghost_from():
         want_busy = bool(np.any(dyn_h & mask_h & filled[:, None]))
         assert bool(busy(h)) == want_busy
         n_busy += want_busy
+        n_scans = int(np.sum(np.any(dyn_h & mask_h, axis=1) & filled))
+        for m in (1, 2, 3):                     # ghost_busy_scans: that many scans or more
+            assert bool(busy(h, m)) == (n_scans >= m)
+        n_two += n_scans == 1
+        n_many += n_scans >= 2
         dynamic = rng.random(Kc) < 0.2
         movers = dynamic | (rng.random(Kc) < 0.3)
         for mode, want in (("movers", movers), ("dynamic", dynamic),
                            ("movers_busy", movers if want_busy else dynamic)):
             got = ghost_sources(jnp.asarray(dynamic), jnp.asarray(movers), h,
-                                P.replace(ghost_from=mode))
+                                P.replace(ghost_from=mode, ghost_busy_scans=1))
             np.testing.assert_array_equal(np.asarray(got), want)
+        got = ghost_sources(jnp.asarray(dynamic), jnp.asarray(movers), h,
+                            P.replace(ghost_from="movers_busy", ghost_busy_scans=2))
+        np.testing.assert_array_equal(np.asarray(got), movers if n_scans >= 2 else dynamic)
     assert 2 <= n_busy <= 10                      # both sides of the gate
+    assert n_two >= 1 and n_many >= 1             # one scan: busy for 1, not for 2
