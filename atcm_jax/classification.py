@@ -619,19 +619,23 @@ def chain_past(mask, chain, history: History, params, n_points=None):
     ``n_points / chain_view_ratio`` points (an obstacle coming into view shows a growing
     part of itself, whose centre is not yet its centre)."""
     lag = comparison_lag(params)
-    K = mask.shape[0]
-    age = jnp.zeros(K, jnp.int32)
-    old = jnp.zeros((K, 2), jnp.float32)
-    for g in range(1, history.filled.shape[0] + 1):      # static; g < lag masks the rest
-        snap, ok = history_get(history, g)
-        m = ((snap.chain[None, :] == chain[:, None]) & snap.mask[None, :] & mask[:, None]
-             & ok & (g < lag))                                              # [K, K2]
-        if n_points is not None:
-            ratio = jnp.asarray(params.chain_view_ratio, jnp.float32)
-            m = m & (snap.n_points[None, :].astype(jnp.float32) * ratio
-                     >= n_points[:, None].astype(jnp.float32))
-        hit = jnp.any(m, axis=1)
-        age = jnp.where(hit, g, age)                      # g increasing: the last is oldest
-        old = jnp.where(hit[:, None], _motion_center(snap, params)[jnp.argmax(m, axis=1)],
-                        old)
+    snaps = history.snaps
+    L, K2 = history.filled.shape[0], snaps.mask.shape[-1]
+    # every buffered scan at once (one [K, L, K2] comparison, not L gathers): slot i holds
+    # the scan pushed g = (head - i) mod L pushes ago (1 .. L)
+    g = jnp.mod(history.head - jnp.arange(L, dtype=jnp.int32) - 1, L) + 1          # [L]
+    ok = history.filled & (g < lag)                                                 # [L]
+    m = ((snaps.chain[None] == chain[:, None, None]) & snaps.mask[None]
+         & mask[:, None, None] & ok[None, :, None])                                 # [K, L, K2]
+    if n_points is not None:
+        ratio = jnp.asarray(params.chain_view_ratio, jnp.float32)
+        m = m & (snaps.n_points[None].astype(jnp.float32) * ratio
+                 >= n_points[:, None, None].astype(jnp.float32))
+    # the oldest scan with a member, and in it the first such slot
+    score = jnp.where(m, g[None, :, None] * (K2 + 1) + (K2 - jnp.arange(K2)), -1)
+    best = jnp.argmax(score.reshape(score.shape[0], L * K2), axis=1)
+    hit = jnp.any(m, axis=(1, 2))
+    age = jnp.where(hit, g[best // K2], 0).astype(jnp.int32)
+    centers = _motion_center(snaps, params)                                         # [L, K2, 2]
+    old = jnp.where(hit[:, None], centers[best // K2, best % K2], 0.0).astype(jnp.float32)
     return age, old
