@@ -117,9 +117,12 @@ def test_escape_hold_drives_out_without_turning_between_escapes():
 # --------------------------------------------------------------- JAX against the reference ----
 # evasion, the blocked escape and the coarse memory off: the reference step (reference/step.py)
 # has the livelock rules but not those three, which tests/test_evasion.py and test_memory.py
-# check against their own references
+# check against their own references; the chains off too (the reference's loops over the
+# ring buffer would make these the suite's slowest tests; test_perception_options.py and
+# test_step_reference.py check the chains against the reference)
 P = Params(n_beams=91, beam_step_deg=2.0, max_steps=80, grid_shape=(12, 12), evade=False,
-           blocked_escape=False, subtarget="euclid", arc_fallback=False, **RULES)
+           blocked_escape=False, subtarget="euclid", arc_fallback=False, assoc_chain=False,
+           **RULES)
 STEPS = 70
 
 
