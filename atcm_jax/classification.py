@@ -532,7 +532,8 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     own = jnp.zeros(label.shape, bool)
     if params.chain_young == "own" and chain_past is not None and chain_ok is not None:
         # chain_young = 'own': a cluster whose chain does not reach back T is judged by its own
-        # chain (once a comparison scan exists: in an episode's first T all is Fig. 4's NEW): DYNAMIC once the chain is chain_min_age old and has moved theta_delta (the
+        # chain (once a comparison scan exists: in an episode's first T all is Fig. 4's
+        # NEW): DYNAMIC once the chain is chain_min_age old and has moved theta_delta (the
         # Eq. 12 threshold, here along the chain) at a feasible speed; else NEW (or STATIC
         # where Fig. 4 says so: its points lie on the comparison scan's)
         age, old = chain_past
