@@ -293,6 +293,7 @@ def chain_ids(current, last, last_valid, count, params, older=()):
     gate0 = jnp.asarray(params.chain_gate, jnp.float32)
     vstep = jnp.asarray(params.obstacle_v_max, jnp.float32) * jnp.asarray(params.dt,
                                                                           jnp.float32)
+    broken = jnp.zeros(K, bool)
     for g, (snap, valid) in enumerate(((last, last_valid),) + tuple(older), start=1):
         s_chain = getattr(snap, "chain", None)
         s_chain = jnp.zeros(snap.mask.shape, jnp.int32) if s_chain is None else s_chain
@@ -306,11 +307,45 @@ def chain_ids(current, last, last_valid, count, params, older=()):
         ok = rows[:, None] & (current.mask & ~paired)[None, :] & (d2 <= gate * gate)
         pair = greedy_one_to_one(jnp.where(ok, -d2, -jnp.inf))             # [K] -> row
         got = pair >= 0
+        if g == 1 and params.chain_break != "none":
+            broken = _merged_or_split(ok, d2, pair, params.chain_break,
+                                      snap.n_points >= params.chain_min_points,
+                                      current.n_points >= params.chain_min_points)
         chain = jnp.where(got, s_chain[jnp.clip(pair, 0, snap.mask.shape[0] - 1)], chain)
         paired = paired | got
         newer.append((s_chain, jnp.asarray(valid, bool) & snap.mask))
-    chain = jnp.where(paired, chain, fresh)
+    chain = jnp.where(paired & ~broken, chain, fresh)
     return jnp.where(current.mask, chain, 0).astype(jnp.int32)
+
+
+def _merged_or_split(ok, d2, pair, mode, big_prev, big_cur):
+    """Which current clusters start a fresh chain although paired (``Params.chain_break``):
+    bool ``[K]``. `ok`: the candidate pairs ``[K2, K]`` of the previous step (within the gate),
+    `d2` their squared distances, `pair` the greedy pairing ``[K]``; `big_prev` ``[K2]``,
+    `big_cur` ``[K]``: clusters of at least ``chain_min_points`` points. A merge: a current
+    cluster is the nearest candidate of two or more big previous clusters; a split
+    ('merge_split' too): a previous cluster is the nearest candidate of two or more big
+    current ones, and both halves start afresh. (A point or two that joins or leaves an
+    obstacle's cluster, e.g. a box's far face at a grazing angle, is no other object.)
+
+    Why: where two obstacles meet, one cluster holds both, and the chain it keeps belongs to
+    one of them; when they part, whichever half is nearer takes it, often the other obstacle
+    (the crossing box of docs/perception.md), whose 'own' motion is then the distance between
+    two objects."""
+    K2, K = ok.shape
+    big = jnp.where(ok, d2, jnp.inf)
+    any_r, any_c = jnp.any(ok, axis=1), jnp.any(ok, axis=0)
+    near_c = jnp.argmin(big, axis=1)                                     # [K2]: nearest current
+    merged = jnp.sum((any_r[:, None] & big_prev[:, None]
+                      & (near_c[:, None] == jnp.arange(K)[None, :]))
+                     .astype(jnp.int32), axis=0) >= 2                    # [K]
+    if mode == "merge":
+        return merged
+    near_r = jnp.argmin(big, axis=0)                                     # [K]: nearest previous
+    split = jnp.sum((any_c[:, None] & big_cur[:, None]
+                     & (near_r[:, None] == jnp.arange(K2)[None, :]))
+                    .astype(jnp.int32), axis=0) >= 2                     # [K2]
+    return merged | ((pair >= 0) & split[jnp.clip(pair, 0, K2 - 1)])
 
 
 def partner_present(current, previous, params):

@@ -355,6 +355,11 @@ class Params:
                              "step may continue a chain last seen up to chain_gap steps back "
                              "(gate chain_gate + (g - 1) obstacle_v_max dt for g steps); 1: "
                              "only the previous step")
+    chain_break: str = _static(
+        "none", "assoc_chain: 'none' (a cluster keeps the chain of its greedy partner), "
+        "'merge' (a cluster that is the nearest of two or more clusters of the previous "
+        "control step, a merge of obstacles, starts a fresh chain) or 'merge_split' (also "
+        "both halves of a split: clusters whose nearest previous cluster is the same)")
     chain_young: str = _static(
         "own", "assoc_chain: a cluster whose chain has no cluster in the comparison scan (a "
         "chain younger than T, or one broken by a split or an occlusion): 'new' (it cannot be "
@@ -719,6 +724,7 @@ def _validate(p: Params) -> None:
             ("evade_plan", ("held", "steered")),
             ("fallback_rule", ("blocked", "cheaper", "cheaper_calm")),
             ("chain_young", ("new", "paper", "chain", "own")),
+            ("chain_break", ("none", "merge", "merge_split")),
             ("tracker", ("none", "kalman")),
     ):
         if getattr(p, name) not in choices:

@@ -403,3 +403,78 @@ def test_chain_matches_reference(young):
     assert ids > 2000 and 0.5 * ids < kept < ids, (ids, kept)
     assert p.chain_gap == 2 and bridged > 0, bridged
     assert rejected > 0, rejected
+
+
+def test_chain_break_hand_made():
+    """``chain_break``: two clusters that become one start a fresh chain ('merge'); with
+    'merge_split' the two halves of a cluster that parts do too; 'none' keeps the greedy
+    partner's chain in both; a cluster that merely moves keeps its chain in every mode, and so
+    does one that a point or two joins or leaves."""
+    from types import SimpleNamespace as NS
+    from atcm_jax.classification import chain_ids
+
+    def snap(centres, chain=None, n=None):
+        c = np.zeros((4, 2), np.float32)
+        c[:len(centres)] = centres
+        m = np.arange(4) < len(centres)
+        ch = np.zeros(4, np.int32)
+        if chain is not None:
+            ch[:len(chain)] = chain
+        n = np.pad(np.asarray(n if n is not None else [10] * len(centres), np.int32),
+                   (0, 4 - len(centres)))
+        return NS(mask=jnp.asarray(m), center=jnp.asarray(c), chain=jnp.asarray(ch),
+                  n_points=jnp.asarray(n))
+
+    def ids(mode, last, cur):
+        p = Params(chain_break=mode)
+        return np.asarray(chain_ids(cur, last, True, 7, p))[:int(np.sum(cur.mask))]
+
+    fresh = lambda k: 7 * 4 + k + 1                                          # noqa: E731
+    # a mover (chain 5) and a box (chain 9) 0.4 m apart meet in one cluster between them;
+    # a wall fragment (chain 3) 3 m away only moves a little
+    last = snap([[0.0, 0.0], [0.4, 0.0], [3.0, 0.0]], chain=[5, 9, 3])
+    cur = snap([[0.18, 0.05], [3.05, 0.0]])
+    assert list(ids("none", last, cur)) == [5, 3]
+    assert list(ids("merge", last, cur)) == [fresh(0), 3]
+    assert list(ids("merge_split", last, cur)) == [fresh(0), 3]
+    # one cluster (chain 5) parts into two
+    last = snap([[0.2, 0.0], [3.0, 0.0]], chain=[5, 3])
+    cur = snap([[0.0, 0.0], [0.45, 0.0], [3.0, 0.0]])
+    assert list(ids("none", last, cur)) == [5, fresh(1), 3]
+    assert list(ids("merge", last, cur)) == [5, fresh(1), 3]
+    assert list(ids("merge_split", last, cur)) == [fresh(0), fresh(1), 3]
+    # a single point (fewer than chain_min_points) that joins or leaves a cluster is no
+    # other object: the chain is kept
+    last = snap([[0.0, 0.0], [0.4, 0.0]], chain=[5, 9], n=[10, 1])
+    assert list(ids("merge_split", last, snap([[0.18, 0.05]]))) == [5]
+    last = snap([[0.2, 0.0]], chain=[5])
+    cur = snap([[0.0, 0.0], [0.45, 0.0]], n=[10, 2])
+    assert list(ids("merge_split", last, cur)) == [5, fresh(1)]
+
+
+@pytest.mark.parametrize("mode", ["merge", "merge_split"])
+def test_chain_break_matches_reference(mode):
+    """``chain_break``: the chain ids equal the reference's on random worlds with moving
+    robots, and merges (and splits) do break chains there: the reference without the rule
+    keeps a partner's chain where the rule starts a fresh one."""
+    from atcm_jax.reference import chain_ids_ref
+    p = Params(chain_break=mode)
+    ids = broken = 0
+    for _, run in _runs(p, 7, n_batches=1, steps=LAG + 1):
+        cl, per = run[1], run[2]
+        for i in range(B):
+            at = lambda s: as_ref(take(take(cl, s), i))                     # noqa: E731
+            ch = lambda s: np.asarray(per.chain[s, i])                      # noqa: E731
+            for s in range(1, LAG + 1):
+                older = [(dict(at(s - g), chain=ch(s - g)), True)
+                         for g in range(2, p.chain_gap + 1) if s - g >= 0]
+                args = (at(s), dict(at(s - 1), chain=ch(s - 1)), True, s)
+                ref_ids, tie = chain_ids_ref(*args, p, older=older)
+                plain, tie0 = chain_ids_ref(*args, p.replace(chain_break="none"), older=older)
+                if tie or tie0:
+                    continue
+                m = at(s)["mask"]
+                np.testing.assert_array_equal(ch(s)[m], ref_ids[m])
+                ids += int(m.sum())
+                broken += int(np.sum(m & (ref_ids != plain)))
+    assert ids > 600 and 0 < broken < 0.2 * ids, (ids, broken)

@@ -15,6 +15,7 @@ rounding disagreement from a bug.
 """
 from __future__ import annotations
 
+import collections
 import math
 from fractions import Fraction
 
@@ -288,6 +289,27 @@ def partner_present_ref(cur, prev_center, k, params):
     return best <= rad, abs(best - rad) < 1e-4
 
 
+def _merged_or_split_ref(cand, pair, mode, big_prev, big_cur):
+    """`classification._merged_or_split`: the current slots that start a fresh chain although
+    paired with the previous step, and whether a nearest choice was near a tie. `cand`: the
+    pairs ``(d, j, k)`` within the gate; `pair`: current slot -> (1, previous slot);
+    `big_prev`, `big_cur`: the slots with at least chain_min_points points."""
+    tie = False
+    near_c, near_r = {}, {}                    # previous j -> (d, k); current k -> (d, j)
+    for d, j, k in cand:
+        for tab, a, b in ((near_c, j, k), (near_r, k, j)):
+            if a in tab and abs(tab[a][0] - d) < TIE_TOL * max(d, 1e-9) and tab[a][1] != b:
+                tie = True
+            if a not in tab or d < tab[a][0] or (d == tab[a][0] and b < tab[a][1]):
+                tab[a] = (d, b)
+    n_c = collections.Counter(k for j, (_, k) in near_c.items() if j in big_prev)
+    broken = {k for k, n in n_c.items() if n >= 2}
+    if mode == "merge_split":
+        n_r = collections.Counter(j for k, (_, j) in near_r.items() if k in big_cur)
+        broken |= {k for k, (g, j) in pair.items() if g == 1 and n_r[j] >= 2}
+    return broken, tie
+
+
 def chain_ids_ref(cur, last, last_valid, count, params, older=()):
     """`classification.chain_ids`: (chain id per slot of `cur` (0 unused), whether a choice was
     near a tie). `last`: the previous control step's clusters with their ``chain``. Pairs
@@ -300,6 +322,7 @@ def chain_ids_ref(cur, last, last_valid, count, params, older=()):
     gate0 = _f(params.chain_gate)
     vstep = _f(params.obstacle_v_max) * _f(params.dt)
     tie = False
+    broken = set()                             # paired, but a merge or split: a fresh chain
     pair = {}                                  # current slot -> (g, slot g steps back)
     seen = set()                               # chains of the newer steps
     steps = [(last, last_valid)] + list(older)
@@ -336,12 +359,19 @@ def chain_ids_ref(cur, last, last_valid, count, params, older=()):
             if pair.get(k) != (g, j) and any(abs(d - d1) < TIE_TOL * max(d, 1e-9)
                                              and (j == j1 or k == k1) for d1, j1, k1 in taken):
                 tie = True
+        if g == 1 and params.chain_break != "none":
+            mp = int(params.chain_min_points)
+            broken, t2 = _merged_or_split_ref(
+                cand, pair, params.chain_break,
+                {j for j in range(K2) if int(snap["n_points"][j]) >= mp},
+                {k for k in range(K) if int(cur["n_points"][k]) >= mp})
+            tie = tie or t2
         if valid:
             seen |= {int(snap["chain"][j]) for j in range(K2) if snap["mask"][j]}
     out = np.zeros(K, np.int64)
     for k in range(K):
         if cur["mask"][k]:
-            if k in pair:
+            if k in pair and k not in broken:
                 g, j = pair[k]
                 out[k] = int(steps[g - 1][0]["chain"][j])
             else:
