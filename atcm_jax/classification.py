@@ -504,9 +504,9 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
       chain: optional int32 ``[K]``, the current clusters' chain ids (`chain_ids`); a DYNAMIC
         cluster whose partner's chain (``previous.chain``) differs is NEW
         (``Params.chain_young``: where its chain reaches back T).
-      chain_past: optional ``(age int32 [K], center float32 [K, 2])``, the oldest cluster of
-        each current cluster's chain less than T back (`chain_past`; ``chain_young =
-        'chain'``).
+      chain_past: optional ``(age int32 [K], center float32 [K, 2], surface float32 [K, 2])``,
+        the oldest cluster of each current cluster's chain less than T back (`chain_past`;
+        ``chain_young = 'chain'`` or 'own').
     Returns:
       `Perception`: labels, association, Eq. 9-12 terms and velocities, ``[K]`` each.
 
@@ -556,7 +556,7 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     if params.chain_young == "chain" and chain_past is not None and chain_ok is not None:
         # chain_young = 'chain': a DYNAMIC cluster whose chain does not reach back T moves
         # as its own chain does, over the chain's age (at least T/2), else it is NEW
-        age, old = chain_past
+        age, old = chain_past[0], chain_past[1]
         young = dyn & ~reaches
         long_enough = age >= middle_lag(params)
         span = jnp.maximum(age, 1).astype(jnp.float32) * jnp.asarray(params.dt, jnp.float32)
@@ -571,7 +571,7 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
         # NEW): DYNAMIC once the chain is chain_min_age old and has moved theta_delta (the
         # Eq. 12 threshold, here along the chain) at a feasible speed; else NEW (or STATIC
         # where Fig. 4 says so: its points lie on the comparison scan's)
-        age, old = chain_past
+        age, old = chain_past[0], chain_past[1]
         dt = jnp.asarray(params.dt, jnp.float32)
         young = current.mask & ~reaches & prev_valid
         min_steps = jnp.maximum(jnp.round(jnp.asarray(params.chain_min_age, jnp.float32) / dt),
@@ -598,10 +598,22 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
         ey = current.points[:, None, 1] - old[None, :, 1]
         pr = jnp.asarray(params.present_radius, jnp.float32)
         still = jnp.any(current.valid[:, None] & (ex * ex + ey * ey < pr * pr), axis=0)  # [K]
-        own = (young & whole & ~still & (age >= min_steps) & (label != STATIC)
-               & (moved >= jnp.asarray(params.theta_delta, jnp.float32))
-               & (moved <= jnp.asarray(params.obstacle_v_max, jnp.float32) * span))
+        own_ok = (whole & ~still & (age >= min_steps)
+                  & (moved >= jnp.asarray(params.theta_delta, jnp.float32))
+                  & (moved <= jnp.asarray(params.obstacle_v_max, jnp.float32) * span))
+        own = young & own_ok & (label != STATIC)
         label = jnp.where(young & (label != STATIC), jnp.where(own, DYNAMIC, NEW), label)
+        if params.chain_override:
+            # chain_override: a chain that reaches back T but that Fig. 4 (or a partner rule)
+            # does not call DYNAMIC - a slow mover's points coincide with its old ones (the
+            # xi leaf), a mover near the robot - is judged by its own chain as well, where
+            # this scan shows it gone from its old place and it is not a straight run of
+            # points sliding along itself (a wall's visible part)
+            gone = (left_its_place(current, chain_past[2], params)
+                    & ~slides_along_itself(current, d_chain, params))
+            over = current.mask & reaches & prev_valid & own_ok & gone & (label != DYNAMIC)
+            label = jnp.where(over, DYNAMIC, label)
+            own = own | over
         v_est = jnp.where(own[:, None], v_chain, v_est)
         dyn = label == DYNAMIC
     v_raw = jnp.where(dyn[:, None], v_est, 0.0)                             # Eq. 14
@@ -627,6 +639,63 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
                       chain=chain, own=own)
 
 
+def left_its_place(current: Clusters, old, params):
+    """Whether this scan shows each cluster gone from the place `old` ``[K, 2]`` (its chain's
+    old Eq. 6 centre, on the surface then seen; gap filled here, ``Params.chain_override``):
+    bool ``[K]``. Gone where the beams at the old centre's bearing (the nearest and its two
+    neighbours) reach more than ``present_radius`` beyond it (seen through: nothing is there
+    now), or where the nearest ends on the cluster itself more than ``present_radius`` short
+    of it (it has come nearer and stands in front of its old place); False outside the field
+    of view. A wall fragment whose visible part slid fails both: the beam ends on the wall,
+    at the old centre."""
+    N, K = current.valid.shape[0], current.mask.shape[0]
+    pose = current.pose
+    d = old - pose[None, :2]
+    dist = jnp.linalg.norm(d, axis=-1)                                          # [K]
+    step = jnp.deg2rad(jnp.asarray(params.beam_step_deg, jnp.float32))
+    a = jnp.mod(jnp.arctan2(d[:, 1], d[:, 0]) - pose[2]
+                - jnp.deg2rad(jnp.asarray(params.fov_start_deg, jnp.float32)), 2 * jnp.pi)
+    idx = jnp.round(a / step).astype(jnp.int32)                                 # SPEC §2 beams
+    rho = jnp.where(current.valid, jnp.linalg.norm(current.points - pose[None, :2], axis=-1),
+                    jnp.inf)                                                    # [N]
+    margin = jnp.asarray(params.present_radius, jnp.float32)
+    nb = jnp.clip(idx[:, None] + jnp.arange(-1, 2)[None, :], 0, N - 1)         # [K, 3]
+    through = (jnp.all(rho[nb] > dist[:, None] + margin, axis=1)
+               & (dist + margin < jnp.asarray(params.window_radius, jnp.float32)))
+    b = jnp.clip(idx, 0, N - 1)
+    ahead = (current.beam_cluster[b] == jnp.arange(K)) & (rho[b] < dist - margin)
+    return (idx <= N - 1) & (through | ahead)
+
+
+def slides_along_itself(current: Clusters, d, params):
+    """Whether each cluster is a straight run of points (its spread across the principal axis
+    of its points under ``slide_thick_m``) displaced along that axis (|cos| of the angle between
+    `d` ``[K, 2]`` and the axis above ``slide_cos``): what the visible part of a wall does as
+    the view of it changes. bool ``[K]``."""
+    K = current.mask.shape[0]
+    seg = jnp.where(current.beam_cluster >= 0, current.beam_cluster, K)
+    w = (current.valid & (current.beam_cluster >= 0)).astype(jnp.float32)
+    rel = current.points - current.center[jnp.clip(current.beam_cluster, 0, K - 1)]  # [N, 2]
+    x, y = rel[:, 0], rel[:, 1]
+
+    def total(v):
+        return jax.ops.segment_sum(v * w, seg, num_segments=K + 1)[:K]
+
+    n = jnp.maximum(total(jnp.ones_like(x)), 1.0)
+    mx, my = total(x) / n, total(y) / n
+    sxx = total(x * x) / n - mx * mx
+    syy = total(y * y) / n - my * my
+    sxy = total(x * y) / n - mx * my
+    half = 0.5 * (sxx + syy)
+    lam_min = jnp.maximum(half - jnp.sqrt(jnp.maximum(half * half - (sxx * syy - sxy * sxy),
+                                                      0.0)), 0.0)
+    ang = 0.5 * jnp.arctan2(2.0 * sxy, sxx - syy)                               # principal axis
+    dn = jnp.linalg.norm(d, axis=-1)
+    cos = jnp.abs(d[:, 0] * jnp.cos(ang) + d[:, 1] * jnp.sin(ang)) / jnp.maximum(dn, 1e-6)
+    return ((jnp.sqrt(lam_min) < jnp.asarray(params.slide_thick_m, jnp.float32))
+            & (cos > jnp.asarray(params.slide_cos, jnp.float32)))
+
+
 def classify_from_history(current: Clusters, history: History, params):
     """`classify` against the ring buffer: the scan T earlier as comparison, the one T/2
     earlier for the track check. Returns ``(Perception, bool [] whether a comparison
@@ -648,9 +717,9 @@ def classify_from_history(current: Clusters, history: History, params):
 
 def chain_past(mask, chain, history: History, params, n_points=None):
     """The oldest cluster of each current cluster's chain among the scans 1 .. T/dt - 1 steps
-    back: ``(age int32 [K], center float32 [K, 2])`` (age in steps, 0 and centre 0 where
-    the chain has no earlier cluster; centre: the one motion is measured between, Eq. 6 or
-    the fitted one). `mask`, `chain`: the current clusters' ``[K]``. With `n_points` (the
+    back: ``(age int32 [K], center float32 [K, 2], surface float32 [K, 2])`` (age in steps,
+    0 and centres 0 where the chain has no earlier cluster; center: the one motion is measured
+    between, Eq. 6 or the fitted one; surface: its Eq. 6 centre). `mask`, `chain`: the current clusters' ``[K]``. With `n_points` (the
     current clusters' ``[K]``), only a view of comparable size counts: at least
     ``n_points / chain_view_ratio`` points (an obstacle coming into view shows a growing
     part of itself, whose centre is not yet its centre)."""
@@ -674,4 +743,5 @@ def chain_past(mask, chain, history: History, params, n_points=None):
     age = jnp.where(hit, g[best // K2], 0).astype(jnp.int32)
     centers = _motion_center(snaps, params)                                         # [L, K2, 2]
     old = jnp.where(hit[:, None], centers[best // K2, best % K2], 0.0).astype(jnp.float32)
-    return age, old
+    surface = jnp.where(hit[:, None], snaps.center[best // K2, best % K2], 0.0)
+    return age, old, surface.astype(jnp.float32)

@@ -356,7 +356,7 @@ class Params:
                              "(gate chain_gate + (g - 1) obstacle_v_max dt for g steps); 1: "
                              "only the previous step")
     chain_break: str = _static(
-        "none", "assoc_chain: 'none' (a cluster keeps the chain of its greedy partner), "
+        "merge_split", "assoc_chain: 'none' (a cluster keeps the chain of its greedy partner), "
         "'merge' (a cluster that is the nearest of two or more clusters of the previous "
         "control step, a merge of obstacles, starts a fresh chain) or 'merge_split' (also "
         "both halves of a split: clusters whose nearest previous cluster is the same)")
@@ -371,6 +371,16 @@ class Params:
         "moved theta_delta or more since the chain's oldest cluster less than T back, at no "
         "more than obstacle_v_max, with the chain's velocity; else NEW, or STATIC where "
         "Fig. 4 says so)")
+    chain_override: bool = _static(
+        False, "chain_young 'own': a cluster whose chain reaches back T and that Fig. 4 (or a "
+        "partner rule) does not call DYNAMIC is judged by its own chain too, on the same "
+        "conditions, where the scan shows it gone from the chain's old place "
+        "(classification.left_its_place) and it is not a straight run of points sliding "
+        "along itself (slides_along_itself)")
+    slide_thick_m: float = _num(0.03, "chain_override: a cluster whose points spread less than "
+                                "this across their principal axis is a straight run (m)")
+    slide_cos: float = _num(0.7, "chain_override: a straight run displaced within acos of "
+                            "this of its axis slides along itself (a wall's visible part)")
     chain_min_age: float = _num(0.5, "assoc_chain, chain_young 'own': the youngest chain (s) "
                                 "whose own motion may call it DYNAMIC")
     chain_max_radius: float = _num(0.6, "chain_young 'own': the largest cluster (its radius, "
@@ -732,7 +742,7 @@ def _validate(p: Params) -> None:
             err(name, "must be " + ", ".join(listed[:-1]) + " or " + listed[-1])
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
                  "assoc_predict", "assoc_decisive", "wait_safe", "reject_present_partner",
-                 "track_halfway", "evade", "blocked_escape", "assoc_chain"):
+                 "track_halfway", "evade", "blocked_escape", "assoc_chain", "chain_override"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
     if not isinstance(p.scan_tables, (bool, np.bool_)):
@@ -771,6 +781,8 @@ def _validate(p: Params) -> None:
               "chain_edge_m"):
         check(n, nonneg, "must be >= 0 and finite")
     check("chain_view_ratio", lambda v: v >= 1 and math.isfinite(v), "must be >= 1 and finite")
+    check("slide_thick_m", nonneg, "must be >= 0 and finite")
+    check("slide_cos", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     check("fov_start_deg", finite, "must be finite")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
     check("arc_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")

@@ -329,8 +329,9 @@ def test_fig4_accuracy_hand_made():
     assert pc.fig4_accuracy(conf, past) == pytest.approx(6 / 7)
 
 
-@pytest.mark.parametrize("young", ["new", "paper", "chain", "own"])
-def test_chain_matches_reference(young):
+@pytest.mark.parametrize("young,override", [("new", False), ("paper", False),
+                                            ("chain", False), ("own", False), ("own", True)])
+def test_chain_matches_reference(young, override):
     """``assoc_chain``: the chain ids (step to step) and the labels, partners and velocities
     with the chain rule equal the reference's on random worlds with moving robots; the rule
     does reject pairs there (a DYNAMIC outcome without it is NEW with it), and every slot
@@ -339,12 +340,16 @@ def test_chain_matches_reference(young):
     already refuse most wrong pairs are off, so that the chain rule has pairs to refuse.)
     ``chain_young``: a cluster whose chain has no cluster T back is DYNAMIC only with
     'paper', 'chain' or 'own' (and is, on these worlds), with 'chain' and 'own' at its
-    chain's velocity."""
+    chain's velocity. ``chain_override``: clusters whose chain reaches back T that Fig. 4
+    does not call DYNAMIC are DYNAMIC by their own chain (on these worlds too)."""
     from atcm_jax.classification import STATIC
     from atcm_jax.reference import chain_ids_ref, chain_past_ref
+    # (the chains broken at merges and splits, the default, with 'own'; without, so that
+    # 'paper' too finds pairs to reject on these few worlds)
     p = Params(assoc_chain=True, reject_present_partner=False, reject_static_partner=False,
-               motion_gate=0.0, chain_young=young)
-    checked = dyn = ties = rejected = ids = kept = bridged = young_dyn = early = 0
+               motion_gate=0.0, chain_young=young, chain_override=override,
+               chain_break="merge_split" if young == "own" else "none")
+    checked = dyn = ties = rejected = ids = kept = bridged = young_dyn = early = over = 0
     for _, run in _runs(p, 5, n_batches=2, steps=2 * LAG + 1):
         cl, per = run[1], run[2]
         for i in range(B):
@@ -387,6 +392,11 @@ def test_chain_matches_reference(young):
                 dyn += int(np.sum(ok & (ref["label"] == DYNAMIC)))
                 fresh = ~np.isin(cur["chain"], prev["chain"][prev["mask"]])
                 young_dyn += int(np.sum(ok & fresh & (pi.label == DYNAMIC)))
+                if override:
+                    plain = classify_ref(cur, prev, True, p.replace(chain_override=False),
+                                         mid=mid, chain_past=past)
+                    over += int(np.sum(ok & ~fresh & (ref["label"] == DYNAMIC)
+                                       & (plain["label"] != DYNAMIC)))
             for s in (LAG // 2, LAG - 1):     # no comparison scan yet: Fig. 4's NEW, no chain rule
                 cur = dict(at(s), chain=ch(s))
                 past = chain_past_ref(cur, [dict(at(s - g), chain=ch(s - g))
@@ -399,6 +409,7 @@ def test_chain_matches_reference(young):
                 assert not np.any(ref["label"][m] == DYNAMIC)
     assert early > 100, early
     assert (young_dyn > 0) == (young != "new"), young_dyn
+    assert (over > 0) == override, over
     assert checked > 360 and dyn > 5 and ties <= 0.02 * checked, (checked, dyn, ties)
     assert ids > 2000 and 0.5 * ids < kept < ids, (ids, kept)
     assert p.chain_gap == 2 and bridged > 0, bridged

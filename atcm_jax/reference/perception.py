@@ -515,11 +515,11 @@ def robot_motion_ref(pose, prev_pose, T):
 def chain_past_ref(cur, hist, params):
     """`classification.chain_past`: for each used slot of `cur` (with its ``chain``), the
     oldest cluster of its chain among the scans 1 .. T/dt - 1 back (`hist`: the snapshots,
-    oldest first): ``(age [K] in steps, centre [K, 2])``, 0 where none. With ``chain_young
+    oldest first): ``(age [K] in steps, centre [K, 2], Eq. 6 centre [K, 2])``, 0 where none. With ``chain_young
     = 'own'`` only clusters with at least ``n_points / chain_view_ratio`` points count."""
     lag = _lag_ref(params)
     K = len(cur["mask"])
-    age, old = np.zeros(K, np.int64), np.zeros((K, 2))
+    age, old, surface = np.zeros(K, np.int64), np.zeros((K, 2)), np.zeros((K, 2))
     polar = getattr(params, "center_fit", "polar") == "polar"
     own = getattr(params, "chain_young", "new") == "own"
     ratio = float(np.float32(getattr(params, "chain_view_ratio", 1.0)))
@@ -535,7 +535,56 @@ def chain_past_ref(cur, hist, params):
                 if snap["mask"][j] and snap["chain"][j] == cur["chain"][k]:
                     age[k] = g
                     old[k] = (snap["center"] if polar else snap["fit_center"])[j]
-    return age, old
+                    surface[k] = snap["center"][j]
+    return age, old, surface
+
+
+def _left_its_place_ref(cur, k, old, params):
+    """`classification.left_its_place` for slot k and its chain's old Eq. 6 centre `old`:
+    (gone, near a tie)."""
+    N = len(cur["valid"])
+    px, py, th = (float(v) for v in cur["pose"])
+    dx, dy = float(old[0]) - px, float(old[1]) - py
+    dist = math.hypot(dx, dy)
+    step = math.radians(_f(params.beam_step_deg))
+    a = (math.atan2(dy, dx) - th - math.radians(_f(params.fov_start_deg))) % (2 * math.pi)
+    q = a / step
+    tie = abs(q - math.floor(q) - 0.5) < 1e-3 or abs(q - (N - 1)) < 1e-3
+    idx = int(np.round(q))
+    if idx > N - 1:
+        return False, tie
+    rho = [math.hypot(float(cur["points"][i][0]) - px, float(cur["points"][i][1]) - py)
+           if cur["valid"][i] else math.inf for i in range(N)]
+    m = _f(params.present_radius)
+    reach = _f(params.window_radius)
+    nb = [min(max(idx + o, 0), N - 1) for o in (-1, 0, 1)]
+    tie = tie or any(abs(rho[i] - dist - m) < TIE_TOL for i in nb) \
+        or abs(dist + m - reach) < TIE_TOL or abs(rho[idx] - dist + m) < TIE_TOL
+    through = all(rho[i] > dist + m for i in nb) and dist + m < reach
+    ahead = cur["beam_cluster"][idx] == k and rho[idx] < dist - m
+    return through or ahead, tie
+
+
+def _slides_ref(cur, k, d, params):
+    """`classification.slides_along_itself` for slot k displaced by `d`: (slides, near a
+    tie). The spread across the principal axis is the smaller eigenvalue's root of the
+    points' covariance (about their mean)."""
+    pts = np.array([[float(cur["points"][i][0]) - float(cur["center"][k][0]),
+                     float(cur["points"][i][1]) - float(cur["center"][k][1])]
+                    for i in range(len(cur["valid"]))
+                    if cur["valid"][i] and cur["beam_cluster"][i] == k])
+    c = np.cov(pts.T, bias=True) if len(pts) > 1 else np.zeros((2, 2))
+    lam, vec = np.linalg.eigh(c)
+    thick = math.sqrt(max(lam[0], 0.0))
+    axis = vec[:, 1]
+    dn = math.hypot(d[0], d[1])
+    cos = abs(d[0] * axis[0] + d[1] * axis[1]) / max(dn, 1e-6)
+    t_th, t_cos = _f(params.slide_thick_m), _f(params.slide_cos)
+    # float32 sums of squares in JAX: a spread near the threshold, or a near-round cluster
+    # (no principal axis), is a tie
+    tie = abs(thick - t_th) < 2e-3 or abs(cos - t_cos) < 1e-2 \
+        or (abs(lam[1] - lam[0]) < 1e-3 * max(lam[1], 1e-12) and thick < t_th)
+    return thick < t_th and cos > t_cos, tie
 
 
 def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
@@ -642,16 +691,20 @@ def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
     if chain_past is not None and getattr(params, "assoc_chain", False) and own_rule:
         # chain_young = 'own': a slot whose chain has no cluster T back is judged by its own
         # chain alone (unless Fig. 4 calls it STATIC)
-        age, old = chain_past
+        age, old = chain_past[0], chain_past[1]
+        override = getattr(params, "chain_override", False)
         dt = np.float32(params.dt)
         min_steps = max(float(np.round(np.float32(params.chain_min_age) / dt)), 1.0)
         polar = getattr(params, "center_fit", "polar") == "polar"
         t_move = _f(params.theta_delta)
         for k in range(K):
-            if not cur["mask"][k] or out["label"][k] == STATIC_REF:
+            if not cur["mask"][k] or not prev_valid:
+                continue     # (no comparison scan yet: the paper's NEW)
+            reaches = _chain_reaches_ref(cur, prev, k)
+            if reaches and not (override and out["label"][k] != DYNAMIC_REF):
+                continue     # judged by Fig. 4
+            if not reaches and out["label"][k] == STATIC_REF:
                 continue
-            if not prev_valid or _chain_reaches_ref(cur, prev, k):
-                continue     # judged by Fig. 4 (no comparison scan yet: the paper's NEW)
             span = float(np.float32(np.float32(max(age[k], 1)) * dt))
             c1 = (cur["center"] if polar else cur["fit_center"])[k]
             d = (c1[0] - old[k][0], c1[1] - old[k][1])
@@ -677,10 +730,21 @@ def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
                                   or abs(far - reach) < TIE_TOL
                                   or abs(float(cur["radius"][k]) - _f(params.chain_max_radius))
                                   < TIE_TOL or any(abs(g - pr) < TIE_TOL for g in gaps))
+            ok = age[k] >= min_steps and whole and not still and t_move <= moved <= v_lim
+            if reaches:
+                # chain_override: Fig. 4's label stands unless the chain's own motion, the
+                # scan's view of its old place and its shape say it moved
+                if not ok:
+                    continue
+                gone, t1 = _left_its_place_ref(cur, k, chain_past[2][k], params)
+                slide, t2 = _slides_ref(cur, k, d, params)
+                out["tie"][k] |= t1 or t2
+                if not gone or slide:
+                    continue
             for f in ("velocity_raw", "velocity"):
                 out[f][k] = 0.0
             out["speed"][k] = out["heading"][k] = 0.0
-            if age[k] >= min_steps and whole and not still and t_move <= moved <= v_lim:
+            if ok:
                 v = np.array([d[0] / span, d[1] / span])
                 out["label"][k] = DYNAMIC_REF
                 out["velocity_raw"][k] = out["velocity"][k] = v
@@ -692,7 +756,7 @@ def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
         # chain_young = 'chain': a DYNAMIC slot whose chain has no cluster T back moves as its
         # chain does over the chain's age, or is NEW where the chain is younger than T/2
         lag = _lag_ref(params)
-        age, old = chain_past
+        age, old = chain_past[0], chain_past[1]
         polar = getattr(params, "center_fit", "polar") == "polar"
         for k in range(K):
             if out["label"][k] != DYNAMIC_REF or _chain_reaches_ref(cur, prev, k):
