@@ -140,7 +140,7 @@ class Params:
         "pinned; without the hard guard it may then drive into the cell; default measured: "
         "docs/failure_modes.md, Session 13). 0: off (Params.paper())")
     safety_feedback: bool = _static(
-        False, "a continue / Morphin step that the safety layer stops turns in place as a "
+        True, "a continue / Morphin step that the safety layer stops turns in place as a "
         "blocked step (and starts a committed turn) instead of standing with its heading "
         "command; False: the stop is silent")
     evade: bool = _static(

@@ -13,7 +13,7 @@ from atcm_jax import Params, World
 from atcm_jax.params import PAPER_RULES
 from atcm_jax.prediction import BLOCKED, HEAD_ON, SAME_DIRECTION, STATIC_AHEAD, WAIT
 from atcm_jax.reference.step import init_state_ref, step_ref
-from atcm_jax.step import rollout
+from atcm_jax.step import rollout, rollout_batch
 
 from worldgen import random_world
 
@@ -217,3 +217,27 @@ def test_hard_guard_stops_what_the_soft_guard_lets_through(res):
                             qi.astype(float), grid, origin, res, p) for qi, vi in zip(q, v)])
         agree, stops = int(np.sum(jax_stop == ref_stop)), int(jax_stop.sum())
         assert agree >= m - 1 and stops > 0, (agree, stops)  # float32 ties at the guard aside
+
+
+def test_safety_feedback_leaves_no_frozen_step():
+    """The safety layer's stop reported (``safety_feedback``, the default): a continue or
+    Morphin step whose translation it stops turns in place as a blocked step, so no such step
+    of a running episode stands with neither translation nor turn (without the rule such
+    steps happen, and a robot frozen that way can stay so: docs/failure_modes.md's
+    livelock/morphin)."""
+    from atcm_jax.prediction import CONTINUE, MORPHIN
+    rng = np.random.default_rng(20)
+    worlds = World.stack([random_world(rng) for _ in range(16)])
+    keys = jax.random.split(jax.random.PRNGKey(3), 16)
+    frozen = {}
+    for fb in (True, False):
+        _, tr = rollout_batch(worlds, Params(safety_feedback=fb), keys, num_steps=150,
+                              record=True)
+        tr = jax.device_get(tr)
+        go = (np.asarray(tr.action) == CONTINUE) | (np.asarray(tr.action) == MORPHIN)
+        still = (np.asarray(tr.v) <= 0) & (np.asarray(tr.omega) == 0)
+        # (the evasion's steps, reported as Morphin, may stand on purpose: its candidate
+        # paths stop where the safety layer would)
+        plan = go & ~np.asarray(tr.evade)
+        frozen[fb] = int(np.sum(np.asarray(tr.active) & plan & still & ~np.asarray(tr.done)))
+    assert frozen[True] == 0 and frozen[False] > 0, frozen
