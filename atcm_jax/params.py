@@ -386,7 +386,8 @@ class Params:
     chain_max_radius: float = _num(0.6, "chain_young 'own': the largest cluster (its radius, "
                                    "m) judged by its own chain (larger: structure)")
     chain_min_points: int = _num(3, "chain_young 'own': the fewest points of a cluster judged "
-                                 "by its own chain")
+                                 "by its own chain (chain_break: that counts in a merge or "
+                                 "a split)")
     chain_view_ratio: float = _num(1.5, "chain_young 'own': the chain's velocity is taken from "
                                    "its oldest view with at least 1 / chain_view_ratio of the "
                                    "current cluster's points")
