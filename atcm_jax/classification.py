@@ -333,15 +333,15 @@ def _merged_or_split(ok, d2, pair, mode, big_prev, big_cur):
     (the crossing box of docs/perception.md), whose 'own' motion is then the distance between
     two objects."""
     K2, K = ok.shape
-    big = jnp.where(ok, d2, jnp.inf)
+    dist2 = jnp.where(ok, d2, jnp.inf)
     any_r, any_c = jnp.any(ok, axis=1), jnp.any(ok, axis=0)
-    near_c = jnp.argmin(big, axis=1)                                     # [K2]: nearest current
+    near_c = jnp.argmin(dist2, axis=1)                                   # [K2]: nearest current
     merged = jnp.sum((any_r[:, None] & big_prev[:, None]
                       & (near_c[:, None] == jnp.arange(K)[None, :]))
                      .astype(jnp.int32), axis=0) >= 2                    # [K]
     if mode == "merge":
         return merged
-    near_r = jnp.argmin(big, axis=0)                                     # [K]: nearest previous
+    near_r = jnp.argmin(dist2, axis=0)                                   # [K]: nearest previous
     split = jnp.sum((any_c[:, None] & big_cur[:, None]
                      & (near_r[:, None] == jnp.arange(K2)[None, :]))
                     .astype(jnp.int32), axis=0) >= 2                     # [K2]
@@ -556,7 +556,7 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
     if params.chain_young == "chain" and chain_past is not None and chain_ok is not None:
         # chain_young = 'chain': a DYNAMIC cluster whose chain does not reach back T moves
         # as its own chain does, over the chain's age (at least T/2), else it is NEW
-        age, old = chain_past[0], chain_past[1]
+        age, old, _ = chain_past
         young = dyn & ~reaches
         long_enough = age >= middle_lag(params)
         span = jnp.maximum(age, 1).astype(jnp.float32) * jnp.asarray(params.dt, jnp.float32)
@@ -571,7 +571,7 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
         # NEW): DYNAMIC once the chain is chain_min_age old and has moved theta_delta (the
         # Eq. 12 threshold, here along the chain) at a feasible speed; else NEW (or STATIC
         # where Fig. 4 says so: its points lie on the comparison scan's)
-        age, old = chain_past[0], chain_past[1]
+        age, old, surface = chain_past
         dt = jnp.asarray(params.dt, jnp.float32)
         young = current.mask & ~reaches & prev_valid
         min_steps = jnp.maximum(jnp.round(jnp.asarray(params.chain_min_age, jnp.float32) / dt),
@@ -609,7 +609,7 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
             # xi leaf), a mover near the robot - is judged by its own chain as well, where
             # this scan shows it gone from its old place and it is not a straight run of
             # points sliding along itself (a wall's visible part)
-            gone = (left_its_place(current, chain_past[2], params)
+            gone = (left_its_place(current, surface, params)
                     & ~slides_along_itself(current, d_chain, params))
             over = current.mask & reaches & prev_valid & own_ok & gone & (label != DYNAMIC)
             label = jnp.where(over, DYNAMIC, label)
@@ -719,8 +719,9 @@ def chain_past(mask, chain, history: History, params, n_points=None):
     """The oldest cluster of each current cluster's chain among the scans 1 .. T/dt - 1 steps
     back: ``(age int32 [K], center float32 [K, 2], surface float32 [K, 2])`` (age in steps,
     0 and centres 0 where the chain has no earlier cluster; center: the one motion is measured
-    between, Eq. 6 or the fitted one; surface: its Eq. 6 centre). `mask`, `chain`: the current clusters' ``[K]``. With `n_points` (the
-    current clusters' ``[K]``), only a view of comparable size counts: at least
+    between, Eq. 6 or the fitted one; surface: its Eq. 6 centre). `mask`, `chain`: the
+    current clusters' ``[K]``. With `n_points` (the current clusters' ``[K]``), only a view
+    of comparable size counts: at least
     ``n_points / chain_view_ratio`` points (an obstacle coming into view shows a growing
     part of itself, whose centre is not yet its centre)."""
     lag = comparison_lag(params)

@@ -515,8 +515,9 @@ def robot_motion_ref(pose, prev_pose, T):
 def chain_past_ref(cur, hist, params):
     """`classification.chain_past`: for each used slot of `cur` (with its ``chain``), the
     oldest cluster of its chain among the scans 1 .. T/dt - 1 back (`hist`: the snapshots,
-    oldest first): ``(age [K] in steps, centre [K, 2], Eq. 6 centre [K, 2])``, 0 where none. With ``chain_young
-    = 'own'`` only clusters with at least ``n_points / chain_view_ratio`` points count."""
+    oldest first): ``(age [K] in steps, centre [K, 2], Eq. 6 centre [K, 2])``, 0 where
+    none. With ``chain_young = 'own'`` only clusters with at least ``n_points /
+    chain_view_ratio`` points count."""
     lag = _lag_ref(params)
     K = len(cur["mask"])
     age, old, surface = np.zeros(K, np.int64), np.zeros((K, 2)), np.zeros((K, 2))
@@ -592,7 +593,7 @@ def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
 
     `prev` may carry ``velocity`` / ``dynamic`` (for ``smooth_motion``); `mid`: the scan T/2
     earlier, for the track check (``motion_gate``), or None; `chain_past`: `chain_past_ref`
-    (``chain_young = 'chain'``)."""
+    (``chain_young = 'chain'`` or 'own')."""
     K = len(cur["mask"])
     T = _f(params.T)
     s1, s2 = _f(params.theta_s1), _f(params.theta_s2)
@@ -691,7 +692,7 @@ def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
     if chain_past is not None and getattr(params, "assoc_chain", False) and own_rule:
         # chain_young = 'own': a slot whose chain has no cluster T back is judged by its own
         # chain alone (unless Fig. 4 calls it STATIC)
-        age, old = chain_past[0], chain_past[1]
+        age, old, surface = chain_past
         override = getattr(params, "chain_override", False)
         dt = np.float32(params.dt)
         min_steps = max(float(np.round(np.float32(params.chain_min_age) / dt)), 1.0)
@@ -736,7 +737,7 @@ def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
                 # scan's view of its old place and its shape say it moved
                 if not ok:
                     continue
-                gone, t1 = _left_its_place_ref(cur, k, chain_past[2][k], params)
+                gone, t1 = _left_its_place_ref(cur, k, surface[k], params)
                 slide, t2 = _slides_ref(cur, k, d, params)
                 out["tie"][k] |= t1 or t2
                 if not gone or slide:
@@ -756,7 +757,7 @@ def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
         # chain_young = 'chain': a DYNAMIC slot whose chain has no cluster T back moves as its
         # chain does over the chain's age, or is NEW where the chain is younger than T/2
         lag = _lag_ref(params)
-        age, old = chain_past[0], chain_past[1]
+        age, old, _ = chain_past
         polar = getattr(params, "center_fit", "polar") == "polar"
         for k in range(K):
             if out["label"][k] != DYNAMIC_REF or _chain_reaches_ref(cur, prev, k):
