@@ -13,6 +13,7 @@ from __future__ import annotations
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .association import associate_gated, greedy_one_to_one
 from .clustering import Clusters, coincidence_observed, in_view, raster_size, uses_bit_raster
@@ -57,6 +58,8 @@ class Snapshot:
     chain: chex.Array = None
     # points per cluster (``chain_young = 'own'``: views of comparable size)
     n_points: chex.Array = None
+    # the scan's ranges, float16 ``[N]`` (``Params.intrusion``; None without it)
+    ranges: chex.Array = None
 
 
 @chex.dataclass(frozen=True)
@@ -126,8 +129,10 @@ def middle_lag(params):
     return comparison_lag(params) // 2
 
 
-def snapshot(clusters: Clusters, perception: "Perception | None" = None) -> Snapshot:
-    """The `Snapshot` of a step (velocities from `perception`, zero without one)."""
+def snapshot(clusters: Clusters, perception: "Perception | None" = None,
+             ranges=None) -> Snapshot:
+    """The `Snapshot` of a step (velocities from `perception`, zero without one; `ranges`
+    ``[N]``, kept as float16, only with ``Params.intrusion``)."""
     chain = jnp.zeros(clusters.mask.shape, jnp.int32)
     if perception is None:
         vel = jnp.zeros(clusters.center.shape, jnp.float32)
@@ -143,7 +148,8 @@ def snapshot(clusters: Clusters, perception: "Perception | None" = None) -> Snap
                     center=clusters.center, bbox=clusters.bbox, anchor=clusters.anchor,
                     raster=clusters.raster, velocity=vel, dynamic=dyn,
                     fit_center=_fit_center(clusters), static=stat, chain=chain,
-                    n_points=clusters.n_points.astype(jnp.int32))
+                    n_points=clusters.n_points.astype(jnp.int32),
+                    ranges=None if ranges is None else jnp.asarray(ranges, jnp.float16))
 
 
 def _empty_snapshot(params) -> Snapshot:
@@ -156,7 +162,9 @@ def _empty_snapshot(params) -> Snapshot:
                     raster=raster, velocity=jnp.zeros((K, 2), jnp.float32),
                     dynamic=jnp.zeros(K, bool), fit_center=jnp.zeros((K, 2), jnp.float32),
                     static=jnp.zeros(K, bool), chain=jnp.zeros(K, jnp.int32),
-                    n_points=jnp.zeros(K, jnp.int32))
+                    n_points=jnp.zeros(K, jnp.int32),
+                    ranges=(jnp.zeros(params.n_beams, jnp.float16) if params.keeps_ranges
+                            else None))
 
 
 def _fit_center(c):
@@ -181,10 +189,16 @@ def history_init(params) -> History:
 
 
 def history_push(history: History, clusters: Clusters,
-                 perception: "Perception | None" = None, active=True) -> History:
+                 perception: "Perception | None" = None, active=True, ranges=None) -> History:
     """Store this step's snapshot in the oldest slot; with ``active`` False (traced bool) the
-    buffer is returned unchanged (a finished episode), touching one slot instead of all."""
-    snap = snapshot(clusters, perception)
+    buffer is returned unchanged (a finished episode), touching one slot instead of all.
+    `ranges` ``[N]``: the scan's, kept where the buffer keeps ranges (``Params.intrusion``;
+    zeros where it does and none are given: no beam passed anywhere)."""
+    if history.snaps.ranges is None:
+        ranges = None
+    elif ranges is None:
+        ranges = jnp.zeros(history.snaps.ranges.shape[-1:], jnp.float16)
+    snap = snapshot(clusters, perception, ranges)
     h = history.head
     L = history.filled.shape[0]
     active = jnp.asarray(active, bool)
@@ -488,7 +502,7 @@ def track_supported(center, prev_center, middle, middle_valid, params):
 
 
 def classify(current: Clusters, previous, prev_valid, params, middle=None,
-             middle_valid=False, chain=None, chain_past=None) -> Perception:
+             middle_valid=False, chain=None, chain_past=None, intruding=None) -> Perception:
     """Classify the clusters of a scan and estimate their motion (SPEC §4-5, Fig. 4,
     Eqs. 9-15).
 
@@ -507,6 +521,8 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
       chain_past: optional ``(age int32 [K], center float32 [K, 2], surface float32 [K, 2])``,
         the oldest cluster of each current cluster's chain less than T back (`chain_past`;
         ``chain_young = 'chain'`` or 'own').
+      intruding: optional bool ``[K]`` (`intrusion`), what shows a chain moved with
+        ``chain_override_by = 'intrusion'``.
     Returns:
       `Perception`: labels, association, Eq. 9-12 terms and velocities, ``[K]`` each.
 
@@ -609,8 +625,13 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
             # xi leaf), a mover near the robot - is judged by its own chain as well, where
             # this scan shows it gone from its old place and it is not a straight run of
             # points sliding along itself (a wall's visible part)
-            gone = (left_its_place(current, surface, params)
-                    & ~slides_along_itself(current, d_chain, params))
+            if params.chain_override_by == "intrusion":
+                # it stands where the scan T/4 back saw free space (`intrusion`)
+                gone = (jnp.zeros(current.mask.shape, bool) if intruding is None
+                        else intruding)
+            else:
+                gone = (left_its_place(current, surface, params)
+                        & ~slides_along_itself(current, d_chain, params))
             over = current.mask & reaches & prev_valid & own_ok & gone & (label != DYNAMIC)
             label = jnp.where(over, DYNAMIC, label)
             own = own | over
@@ -637,6 +658,64 @@ def classify(current: Clusters, previous, prev_valid, params, middle=None,
                       robot_speed=jnp.where(prev_valid, rs, 0.0).astype(jnp.float32),
                       robot_heading=jnp.where(prev_valid, rh, 0.0).astype(jnp.float32),
                       chain=chain, own=own)
+
+
+def early_lag(params):
+    """Steps back to the early-motion scan: ``max(1, round(T / dt) // 4)`` (int32 ``[]``)."""
+    return jnp.maximum(comparison_lag(params) // 4, 1)
+
+
+def intrusion(clusters, prev, prev_valid, params):
+    """The clusters that stand where the scan ``early_lag`` steps back saw free space
+    (``Params.intrusion``, ``chain_override_by = 'intrusion'``): a point intrudes when it lies at least ``intrusion_m`` short of
+    the least range of the three beams of that scan nearest its bearing from that scan's pose
+    (a beam with no return reaching ``range_m``; the least of three, so that a static
+    surface seen at a grazing angle, or an edge that one beam just missed, never intrudes).
+    Nothing static can stand where a beam passed freely; a mover entering that space does
+    at once, before Eqs. 10-15 (T s) or early motion (a partner in that scan) can say so.
+
+    Args:
+      clusters: this scan's `Clusters` (points, valid, beam_cluster, n_points, mask).
+      prev: the `classification.Snapshot` ``early_lag`` steps back, with ``ranges``;
+      prev_valid: bool ``[]``.
+    Returns:
+      ``(velocity [K, 2], intruding bool [K])``: a cluster intrudes with at least
+      ``intrusion_points`` intruding points and ``intrusion_frac`` of its points; its velocity
+      is the mean over those points of their depth into the old free space (capped at
+      ``obstacle_v_max`` times the lag) toward the old pose, per second (0 elsewhere).
+    """
+    f32, i32 = jnp.float32, jnp.int32
+    K = clusters.mask.shape[-1]
+    N = prev.ranges.shape[-1]
+    dt_e = early_lag(params).astype(f32) * jnp.asarray(params.dt, f32)
+    px = clusters.points[:, 0] - prev.pose[0]
+    py = clusters.points[:, 1] - prev.pose[1]
+    d = jnp.sqrt(px * px + py * py)
+    step = jnp.deg2rad(jnp.asarray(params.beam_step_deg, f32))
+    a = jnp.mod(jnp.arctan2(py, px) - prev.pose[2] - jnp.deg2rad(params.fov_start_deg)
+                + 0.5 * step, 2 * np.pi)
+    j = jnp.floor(a / step).astype(i32)                  # the old beam nearest the bearing
+    inside = j <= N - 1
+    old = prev.ranges.astype(f32)
+    old = jnp.where(jnp.isnan(old), 0.0, jnp.minimum(old, jnp.asarray(params.range_m, f32)))
+    rho = jnp.minimum(jnp.minimum(old[jnp.clip(j - 1, 0, N - 1)], old[jnp.clip(j, 0, N - 1)]),
+                      old[jnp.clip(j + 1, 0, N - 1)])
+    hit = (clusters.valid & inside & jnp.asarray(prev_valid, bool)
+           & (d < rho - params.intrusion_m))
+    seg = jnp.where(clusters.beam_cluster >= 0, clusters.beam_cluster, K)
+    n_in = jax.ops.segment_sum(hit.astype(i32), seg, num_segments=K + 1)[:K]
+    intr = (clusters.mask & (n_in >= params.intrusion_points)
+            & (n_in.astype(f32) >= params.intrusion_frac * clusters.n_points.astype(f32)))
+    # each intruding point came at least its depth toward the old pose (capped)
+    depth = jnp.minimum(rho - d, params.obstacle_v_max * dt_e)
+    inv = jnp.where(d > 0, 1.0 / jnp.where(d > 0, d, 1.0), 0.0)
+    wx = jnp.where(hit, -px * inv * depth, 0.0)
+    wy = jnp.where(hit, -py * inv * depth, 0.0)
+    sx = jax.ops.segment_sum(wx, seg, num_segments=K + 1)[:K]
+    sy = jax.ops.segment_sum(wy, seg, num_segments=K + 1)[:K]
+    den = jnp.maximum(n_in, 1).astype(f32) * dt_e
+    vel = jnp.stack([sx / den, sy / den], -1)
+    return jnp.where(intr[:, None], vel, 0.0).astype(f32), intr
 
 
 def left_its_place(current: Clusters, old, params):
@@ -711,8 +790,13 @@ def classify_from_history(current: Clusters, history: History, params):
             past = chain_past(current.mask, chain, history, params,
                               n_points=current.n_points if params.chain_young == "own"
                               else None)
+    intr = None
+    if params.chain_override and params.chain_override_by == "intrusion":
+        # (before the push: the scan early_lag steps back is early_lag pushes ago)
+        snap_e, ok_e = history_get(history, early_lag(params))
+        intr = intrusion(current, snap_e, ok_e, params)[1]
     return classify(current, prev, prev_ok, params, middle=mid, middle_valid=mid_ok,
-                    chain=chain, chain_past=past), prev_ok
+                    chain=chain, chain_past=past, intruding=intr), prev_ok
 
 
 def chain_past(mask, chain, history: History, params, n_points=None):

@@ -36,20 +36,20 @@ import numpy as np
 
 from . import classification as cls
 from .geometry import wrap_angle
-from .motion import steer
+from .motion import steer, steer_reversible
 from .window import near_hard_guard, near_occupied_xy
 
-__all__ = ["IMPROVE_M", "early_lag", "early_motion", "path_clearance", "candidate_paths",
-           "planned_path", "evade", "hold", "escape", "Ghosts", "ghosts_on", "ghosts_init", "in_view",
+__all__ = ["IMPROVE_M", "early_lag", "early_motion", "intrusion", "path_clearance",
+           "candidate_paths", "planned_path", "evade", "hold", "escape", "Ghosts", "ghosts_on", "ghosts_init", "in_view",
            "ghosts_now", "ghosts_store"]
 
 #: least clearance gain (m) for the evasion rule to take over from the plan
 IMPROVE_M = 1e-3
 
-
-def early_lag(params):
-    """Steps back to the early-motion scan: ``max(1, round(T / dt) // 4)`` (int32 ``[]``)."""
-    return jnp.maximum(cls.comparison_lag(params) // 4, 1)
+# the early-motion lag and the intrusion test are perception (atcm_jax.classification); they
+# are named here too, where the evasion rule reads them
+early_lag = cls.early_lag
+intrusion = cls.intrusion
 
 
 def early_motion(center, label, mask, prev, prev_valid, params, speed=None):
@@ -98,11 +98,14 @@ def path_clearance(q, t, z, vz, radius, mask, params):
     return jnp.min(gap, axis=1)
 
 
-def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_steps: int):
+def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_steps: int,
+                    reverse: bool = False):
     """Positions ``[n_steps, C, 2]`` of the robot steering to each heading ``[C]`` (the
-    controller's `steer` at v_max, `unicycle` moves), each path stopping for good where the
+    controller's `steer` at v_max, `unicycle` moves; with `reverse`, `steer_reversible`:
+    backing toward a heading behind), each path stopping for good where the
     safety layer would stop it on the window map (`codes`, of `map_params`' grid): its soft
     guard, and with ``params.evade_guard == "hard"`` its hard guard too."""
+    ctrl = steer_reversible if reverse else steer
     C = headings.shape[0]
     reach = map_params.clear_cells
     guard = params.robot_radius + 0.5 * params.margin
@@ -115,7 +118,7 @@ def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_step
         # that step's end or, once stopped, its start), so each step tests one point; x and
         # y apart (a trailing axis of 2 does not vectorise, see `path_clearance`)
         px, py, th, stopped, near_x = c
-        v, om = steer(jnp.stack([px, py, th], -1), headings, params.v_max, params)
+        v, om = ctrl(jnp.stack([px, py, th], -1), headings, params.v_max, params)
         th1 = wrap_angle(th + om * params.dt)
         px1 = px + (v * params.dt) * jnp.cos(th1)
         py1 = py + (v * params.dt) * jnp.sin(th1)
@@ -185,19 +188,29 @@ def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin,
         q_plan = jnp.where(jnp.isfinite(plan_heading), steered, q_plan)
     plan = path_clearance(q_plan, t, center, velocity, radius, moving, params)[0]
     headings, rank = _fan(pose, goal, J)        # rank: nearest the goal's first
-    q = candidate_paths(pose, headings, codes, origin, r, params, map_params, N)
+    q = candidate_paths(pose, headings, codes, origin, r, params, map_params, N,
+                        reverse=params.evade_reverse)
     stand = jnp.broadcast_to(pose[:2], (N, 1, 2))
     score = path_clearance(jnp.concatenate([q, stand], 1), t, center, velocity, radius,
                            moving, params)                                         # [J + 1]
     safe = score >= params.evade_margin
-    pick_safe = jnp.argmin(jnp.where(safe[:J], rank, 4 * J))
+    if params.evade_rank == "turn":
+        # the safe heading the robot turns least to reach (it moves sooner), then the goal's
+        turn = jnp.abs(wrap_angle(headings - pose[2]))
+        if params.evade_reverse:
+            turn = jnp.minimum(turn, np.pi - turn)
+        least = jnp.min(jnp.where(safe[:J], turn, jnp.inf))
+        pick_safe = jnp.argmin(jnp.where(safe[:J] & (turn <= least), rank, 4 * J))
+    else:
+        pick_safe = jnp.argmin(jnp.where(safe[:J], rank, 4 * J))
     choice = jnp.where(jnp.any(safe[:J]), pick_safe,
                        jnp.where(safe[J], J, jnp.argmax(score))).astype(jnp.int32)
     # an improvement of at least IMPROVE_M: standing, scored as a candidate, equals a standing
     # plan up to rounding, which must not decide (the record would differ across batches)
     evading = (plan < 0) & (score[choice] > plan + IMPROVE_M)
     heading = jnp.where(choice < J, headings[jnp.minimum(choice, J - 1)], jnp.nan)
-    ve, oe = steer(pose, headings[jnp.minimum(choice, J - 1)], params.v_max, params)
+    ctrl = steer_reversible if params.evade_reverse else steer
+    ve, oe = ctrl(pose, headings[jnp.minimum(choice, J - 1)], params.v_max, params)
     ve = jnp.where(choice < J, ve, 0.0)
     oe = jnp.where(choice < J, oe, 0.0)
     return evading, jnp.where(evading, ve, v), jnp.where(evading, oe, omega), heading
@@ -275,10 +288,12 @@ def hold(pose, heading, center, radius, velocity, moving, codes, origin, r, para
     the command toward it."""
     N = params.evade_steps
     t = jnp.arange(1, N + 1, dtype=jnp.float32) * params.dt
-    q = candidate_paths(pose, heading[None], codes, origin, r, params, map_params, N)
+    q = candidate_paths(pose, heading[None], codes, origin, r, params, map_params, N,
+                        reverse=params.evade_reverse)
     clear = path_clearance(q, t, center, velocity, radius, moving, params)[0]
     moves = jnp.sum((q[0, 0] - pose[:2]) ** 2) > 0           # not stopped on the first step
-    v, om = steer(pose, heading, params.v_max, params)
+    ctrl = steer_reversible if params.evade_reverse else steer
+    v, om = ctrl(pose, heading, params.v_max, params)
     return (clear >= params.evade_margin) & moves, v, om
 
 

@@ -35,6 +35,20 @@ def steer(pose, heading_target, speed_target, params):
     return v, omega
 
 
+def steer_reversible(pose, heading_target, speed_target, params):
+    """`steer`, or backward where `heading_target` lies behind (heading error above 90 deg):
+    the rear turns toward it within omega_max and the robot backs at `speed_target` times the
+    cosine of the rear's remaining error (v < 0). The evasion's controller with
+    ``Params.evade_reverse``: a mover from the side or behind is left by backing off at once
+    instead of turning in place first."""
+    err = wrap_angle(heading_target - pose[..., 2])
+    back = jnp.abs(err) > 0.5 * jnp.pi
+    v_f, om_f = steer(pose, heading_target, speed_target, params)
+    rear = jnp.concatenate([pose[..., :2], wrap_angle(pose[..., 2:3] + jnp.pi)], -1)
+    v_b, om_b = steer(rear, heading_target, speed_target, params)
+    return jnp.where(back, -v_b, v_f), jnp.where(back, om_b, om_f)
+
+
 def unicycle(pose, v, omega, dt):
     """Turn by omega*dt, then drive v*dt along the new heading. pose ``[..., 3]``."""
     th = wrap_angle(pose[..., 2] + omega * dt)

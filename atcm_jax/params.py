@@ -148,6 +148,23 @@ class Params:
         "meets a moving obstacle's constant-velocity path within evade_steps, steer to the "
         "safe heading nearest the goal's (or stand, or take the largest clearance) instead; "
         "movers are DYNAMIC clusters and NEW ones moving by early_speed since T/4 ago")
+    evade_reverse: bool = _static(
+        False, "evasion: the candidate headings behind the robot (more than 90 deg off) are "
+        "driven backward, the rear turning toward them (motion.steer_reversible), so a mover "
+        "from the side or behind is left at once instead of after a turn in place; False: "
+        "every candidate drives forward")
+    evade_rank: str = _static(
+        "goal", "evasion: which safe candidate heading the rule takes: 'goal' (the one nearest "
+        "the goal's) or 'turn' (the one the robot turns least to reach, so that it moves "
+        "sooner; then the goal's)")
+    intrusion: bool = _static(
+        True, "evasion (default measured: docs/failure_modes.md, Session 21): a cluster "
+        "within intrusion_range whose points lie where the beams of the scan T/4 back passed "
+        "freely (at least intrusion_points of them, and intrusion_frac of its points, "
+        "intrusion_m or more short of those beams' ranges) has moved there: a mover for the "
+        "evasion rule before Eqs. 10-15 or early motion can tell, at the rate it came toward "
+        "that scan's pose (its label is unchanged); the ring buffer then keeps each scan's "
+        "ranges (float16)")
     blocked_escape: bool = _static(
         True, "blocked escape (atcm_jax.evasion.escape, issue 15): a blocked step (every "
         "Morphin arc blocked) with no moving threat, once the committed turn has turned "
@@ -301,6 +318,16 @@ class Params:
     ghost_gate: float = _num(0.5, "evasion, ghost_view 'near': greatest distance (m) from "
                              "a remembered mover's extrapolated centre to a cluster centre "
                              "of this scan that keeps it")
+    intrusion_m: float = _num(0.05, "intrusion: least distance (m) a point must lie short of "
+                              "the range the scan T/4 back measured toward it (the least of "
+                              "the three beams nearest its bearing)")
+    intrusion_range: float = _num(1.0, "intrusion: only clusters whose centre lies within this "
+                                  "distance (m) of the robot are movers for the evasion rule "
+                                  "(farther ones are left to Eqs. 10-15 and the paper's "
+                                  "answers; inf: all)")
+    intrusion_points: int = _num(2, "intrusion: fewest intruding points of a cluster")
+    intrusion_frac: float = _num(0.3, "intrusion: least fraction of a cluster's points that "
+                                 "intrude")
     evade_margin: float = _num(0.1, "evasion: clearance (m) beyond R_s that makes a candidate "
                                "path safe")
     tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
@@ -377,6 +404,11 @@ class Params:
         "conditions, where the scan shows it gone from the chain's old place "
         "(classification.left_its_place) and it is not a straight run of points sliding "
         "along itself (slides_along_itself)")
+    chain_override_by: str = _static(
+        "place", "chain_override: what shows that a chain moved: 'place' (the scan shows it "
+        "gone from the chain's old place and it does not slide along itself) or 'intrusion' "
+        "(its points stand where the scan T/4 back saw free space, classification.intrusion; "
+        "the ring buffer keeps each scan's ranges)")
     slide_thick_m: float = _num(0.03, "chain_override: a cluster whose points spread less than "
                                 "this across their principal axis is a straight run (m)")
     slide_cos: float = _num(0.7, "chain_override: a straight run displaced within acos of "
@@ -469,6 +501,13 @@ class Params:
         if self.window_cell is None or float(self.window_cell) <= float(self.resolution):
             return self
         return self.for_resolution(float(self.window_cell))
+
+    @property
+    def keeps_ranges(self) -> bool:
+        """Whether the ring buffer keeps each scan's ranges (the intrusion test reads them:
+        ``intrusion``, or ``chain_override`` by 'intrusion')."""
+        return bool(self.intrusion) or (bool(self.chain_override)
+                                        and self.chain_override_by == "intrusion")
 
     @property
     def local_map_cells(self) -> int:
@@ -613,7 +652,8 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    reject_static_partner=False, assoc_predict=False, wait_safe=False,
                    reject_present_partner=False, track_halfway=False, evade=False,
                    blocked_escape=False, early_speed=0.0, evade_hold_s=0.0, escape_hold_s=0.0,
-                   assoc_chain=False, arc_fallback=False)
+                   assoc_chain=False, arc_fallback=False, intrusion=False,
+                   evade_reverse=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
@@ -733,9 +773,11 @@ def _validate(p: Params) -> None:
             ("ghost_from", ("movers", "dynamic", "movers_busy")),
             ("evade_guard", ("soft", "hard")),
             ("evade_plan", ("held", "steered")),
+            ("evade_rank", ("goal", "turn")),
             ("fallback_rule", ("blocked", "cheaper", "cheaper_calm")),
             ("chain_young", ("new", "paper", "chain", "own")),
             ("chain_break", ("none", "merge", "merge_split")),
+            ("chain_override_by", ("place", "intrusion")),
             ("tracker", ("none", "kalman")),
     ):
         if getattr(p, name) not in choices:
@@ -743,7 +785,8 @@ def _validate(p: Params) -> None:
             err(name, "must be " + ", ".join(listed[:-1]) + " or " + listed[-1])
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
                  "assoc_predict", "assoc_decisive", "wait_safe", "reject_present_partner",
-                 "track_halfway", "evade", "blocked_escape", "assoc_chain", "chain_override"):
+                 "track_halfway", "evade", "blocked_escape", "assoc_chain", "chain_override",
+                 "intrusion", "evade_reverse"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
     if not isinstance(p.scan_tables, (bool, np.bool_)):
@@ -807,6 +850,11 @@ def _validate(p: Params) -> None:
     check("min_points", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
     check("chain_min_points", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
     check("ghost_busy_scans", lambda v: v >= 1 and float(v).is_integer(), "must be an integer >= 1")
+    check("intrusion_points", lambda v: v >= 1 and float(v).is_integer() and v <= _I32_MAX,
+          "must be an integer >= 1")
+    check("intrusion_m", nonneg, "must be >= 0 and finite")
+    check("intrusion_range", lambda v: v >= 0, "must be >= 0 (inf: every cluster)")
+    check("intrusion_frac", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     check("fit_min_points", lambda v: v >= 3 and float(v).is_integer(),
           "must be an integer >= 3")
     for n in ("track_max_misses", "track_min_updates"):

@@ -228,7 +228,7 @@ def episode_step(world, ep: Episode, planner, pp, params,
         min_clear_dynamic=jnp.minimum(m.min_clear_dynamic, d_dyn - R),
         scenario_counts=m.scenario_counts + (jnp.arange(7) == scen).astype(i32),
         action_counts=m.action_counts + (jnp.arange(4) == act).astype(i32),
-        wait_steps=m.wait_steps + (v <= 0).astype(i32))
+        wait_steps=m.wait_steps + (jnp.abs(v) <= 0).astype(i32))
     active = ~sim.done
     new = Episode(sim=nsim, metrics=nm, planner=pstate, quality=quality)
     new = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, ep)

@@ -23,7 +23,7 @@ import numpy as np
 from . import classification as cls
 from .clustering import cluster_scan
 from .evasion import (early_lag, early_motion, escape, evade, ghosts_init, ghosts_now,
-                      ghosts_on, ghosts_store, hold)
+                      ghosts_on, ghosts_store, hold, intrusion)
 from .geometry import materialise
 from .morphin import morphin
 from .motion import collision_patch_ok, contact_reach_m, steer, unicycle
@@ -359,7 +359,8 @@ def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived
     perc, _ = cls.classify_from_history(clusters, history, params)
     if tracks is not None:                 # tracked velocities (Params.tracker)
         tracks, perc, _ = track_step(tracks, clusters, perc, params)
-    history = cls.history_push(history, clusters, perc, active=active)
+    history = cls.history_push(history, clusters, perc, active=active,
+                               ranges=ranges if params.keeps_ranges else None)
     K = params.max_clusters
     bc = clusters.beam_cluster
     # beams of clusters beyond K (overflow) or below min_points are still obstacles that were
@@ -770,6 +771,16 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
                                      params)
         movers = dynamic | early
         vel = jnp.where(dynamic[:, None], perc.velocity, ev_vel)
+        if params.intrusion:
+            # clusters within intrusion_range standing where the scan T/4 back saw free
+            # space: movers at the rate they came toward that scan's pose, where neither rule
+            # above calls them one (farther ones are left to the paper's answers)
+            i_vel, intr = intrusion(clusters, prev, prev_ok, params)
+            near = jnp.sum((clusters.center - pose[None, :2]) ** 2, -1) \
+                <= jnp.asarray(params.intrusion_range, jnp.float32) ** 2
+            intr = intr & near
+            vel = jnp.where((intr & ~movers)[:, None], i_vel, vel)
+            movers = movers | intr
         a_center, a_radius = clusters.center, clusters.radius
         if ghosts_on(params):
             ghosts = ghosts_store(clusters.center, vel, clusters.radius,
@@ -884,7 +895,7 @@ def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
         min_clear_dynamic=jnp.minimum(state.min_clear_dynamic, d_dyn - R),
         scenario_counts=state.scenario_counts.at[pred.step_scenario].add(1),
         action_counts=state.action_counts.at[action].add(1),
-        wait_steps=state.wait_steps + (v <= 0).astype(i32),     # as `sim` counts standing
+        wait_steps=state.wait_steps + (jnp.abs(v) <= 0).astype(i32),  # as `sim` counts
         overflow=state.overflow + clusters.overflow,
         n_clusters=state.n_clusters + q.n_clusters, n_correct=state.n_correct + q.n_correct,
         detected=state.detected | q.detected,

@@ -63,7 +63,7 @@ def _one(world, pose, t, hist, key, params):
     if tracks is not None:
         tracks, per, _ = track_step(tracks, c, per, params)
     q = perception_quality(c, per, s.hit, world, t)
-    hist = history_push(hist, c, per)
+    hist = history_push(hist, c, per, ranges=s.ranges)
     return (hist if tracks is None else (hist, tracks)), (s, c, per, q)
 
 

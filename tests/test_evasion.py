@@ -1,6 +1,7 @@
 """The evasion rule (`atcm_jax.evasion`, Params.evade): JAX against the NumPy reference on
 random cases, and what it does with a mover coming straight at the robot."""
 import math
+import types
 
 import jax
 import jax.numpy as jnp
@@ -8,10 +9,15 @@ import numpy as np
 
 from atcm_jax import Params
 from atcm_jax import classification as cls
-from atcm_jax.evasion import (Ghosts, early_motion, escape, evade, ghosts_now, ghosts_store,
-                              hold, path_clearance, planned_path)
+from atcm_jax.clustering import cluster_scan
+from atcm_jax.evasion import (Ghosts, early_lag, early_motion, escape, evade, ghosts_now,
+                              ghosts_store, hold, intrusion, path_clearance, planned_path)
+from atcm_jax.motion import steer, steer_reversible
+from atcm_jax.perception_quality import cluster_truth
 from atcm_jax.reference.evasion import (early_motion_ref, escape_ref, evade_ref, ghosts_ref,
-                                        hold_ref)
+                                        hold_ref, intrusion_ref)
+from atcm_jax.scan import scan
+from atcm_jax.worldgen import episode_keys, random_world
 from atcm_jax.window import neighbourhood_codes
 
 P = Params(evade=True, early_speed=0.3)      # early motion on, to test it too
@@ -389,3 +395,163 @@ def test_ghost_sources_follow_ghost_from():
         np.testing.assert_array_equal(np.asarray(got), movers if n_scans >= 2 else dynamic)
     assert 2 <= n_busy <= 10                      # both sides of the gate
     assert n_two >= 1 and n_many >= 1             # one scan: busy for 1, not for 2
+
+
+_intrusion = jax.jit(lambda pts, valid, bc, npts, mask, pose, rng, ok, p: intrusion(
+    types.SimpleNamespace(points=pts, valid=valid, beam_cluster=bc, n_points=npts, mask=mask),
+    types.SimpleNamespace(pose=pose, ranges=rng), ok, p))
+
+
+def test_intrusion_matches_reference():
+    """Random old scans and points in front of, on and behind the old beams' ends."""
+    p = Params(intrusion=True)
+    N = p.n_beams
+    rng = np.random.default_rng(3)
+    n_hit = n_clear = 0
+    for i in range(40):
+        pose = np.array([rng.uniform(2, 8), rng.uniform(2, 8), rng.uniform(-3, 3)], np.float32)
+        old = rng.uniform(0.5, 4.5, N).astype(np.float32)
+        old[rng.random(N) < 0.1] = np.inf
+        old[rng.random(N) < 0.03] = np.nan
+        old = old.astype(np.float16)                       # as the ring buffer keeps them
+        # points along bearings anywhere round the old pose, at depths about the old ranges
+        bear = pose[2] + np.deg2rad(rng.uniform(-120, 120, N))
+        beam = np.clip(np.round((bear - pose[2] + np.pi / 2) / np.deg2rad(0.5)), 0, N - 1)
+        ref = np.nan_to_num(np.minimum(old.astype(np.float32)[beam.astype(int)], 4.0),
+                            nan=1.0)
+        d = np.maximum(ref + rng.uniform(-0.6, 0.3, N), 0.05)
+        pts = (pose[:2] + np.stack([np.cos(bear), np.sin(bear)], 1) * d[:, None]).astype(
+            np.float32)
+        valid = rng.random(N) < 0.9
+        bc = np.where(valid, np.minimum(np.arange(N) // 40, K - 1), -1).astype(np.int32)
+        bc[rng.random(N) < 0.05] = -1
+        npts = np.array([(bc == k).sum() for k in range(K)], np.int32)
+        mask = npts > 0
+        ok = bool(rng.random() < 0.9)
+        pp = p.replace(intrusion_frac=float(rng.choice([0.0, 0.3, 0.6])),
+                       intrusion_points=int(rng.choice([1, 2, 5])))
+        vel, intr = jax.device_get(_intrusion(pts, valid, bc, npts, mask, pose, old, ok, pp))
+        vr, ir = intrusion_ref(pts, valid, bc, npts, mask, pose, old.astype(np.float32), ok, pp)
+        np.testing.assert_array_equal(intr, ir)
+        np.testing.assert_allclose(vel, vr, atol=1e-3)
+        n_hit += int(ir.sum())
+        n_clear += int((mask & ~ir).sum())
+    assert n_hit > 30 and n_clear > 30                  # both outcomes are exercised
+
+
+def test_intrusion_calls_no_static_cell_and_most_approaching_movers():
+    """Two scans 0.4 s apart (the early-motion lag) of random worlds, the robot driving on:
+    no cluster wholly on static cells intrudes (nothing static stands where a beam passed), and most
+    clusters of movers that came 0.1 m or more nearer do."""
+    p = Params(intrusion=True)
+    lag_s = int(early_lag(p)) * p.dt
+    keys = jax.vmap(lambda i: episode_keys(11, i)[0])(jnp.arange(48))
+    worlds, _ = jax.vmap(lambda k: random_world(k, p))(keys)
+
+    def one(w):
+        out = []
+        for t0 in (1.0, 3.0, 5.0):
+            # the robot drives 0.5 m/s toward the goal from its start
+            to = w.goal - w.start[:2]
+            th = jnp.arctan2(to[1], to[0])
+            u = jnp.stack([jnp.cos(th), jnp.sin(th)])
+            pa = jnp.concatenate([w.start[:2] + 0.5 * t0 * 0.2 * u, th[None]])
+            pb = jnp.concatenate([pa[:2] + 0.5 * lag_s * u, th[None]])
+            sa, sb = scan(w, pa, t0, p), scan(w, pb, t0 + lag_s, p)
+            c = cluster_scan(sb.ranges, pb, w.origin, p.ref_cell, p)
+            snap = types.SimpleNamespace(pose=pa, ranges=sa.ranges.astype(jnp.float16))
+            _, intr = intrusion(c, snap, True, p)
+            truth = cluster_truth(c.beam_cluster, sb.hit, p.max_clusters, w.dyn_mask.shape[-1])
+            obs = jnp.clip(truth - 1, 0, w.dyn_mask.shape[-1] - 1)
+            za, zb = w.dyn_centers(t0)[obs], w.dyn_centers(t0 + lag_s)[obs]
+            closer = (jnp.linalg.norm(za - pa[:2], axis=-1)
+                      - jnp.linalg.norm(zb - pb[:2], axis=-1)) >= 0.1
+            moving = jnp.linalg.norm(w.dyn_vel[obs], axis=-1) > 0
+            # only clusters wholly on static cells (a mover merged into a wall's cluster
+            # intrudes with its own points)
+            bc = jnp.where(c.beam_cluster >= 0, c.beam_cluster, p.max_clusters)
+            n_other = jax.ops.segment_sum((sb.hit != 0).astype(jnp.int32), bc,
+                                          num_segments=p.max_clusters + 1)[:-1]
+            static = c.mask & (truth == 0) & (n_other == 0)
+            approach = c.mask & (truth >= 1) & moving & closer & (c.n_points >= 3)
+            out.append((jnp.sum(static & intr), jnp.sum(static), jnp.sum(approach & intr),
+                        jnp.sum(approach)))
+        return jnp.sum(jnp.asarray(out), axis=0)
+
+    false_static, n_static, caught, n_approach = (int(x) for x in jnp.sum(
+        jax.jit(jax.vmap(one))(worlds), axis=0))
+    assert n_static > 500 and n_approach > 10
+    assert false_static == 0
+    assert caught >= 0.6 * n_approach
+
+
+PR = P.replace(evade_reverse=True)
+_evade_rev = jax.jit(lambda *a: evade(*a, PR, PR)[:3])
+_hold_rev = jax.jit(lambda *a: hold(*a, PR, PR))
+
+
+def test_reversing_evasion_and_hold_match_reference():
+    """`evade_reverse`: candidates behind the robot are backed toward; JAX against the
+    reference on the random cases of `test_evade_matches_reference_on_random_cases`, and the
+    rule then backs off in some of them (v < 0)."""
+    rng = np.random.default_rng(2)
+    origin = np.zeros(2, np.float32)
+    backs = fired = 0
+    for i in range(40):
+        pose, v, om, goal, center, radius, vel, moving, grid = _case(rng)
+        codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
+        got = jax.device_get(_evade_rev(pose, v, om, goal, center, radius, vel, moving, codes,
+                                        origin, np.float32(0.5)))
+        want = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
+                         origin, 0.5, PR)
+        assert bool(got[0]) == want[0]
+        np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
+        fired += want[0]
+        backs += want[0] and want[1] < 0
+        hh = np.float32(rng.uniform(-math.pi, math.pi))
+        got = jax.device_get(_hold_rev(pose, hh, center, radius, vel, moving, codes, origin,
+                                       np.float32(0.5)))
+        want = hold_ref(pose, float(hh), center, radius, vel, moving, grid, origin, 0.5, PR)
+        assert bool(got[0]) == want[0]
+        np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
+    assert fired >= 5 and backs >= 2
+
+
+def test_steer_reversible_backs_toward_a_heading_behind():
+    pose = jnp.array([0.0, 0.0, 0.0])
+    p = Params()
+    v, om = steer_reversible(pose, jnp.float32(math.pi), p.v_max, p)     # straight behind
+    assert float(v) == -p.v_max and abs(float(om)) < 1e-6
+    v, om = steer_reversible(pose, jnp.float32(0.2), p.v_max, p)         # ahead: as steer
+    np.testing.assert_allclose([float(v), float(om)],
+                               [float(x) for x in steer(pose, jnp.float32(0.2), p.v_max, p)])
+    v, om = steer_reversible(pose, jnp.float32(2.0), p.v_max, p)         # behind, to the left
+    assert float(v) < 0 and float(om) < 0          # the rear turns toward it (clockwise)
+
+
+PT = P.replace(evade_rank="turn")
+_evade_turn = jax.jit(lambda *a: evade(*a, PT, PT)[:3])
+
+
+def test_turn_ranked_evasion_matches_reference_and_turns_less():
+    """`evade_rank = "turn"`: the safe heading the robot turns least to reach; JAX against the
+    reference on the random cases above, and its command never needs more turning than the
+    goal-ranked one's, and in some cases less."""
+    rng = np.random.default_rng(2)
+    origin = np.zeros(2, np.float32)
+    less = 0
+    for _ in range(40):
+        pose, v, om, goal, center, radius, vel, moving, grid = _case(rng)
+        codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
+        got = jax.device_get(_evade_turn(pose, v, om, goal, center, radius, vel, moving, codes,
+                                         origin, np.float32(0.5)))
+        want = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
+                         origin, 0.5, PT)
+        assert bool(got[0]) == want[0]
+        np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
+        by_goal = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
+                            origin, 0.5, P)
+        if want[0] and by_goal[0]:
+            assert abs(want[2]) <= abs(by_goal[2]) + 1e-6
+            less += abs(want[2]) < abs(by_goal[2]) - 1e-6
+    assert less >= 2

@@ -330,7 +330,8 @@ def test_fig4_accuracy_hand_made():
 
 
 @pytest.mark.parametrize("young,override", [("new", False), ("paper", False),
-                                            ("chain", False), ("own", False), ("own", True)])
+                                            ("chain", False), ("own", False), ("own", True),
+                                            ("own", "intrusion")])
 def test_chain_matches_reference(young, override):
     """``assoc_chain``: the chain ids (step to step) and the labels, partners and velocities
     with the chain rule equal the reference's on random worlds with moving robots; the rule
@@ -341,15 +342,21 @@ def test_chain_matches_reference(young, override):
     ``chain_young``: a cluster whose chain has no cluster T back is DYNAMIC only with
     'paper', 'chain' or 'own' (and is, on these worlds), with 'chain' and 'own' at its
     chain's velocity. ``chain_override``: clusters whose chain reaches back T that Fig. 4
-    does not call DYNAMIC are DYNAMIC by their own chain (on these worlds too)."""
-    from atcm_jax.classification import STATIC
+    does not call DYNAMIC are DYNAMIC by their own chain (on these worlds too), shown to have
+    moved by their place ('place') or by the intrusion test ('intrusion')."""
+    from atcm_jax.classification import STATIC, early_lag
     from atcm_jax.reference import chain_ids_ref, chain_past_ref
+    from atcm_jax.reference.evasion import intrusion_ref
+    by = override if isinstance(override, str) else "place"
+    override = bool(override)
     # (the chains broken at merges and splits, the default, with 'own'; without, so that
     # 'paper' too finds pairs to reject on these few worlds)
     p = Params(assoc_chain=True, reject_present_partner=False, reject_static_partner=False,
                motion_gate=0.0, chain_young=young, chain_override=override,
-               chain_break="merge_split" if young == "own" else "none")
+               chain_override_by=by, chain_break="merge_split" if young == "own" else "none")
+    el = int(early_lag(p))
     checked = dyn = ties = rejected = ids = kept = bridged = young_dyn = early = over = 0
+    n_intr = 0
     for _, run in _runs(p, 5, n_batches=2, steps=2 * LAG + 1):
         cl, per = run[1], run[2]
         for i in range(B):
@@ -378,7 +385,14 @@ def test_chain_matches_reference(young, override):
                 past = chain_past_ref(cur, [dict(at(s - g), chain=ch(s - g))
                                             for g in range(LAG - 1, 0, -1)], p) \
                     if young in ("chain", "own") else None
-                ref = classify_ref(cur, prev, True, p, mid=mid, chain_past=past)
+                intr = None
+                if by == "intrusion":
+                    _, intr = intrusion_ref(
+                        cur["points"], cur["valid"], cur["beam_cluster"], cur["n_points"],
+                        cur["mask"], at(s - el)["pose"],
+                        np.asarray(run[0].ranges[s - el, i], np.float16).astype(float), True, p)
+                ref = classify_ref(cur, prev, True, p, mid=mid, chain_past=past, intruding=intr)
+                n_intr += 0 if intr is None else int(np.sum(intr & cur["mask"]))
                 bare = classify_ref(cur, prev, True, p.replace(assoc_chain=False), mid=mid)
                 rejected += int(np.sum((bare["label"] == DYNAMIC) & (ref["label"] != DYNAMIC)))
                 pi = take(take(per, s), i)
@@ -409,7 +423,12 @@ def test_chain_matches_reference(young, override):
                 assert not np.any(ref["label"][m] == DYNAMIC)
     assert early > 100, early
     assert (young_dyn > 0) == (young != "new"), young_dyn
-    assert (over > 0) == override, over
+    if by == "intrusion":
+        # on these few worlds intruding clusters occur (compared above) but none whose chain
+        # also moved theta_delta: the override by intrusion is measured in docs/perception.md
+        assert n_intr > 0, n_intr
+    else:
+        assert (over > 0) == override, over
     assert checked > 360 and dyn > 5 and ties <= 0.02 * checked, (checked, dyn, ties)
     assert ids > 2000 and 0.5 * ids < kept < ids, (ids, kept)
     assert p.chain_gap == 2 and bridged > 0, bridged

@@ -6,7 +6,7 @@ import math
 import numpy as np
 
 from .decision import near_occupied_ref
-from .motion import steer_ref, wrap
+from .motion import steer_ref, steer_reversible_ref, wrap
 
 NEW = 1
 
@@ -37,6 +37,49 @@ def early_motion_ref(center, label, mask, prev_center, prev_mask, prev_static, p
             moving[k] = True
             vel[k] = (np.asarray(center[k], float) - np.asarray(prev_center[bj], float)) / dt_e
     return vel, moving
+
+
+def intrusion_ref(points, valid, beam_cluster, n_points, mask, prev_pose, prev_ranges,
+                  prev_valid, params):
+    """``(velocity [K, 2], intruding [K])``: per cluster, its points that lie at least
+    intrusion_m short of the least range of the three beams of the old scan (pose
+    `prev_pose`, ranges `prev_ranges`, inf reaching range_m, NaN 0) nearest each point's
+    bearing from the old pose; a cluster intrudes with at least intrusion_points of them and
+    intrusion_frac of its points, at the mean of their capped depth toward the old pose per
+    second."""
+    K, N = len(mask), len(prev_ranges)
+    dt_e = early_lag_ref(params) * float(params.dt)
+    step = math.radians(float(params.beam_step_deg))
+    rng_max = float(params.range_m)
+    old = [0.0 if math.isnan(x) else min(float(x), rng_max) for x in prev_ranges]
+    count = np.zeros(K, int)
+    push = np.zeros((K, 2))
+    for i in range(len(valid)):
+        k = int(beam_cluster[i])
+        if not (valid[i] and k >= 0 and prev_valid):
+            continue
+        dx = float(points[i][0]) - float(prev_pose[0])
+        dy = float(points[i][1]) - float(prev_pose[1])
+        d = math.hypot(dx, dy)
+        a = (math.atan2(dy, dx) - float(prev_pose[2]) - math.radians(float(params.fov_start_deg))
+             + 0.5 * step) % (2 * math.pi)
+        j = int(math.floor(a / step))
+        if j > N - 1:
+            continue
+        rho = min(old[min(max(jj, 0), N - 1)] for jj in (j - 1, j, j + 1))
+        if d < rho - float(params.intrusion_m):
+            count[k] += 1
+            depth = min(rho - d, float(params.obstacle_v_max) * dt_e)
+            if d > 0:
+                push[k] += (-dx / d * depth, -dy / d * depth)
+    intr = np.zeros(K, bool)
+    vel = np.zeros((K, 2))
+    for k in range(K):
+        if (mask[k] and count[k] >= int(params.intrusion_points)
+                and count[k] >= float(params.intrusion_frac) * int(n_points[k])):
+            intr[k] = True
+            vel[k] = push[k] / (count[k] * dt_e)
+    return vel, intr
 
 
 def _clearance(path, center, radius, velocity, moving, params):
@@ -74,13 +117,15 @@ def _safety_stops(grid, origin, r, params):
     return stops
 
 
-def _drive_ref(pose, h, n, stops, params):
-    """Positions of the n steps of the controller steering to heading `h` at v_max, stopped
-    for good where the safety layer (`stops(x, x1)`, `_safety_stops`) stops a move."""
+def _drive_ref(pose, h, n, stops, params, reverse=False):
+    """Positions of the n steps of the controller steering to heading `h` at v_max (backing
+    toward a heading behind with `reverse`), stopped for good where the safety layer
+    (`stops(x, x1)`, `_safety_stops`) stops a move."""
     dt = float(params.dt)
+    ctrl = steer_reversible_ref if reverse else steer_ref
     x, th, stopped, path = np.asarray(pose[:2], float), float(pose[2]), False, []
     for _ in range(n):
-        vv, om = steer_ref(np.array([x[0], x[1], th]), h, float(params.v_max), params)
+        vv, om = ctrl(np.array([x[0], x[1], th]), h, float(params.v_max), params)
         th = wrap(th + om * dt)
         x1 = x + vv * dt * np.array([math.cos(th), math.sin(th)])
         if not stopped and stops(x, x1):
@@ -113,7 +158,7 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
     scores, headings = [], []
     for j in range(J):
         h = phi_goal + 2 * math.pi * j / J
-        path = _drive_ref(pose, h, N, stops, params)
+        path = _drive_ref(pose, h, N, stops, params, reverse=bool(params.evade_reverse))
         headings.append(h)
         scores.append(_clearance(path, center, radius, velocity, moving, params))
     stand = _clearance([np.asarray(pose[:2], float)] * N, center, radius, velocity, moving,
@@ -122,7 +167,13 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
     rank = [2 * min(j, J - j) + (1 if j > J // 2 else 0) for j in range(J)]
     safe = [j for j in range(J) if scores[j] >= margin]
     if safe:
-        choice = min(safe, key=lambda j: rank[j])
+        if getattr(params, "evade_rank", "goal") == "turn":
+            def turn(j):
+                e = abs(wrap(headings[j] - float(pose[2])))
+                return min(e, math.pi - e) if params.evade_reverse else e
+            choice = min(safe, key=lambda j: (turn(j), rank[j]))
+        else:
+            choice = min(safe, key=lambda j: rank[j])
     elif stand >= margin:
         choice = J
     else:
@@ -133,7 +184,8 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
         return False, v, omega
     if choice == J:
         return True, 0.0, 0.0
-    ve, oe = steer_ref(pose, headings[choice], float(params.v_max), params)
+    ctrl = steer_reversible_ref if params.evade_reverse else steer_ref
+    ve, oe = ctrl(pose, headings[choice], float(params.v_max), params)
     return True, ve, oe
 
 
@@ -143,10 +195,11 @@ def hold_ref(pose, heading, center, radius, velocity, moving, grid, origin, r, p
     N = int(params.evade_steps)
     stops = _safety_stops(grid, origin, r, params)
 
-    path = _drive_ref(pose, heading, N, stops, params)
+    path = _drive_ref(pose, heading, N, stops, params, reverse=bool(params.evade_reverse))
     ok = (_clearance(path, center, radius, velocity, moving, params) >=
           float(params.evade_margin)) and not np.allclose(path[0], pose[:2], rtol=0, atol=0)
-    v, om = steer_ref(pose, heading, float(params.v_max), params)
+    ctrl = steer_reversible_ref if params.evade_reverse else steer_ref
+    v, om = ctrl(pose, heading, float(params.v_max), params)
     return ok, v, om
 
 

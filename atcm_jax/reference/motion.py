@@ -24,6 +24,15 @@ def steer_ref(pose, heading_target, speed_target, params):
     return v, omega
 
 
+def steer_reversible_ref(pose, heading_target, speed_target, params):
+    """steer_ref, or backward (v < 0, the rear steered) where the heading error exceeds 90 deg."""
+    if abs(wrap(heading_target - pose[2])) > 0.5 * math.pi:
+        v, omega = steer_ref(np.array([pose[0], pose[1], wrap(pose[2] + math.pi)]),
+                             heading_target, speed_target, params)
+        return -v, omega
+    return steer_ref(pose, heading_target, speed_target, params)
+
+
 def unicycle_ref(pose, v, omega, dt):
     th = wrap(pose[2] + omega * dt)
     return np.array([pose[0] + v * dt * math.cos(th), pose[1] + v * dt * math.sin(th), th])

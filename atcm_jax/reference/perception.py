@@ -588,12 +588,13 @@ def _slides_ref(cur, k, d, params):
     return thick < t_th and cos > t_cos, tie
 
 
-def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
+def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None, intruding=None):
     """Eq. 12, the Fig. 4 tree and Eqs. 13-15 for each used slot of `cur`.
 
     `prev` may carry ``velocity`` / ``dynamic`` (for ``smooth_motion``); `mid`: the scan T/2
     earlier, for the track check (``motion_gate``), or None; `chain_past`: `chain_past_ref`
-    (``chain_young = 'chain'`` or 'own')."""
+    (``chain_young = 'chain'`` or 'own'); `intruding`: bool ``[K]`` (`intrusion_ref`), what
+    shows a chain moved with ``chain_override_by = 'intrusion'``."""
     K = len(cur["mask"])
     T = _f(params.T)
     s1, s2 = _f(params.theta_s1), _f(params.theta_s2)
@@ -737,11 +738,15 @@ def classify_ref(cur, prev, prev_valid, params, mid=None, chain_past=None):
                 # scan's view of its old place and its shape say it moved
                 if not ok:
                     continue
-                gone, t1 = _left_its_place_ref(cur, k, surface[k], params)
-                slide, t2 = _slides_ref(cur, k, d, params)
-                out["tie"][k] |= t1 or t2
-                if not gone or slide:
-                    continue
+                if getattr(params, "chain_override_by", "place") == "intrusion":
+                    if intruding is None or not intruding[k]:
+                        continue
+                else:
+                    gone, t1 = _left_its_place_ref(cur, k, surface[k], params)
+                    slide, t2 = _slides_ref(cur, k, d, params)
+                    out["tie"][k] |= t1 or t2
+                    if not gone or slide:
+                        continue
             for f in ("velocity_raw", "velocity"):
                 out[f][k] = 0.0
             out["speed"][k] = out["heading"][k] = 0.0

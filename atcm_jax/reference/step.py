@@ -13,6 +13,7 @@ import numpy as np
 
 from .decision import (morphin_ref, near_occupied_ref, predict_ref, update_perceived_ref,
                        update_window_ref)
+from .evasion import early_lag_ref, intrusion_ref
 from .motion import dynamic_distance_ref, static_distance_ref, steer_ref, unicycle_ref
 from .perception import (DYNAMIC_REF, NEW_REF, STATIC_REF, chain_ids_ref, chain_past_ref,
                          classify_ref, cluster_scan_ref)
@@ -129,7 +130,19 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     if getattr(params, "assoc_chain", False) and getattr(params, "chain_young", "new") in ("chain",
                                                                                        "own"):
         past = chain_past_ref(cur, hist, params)
-    perc = classify_ref(cur, prev, prev is not None, params, mid=mid, chain_past=past)
+    intruding = None
+    if getattr(params, "chain_override", False) and \
+            getattr(params, "chain_override_by", "place") == "intrusion":
+        el = early_lag_ref(params)
+        if len(hist) >= el:
+            old = hist[-el]
+            _, intruding = intrusion_ref(cur["points"], cur["valid"], cur["beam_cluster"],
+                                         cur["n_points"], cur["mask"], old["pose"],
+                                         old["ranges"], True, params)
+        else:
+            intruding = np.zeros(len(cur["mask"]), bool)
+    perc = classify_ref(cur, prev, prev is not None, params, mid=mid, chain_past=past,
+                        intruding=intruding)
     tracks = state.get("tracks")
     if getattr(params, "tracker", "none") != "none":              # the Kalman tracker
         if tracks is None:
@@ -137,7 +150,9 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
         tracks, vel, speed, heading, _, _ = track_step_ref(tracks, cur, perc, params)
         perc = dict(perc, velocity=vel, speed=speed, heading=heading)
     snap = dict(cur, velocity=perc["velocity"], dynamic=perc["label"] == DYNAMIC_REF,
-                static=perc["label"] == STATIC_REF)
+                static=perc["label"] == STATIC_REF,
+                # as the ring buffer keeps them (float16)
+                ranges=np.asarray(ranges, np.float16).astype(float))
     history = (hist + [snap])[-params.history_len:]
 
     beam_label = np.where(cur["beam_cluster"] >= 0,
