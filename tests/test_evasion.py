@@ -76,20 +76,27 @@ def _case(rng):
     return pose, v, om, goal, center, radius, vel, moving, grid
 
 
-def test_evade_matches_reference_on_random_cases():
-    rng = np.random.default_rng(2)
+def _evade_cases(fn, p, n=40, seed=2):
+    """The random cases of `_case`: the jitted evasion `fn` against `evade_ref` with `p`
+    (asserted equal); yields each case, its window-map codes, the generator (the caller may
+    draw more from it) and the reference's ``(evading, v, omega)``."""
+    rng = np.random.default_rng(seed)
     origin = np.zeros(2, np.float32)
-    fired = 0
-    for _ in range(40):
-        pose, v, om, goal, center, radius, vel, moving, grid = _case(rng)
+    for _ in range(n):
+        case = _case(rng)
+        pose, v, om, goal, center, radius, vel, moving, grid = case
         codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
-        got = jax.device_get(_evade(pose, v, om, goal, center, radius, vel, moving, codes,
-                                    origin, np.float32(0.5)))
+        got = jax.device_get(fn(pose, v, om, goal, center, radius, vel, moving, codes, origin,
+                                np.float32(0.5)))
         want = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
-                         origin, 0.5, P)
+                         origin, 0.5, p)
         assert bool(got[0]) == want[0]
         np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
-        fired += want[0]
+        yield case, codes, rng, want
+
+
+def test_evade_matches_reference_on_random_cases():
+    fired = sum(want[0] for *_, want in _evade_cases(_evade, P))
     assert 5 <= fired <= 35
 
 
@@ -494,18 +501,10 @@ def test_reversing_evasion_and_hold_match_reference():
     """`evade_reverse`: candidates behind the robot are backed toward; JAX against the
     reference on the random cases of `test_evade_matches_reference_on_random_cases`, and the
     rule then backs off in some of them (v < 0)."""
-    rng = np.random.default_rng(2)
     origin = np.zeros(2, np.float32)
     backs = fired = 0
-    for i in range(40):
-        pose, v, om, goal, center, radius, vel, moving, grid = _case(rng)
-        codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
-        got = jax.device_get(_evade_rev(pose, v, om, goal, center, radius, vel, moving, codes,
-                                        origin, np.float32(0.5)))
-        want = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
-                         origin, 0.5, PR)
-        assert bool(got[0]) == want[0]
-        np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
+    for case, codes, rng, want in _evade_cases(_evade_rev, PR):
+        pose, _, _, _, center, radius, vel, moving, grid = case
         fired += want[0]
         backs += want[0] and want[1] < 0
         hh = np.float32(rng.uniform(-math.pi, math.pi))
@@ -537,20 +536,11 @@ def test_turn_ranked_evasion_matches_reference_and_turns_less():
     """`evade_rank = "turn"`: the safe heading the robot turns least to reach; JAX against the
     reference on the random cases above, and its command never needs more turning than the
     goal-ranked one's, and in some cases less."""
-    rng = np.random.default_rng(2)
-    origin = np.zeros(2, np.float32)
     less = 0
-    for _ in range(40):
-        pose, v, om, goal, center, radius, vel, moving, grid = _case(rng)
-        codes = neighbourhood_codes(jnp.asarray(grid), P.clear_cells)
-        got = jax.device_get(_evade_turn(pose, v, om, goal, center, radius, vel, moving, codes,
-                                         origin, np.float32(0.5)))
-        want = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
-                         origin, 0.5, PT)
-        assert bool(got[0]) == want[0]
-        np.testing.assert_allclose([float(got[1]), float(got[2])], want[1:], atol=1e-4)
+    for case, _, _, want in _evade_cases(_evade_turn, PT):
+        pose, v, om, goal, center, radius, vel, moving, grid = case
         by_goal = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
-                            origin, 0.5, P)
+                            np.zeros(2, np.float32), 0.5, P)
         if want[0] and by_goal[0]:
             assert abs(want[2]) <= abs(by_goal[2]) + 1e-6
             less += abs(want[2]) < abs(by_goal[2]) - 1e-6
