@@ -399,13 +399,12 @@ class Params:
         "more than obstacle_v_max, with the chain's velocity; else NEW, or STATIC where "
         "Fig. 4 says so)")
     chain_override: bool = _static(
-        False, "chain_young 'own': a cluster whose chain reaches back T and that Fig. 4 (or a "
+        True, "chain_young 'own': a cluster whose chain reaches back T and that Fig. 4 (or a "
         "partner rule) does not call DYNAMIC is judged by its own chain too, on the same "
-        "conditions, where the scan shows it gone from the chain's old place "
-        "(classification.left_its_place) and it is not a straight run of points sliding "
-        "along itself (slides_along_itself)")
+        "conditions, where chain_override_by shows it moved (default measured: "
+        "docs/perception.md, Session 21)")
     chain_override_by: str = _static(
-        "place", "chain_override: what shows that a chain moved: 'place' (the scan shows it "
+        "intrusion", "chain_override: what shows that a chain moved: 'place' (the scan shows it "
         "gone from the chain's old place and it does not slide along itself) or 'intrusion' "
         "(its points stand where the scan T/4 back saw free space, classification.intrusion; "
         "the ring buffer keeps each scan's ranges)")
@@ -653,7 +652,7 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    reject_present_partner=False, track_halfway=False, evade=False,
                    blocked_escape=False, early_speed=0.0, evade_hold_s=0.0, escape_hold_s=0.0,
                    assoc_chain=False, arc_fallback=False, intrusion=False,
-                   evade_reverse=False)
+                   evade_reverse=False, chain_override=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
