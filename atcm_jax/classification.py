@@ -149,7 +149,16 @@ def snapshot(clusters: Clusters, perception: "Perception | None" = None,
                     raster=clusters.raster, velocity=vel, dynamic=dyn,
                     fit_center=_fit_center(clusters), static=stat, chain=chain,
                     n_points=clusters.n_points.astype(jnp.int32),
-                    ranges=None if ranges is None else jnp.asarray(ranges, jnp.float16))
+                    ranges=None if ranges is None else _stored_ranges(ranges))
+
+
+def _stored_ranges(ranges):
+    """A scan's ranges as the ring buffer keeps them: float16, finite (the state holds no NaN
+    or inf: `jax_debug_nans` and the property tests check it): a dropped beam (NaN) as -1, which
+    the intrusion test reads as no beam, no return (+inf) as 6e4 m, which it reads as the
+    sensor range."""
+    r = jnp.asarray(ranges, jnp.float32)
+    return jnp.where(jnp.isnan(r), -1.0, jnp.minimum(r, 6.0e4)).astype(jnp.float16)
 
 
 def _empty_snapshot(params) -> Snapshot:
@@ -667,12 +676,13 @@ def early_lag(params):
 
 def intrusion(clusters, prev, prev_valid, params):
     """The clusters that stand where the scan ``early_lag`` steps back saw free space
-    (``Params.intrusion``, ``chain_override_by = 'intrusion'``): a point intrudes when it lies at least ``intrusion_m`` short of
-    the least range of the three beams of that scan nearest its bearing from that scan's pose
-    (a beam with no return reaching ``range_m``; the least of three, so that a static
-    surface seen at a grazing angle, or an edge that one beam just missed, never intrudes).
-    Nothing static can stand where a beam passed freely; a mover entering that space does
-    at once, before Eqs. 10-15 (T s) or early motion (a partner in that scan) can say so.
+    (``Params.intrusion``, ``chain_override_by = 'intrusion'``): a point intrudes when it lies
+    at least ``intrusion_m`` short of the least range of the three beams of that scan nearest
+    its bearing from that scan's pose (a beam with no return reaching ``range_m``; the least of
+    three, so that a static surface seen at a grazing angle, or an edge that one beam just
+    missed, never intrudes). Nothing static can stand where a beam passed freely; a mover
+    entering that space does at once, before Eqs. 10-15 (T s) or early motion (a partner in
+    that scan) can say so.
 
     Args:
       clusters: this scan's `Clusters` (points, valid, beam_cluster, n_points, mask).
@@ -697,7 +707,9 @@ def intrusion(clusters, prev, prev_valid, params):
     j = jnp.floor(a / step).astype(i32)                  # the old beam nearest the bearing
     inside = j <= N - 1
     old = prev.ranges.astype(f32)
-    old = jnp.where(jnp.isnan(old), 0.0, jnp.minimum(old, jnp.asarray(params.range_m, f32)))
+    # a dropped beam (NaN, or -1 as the ring buffer keeps it) passed nowhere
+    old = jnp.where(jnp.isnan(old) | (old < 0), 0.0,
+                    jnp.minimum(old, jnp.asarray(params.range_m, f32)))
     rho = jnp.minimum(jnp.minimum(old[jnp.clip(j - 1, 0, N - 1)], old[jnp.clip(j, 0, N - 1)]),
                       old[jnp.clip(j + 1, 0, N - 1)])
     hit = (clusters.valid & inside & jnp.asarray(prev_valid, bool)

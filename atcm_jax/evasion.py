@@ -40,8 +40,8 @@ from .motion import steer, steer_reversible
 from .window import near_hard_guard, near_occupied_xy
 
 __all__ = ["IMPROVE_M", "early_lag", "early_motion", "intrusion", "path_clearance",
-           "candidate_paths", "planned_path", "evade", "hold", "escape", "Ghosts", "ghosts_on", "ghosts_init", "in_view",
-           "ghosts_now", "ghosts_store"]
+           "candidate_paths", "planned_path", "evade", "hold", "escape", "Ghosts", "ghosts_on",
+           "ghosts_init", "in_view", "ghosts_now", "ghosts_store"]
 
 #: least clearance gain (m) for the evasion rule to take over from the plan
 IMPROVE_M = 1e-3

@@ -43,15 +43,15 @@ def intrusion_ref(points, valid, beam_cluster, n_points, mask, prev_pose, prev_r
                   prev_valid, params):
     """``(velocity [K, 2], intruding [K])``: per cluster, its points that lie at least
     intrusion_m short of the least range of the three beams of the old scan (pose
-    `prev_pose`, ranges `prev_ranges`, inf reaching range_m, NaN 0) nearest each point's
-    bearing from the old pose; a cluster intrudes with at least intrusion_points of them and
-    intrusion_frac of its points, at the mean of their capped depth toward the old pose per
-    second."""
+    `prev_pose`, ranges `prev_ranges`: inf reaching range_m, NaN or negative 0) nearest each
+    point's bearing from the old pose; a cluster intrudes with at least intrusion_points of
+    them and intrusion_frac of its points, at the mean of their capped depth toward the old
+    pose per second."""
     K, N = len(mask), len(prev_ranges)
     dt_e = early_lag_ref(params) * float(params.dt)
     step = math.radians(float(params.beam_step_deg))
     rng_max = float(params.range_m)
-    old = [0.0 if math.isnan(x) else min(float(x), rng_max) for x in prev_ranges]
+    old = [0.0 if (math.isnan(x) or x < 0) else min(float(x), rng_max) for x in prev_ranges]
     count = np.zeros(K, int)
     push = np.zeros((K, 2))
     for i in range(len(valid)):
