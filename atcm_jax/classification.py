@@ -787,10 +787,11 @@ def slides_along_itself(current: Clusters, d, params):
             & (cos > jnp.asarray(params.slide_cos, jnp.float32)))
 
 
-def classify_from_history(current: Clusters, history: History, params):
+def classify_from_history(current: Clusters, history: History, params, intruding=None):
     """`classify` against the ring buffer: the scan T earlier as comparison, the one T/2
     earlier for the track check. Returns ``(Perception, bool [] whether a comparison
-    existed)``; the buffer is not pushed."""
+    existed)``; the buffer is not pushed. `intruding`: `intrusion`'s flags for `current`
+    where the caller has them (computed here otherwise, where the override needs them)."""
     prev, prev_ok = history_get(history, comparison_lag(params))
     mid, mid_ok = history_get(history, middle_lag(params))
     chain = past = None
@@ -802,13 +803,18 @@ def classify_from_history(current: Clusters, history: History, params):
             past = chain_past(current.mask, chain, history, params,
                               n_points=current.n_points if params.chain_young == "own"
                               else None)
-    intr = None
-    if params.chain_override and params.chain_override_by == "intrusion":
-        # (before the push: the scan early_lag steps back is early_lag pushes ago)
-        snap_e, ok_e = history_get(history, early_lag(params))
-        intr = intrusion(current, snap_e, ok_e, params)[1]
+    if (params.chain_override and params.chain_override_by == "intrusion"
+            and intruding is None):
+        intruding = intrusion_from_history(current, history, params)[1]
     return classify(current, prev, prev_ok, params, middle=mid, middle_valid=mid_ok,
-                    chain=chain, chain_past=past, intruding=intr), prev_ok
+                    chain=chain, chain_past=past, intruding=intruding), prev_ok
+
+
+def intrusion_from_history(current: Clusters, history: History, params):
+    """`intrusion` of `current` against the ring buffer before this scan's push (the scan
+    early_lag steps back is early_lag pushes ago): ``(velocity [K, 2], intruding [K])``."""
+    snap_e, ok_e = history_get(history, early_lag(params))
+    return intrusion(current, snap_e, ok_e, params)
 
 
 def chain_past(mask, chain, history: History, params, n_points=None):

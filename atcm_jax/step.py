@@ -309,7 +309,9 @@ class Perceived(NamedTuple):
     window-map query (`codes`, `known`); `known`: the map with the world's outside occupied,
     as the step's queries see it; `memory`: the coarse memory after the step (None
     without one); `goal_dist`: the memory's path length from the robot to the goal (m),
-    which the progress monitor then measures progress by (None without a memory)."""
+    which the progress monitor then measures progress by (None without a memory);
+    `intrusion`: `classification.intrusion`'s ``(velocity, intruding)`` for this scan (None
+    unless ``Params.keeps_ranges``)."""
     scan: Any
     clusters: Any
     perception: Any
@@ -329,6 +331,7 @@ class Perceived(NamedTuple):
     known: Any = None
     memory: Any = None
     goal_dist: Any = None
+    intrusion: Any = None
 
 
 def perceive(world, pose, t, key, history, perceived, window_center, sub_target, first, params,
@@ -356,7 +359,11 @@ def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived
     `memory`: the robot's coarse memory (`memory.Memory`; ``Params.subtarget = 'memory'``)."""
     # clusters are described on the reference grid (SPEC §0: the paper's cells, any map)
     clusters = cluster_scan(ranges, pose, origin, params.ref_cell, params)
-    perc, _ = cls.classify_from_history(clusters, history, params)
+    # the intrusion test once, for the override (classification) and the evasion (`decide`)
+    intr = cls.intrusion_from_history(clusters, history, params) if params.keeps_ranges \
+        else None
+    perc, _ = cls.classify_from_history(clusters, history, params,
+                                        intruding=None if intr is None else intr[1])
     if tracks is not None:                 # tracked velocities (Params.tracker)
         tracks, perc, _ = track_step(tracks, clusters, perc, params)
     history = cls.history_push(history, clusters, perc, active=active,
@@ -422,7 +429,7 @@ def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived
                      new_window=new_window, to_target=to_target, dist_target=dist_target,
                      at_goal=at_goal, pred=pred, tracks=tracks, map_offset=offset,
                      map_origin=m_origin, known=known, memory=memory,
-                     goal_dist=goal_dist)
+                     goal_dist=goal_dist, intrusion=intr)
 
 
 def blocked_sign(turn_sign, last_action, last_omega, turn_dir=None):
@@ -775,7 +782,8 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
             # clusters within intrusion_range standing where the scan T/4 back saw free
             # space: movers at the rate they came toward that scan's pose, where neither rule
             # above calls them one (farther ones are left to the paper's answers)
-            i_vel, intr = intrusion(clusters, prev, prev_ok, params)
+            i_vel, intr = (pc.intrusion if pc.intrusion is not None
+                           else intrusion(clusters, prev, prev_ok, params))
             near = jnp.sum((clusters.center - pose[None, :2]) ** 2, -1) \
                 <= jnp.asarray(params.intrusion_range, jnp.float32) ** 2
             intr = intr & near
