@@ -15,7 +15,8 @@ from .geometry import wrap_angle
 from .world import BOX
 
 __all__ = ["unicycle", "steer", "segment_box_distance", "segment_point_distance",
-           "static_distance", "dynamic_distance", "collision_patch_ok", "contact_reach_m"]
+           "static_distance", "dynamic_distance", "collision_patch_ok", "contact_reach_m",
+           "hold_spawns"]
 
 #: cells on each side of the robot's cell that the static contact test examines at the paper's
 #: 0.5 m grid (the default of `static_distance`); a run uses ``params.patch_cells``, derived
@@ -149,3 +150,21 @@ def dynamic_distance(world, a, b, t0, t1):
     d = jnp.where(world.dyn_kind == BOX, d_box, d_disc)
     present = world.dyn_present(t0) | world.dyn_present(t1)
     return jnp.where(present, d, jnp.inf)
+
+
+def hold_spawns(world, wait, pose, t, params):
+    """The appearance waits after this step's check (``Params.spawn_hold``; world dynamics,
+    not perception): a dynamic obstacle that would appear during the step from `t` (its
+    delayed ``t_on`` in ``(t, t + dt]``) while the robot at `pose` is within ``R + extent +
+    spawn_hold`` of its spawn point ``dyn_pos`` waits one more step. Nothing that already
+    exists moves, and nothing appears inside or beside the robot: the random worlds check
+    their spawns against the robot's nominal schedule only, which a delayed robot does not
+    keep. Returns `wait` ``[D]`` (s) after the check."""
+    f32 = jnp.float32
+    t_on = world.dyn_t_on + wait
+    dt = jnp.asarray(params.dt, f32)
+    due = world.dyn_mask & (t_on > t) & (t_on <= t + dt)
+    d = jnp.sqrt(jnp.sum((world.dyn_pos - pose[None, :2]) ** 2, -1))
+    gap = jnp.asarray(params.spawn_hold, f32)
+    near = d < params.robot_radius + world.dyn_extent() + gap
+    return jnp.where(due & near & (gap >= 0), wait + dt, wait).astype(f32)

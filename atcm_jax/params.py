@@ -206,6 +206,12 @@ class Params:
     beam_step_deg: float = _num(0.5, "angular step between beams, also dphi of Eq. 3 (deg)")
     noise_std: float = _num(0.0, "Gaussian range noise sigma_rho (m)")
     dropout: float = _num(0.0, "probability that a beam returns NaN")
+    spawn_hold: float = _num(
+        0.5, "simulator (the world, not the robot): a dynamic obstacle whose t_on comes while "
+        "the robot's disc is within this clearance (m) of the obstacle's body at its spawn "
+        "point appears only once the robot has left (its whole timeline waits, step by step; "
+        "the random worlds' own spawn gap, which they check against the robot's nominal "
+        "schedule only); negative: appearances never wait")
     # clustering, SPEC §3
     lam: float = _num(1.2, "lambda of Eq. 3 (paper)")
     theta0: float = _num(0.1, "additive term of the breakpoint threshold (m); SPEC's 0 splits "
@@ -827,6 +833,7 @@ def _validate(p: Params) -> None:
     check("slide_thick_m", nonneg, "must be >= 0 and finite")
     check("slide_cos", lambda v: 0 <= v <= 1, "must be in [0, 1]")
     check("fov_start_deg", finite, "must be finite")
+    check("spawn_hold", finite, "must be finite (negative: off)")
     check("dropout", lambda v: 0 <= v < 1, "must be in [0, 1)")
     check("arc_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")
     check("fallback_check_frac", lambda v: 0 < v <= 1, "must be in (0, 1]")

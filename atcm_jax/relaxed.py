@@ -64,7 +64,8 @@ import numpy as np
 from . import classification as cls
 from .morphin import arc_frame, arc_terms, hard_select, soft_select, wrap_offset
 from .prediction import BLOCKED, MORPHIN
-from .step import RUNNING, SUCCESS, TIMEOUT, command, init_state, move, window_map
+from .step import (RUNNING, SUCCESS, TIMEOUT, command, init_state, move, window_map)
+from .motion import hold_spawns
 from .window import window_frame
 from .step import perceive as perceive_step
 
@@ -105,14 +106,15 @@ class Ctrl:
 @chex.dataclass(frozen=True)
 class PercState:
     """What perception carries from step to step (no gradient): window map, rolling window,
-    scan ring buffer, PRNG key and the coarse memory (``Params.subtarget = 'memory'``, else
-    None)."""
+    scan ring buffer, PRNG key, the simulator's appearance waits (`step.State.dyn_wait`) and
+    the coarse memory (``Params.subtarget = 'memory'``, else None)."""
     perceived: chex.Array
     map_offset: chex.Array
     window_center: chex.Array
     sub_target: chex.Array
     history: cls.History
     key: chex.Array
+    dyn_wait: chex.Array
     memory: Any = None
 
 
@@ -121,7 +123,8 @@ class Percept:
     """One step's perception output that `act` reads (held fixed in the backward pass):
     sub-target ``[2]``, at_goal, action (before BLOCKED), the threat's centre ``[2]``, the
     arc terms ``[A]`` of `morphin.arc_terms` and phi0, the blocked turn sign, the window
-    map's neighbourhood codes (for the step's safety layer) and the scenario code."""
+    map's neighbourhood codes (for the step's safety layer), the scenario code and the
+    simulator's appearance waits ``[D]`` this step (`step.hold_spawns`)."""
     target: chex.Array
     at_goal: chex.Array
     action: chex.Array
@@ -138,6 +141,7 @@ class Percept:
     codes: chex.Array
     map_origin: chex.Array
     scenario: chex.Array
+    dyn_wait: chex.Array
 
 
 # ----------------------------------------------------------------------------- weights -----
@@ -180,7 +184,8 @@ def init(world, params, key):
                 clear=jnp.asarray(jnp.inf, jnp.float32))
     ps = PercState(perceived=window_map(s, world.occupancy.shape[-2:], params),
                    map_offset=s.map_offset, window_center=s.window_center,
-                   sub_target=s.sub_target, history=s.history, key=s.key, memory=s.memory)
+                   sub_target=s.sub_target, history=s.history, key=s.key,
+                   dyn_wait=s.dyn_wait, memory=s.memory)
     return ctrl, ps
 
 
@@ -191,6 +196,8 @@ def perceive(world, ctrl: Ctrl, ps: PercState, params) -> tuple[PercState, Perce
     pose, t = sg(ctrl.pose), sg(ctrl.t)
     params = sg(params)
     key, k_scan = jax.random.split(ps.key)
+    dyn_wait = hold_spawns(world, ps.dyn_wait, pose, t, params)
+    world = world.delayed(dyn_wait)
     p = perceive_step(world, pose, t, k_scan, ps.history, ps.perceived, ps.window_center,
                       ps.sub_target, ctrl.step == 0, params, map_offset=ps.map_offset,
                       memory=ps.memory)
@@ -214,9 +221,10 @@ def perceive(world, ctrl: Ctrl, ps: PercState, params) -> tuple[PercState, Perce
                  turning=turning, dist=dist, entries=entries, arc_blocked=arc_blocked,
                  offset=offset, kappa=kappa,
                  turn_sign=jnp.where(kappa[jnp.argmax(free)] < 0, -1.0, 1.0),
-                 codes=codes, map_origin=origin, scenario=pred.step_scenario.astype(jnp.int32))
+                 codes=codes, map_origin=origin, scenario=pred.step_scenario.astype(jnp.int32),
+                 dyn_wait=dyn_wait)
     nps = PercState(perceived=perceived, map_offset=p.map_offset, window_center=center, sub_target=target,
-                    history=history, key=key, memory=p.memory)
+                    history=history, key=key, dyn_wait=dyn_wait, memory=p.memory)
     return nps, pc
 
 
@@ -228,6 +236,7 @@ def act(world, ctrl: Ctrl, pc: Percept, params, hard=False, unsafe=None):
     taken from the window map, or replayed when given."""
     f32, i32 = jnp.float32, jnp.int32
     pose, t = ctrl.pose, ctrl.t
+    world = world.delayed(pc.dyn_wait)          # the truth as `perceive` held it back
     terms = (pc.phi0, pc.length, pc.turning, pc.dist, pc.entries, pc.arc_blocked, pc.offset,
              pc.kappa)
     _, blocked, h_heading, h_kappa = hard_select(params, *terms)

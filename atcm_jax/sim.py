@@ -17,7 +17,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from .motion import dynamic_distance, static_distance, unicycle
+from .motion import dynamic_distance, hold_spawns, static_distance, unicycle
 from .planners.base import Observation
 from .scan import bind_params, map_tables, scan, tables_axis
 from .world import World
@@ -44,6 +44,9 @@ class SimState:
       outcome:      int32 ``[]``, RUNNING / SUCCESS / COLLISION / TIMEOUT.
       steps_to_end: int32 ``[]``, steps the episode took (0 while running).
       key:          PRNG key ``[2]`` (scan noise and dropout).
+      dyn_wait:     float32 ``[D]``, seconds each dynamic obstacle's appearance has been
+                    held back (``Params.spawn_hold``, `motion.hold_spawns`): the episode's
+                    world is ``world.delayed(dyn_wait)``.
     """
 
     t: chex.Array
@@ -55,6 +58,7 @@ class SimState:
     outcome: chex.Array
     steps_to_end: chex.Array
     key: chex.Array
+    dyn_wait: chex.Array
 
 
 @chex.dataclass(frozen=True)
@@ -166,7 +170,7 @@ def _sim0(world, params, key) -> SimState:
                     pose=jnp.asarray(world.start, f32), v=jnp.zeros((), f32),
                     omega=jnp.zeros((), f32), done=jnp.zeros((), bool),
                     outcome=jnp.asarray(RUNNING, i32), steps_to_end=jnp.zeros((), i32),
-                    key=key)
+                    key=key, dyn_wait=jnp.zeros(world.dyn_mask.shape[-1], f32))
 
 
 def init_episode(world, planner, pp, params, key, tables=None) -> Episode:
@@ -203,6 +207,8 @@ def episode_step(world, ep: Episode, planner, pp, params,
     f32, i32 = jnp.float32, jnp.int32
     sim = ep.sim
     key, k_scan = jax.random.split(sim.key)
+    dyn_wait = hold_spawns(world, sim.dyn_wait, sim.pose, sim.t, params)
+    world = world.delayed(dyn_wait)     # the truth this step: appearances held back so far
     obs, s = observe(world, sim, params, k_scan, tables)
     v, omega, pstate, prec = planner.plan(obs, ep.planner, pp, params)
     quality = ep.quality
@@ -217,7 +223,8 @@ def episode_step(world, ep: Episode, planner, pp, params,
     done = outcome != RUNNING
     nsim = SimState(t=sim.t + params.dt, step=sim.step + 1, pose=new_pose, v=v, omega=omega,
                     done=done, outcome=outcome,
-                    steps_to_end=jnp.where(done, sim.step + 1, 0).astype(i32), key=key)
+                    steps_to_end=jnp.where(done, sim.step + 1, 0).astype(i32), key=key,
+                    dyn_wait=dyn_wait)
     R = params.robot_radius
     m = ep.metrics
     act = jnp.clip(jnp.asarray(prec.get("action", -1), i32), -1, 3)

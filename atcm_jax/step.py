@@ -26,7 +26,7 @@ from .evasion import (early_lag, early_motion, escape, evade, ghosts_init, ghost
                       ghosts_on, ghosts_store, hold, intrusion)
 from .geometry import materialise
 from .morphin import morphin
-from .motion import collision_patch_ok, contact_reach_m, steer, unicycle
+from .motion import collision_patch_ok, contact_reach_m, hold_spawns, steer, unicycle
 from .params import cells_for, same_resolution
 from .perception_quality import perception_quality
 from .placement import check_start_goal
@@ -105,6 +105,10 @@ class State:
       evade_heading:     float32 ``[]``, that heading (rad).
       escape_left:       int32 ``[]``, steps a blocked step may still escape at once
                          (``Params.escape_hold_s``).
+      dyn_wait:          float32 ``[D]``, seconds each dynamic obstacle's appearance has
+                         been held back so far (``Params.spawn_hold``; the simulator's, never
+                         read by the robot): the episode's world is
+                         ``world.delayed(dyn_wait)``.
       ghosts:            `evasion.Ghosts`, movers out of view, where `evasion.ghosts_on`,
                          else None.
       tracks:            `tracker.Tracks` with ``Params.tracker = 'kalman'``, else None.
@@ -153,6 +157,7 @@ class State:
     evade_left: chex.Array
     evade_heading: chex.Array
     escape_left: chex.Array
+    dyn_wait: chex.Array
     # the Kalman tracker's tracks (None without one)
     tracks: Any = None
     # the coarse memory of the whole map (None without subtarget 'memory')
@@ -293,6 +298,7 @@ def init_state(world, params, key) -> State:
         progress_step=jnp.zeros((), i32), recover_left=jnp.zeros((), i32),
         recover_heading=jnp.zeros((), f32), evade_left=jnp.zeros((), i32),
         evade_heading=jnp.zeros((), f32), escape_left=jnp.zeros((), i32),
+        dyn_wait=jnp.zeros(D, f32),
         tracks=tracks_init(params) if params.tracker != "none" else None,
         memory=(memory_init(world.goal, world.origin, world.occupancy.shape[-2:], params)
                 if params.subtarget == "memory" else None),
@@ -858,6 +864,8 @@ def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
     r = world.resolution
     pose, t = state.pose, state.t
     key, k_scan = jax.random.split(state.key)
+    dyn_wait = hold_spawns(world, state.dyn_wait, pose, t, params)
+    world = world.delayed(dyn_wait)     # the truth this step: appearances held back so far
 
     active = ~state.done
     pc = perceive(world, pose, t, k_scan, state.history,
@@ -916,7 +924,7 @@ def step(world, state: State, params, tables=None) -> tuple[State, StepRecord]:
         turn_dir=turn_dir, turn_acc=turn_acc, turn_xy=turn_xy, best_goal=best_goal,
         progress_step=progress_step, recover_left=rec_left, recover_heading=rec_heading,
         evade_left=dc.evade_left, evade_heading=dc.evade_heading, escape_left=dc.escape_left,
-        tracks=pc.tracks, memory=pc.memory, ghosts=dc.ghosts)
+        dyn_wait=dyn_wait, tracks=pc.tracks, memory=pc.memory, ghosts=dc.ghosts)
     # a finished episode stays exactly as it ended (the ring buffer, the largest part of the
     # state, was already left alone by history_push: a select over all of it is not free)
     frozen = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b),

@@ -67,6 +67,18 @@ class World:
         t = jnp.asarray(t, jnp.float32)[..., None]
         return self.dyn_mask & (self.dyn_t_on <= t) & (t < self.dyn_t_off)
 
+    def dyn_extent(self):
+        """Each obstacle's reach from its centre: disc radius, box half-diagonal ``[..., D]``."""
+        box = jnp.sqrt(jnp.sum(self.dyn_size ** 2, -1))
+        return jnp.where(self.dyn_kind == BOX, box, self.dyn_size[..., 0])
+
+    def delayed(self, wait):
+        """The world with obstacle k's whole timeline (``t_on``, ``t_off``) later by
+        ``wait[..., k]`` s: what the episode met where the simulator held appearances back
+        (`step.State.dyn_wait`, ``Params.spawn_hold``)."""
+        wait = jnp.asarray(wait, jnp.float32)
+        return self.replace(dyn_t_on=self.dyn_t_on + wait, dyn_t_off=self.dyn_t_off + wait)
+
     @property
     def shape(self) -> tuple[int, int]:
         return tuple(self.occupancy.shape[-2:])

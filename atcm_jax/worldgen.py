@@ -26,7 +26,10 @@ A random world (`random_world`) is built on the ``params.grid_shape`` grid at
   ``(-jitter, jitter)`` s, so that it may pass before, with or after the robot: scenarios 2, 3,
   4, 5 and 6), and it starts `lead` metres upstream on its heading (earlier if that would need
   ``t_on < 0``: then it starts at ``t = 0`` nearer to ``P``). An obstacle that would start on the
-  robot's nominal position is dropped (its slot stays empty).
+  robot's nominal position is dropped (its slot stays empty). The real robot keeps no
+  schedule (it waits, turns, evades): where it is within the same gap of a spawn point when
+  the obstacle is due, the simulator holds the appearance back until it has left
+  (``Params.spawn_hold``, `motion.hold_spawns`).
 * **feasibility** (`inflate` + `grid_distance`): robot-centre positions on a grid `sub`
   (default 2) times finer than the cells (cell centres, edge midpoints and corners) are free
   when they are at least ``clearance`` from every occupied cell and from the outside of the

@@ -55,6 +55,8 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
         worlds, info = gen(idx)
         keys = jax.vmap(lambda i: episode_keys(seed, i)[1])(idx)
         final, traj = rollout_batch(worlds, p, keys, num_steps=steps, record=True)
+        # the worlds as the episodes met them (appearances held back, `motion.hold_spawns`)
+        worlds = worlds.delayed(final.dyn_wait)
         final, traj, worlds, info = jax.device_get((final, traj, worlds, info))
         feas = np.asarray(info["feasible"], bool)
         for b in np.flatnonzero(feas):

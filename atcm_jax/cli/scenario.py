@@ -77,6 +77,7 @@ def cmd_scenario(args) -> dict:
     out = Path(args.out)
     if planner is None:
         final, traj, summary = run_episode(world, params, key, num_steps=args.steps)
+        world = world.delayed(final.dyn_wait)   # drawn as the episode met it (spawn_hold)
         summary["scenario"] = name
         fig = plot_episode(world, traj, summary, params, out / f"scenario_{name}.png",
                            title=f"ATCM, {name}: {summary['outcome']} in "
@@ -85,6 +86,7 @@ def cmd_scenario(args) -> dict:
     else:
         final, traj, summary = run_planner_episode(world, planner, planner.params, params,
                                                    key, num_steps=args.steps)
+        world = world.delayed(final.sim.dyn_wait)
         summary["scenario"] = name
         fig = plot_trajectory(world, traj, summary, out / f"scenario_{name}_{planner.name}.png",
                               title=f"{planner.name}, {name}: {summary['outcome']} in "

@@ -105,6 +105,27 @@ def safety_stop_ref(cand, pose, perceived, origin, r, params):
     return soft or hard
 
 
+def hold_spawns_ref(world, wait, pose, t, params):
+    """`step.hold_spawns`, obstacle by obstacle: the appearance waits ``[D]`` (s) after this
+    step's check."""
+    D = int(np.asarray(world.dyn_mask).shape[-1])
+    wait = np.zeros(D, np.float32) if wait is None else np.array(wait, np.float32)
+    f32 = np.float32
+    dt, gap = f32(params.dt), f32(params.spawn_hold)
+    for k in range(D):
+        if not bool(world.dyn_mask[k]) or gap < 0:
+            continue
+        t_on = f32(f32(world.dyn_t_on[k]) + wait[k])
+        if not (t_on > f32(t) and t_on <= f32(f32(t) + dt)):
+            continue
+        sx, sy = (float(v) for v in np.asarray(world.dyn_size[k], np.float32))
+        extent = math.hypot(sx, sy) if int(world.dyn_kind[k]) == 1 else sx
+        x, y = (float(v) for v in np.asarray(world.dyn_pos[k], np.float32))
+        if math.hypot(x - pose[0], y - pose[1]) < float(params.robot_radius) + extent + float(gap):
+            wait[k] = f32(wait[k] + dt)
+    return wait
+
+
 def step_ref(world, state: dict, params, contact_samples: int = 201):
     """One ATCM step (see atcm_jax.step.step). Returns (new state, record dict)."""
     if state["done"]:
@@ -113,6 +134,9 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     r = float(np.float32(world.resolution))
     goal = np.asarray(world.goal, np.float32).astype(float)
     pose, t = np.asarray(state["pose"], float), float(state["t"])
+    # the simulator holds back what would appear beside the robot (Params.spawn_hold)
+    wait = hold_spawns_ref(world, state.get("dyn_wait"), pose, t, params)
+    world = world.delayed(np.asarray(wait, np.float32))
     ranges, hits = scan_ref(world, pose, t, params)
     cur = cluster_scan_ref(ranges, pose, origin, float(params.ref_cell), params)  # ref grid
     lag = int(round(float(params.T) / float(params.dt)))
@@ -328,7 +352,7 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
                recover_heading=rec_heading,
                outcome=outcome, perceived=state_perceived, map_offset=offset,
                window_center=center, sub_target=target,
-               history=history, tracks=tracks)
+               history=history, tracks=tracks, dyn_wait=wait)
     rec = dict(active=True, t=t, pose=pose, new_pose=new_pose, sub_target=target,
                window_center=center, new_window=bool(new_window),
                scenario=int(pred["step_scenario"]), action=int(action),
