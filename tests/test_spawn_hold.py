@@ -10,7 +10,6 @@ from atcm_jax.motion import hold_spawns
 from atcm_jax.planners import Planner
 from atcm_jax.reference.step import hold_spawns_ref
 from atcm_jax.sim import rollout_planner
-from atcm_jax.step import rollout
 
 P = Params(max_steps=40)
 
@@ -73,18 +72,14 @@ def test_an_appearance_beside_the_robot_waits_until_it_has_left():
     assert app[0][1] < reach and abs(float(traj.t[app[0][0]]) + P.dt - 0.6) < 1e-5
 
 
-def test_a_standing_robot_holds_an_appearance_for_good_and_the_atcm_step_holds_it_too():
-    # the robot never leaves: the disc never appears (and nothing can hit it)
+def test_a_standing_robot_holds_an_appearance_for_good():
+    # the robot never leaves: the disc never appears (and nothing can hit it); the ATCM step
+    # holds as the simulator does (tests/test_step.py: the same waits by both paths)
     w = _world()
     final, _ = rollout_planner(w, _drive(0.0), None, P, jax.random.PRNGKey(0), num_steps=30)
     wd = w.delayed(final.sim.dyn_wait)
     assert float(wd.dyn_t_on[0]) > 30 * P.dt
-    # the ATCM step (its own loop) applies the same rule to its world
-    final, traj = rollout(w, P, jax.random.PRNGKey(0), num_steps=30, record=True)
-    wait = np.asarray(final.dyn_wait)
-    app = _appearances(w, wait, np.asarray(traj.pose), np.asarray(traj.t))
-    reach = float(P.robot_radius) + 0.3 + float(P.spawn_hold)
-    assert wait[0] > 0 and (0 not in app or app[0][1] >= reach)
+    assert not np.asarray(wd.dyn_present(30 * P.dt))[0]
 
 
 def test_hold_matches_the_reference_on_random_cases():

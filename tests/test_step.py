@@ -59,8 +59,9 @@ def test_atcm_as_a_planner_through_the_simulator_gives_the_same_episodes(batch):
                                       np.asarray(traj[name])[act], err_msg=name)
     np.testing.assert_array_equal(np.asarray(ts.planner["perception"].label)[act],
                                   np.asarray(traj.label)[act])
-    for name in ("outcome", "steps_to_end"):
+    for name in ("outcome", "steps_to_end", "dyn_wait"):
         np.testing.assert_array_equal(getattr(fs.sim, name), final[name], err_msg=name)
+    assert (np.asarray(final.dyn_wait) > 0).any()     # some appearance was held (spawn_hold)
     for name in ("path_length", "min_clear_static", "min_clear_dynamic", "action_counts",
                  "scenario_counts"):
         np.testing.assert_array_equal(getattr(fs.metrics, name), final[name], err_msg=name)
