@@ -18,7 +18,9 @@ every feasible episode that does not succeed into one class:
 
 For the collisions while standing or turning with a mover it also counts those whose nearest
 mover (true positions) was out of the scanner's field of view or range in most of the last
-2 s before contact (`evasion.in_view`): what the robot could not have seen coming.
+2 s before contact (`evasion.in_view`): what the robot could not have seen coming; and
+those whose nearest mover lay behind the robot at contact (its rear half, bearing from the
+heading beyond 90 degrees).
 
 Presets: ``paper`` (`Params.paper()`: only the paper's rules) and ``default`` (`Params()`), or
 any ``NAME:field=value,field=value`` variant of the defaults (``--preset`` repeated). Paired
@@ -98,18 +100,24 @@ def _slim(worlds, kr, feasible, params, num_steps):
 
     def nearest_in_view(w, pose, t):
         # whether the nearest present mover (true positions) lies in the scanner's field of
-        # view and range from `pose`
+        # view and range from `pose`, and whether it lies behind the robot (bearing from the
+        # heading beyond 90 degrees)
         z = w.dyn_centers(t)
         on = w.dyn_present(t)
         d2 = jnp.where(on, jnp.sum((z - pose[:2]) ** 2, -1), jnp.inf)
         k = jnp.argmin(d2)
-        return jnp.isfinite(d2[k]) & in_view(pose, z[k], params)
+        rel = z[k] - pose[:2]
+        behind = rel[0] * jnp.cos(pose[2]) + rel[1] * jnp.sin(pose[2]) < 0
+        found = jnp.isfinite(d2[k])
+        return found & in_view(pose, z[k], params), found & behind
 
     def body(st, _):
         nst, rec = vstep(worlds, st, params)
-        seen = jax.vmap(nearest_in_view)(worlds, rec.pose, rec.t)
+        # the worlds as this step met them (appearances held back, `motion.hold_spawns`)
+        seen, behind = jax.vmap(nearest_in_view)(worlds.delayed(nst.dyn_wait), rec.pose,
+                                                 rec.t)
         slim = (rec.new_pose[:, :2], rec.action.astype(jnp.int8), rec.v, rec.omega, rec.active,
-                seen)
+                seen, behind)
         return nst, slim
 
     final, tr = jax.lax.scan(body, state, None, length=num_steps)
@@ -192,7 +200,7 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
                _random_batches(seed, params, episodes, batch, family))
     for params, idx, run in batches:
         final, feas, goal, tr = jax.device_get(run())
-        xy, action, v, omega, active, seen = tr
+        xy, action, v, omega, active, seen, behind = tr
         w_seen = max(1, int(round(2.0 / float(params.dt))))          # the last 2 s
         for j in range(len(idx)):
             cls = classify(int(final.outcome[j]), float(final.min_clear_dynamic[j]), goal[j],
@@ -201,7 +209,8 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
             tail = seen[j, max(0, n_run - w_seen):n_run]
             rows.append(dict(episode=int(idx[j]), feasible=bool(feas[j]),
                              outcome=int(final.outcome[j]), cls=cls,
-                             seen=bool(2 * int(tail.sum()) >= len(tail))))
+                             seen=bool(2 * int(tail.sum()) >= len(tail)),
+                             behind=bool(behind[j, max(n_run - 1, 0)])))
     wall = time.perf_counter() - t0
     feas = [r for r in rows if r["feasible"]]
     n = len(feas)
@@ -222,6 +231,11 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
     out["collisions_standing_or_turning_unseen"] = sum(
         1 for r in feas if r["cls"].startswith("collision/dynamic/")
         and not r["cls"].endswith("/moving") and not r["seen"])
+    # of those with a mover: the nearest mover behind the robot at contact (it came from the
+    # rear half, which the scanner does not cover)
+    out["collisions_standing_or_turning_behind"] = sum(
+        1 for r in feas if r["cls"].startswith("collision/dynamic/")
+        and not r["cls"].endswith("/moving") and r["behind"])
     out["per_episode"] = {r["episode"]: r["cls"] for r in feas}
     return out
 
@@ -289,6 +303,9 @@ def markdown(res: dict) -> str:
         for p in res["presets"].values()) + " |")
     lines.append("| of those with a mover, the nearest mover out of view in most of the last 2 s | "
                  + " | ".join(str(p.get("collisions_standing_or_turning_unseen", "-"))
+                              for p in res["presets"].values()) + " |")
+    lines.append("| of those with a mover, the nearest mover behind the robot at contact | "
+                 + " | ".join(str(p.get("collisions_standing_or_turning_behind", "-"))
                               for p in res["presets"].values()) + " |")
     lines += ["", "Paired comparisons of success (same worlds and keys; exact McNemar):", ""]
     for name, c in res["paired"].items():
