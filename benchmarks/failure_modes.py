@@ -20,7 +20,7 @@ For the collisions while standing or turning with a mover it also counts those w
 mover (true positions) was out of the scanner's field of view or range in most of the last
 2 s before contact (`evasion.in_view`): what the robot could not have seen coming; and
 those whose nearest mover lay behind the robot at contact (its rear half, bearing from the
-heading beyond 90 degrees).
+heading beyond 90 degrees); and those in whose last 2 s the evasion rule took a step.
 
 Presets: ``paper`` (`Params.paper()`: only the paper's rules) and ``default`` (`Params()`), or
 any ``NAME:field=value,field=value`` variant of the defaults (``--preset`` repeated). Paired
@@ -116,8 +116,9 @@ def _slim(worlds, kr, feasible, params, num_steps):
         # the worlds as this step met them (appearances held back, `motion.hold_spawns`)
         seen, behind = jax.vmap(nearest_in_view)(worlds.delayed(nst.dyn_wait), rec.pose,
                                                  rec.t)
+        evaded = jnp.zeros_like(rec.active) if rec.evade is None else rec.evade
         slim = (rec.new_pose[:, :2], rec.action.astype(jnp.int8), rec.v, rec.omega, rec.active,
-                seen, behind)
+                seen, behind, evaded)
         return nst, slim
 
     final, tr = jax.lax.scan(body, state, None, length=num_steps)
@@ -200,7 +201,7 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
                _random_batches(seed, params, episodes, batch, family))
     for params, idx, run in batches:
         final, feas, goal, tr = jax.device_get(run())
-        xy, action, v, omega, active, seen, behind = tr
+        xy, action, v, omega, active, seen, behind, evaded = tr
         w_seen = max(1, int(round(2.0 / float(params.dt))))          # the last 2 s
         for j in range(len(idx)):
             cls = classify(int(final.outcome[j]), float(final.min_clear_dynamic[j]), goal[j],
@@ -210,7 +211,8 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
             rows.append(dict(episode=int(idx[j]), feasible=bool(feas[j]),
                              outcome=int(final.outcome[j]), cls=cls,
                              seen=bool(2 * int(tail.sum()) >= len(tail)),
-                             behind=bool(behind[j, max(n_run - 1, 0)])))
+                             behind=bool(behind[j, max(n_run - 1, 0)]),
+                             evaded=bool(evaded[j, max(0, n_run - w_seen):n_run].any())))
     wall = time.perf_counter() - t0
     feas = [r for r in rows if r["feasible"]]
     n = len(feas)
@@ -236,6 +238,11 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
     out["collisions_standing_or_turning_behind"] = sum(
         1 for r in feas if r["cls"].startswith("collision/dynamic/")
         and not r["cls"].endswith("/moving") and r["behind"])
+    # of those with a mover: the evasion rule took at least one of the last 2 s of steps (it
+    # saw the threat and its choice did not get the robot clear)
+    out["collisions_standing_or_turning_evading"] = sum(
+        1 for r in feas if r["cls"].startswith("collision/dynamic/")
+        and not r["cls"].endswith("/moving") and r["evaded"])
     out["per_episode"] = {r["episode"]: r["cls"] for r in feas}
     return out
 
@@ -306,6 +313,9 @@ def markdown(res: dict) -> str:
                               for p in res["presets"].values()) + " |")
     lines.append("| of those with a mover, the nearest mover behind the robot at contact | "
                  + " | ".join(str(p.get("collisions_standing_or_turning_behind", "-"))
+                              for p in res["presets"].values()) + " |")
+    lines.append("| of those with a mover, the evasion rule took a step of the last 2 s | "
+                 + " | ".join(str(p.get("collisions_standing_or_turning_evading", "-"))
                               for p in res["presets"].values()) + " |")
     lines += ["", "Paired comparisons of success (same worlds and keys; exact McNemar):", ""]
     for name, c in res["paired"].items():
