@@ -64,8 +64,8 @@ import numpy as np
 from . import classification as cls
 from .morphin import arc_frame, arc_terms, hard_select, soft_select, wrap_offset
 from .prediction import BLOCKED, MORPHIN
-from .step import (RUNNING, SUCCESS, TIMEOUT, command, init_state, move, window_map)
 from .motion import hold_spawns
+from .step import RUNNING, SUCCESS, TIMEOUT, command, init_state, move, window_map
 from .window import window_frame
 from .step import perceive as perceive_step
 
@@ -124,7 +124,7 @@ class Percept:
     sub-target ``[2]``, at_goal, action (before BLOCKED), the threat's centre ``[2]``, the
     arc terms ``[A]`` of `morphin.arc_terms` and phi0, the blocked turn sign, the window
     map's neighbourhood codes (for the step's safety layer), the scenario code and the
-    simulator's appearance waits ``[D]`` this step (`step.hold_spawns`)."""
+    simulator's appearance waits ``[D]`` this step (`motion.hold_spawns`)."""
     target: chex.Array
     at_goal: chex.Array
     action: chex.Array

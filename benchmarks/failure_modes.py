@@ -228,21 +228,14 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
     k_stand = sum(v for c, v in counts.items() if c.startswith("collision")
                   and not c.endswith("/moving"))
     out["collisions_standing_or_turning_share"] = k_stand / k_c if k_c else None
-    # of those with a mover: the nearest mover out of the field of view (or range) in most of
-    # the last 2 s before contact (a 180-degree scanner does not see what comes from behind)
-    out["collisions_standing_or_turning_unseen"] = sum(
-        1 for r in feas if r["cls"].startswith("collision/dynamic/")
-        and not r["cls"].endswith("/moving") and not r["seen"])
-    # of those with a mover: the nearest mover behind the robot at contact (it came from the
-    # rear half, which the scanner does not cover)
-    out["collisions_standing_or_turning_behind"] = sum(
-        1 for r in feas if r["cls"].startswith("collision/dynamic/")
-        and not r["cls"].endswith("/moving") and r["behind"])
-    # of those with a mover: the evasion rule took at least one of the last 2 s of steps (it
-    # saw the threat and its choice did not get the robot clear)
-    out["collisions_standing_or_turning_evading"] = sum(
-        1 for r in feas if r["cls"].startswith("collision/dynamic/")
-        and not r["cls"].endswith("/moving") and r["evaded"])
+    # of the collisions with a mover while standing or turning: the nearest mover out of the
+    # field of view (or range) in most of the last 2 s before contact; behind the robot at
+    # contact (its rear half); the evasion rule took at least one of the last 2 s of steps
+    stood = [r for r in feas if r["cls"].startswith("collision/dynamic/")
+             and not r["cls"].endswith("/moving")]
+    out["collisions_standing_or_turning_unseen"] = sum(not r["seen"] for r in stood)
+    out["collisions_standing_or_turning_behind"] = sum(r["behind"] for r in stood)
+    out["collisions_standing_or_turning_evading"] = sum(r["evaded"] for r in stood)
     out["per_episode"] = {r["episode"]: r["cls"] for r in feas}
     return out
 
@@ -308,15 +301,12 @@ def markdown(res: dict) -> str:
         "-" if p["collisions_standing_or_turning_share"] is None
         else f"{100 * p['collisions_standing_or_turning_share']:.0f} %"
         for p in res["presets"].values()) + " |")
-    lines.append("| of those with a mover, the nearest mover out of view in most of the last 2 s | "
-                 + " | ".join(str(p.get("collisions_standing_or_turning_unseen", "-"))
-                              for p in res["presets"].values()) + " |")
-    lines.append("| of those with a mover, the nearest mover behind the robot at contact | "
-                 + " | ".join(str(p.get("collisions_standing_or_turning_behind", "-"))
-                              for p in res["presets"].values()) + " |")
-    lines.append("| of those with a mover, the evasion rule took a step of the last 2 s | "
-                 + " | ".join(str(p.get("collisions_standing_or_turning_evading", "-"))
-                              for p in res["presets"].values()) + " |")
+    for key, what in (("unseen", "the nearest mover out of view in most of the last 2 s"),
+                      ("behind", "the nearest mover behind the robot at contact"),
+                      ("evading", "the evasion rule took a step of the last 2 s")):
+        lines.append(f"| of those with a mover, {what} | " + " | ".join(
+            str(p.get(f"collisions_standing_or_turning_{key}", "-"))
+            for p in res["presets"].values()) + " |")
     lines += ["", "Paired comparisons of success (same worlds and keys; exact McNemar):", ""]
     for name, c in res["paired"].items():
         b, a = name.split(" vs ")[0], c.get("against", names[0])
