@@ -270,7 +270,8 @@ def _clutter(key, params, o):
     start_xy = origin + jnp.asarray(sc, jnp.float32) * r
     goal = origin + jnp.asarray(gc, jnp.float32) * r
     start, dyn, P, t_cross = worldgen.start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o,
-                                                              start_xy, goal, params)
+                                                              start_xy, goal, params,
+                                                              static=(occ, origin, r))
     world = World(occupancy=occ, origin=origin, resolution=jnp.asarray(r, jnp.float32),
                   start=start, goal=goal.astype(jnp.float32), **dyn)
     sep = jnp.sqrt(jnp.sum((goal - start_xy) ** 2))

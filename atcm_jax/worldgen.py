@@ -26,9 +26,17 @@ A random world (`random_world`) is built on the ``params.grid_shape`` grid at
   ``(-jitter, jitter)`` s, so that it may pass before, with or after the robot: scenarios 2, 3,
   4, 5 and 6), and it starts `lead` metres upstream on its heading (earlier if that would need
   ``t_on < 0``: then it starts at ``t = 0`` nearer to ``P``). An obstacle that would start on the
-  robot's nominal position is dropped (its slot stays empty). The real robot keeps no
-  schedule (it waits, turns, evades): where it is within the same gap of a spawn point when
-  the obstacle is due, the simulator holds the appearance back until it has left
+  robot's nominal position is dropped (its slot stays empty). With ``clip_movers=True``
+  (default) an obstacle exists only while its footprint is clear of the static map, as a
+  person or a cart cannot pass through a wall: it appears at its spawn point or, where its
+  track upstream of ``P`` runs through an occupied cell (or off the map), where the track
+  leaves it, and vanishes (``t_off``) where the track next meets one (up to ``r`` or 0.25 m,
+  whichever is longer, before the contact; each piece of track is tested exactly for the
+  swept footprint, `free_track`); each slot draws its crossing point and heading up to
+  `MOVER_TRIES` times for one whose footprint at ``P`` is clear (else the slot stays
+  empty). False: obstacles pass through walls (the worlds before Session 24). The real robot
+  keeps no schedule (it waits, turns, evades): where it is within the same gap of a spawn
+  point when the obstacle is due, the simulator holds the appearance back until it has left
   (``Params.spawn_hold``, `motion.hold_spawns`).
 * **feasibility** (`inflate` + `grid_distance`): robot-centre positions on a grid `sub`
   (default 2) times finer than the cells (cell centres, edge midpoints and corners) are free
@@ -72,7 +80,7 @@ _BATCH_FORMAT = "atcm-jax-worlds-1"
 DEFAULTS = dict(density=(0.05, 0.20), speed=(0.2, 0.8), n_dynamic=(0, 4), size=(0.15, 0.40),
                 box_prob=0.5, lead=(1.5, 4.0), jitter=1.5, max_rects=24, max_rect=4,
                 min_sep=None, heading_noise=math.pi / 4, goal_reachable=True, clearance=None,
-                start_tries=4, sub=2)
+                start_tries=4, sub=2, clip_movers=True)
 
 _SQRT2 = math.sqrt(2.0)
 
@@ -293,8 +301,9 @@ def check_kwargs(params, **kw) -> dict:
         raise ValueError("worldgen.clearance: must be None or > 0")
     if not 0 <= float(out["heading_noise"]) <= math.pi:
         raise ValueError("worldgen.heading_noise: must be in [0, pi]")
-    if not isinstance(out["goal_reachable"], bool):
-        raise ValueError("worldgen.goal_reachable: must be True or False")
+    for k in ("goal_reachable", "clip_movers"):
+        if not isinstance(out[k], bool):
+            raise ValueError(f"worldgen.{k}: must be True or False")
     for k in ("max_rects", "max_rect", "start_tries", "sub"):
         if int(out[k]) != out[k] or out[k] < 1:
             raise ValueError(f"worldgen.{k}: must be an integer >= 1")
@@ -379,7 +388,7 @@ def rect_world(key, params, o, shape, resolution, side_lo: int, side_hi: int,
     gc = jnp.stack([g_flat % W, g_flat // W]).astype(jnp.int32)
     goal = origin + gc.astype(jnp.float32) * r
     start, dyn, P, t_cross = start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal,
-                                                     params)
+                                                     params, static=(chosen, origin, resolution))
     world = World(occupancy=chosen, origin=origin, resolution=r, start=start, goal=goal, **dyn)
     dg = jnp.where(any_free, value_at(dist, gc, jnp.inf), jnp.inf)
     sep_g = jnp.sqrt(jnp.sum((goal - start_xy) ** 2))
@@ -389,11 +398,13 @@ def rect_world(key, params, o, shape, resolution, side_lo: int, side_hi: int,
     return world, info
 
 
-def start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal, params):
+def start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal, params, static=None):
     """The start pose (heading at the goal plus a uniform error of at most
     ``o["heading_noise"]``) and the dynamic obstacles crossing the nominal path (the module
-    docstring; options `o` as `check_kwargs` gives them). Returns ``(start [3], World dynamic
-    fields, cross points [D, 2], cross times [D])``."""
+    docstring; options `o` as `check_kwargs` gives them). `static`: ``(occupancy [H, W],
+    origin [2], resolution)`` (the resolution a concrete float), the static map the obstacles
+    are kept out of with ``o["clip_movers"]`` (`free_track`); None: not clipped. Returns
+    ``(start [3], World dynamic fields, cross points [D, 2], cross times [D])``."""
     D = params.max_dynamic
     goal = goal.astype(jnp.float32)
     path = goal - start_xy
@@ -409,32 +420,150 @@ def start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal, params):
     n_dyn = jax.random.randint(k_ndyn, (), n_lo, n_hi + 1)
     kd = jax.random.split(k_dyn, 8)
     frac = jax.random.uniform(kd[0], (D,), jnp.float32, 0.2, 0.8)
-    P = start_xy[None, :] + frac[:, None] * path[None, :]
-    t_robot = frac * seg / params.v_max
-    jit_ = float(o["jitter"])
-    t_cross = jnp.maximum(t_robot + jax.random.uniform(kd[1], (D,), jnp.float32, -jit_, jit_), 0.0)
     heading = jax.random.uniform(kd[2], (D,), jnp.float32, -math.pi, math.pi)
+    jit_ = float(o["jitter"])
+    jitter = jax.random.uniform(kd[1], (D,), jnp.float32, -jit_, jit_)
     speed = _uniform(kd[3], o["speed"], (D,))
-    u = jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
     lead = _uniform(kd[4], o["lead"], (D,))
-    t_on = jnp.maximum(t_cross - lead / speed, 0.0)
-    vel = u * speed[:, None]
-    pos0 = P - vel * (t_cross - t_on)[:, None]
     is_box = jax.random.uniform(kd[5], (D,)) < float(o["box_prob"])
     sz = _uniform(kd[6], o["size"], (D, 2))
     size = jnp.where(is_box[:, None], sz, sz[:, :1])
     extent = jnp.where(is_box, jnp.sqrt(jnp.sum(size ** 2, -1)), size[:, 0])
-    robot_then = start_xy[None, :] + jnp.minimum(params.v_max * t_on, seg)[:, None] \
-        * (path / jnp.maximum(seg, 1e-6))[None, :]
-    gap = jnp.sqrt(jnp.sum((pos0 - robot_then) ** 2, -1))
-    mask = (jnp.arange(D) < n_dyn) & (gap >= params.robot_radius + extent + 0.5)
+    clip = static is not None and bool(o.get("clip_movers", False))
+    if clip:
+        occ, origin, res = static
+        size_max = float(value_range(o["size"])[1])
+        s_max = float(value_range(o["lead"])[1])
+
+    def place(frac, heading):
+        """One draw per slot ``[D]``: crossing point, times, spawn and whether it is kept
+        (not on the robot's nominal position; with `clip`, clear of the static map at P and
+        appearing where its track upstream leaves the static map, if it does)."""
+        P = start_xy[None, :] + frac[:, None] * path[None, :]
+        t_cross = jnp.maximum(frac * seg / params.v_max + jitter, 0.0)
+        u = jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
+        vel = u * speed[:, None]
+        t_on = jnp.maximum(t_cross - lead / speed, 0.0)
+        ok = jnp.ones((D,), bool)
+        if clip:
+            # x(t) = P + vel (t - t_cross) exists from where its track last leaves the
+            # static map upstream of P (arc length s_lo <= 0)
+            s_lo, clear = jax.vmap(lambda p, uu, b, z: free_track(
+                occ, origin, res, p, uu, b, z, s_max, size_max, down=False))(P, u, is_box, size)
+            t_on = jnp.maximum(t_on, t_cross + s_lo / speed)
+            ok = clear
+        pos0 = P - vel * (t_cross - t_on)[:, None]
+        robot_then = start_xy[None, :] + jnp.minimum(params.v_max * t_on, seg)[:, None] \
+            * (path / jnp.maximum(seg, 1e-6))[None, :]
+        gap = jnp.sqrt(jnp.sum((pos0 - robot_then) ** 2, -1))
+        ok = ok & (gap >= params.robot_radius + extent + 0.5)
+        return dict(P=P, t_cross=t_cross, u=u, vel=vel, t_on=t_on, pos0=pos0, ok=ok)
+
+    if clip:
+        # up to MOVER_TRIES (crossing point, heading) draws per slot, the first that is kept
+        # (the first draw is the unclipped generator's)
+        ka, kh = jax.random.split(jax.random.fold_in(k_dyn, 1))
+        A = MOVER_TRIES
+        frac_a = jnp.concatenate([frac[None], jax.random.uniform(
+            ka, (A - 1, D), jnp.float32, 0.2, 0.8)])                           # [A, D]
+        head_a = jnp.concatenate([heading[None], jax.random.uniform(
+            kh, (A - 1, D), jnp.float32, -math.pi, math.pi)])
+        tries = jax.vmap(place)(frac_a, head_a)
+        first = jnp.argmax(tries["ok"], axis=0)
+        pl = jax.tree_util.tree_map(
+            lambda x: jnp.take_along_axis(x, first.reshape((1, D) + (1,) * (x.ndim - 2)),
+                                          0)[0], tries)
+        # ... and it vanishes where its track next meets the static map downstream
+        s_hi, _ = jax.vmap(lambda p, uu, b, z: free_track(
+            occ, origin, res, p, uu, b, z, s_max, size_max, up=False))(pl["P"], pl["u"],
+                                                                       is_box, size)
+        t_off = jnp.where(jnp.isfinite(s_hi), pl["t_cross"] + s_hi / speed, jnp.inf)
+        keep = pl["ok"] & (t_off > pl["t_on"])
+    else:
+        pl = place(frac, heading)
+        t_off = jnp.full((D,), jnp.inf, jnp.float32)
+        keep = pl["ok"]
+    P, t_cross, vel, t_on, pos0 = pl["P"], pl["t_cross"], pl["vel"], pl["t_on"], pl["pos0"]
+    mask = (jnp.arange(D) < n_dyn) & keep
     dyn = dict(dyn_mask=mask, dyn_kind=jnp.where(is_box, BOX, DISC).astype(jnp.int32),
                dyn_size=size.astype(jnp.float32),
                dyn_pos=jnp.where(mask[:, None], pos0, 0.0).astype(jnp.float32),
                dyn_vel=jnp.where(mask[:, None], vel, 0.0).astype(jnp.float32),
                dyn_t_on=jnp.where(mask, t_on, 0.0).astype(jnp.float32),
-               dyn_t_off=jnp.full((D,), jnp.inf, jnp.float32))
+               dyn_t_off=jnp.where(mask, t_off, jnp.inf).astype(jnp.float32))
     return start.astype(jnp.float32), dyn, P, t_cross
+
+
+#: draws of (crossing point, heading) per dynamic slot with ``clip_movers``
+MOVER_TRIES = 8
+#: the least length (m) of the pieces `free_track` tests a track in
+TRACK_PIECE_M = 0.25
+
+
+def _patch_half(r: float, ds: float, size_max: float) -> int:
+    """Cells each side of a piece's middle that its swept footprint can reach (static)."""
+    return int(math.ceil((0.5 * ds + math.sqrt(2.0) * size_max) / r)) + 1
+
+
+def _touches(occupancy, origin, r: float, a, b, is_box, size, half: int):
+    """Whether the footprint (disc of radius ``size[0]``, or with `is_box` the box of
+    half-extents `size`) swept with its centre along a-b meets an occupied cell or the
+    outside of the map, over the ``(2 half + 1)^2`` cells round the segment's middle: a disc
+    where the segment comes within its radius of a cell's square, a box where the segment
+    meets the cell's square grown by the half-extents (exact)."""
+    from .motion import segment_box_distance
+    h, w = occupancy.shape
+    im = jnp.floor((0.5 * (a + b) - origin) / r + 0.5).astype(jnp.int32)   # centres origin + i r
+    offs = jnp.arange(-half, half + 1)
+    ix = im[0] + offs[None, :]                                    # [1, P]
+    iy = im[1] + offs[:, None]                                    # [P, 1]
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    occ = jnp.where(inside, occupancy[jnp.clip(iy, 0, h - 1), jnp.clip(ix, 0, w - 1)], True)
+    centre = origin + jnp.stack(jnp.broadcast_arrays(ix, iy), -1).astype(jnp.float32) * r
+    grow = jnp.where(is_box, size, 0.0)
+    d = segment_box_distance(a, b, centre - 0.5 * r - grow, centre + 0.5 * r + grow)  # [P, P]
+    touch = jnp.where(is_box, d <= 0.0, d < size[0])
+    return jnp.any(occ & touch)
+
+
+def free_track(occupancy, origin, resolution: float, p, u, is_box, size, s_max: float,
+               size_max: float, up: bool = True, down: bool = True):
+    """The free run of a straight track round `p` (``clip_movers``): the footprint (a disc
+    of radius ``size[0]``, or with `is_box` an axis-aligned box of half-extents `size`)
+    centred at ``p + s u`` for ``s`` from ``-(s_max + 2 size_max)`` to beyond the map's far
+    corner, in pieces of ``ds = max(resolution, TRACK_PIECE_M)`` m, each tested exactly for
+    its swept footprint against the occupied cells and the outside of the map (a disc: the centre's
+    segment within the radius of a cell's square; a box: the segment meets the cell's square
+    grown by the half-extents). `resolution` is a concrete float (it sizes the static patch).
+
+    Returns ``(s_lo, s_hi, clear)``: the footprint is clear of the static map on ``[s_lo,
+    s_hi]`` (0 <= s_hi; -inf / +inf where nothing is met that way within the range), and
+    whether it is clear at `p` itself (False: ``[s_lo, s_hi]`` means nothing); with ``up``
+    or ``down`` False (static) that side is not tested and ``(s_hi, clear)`` or ``(s_lo,
+    clear)`` is returned."""
+    h, w = occupancy.shape
+    r = float(resolution)
+    ds = max(r, TRACK_PIECE_M)
+    reach = math.hypot(h * r, w * r) + 2 * size_max
+    n_up = int(math.ceil((s_max + 2 * size_max) / ds)) if up else 0
+    n = n_up + (int(math.ceil(reach / ds)) if down else 0)
+    s0 = (jnp.arange(n, dtype=jnp.float32) - n_up) * ds          # piece j: [s0_j, s0_j + ds]
+    a = p[None, :] + s0[:, None] * u[None, :]                     # [n, 2]
+    b = a + ds * u[None, :]
+    half = _patch_half(r, ds, size_max)
+    blocked = jax.vmap(lambda a_, b_: _touches(occupancy, origin, r, a_, b_, is_box, size,
+                                               half))(a, b)      # [n]
+    j = jnp.arange(n)
+    j_up = jnp.max(jnp.where(blocked & (j < n_up), j, -1))        # last blocked piece upstream
+    j_dn = jnp.min(jnp.where(blocked & (j >= n_up), j, n))        # first blocked downstream
+    s_lo = jnp.where(j_up >= 0, s0[jnp.maximum(j_up, 0)] + ds, -jnp.inf)
+    s_hi = jnp.where(j_dn < n, s0[jnp.minimum(j_dn, n - 1)], jnp.inf)
+    clear = ~_touches(occupancy, origin, r, p, p, is_box, size, _patch_half(r, 0.0, size_max))
+    if not up:
+        return s_hi, clear
+    if not down:
+        return s_lo, clear
+    return s_lo, s_hi, clear
 
 
 def random_worlds(key, n: int, params, **kw):

@@ -70,15 +70,16 @@ ROOT = Path(__file__).resolve().parent.parent
 _FAMILY_OPTS = {}     # family name -> its checked default options (concrete; set by run_preset)
 
 
-@functools.partial(jax.jit, static_argnames=("num_steps", "family"))
-def _rollout_slim(seed, idx, params, num_steps, family=None):
+@functools.partial(jax.jit, static_argnames=("num_steps", "family", "wopts"))
+def _rollout_slim(seed, idx, params, num_steps, family=None, wopts=()):
     """The episodes ``idx`` of seed `seed` (as `evaluate` builds them): final state, feasibility
     and the slim trace ``xy [B, T, 2], action [B, T], v [B, T], omega [B, T], active [B, T]``.
     `family`: None (`worldgen.random_world`) or a `families.FAMILIES` name with its default
-    options (as ``atcm-jax evaluate --family NAME``)."""
+    options (as ``atcm-jax evaluate --family NAME``); `wopts`: ``((name, value), ...)``,
+    `worldgen.random_world` options of the random worlds (a preset's ``world.NAME``)."""
     kw, kr = jax.vmap(lambda i: worldgen.episode_keys(seed, i))(idx)
     if family is None:
-        worlds, info = jax.vmap(lambda k: worldgen.random_world(k, params))(kw)
+        worlds, info = jax.vmap(lambda k: worldgen.random_world(k, params, **dict(wopts)))(kw)
     else:
         o = _FAMILY_OPTS[family]
         worlds, info = jax.vmap(lambda k: families.family_world_checked(family, k, params,
@@ -179,7 +180,7 @@ def _map_batches(worlds, pairs, seed, params, episodes, batch):
                 wb, jnp.asarray(seed, jnp.uint32), jnp.asarray(m), pg, int(pg.max_steps)))
 
 
-def _random_batches(seed, params, episodes, batch, family):
+def _random_batches(seed, params, episodes, batch, family, wopts=()):
     idx_all = np.arange(episodes, dtype=np.int32)
     for b0 in range(0, episodes, batch):
         idx = idx_all[b0:b0 + batch]
@@ -187,18 +188,20 @@ def _random_batches(seed, params, episodes, batch, family):
         idx_p = np.concatenate([idx, np.full(pad, idx[-1], np.int32)])
         yield params, idx, (lambda idx_p=idx_p: _rollout_slim(
             jnp.asarray(seed, jnp.uint32), jnp.asarray(idx_p), params, int(params.max_steps),
-            family=family))
+            family=family, wopts=wopts))
 
 
 def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=None,
-               **kw) -> dict:
+               wopts=(), **kw) -> dict:
+    if wopts and (family is not None or worlds):
+        raise ValueError("failure_modes: world.* preset options apply to the random worlds only")
     params = family_params(params, family)
     if family is not None:
         _FAMILY_OPTS[family] = families.check_family(family, params)
     rows = []
     t0 = time.perf_counter()
     batches = (_map_batches(worlds, pairs, seed, params, episodes, batch) if worlds else
-               _random_batches(seed, params, episodes, batch, family))
+               _random_batches(seed, params, episodes, batch, family, tuple(wopts)))
     for params, idx, run in batches:
         final, feas, goal, tr = jax.device_get(run())
         xy, action, v, omega, active, seen, behind, evaded = tr
@@ -250,10 +253,13 @@ def paired(a: dict, b: dict) -> dict:
 
 
 def parse_preset(text: str):
+    """``(name, Params, world options)`` of a --preset: ``paper``, ``default`` or
+    ``NAME:field=value,...``, where a ``world.NAME`` field is a `worldgen.random_world` option
+    (e.g. ``world.clip_movers=false``)."""
     if text == "paper":
-        return "paper", Params.paper()
+        return "paper", Params.paper(), ()
     if text == "default":
-        return "default", Params()
+        return "default", Params(), ()
     name, _, rest = text.partition(":")
     base = Params.paper() if name.startswith("paper") else Params()
     changes = {}
@@ -265,7 +271,11 @@ def parse_preset(text: str):
             changes[k] = json.loads(val)
         except json.JSONDecodeError:
             changes[k] = val                                   # a bare string option
-    return name, base.replace(**changes)
+    wopts = tuple(sorted((k[len("world."):], changes.pop(k)) for k in list(changes)
+                         if k.startswith("world.")))
+    if wopts:
+        worldgen.check_kwargs(base, **dict(wopts))
+    return name, base.replace(**changes), wopts
 
 
 def markdown(res: dict) -> str:
@@ -361,15 +371,17 @@ def main(argv=None):
         argv if argv is not None else sys.argv[1:]), episodes=a.episodes, seed=a.seed,
         family=a.family, worlds=a.worlds, pairs=a.pairs, thresholds=kw, presets={},
         preset_fields={}, paired={})
-    for name, p in presets:
+    for name, p, wopts in presets:
         r = run_preset(p, a.seed, a.episodes, a.batch, family=a.family, worlds=a.worlds,
-                       pairs=a.pairs, **kw)
+                       pairs=a.pairs, wopts=wopts, **kw)
         res["presets"][name] = r
-        res["preset_fields"][name] = {k: v for k, v in p.to_dict().items() if base[k] != v}
+        res["preset_fields"][name] = dict({k: v for k, v in p.to_dict().items()
+                                           if base[k] != v},
+                                          **{f"world.{k}": v for k, v in wopts})
         print(name, {k: r[k] for k in ("success", "collision", "timeout", "wall_s")},
               json.dumps(r["classes"]), flush=True)
     first = presets[0][0]
-    for i, (name, _) in enumerate(presets[1:], 1):
+    for i, (name, _, _) in enumerate(presets[1:], 1):
         res["paired"][name] = paired(res["presets"][first], res["presets"][name])
         print(name, "vs", first, res["paired"][name], flush=True)
         prev = presets[i - 1][0]

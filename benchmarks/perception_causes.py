@@ -7,7 +7,8 @@ splitting / occlusion, centre bias (disc / box); lag is reported as the part of 
 finite difference misses. Also the first-detection latency and the label accuracy.
 
     PYTHONPATH=$PWD python benchmarks/perception_causes.py [--episodes 512] [--steps 400]
-        [--seed 0] [--set '{"assoc_one_to_one": true}'] [--tag NAME] [--cases-only]
+        [--seed 0] [--set '{"assoc_one_to_one": true}'] [--world '{"clip_movers": false}']
+        [--tag NAME] [--cases-only]
 
 Writes ``benchmarks/results/perception_causes[_TAG].json`` (with every feasible episode's
 outcome, for a paired comparison: ``benchmarks/perception_paired.py``) and prints markdown
@@ -42,14 +43,17 @@ REC_KEYS = _REC_KEYS = ("t", "active", "pose", "mask", "label", "truth", "assoc"
 
 
 # ------------------------------------------------------------------ random worlds ---------
-def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64):
-    """Closed-loop episodes ``seed, 0 .. episodes-1`` (worlds and keys as `evaluate`): per
-    episode the attribution rows, latencies, and the episode's State counters."""
+def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64,
+                world_opts=None):
+    """Closed-loop episodes ``seed, 0 .. episodes-1`` (worlds and keys as `evaluate`; options
+    `world_opts` of `random_world`): per episode the attribution rows, latencies, and the
+    episode's State counters."""
     rows, lat, n_cl, n_ok, n_mo, s_err, h_err = [], [], 0, 0, 0, 0.0, 0.0
     conf, past = {}, {}
     outcomes = {}
     lag, T = int(comparison_lag(p)), float(p.T)
-    gen = jax.jit(jax.vmap(lambda i: random_world(episode_keys(seed, i)[0], p)))
+    wo = dict(world_opts or {})
+    gen = jax.jit(jax.vmap(lambda i: random_world(episode_keys(seed, i)[0], p, **wo)))
     for lo in range(0, episodes, chunk):
         idx = jnp.arange(lo, min(lo + chunk, episodes))
         worlds, info = gen(idx)
@@ -196,13 +200,16 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--set", default="{}", help="Params fields as JSON")
     ap.add_argument("--paper", action="store_true", help="start from Params.paper()")
+    ap.add_argument("--world", default="{}",
+                    help='random world options as JSON (e.g. \'{"clip_movers": false}\')')
     ap.add_argument("--tag", default="")
     ap.add_argument("--cases-only", action="store_true")
     a = ap.parse_args(argv)
     base = Params.paper() if a.paper else Params()
     p = Params.from_dict(json.loads(a.set), base=base)
     t0 = time.time()
-    res = {"params_set": json.loads(a.set), "paper": a.paper, "seed": a.seed,
+    world_opts = json.loads(a.world)
+    res = {"params_set": json.loads(a.set), "world": world_opts, "paper": a.paper, "seed": a.seed,
            "episodes": a.episodes, "steps": a.steps, "cases": {}}
     for name, w in named_cases().items():
         res["cases"][name] = case_report(name, w, p)
@@ -210,7 +217,7 @@ def main(argv=None):
         for ob in res["cases"][name]["obstacles"]:
             print("  ", json.dumps(ob))
     if not a.cases_only:
-        r = random_runs(p, a.episodes, a.steps, a.seed)
+        r = random_runs(p, a.episodes, a.steps, a.seed, world_opts=world_opts)
         summ = pc.summarize_causes(r.pop("rows"))
         lat = np.asarray(r.pop("latency_s"), float)
         res["random"] = dict(r, causes=summ, latency_s=dict(

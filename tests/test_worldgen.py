@@ -139,7 +139,7 @@ def test_dynamic_obstacles_cross_the_nominal_path(generated):
             speed = np.hypot(*w.dyn_vel[k])
             assert 0.2 - 1e-5 <= speed <= 0.8 + 1e-5
             assert np.all((w.dyn_size[k] >= 0.15 - 1e-6) & (w.dyn_size[k] <= 0.4 + 1e-6))
-            assert not np.isfinite(w.dyn_t_off[k])
+            assert w.dyn_t_off[k] > tc - 1e-4     # it vanishes (clip_movers) after P
             # it does not start on the robot's nominal position
             seg = np.linalg.norm(b - a)
             robot = a + min(P.v_max * t_on, seg) * (b - a) / seg
@@ -151,6 +151,59 @@ def test_dynamic_obstacles_cross_the_nominal_path(generated):
         else:
             assert np.isnan(info["mean_speed"][i])
     assert kinds == {0, 1}
+
+
+def np_touches(occ, r, z, kind, size, grow=0.0):
+    """Whether the footprint at centre z meets an occupied cell or the outside (NumPy)."""
+    h, w = occ.shape
+    ext = (math.hypot(*size) if kind else size[0]) + grow
+    lo = np.floor((z - ext) / r + 0.5).astype(int) - 1
+    hi = np.floor((z + ext) / r + 0.5).astype(int) + 1
+    for iy in range(lo[1], hi[1] + 1):
+        for ix in range(lo[0], hi[0] + 1):
+            if 0 <= ix < w and 0 <= iy < h and not occ[iy, ix]:
+                continue
+            g = np.abs(z - np.array([ix * r, iy * r])) - r / 2
+            if kind and np.all(g < size + grow):
+                return True
+            if not kind and math.hypot(*np.maximum(g, 0)) < size[0] + grow:
+                return True
+    return False
+
+
+def test_movers_keep_out_of_walls(generated):
+    """clip_movers (default): an obstacle exists only while its footprint is clear of the
+    static map (every 0.05 s of its life), and where it vanishes its track meets a wall
+    within a piece (r = 0.5 m) on; with clip_movers=False the same key gives the same static
+    world and obstacles that pass through walls."""
+    worlds, info = generated
+    through = jax.device_get(jax.jit(lambda k: wg.random_worlds(k, N, P, clip_movers=False))(
+        jax.random.PRNGKey(7))[0])
+    np.testing.assert_array_equal(through.occupancy, worlds.occupancy)
+    np.testing.assert_array_equal(through.start, worlds.start)
+    r = P.resolution
+    ds = max(r, wg.TRACK_PIECE_M)
+    n_in_wall = n_samples = 0
+    for i in range(N):
+        w, o = one(worlds, i), one(through, i)
+        for k in np.nonzero(o.dyn_mask)[0]:
+            for t in np.arange(o.dyn_t_on[k], o.dyn_t_on[k] + 20.0, 0.25):
+                z = o.dyn_pos[k] + o.dyn_vel[k] * (t - o.dyn_t_on[k])
+                n_samples += 1
+                n_in_wall += np_touches(o.occupancy, r, z, o.dyn_kind[k], o.dyn_size[k])
+        for k in np.nonzero(w.dyn_mask)[0]:
+            kind, size, speed = w.dyn_kind[k], w.dyn_size[k], np.hypot(*w.dyn_vel[k])
+            t_off = w.dyn_t_off[k]
+            assert np.isfinite(t_off)             # the map's edge ends every track
+            for t in np.arange(w.dyn_t_on[k], t_off, 0.05):
+                z = w.dyn_pos[k] + w.dyn_vel[k] * (t - w.dyn_t_on[k])
+                assert not np_touches(w.occupancy, r, z, kind, size - 1e-4), (i, k, t)
+            after = [w.dyn_pos[k] + w.dyn_vel[k] * (t_off + s / speed - w.dyn_t_on[k])
+                     for s in np.linspace(0, ds, 101)]
+            assert any(np_touches(w.occupancy, r, z, kind, size, grow=1e-2) for z in after)
+    assert n_in_wall > 0.3 * n_samples           # unclipped, they do pass through walls
+    # the slots keep their obstacles: retried draws make up for those a wall would drop
+    assert worlds.dyn_mask.sum() >= 0.9 * through.dyn_mask.sum()
 
 
 def test_world_info_matches_generator(generated):
@@ -169,6 +222,8 @@ def test_options_are_validated():
         wg.check_kwargs(P, n_dynamic=(0, 9))
     with pytest.raises(ValueError, match="speed"):
         wg.check_kwargs(P, speed=0.0)
+    with pytest.raises(ValueError, match="clip_movers"):
+        wg.check_kwargs(P, clip_movers="yes")
 
 
 # ------------------------------------------------------------------------ feasibility ------
