@@ -15,8 +15,8 @@ from .geometry import wrap_angle
 from .world import BOX
 
 __all__ = ["unicycle", "steer", "segment_box_distance", "segment_point_distance",
-           "static_distance", "dynamic_distance", "collision_patch_ok", "contact_reach_m",
-           "hold_spawns"]
+           "cell_patch", "static_distance", "dynamic_distance", "collision_patch_ok",
+           "contact_reach_m", "hold_spawns"]
 
 #: cells on each side of the robot's cell that the static contact test examines at the paper's
 #: 0.5 m grid (the default of `static_distance`); a run uses ``params.patch_cells``, derived
@@ -116,20 +116,28 @@ def collision_patch_ok(params, resolution) -> bool:
         <= contact_reach_m(params, resolution) + 1e-9
 
 
-def static_distance(occupancy, origin, resolution, a, b, patch: int = PATCH):
-    """Smallest distance from the segment a-b (world, ``[2]``) to an occupied cell or to the
-    outside of the map, over the (2 patch + 1)^2 cells around a's cell (exact for segments
-    within ``(patch - 0.5) r`` of a with R, see `collision_patch_ok`); capped at
-    (patch - 0.5) * r. `patch` is static: ``params.patch_cells`` for a run."""
+def cell_patch(occupancy, origin, r, p, patch: int):
+    """The (2 patch + 1)^2 cells round the cell of point `p` (``[2]``; cell centres at
+    ``origin + i r``): ``(occupied bool [P, P], centres [P, P, 2])``, the outside of the map
+    occupied."""
     h, w = occupancy.shape
-    r = resolution
-    ia = jnp.floor((a - origin) / r + 0.5).astype(jnp.int32)
+    ia = jnp.floor((p - origin) / r + 0.5).astype(jnp.int32)
     offs = jnp.arange(-patch, patch + 1)
     ix = ia[0] + offs[None, :]                          # [1, P]
     iy = ia[1] + offs[:, None]                          # [P, 1]
     inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
     occ = jnp.where(inside, occupancy[jnp.clip(iy, 0, h - 1), jnp.clip(ix, 0, w - 1)], True)
     centre = origin + jnp.stack(jnp.broadcast_arrays(ix, iy), -1).astype(jnp.float32) * r
+    return occ, centre
+
+
+def static_distance(occupancy, origin, resolution, a, b, patch: int = PATCH):
+    """Smallest distance from the segment a-b (world, ``[2]``) to an occupied cell or to the
+    outside of the map, over the (2 patch + 1)^2 cells around a's cell (exact for segments
+    within ``(patch - 0.5) r`` of a with R, see `collision_patch_ok`); capped at
+    (patch - 0.5) * r. `patch` is static: ``params.patch_cells`` for a run."""
+    r = resolution
+    occ, centre = cell_patch(occupancy, origin, r, a, patch)
     lo, hi = centre - r / 2, centre + r / 2
     d = segment_box_distance(a, b, lo, hi)              # [P, P]
     cap = (patch - 0.5) * r

@@ -511,15 +511,8 @@ def _touches(occupancy, origin, r: float, a, b, is_box, size, half: int):
     outside of the map, over the ``(2 half + 1)^2`` cells round the segment's middle: a disc
     where the segment comes within its radius of a cell's square, a box where the segment
     meets the cell's square grown by the half-extents (exact)."""
-    from .motion import segment_box_distance
-    h, w = occupancy.shape
-    im = jnp.floor((0.5 * (a + b) - origin) / r + 0.5).astype(jnp.int32)   # centres origin + i r
-    offs = jnp.arange(-half, half + 1)
-    ix = im[0] + offs[None, :]                                    # [1, P]
-    iy = im[1] + offs[:, None]                                    # [P, 1]
-    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-    occ = jnp.where(inside, occupancy[jnp.clip(iy, 0, h - 1), jnp.clip(ix, 0, w - 1)], True)
-    centre = origin + jnp.stack(jnp.broadcast_arrays(ix, iy), -1).astype(jnp.float32) * r
+    from .motion import cell_patch, segment_box_distance
+    occ, centre = cell_patch(occupancy, origin, r, 0.5 * (a + b), half)
     grow = jnp.where(is_box, size, 0.0)
     d = segment_box_distance(a, b, centre - 0.5 * r - grow, centre + 0.5 * r + grow)  # [P, P]
     touch = jnp.where(is_box, d <= 0.0, d < size[0])
