@@ -66,6 +66,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .atomic import write_bytes
+from .motion import cell_patch, segment_box_distance
 from .world import BOX, DISC, World, check_arrays
 
 __all__ = ["inflate", "grid_distance", "world_info", "random_world", "random_worlds",
@@ -449,7 +450,7 @@ def start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal, params, st
             # x(t) = P + vel (t - t_cross) exists from where its track last leaves the
             # static map upstream of P (arc length s_lo <= 0)
             s_lo, clear = jax.vmap(lambda p, uu, b, z: free_track(
-                occ, origin, res, p, uu, b, z, s_max, size_max, down=False))(P, u, is_box, size)
+                occ, origin, res, p, uu, b, z, s_max, size_max, "up"))(P, u, is_box, size)
             t_on = jnp.maximum(t_on, t_cross + s_lo / speed)
             ok = clear
         pos0 = P - vel * (t_cross - t_on)[:, None]
@@ -475,8 +476,8 @@ def start_pose_and_dynamics(k_head, k_ndyn, k_dyn, o, start_xy, goal, params, st
                                           0)[0], tries)
         # ... and it vanishes where its track next meets the static map downstream
         s_hi, _ = jax.vmap(lambda p, uu, b, z: free_track(
-            occ, origin, res, p, uu, b, z, s_max, size_max, up=False))(pl["P"], pl["u"],
-                                                                       is_box, size)
+            occ, origin, res, p, uu, b, z, s_max, size_max, "down"))(pl["P"], pl["u"],
+                                                                     is_box, size)
         t_off = jnp.where(jnp.isfinite(s_hi), pl["t_cross"] + s_hi / speed, jnp.inf)
         keep = pl["ok"] & (t_off > pl["t_on"])
     else:
@@ -511,7 +512,6 @@ def _touches(occupancy, origin, r: float, a, b, is_box, size, half: int):
     outside of the map, over the ``(2 half + 1)^2`` cells round the segment's middle: a disc
     where the segment comes within its radius of a cell's square, a box where the segment
     meets the cell's square grown by the half-extents (exact)."""
-    from .motion import cell_patch, segment_box_distance
     occ, centre = cell_patch(occupancy, origin, r, 0.5 * (a + b), half)
     grow = jnp.where(is_box, size, 0.0)
     d = segment_box_distance(a, b, centre - 0.5 * r - grow, centre + 0.5 * r + grow)  # [P, P]
@@ -520,43 +520,40 @@ def _touches(occupancy, origin, r: float, a, b, is_box, size, half: int):
 
 
 def free_track(occupancy, origin, resolution: float, p, u, is_box, size, s_max: float,
-               size_max: float, up: bool = True, down: bool = True):
-    """The free run of a straight track round `p` (``clip_movers``): the footprint (a disc
-    of radius ``size[0]``, or with `is_box` an axis-aligned box of half-extents `size`)
-    centred at ``p + s u`` for ``s`` from ``-(s_max + 2 size_max)`` to beyond the map's far
-    corner, in pieces of ``ds = max(resolution, TRACK_PIECE_M)`` m, each tested exactly for
-    its swept footprint against the occupied cells and the outside of the map (a disc: the centre's
-    segment within the radius of a cell's square; a box: the segment meets the cell's square
-    grown by the half-extents). `resolution` is a concrete float (it sizes the static patch).
+               size_max: float, side: str):
+    """How far a straight track from `p` stays clear of the static map (``clip_movers``):
+    the footprint (a disc of radius ``size[0]``, or with `is_box` an axis-aligned box of
+    half-extents `size`) centred at ``p + s u``, upstream (`side` "up": ``s`` from ``-(s_max +
+    2 size_max)`` to 0) or downstream ("down": from 0 to beyond the map's far corner), in pieces
+    of ``ds = max(resolution, TRACK_PIECE_M)`` m, each tested exactly for its swept footprint
+    against the occupied cells and the outside of the map (`_touches`). `resolution` is a
+    concrete float (it sizes the static patch); `side` is static.
 
-    Returns ``(s_lo, s_hi, clear)``: the footprint is clear of the static map on ``[s_lo,
-    s_hi]`` (0 <= s_hi; -inf / +inf where nothing is met that way within the range), and
-    whether it is clear at `p` itself (False: ``[s_lo, s_hi]`` means nothing); with ``up``
-    or ``down`` False (static) that side is not tested and ``(s_hi, clear)`` or ``(s_lo,
-    clear)`` is returned."""
+    Returns ``(s, clear)``: "up": ``s`` the start of the clear run that ends at `p` (the end of
+    the last piece upstream that meets the map; -inf if none does); "down": the start of the
+    first piece from `p` on that meets it (+inf if none); ``clear``: whether the footprint at
+    `p` itself is clear (False: ``s`` means nothing)."""
     h, w = occupancy.shape
     r = float(resolution)
     ds = max(r, TRACK_PIECE_M)
-    reach = math.hypot(h * r, w * r) + 2 * size_max
-    n_up = int(math.ceil((s_max + 2 * size_max) / ds)) if up else 0
-    n = n_up + (int(math.ceil(reach / ds)) if down else 0)
-    s0 = (jnp.arange(n, dtype=jnp.float32) - n_up) * ds          # piece j: [s0_j, s0_j + ds]
+    up = side == "up"
+    reach = (s_max + 2 * size_max) if up else (math.hypot(h * r, w * r) + 2 * size_max)
+    n = int(math.ceil(reach / ds))
+    j = jnp.arange(n)
+    s0 = (j - n if up else j).astype(jnp.float32) * ds          # piece j: [s0_j, s0_j + ds]
     a = p[None, :] + s0[:, None] * u[None, :]                     # [n, 2]
     b = a + ds * u[None, :]
     half = _patch_half(r, ds, size_max)
     blocked = jax.vmap(lambda a_, b_: _touches(occupancy, origin, r, a_, b_, is_box, size,
                                                half))(a, b)      # [n]
-    j = jnp.arange(n)
-    j_up = jnp.max(jnp.where(blocked & (j < n_up), j, -1))        # last blocked piece upstream
-    j_dn = jnp.min(jnp.where(blocked & (j >= n_up), j, n))        # first blocked downstream
-    s_lo = jnp.where(j_up >= 0, s0[jnp.maximum(j_up, 0)] + ds, -jnp.inf)
-    s_hi = jnp.where(j_dn < n, s0[jnp.minimum(j_dn, n - 1)], jnp.inf)
+    if up:
+        k = jnp.max(jnp.where(blocked, j, -1))                    # the last blocked piece
+        s = jnp.where(k >= 0, s0[jnp.maximum(k, 0)] + ds, -jnp.inf)
+    else:
+        k = jnp.min(jnp.where(blocked, j, n))                     # the first blocked piece
+        s = jnp.where(k < n, s0[jnp.minimum(k, n - 1)], jnp.inf)
     clear = ~_touches(occupancy, origin, r, p, p, is_box, size, _patch_half(r, 0.0, size_max))
-    if not up:
-        return s_hi, clear
-    if not down:
-        return s_lo, clear
-    return s_lo, s_hi, clear
+    return s, clear
 
 
 def random_worlds(key, n: int, params, **kw):

@@ -201,7 +201,7 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
     rows = []
     t0 = time.perf_counter()
     batches = (_map_batches(worlds, pairs, seed, params, episodes, batch) if worlds else
-               _random_batches(seed, params, episodes, batch, family, tuple(wopts)))
+               _random_batches(seed, params, episodes, batch, family, wopts))
     for params, idx, run in batches:
         final, feas, goal, tr = jax.device_get(run())
         xy, action, v, omega, active, seen, behind, evaded = tr
