@@ -49,6 +49,22 @@ def _ray_box(px, py, c, s, x0, x1, y0, y1):
     return math.inf
 
 
+def _ray_boxes(px, py, c, s, boxes):
+    """`_ray_box` for each of the boxes (``[n, 4]``: x0, x1, y0, y1 per row), at once: the
+    same float64 operations, elementwise."""
+    def slab(p, d, lo, hi):
+        if d == 0.0:
+            inside = (lo <= p) & (p <= hi)
+            return np.where(inside, -math.inf, math.inf), np.where(inside, math.inf, -math.inf)
+        t1, t2 = (lo - p) / d, (hi - p) / d
+        return np.minimum(t1, t2), np.maximum(t1, t2)
+    lx, hx = slab(px, c, boxes[:, 0], boxes[:, 1])
+    ly, hy = slab(py, s, boxes[:, 2], boxes[:, 3])
+    lo, hi = np.maximum(lx, ly), np.minimum(hx, hy)
+    lo0 = np.maximum(lo, 0.0)
+    return np.where(hi >= lo0, lo0, math.inf)
+
+
 def _ray_disc(px, py, c, s, cx, cy, a):
     qx, qy = px - cx, py - cy
     b = c * qx + s * qy
@@ -84,7 +100,10 @@ def scan_ref(world, pose, t, params, beams=None):
             dx = max(abs(x - cx) - r / 2, 0.0)
             dy = max(abs(y - cy) - r / 2, 0.0)
             if math.hypot(dx, dy) <= rmax + r:
-                boxes.append((cx - r / 2, cx + r / 2, cy - r / 2, cy + r / 2))
+                # in cell units, as the JAX side measures (converted to metres per beam)
+                x0, x1, y0, y1 = cx - r / 2, cx + r / 2, cy - r / 2, cy + r / 2
+                boxes.append(((x0 - ox) / r, (x1 - ox) / r, (y0 - oy) / r, (y1 - oy) / r))
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
     dyn = []
     for k in range(int(np.asarray(world.dyn_mask).shape[0])):
         if not bool(world.dyn_mask[k]):
@@ -106,11 +125,10 @@ def scan_ref(world, pose, t, params, beams=None):
         c, s = math.cos(th + a), math.sin(th + a)
         c = 0.0 if abs(c) < DIR_EPS else c
         s = 0.0 if abs(s) < DIR_EPS else s
-        # in cell units, as the JAX side measures; converted to metres at the end
+        # every square at once (`_ray_boxes`, the slab test of `_ray_box` elementwise)
         best, best_id = math.inf, -1
-        for (x0, x1, y0, y1) in boxes:
-            tt = _ray_box((x - ox) / r, (y - oy) / r, c, s, (x0 - ox) / r, (x1 - ox) / r,
-                          (y0 - oy) / r, (y1 - oy) / r) * r
+        if len(boxes):
+            tt = float(np.min(_ray_boxes((x - ox) / r, (y - oy) / r, c, s, boxes))) * r
             if tt < best:
                 best, best_id = tt, 0
         for (k, kind, cx, cy, sx, sy) in dyn:

@@ -7,6 +7,7 @@ step at a time, so that a single near-tie cannot make two whole episodes drift a
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -126,6 +127,14 @@ def hold_spawns_ref(world, wait, pose, t, params):
     return wait
 
 
+def _as_numpy(world):
+    """The world with NumPy arrays (the loops below index it element by element, which on
+    device arrays costs a dispatch each)."""
+    return world.replace(**{f.name: np.asarray(getattr(world, f.name))
+                            for f in dataclasses.fields(world)
+                            if hasattr(getattr(world, f.name), "__array__")})
+
+
 def step_ref(world, state: dict, params, contact_samples: int = 201):
     """One ATCM step (see atcm_jax.step.step). Returns (new state, record dict)."""
     if state["done"]:
@@ -136,7 +145,7 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     pose, t = np.asarray(state["pose"], float), float(state["t"])
     # the simulator holds back what would appear beside the robot (Params.spawn_hold)
     wait = hold_spawns_ref(world, state.get("dyn_wait"), pose, t, params)
-    world = world.delayed(np.asarray(wait, np.float32))
+    world = _as_numpy(world.delayed(np.asarray(wait, np.float32)))
     ranges, hits = scan_ref(world, pose, t, params)
     cur = cluster_scan_ref(ranges, pose, origin, float(params.ref_cell), params)  # ref grid
     lag = int(round(float(params.T) / float(params.dt)))
