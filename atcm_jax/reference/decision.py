@@ -255,10 +255,13 @@ def arc_ref(pose, obstacle_center, r, params):
             for _ in range(200):
                 mid = (lo + hi) / 2
                 px, py = point(mid)
+                was = (lo, hi)
                 if math.hypot(px - x, py - y) < rho:
                     lo = mid
                 else:
                     hi = mid
+                if (lo, hi) == was:    # converged: every further halving would repeat this
+                    break
             s_end = (lo + hi) / 2
         ss = [s_end * (i + 1) / S for i in range(S)]
         kappas.append(kap)

@@ -139,6 +139,7 @@ def step_ref(world, state: dict, params, contact_samples: int = 201):
     """One ATCM step (see atcm_jax.step.step). Returns (new state, record dict)."""
     if state["done"]:
         return state, dict(active=False)
+    world = _as_numpy(world)
     origin = np.asarray(world.origin, np.float32).astype(float)
     r = float(np.float32(world.resolution))
     goal = np.asarray(world.goal, np.float32).astype(float)
