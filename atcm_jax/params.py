@@ -295,10 +295,11 @@ class Params:
                                "keeps evade_margin from the movers in view and the safety "
                                "layer lets it move (a mover that the turn put out of the field "
                                "of view is not forgotten at once); 0: off")
-    evade_persist_s: float = _num(2.0, "evasion: a mover (DYNAMIC, or NEW with early motion) "
+    evade_persist_s: float = _num(4.0, "evasion: a mover (DYNAMIC, or NEW with early motion) "
                                   "that leaves the field of view is extrapolated at its last "
                                   "velocity for this long (s) and evaded as if seen; dropped "
-                                  "once the field of view should show it again; 0: off")
+                                  "once the field of view should show it again; 0: off "
+                                  "(4 s against 2 s measured: docs/failure_modes.md, Session 25)")
     escape_turn_deg: float = _num(15.0, "blocked escape: only once the robot has turned "
                                   "this far (deg) in place under the committed turn and is "
                                   "still blocked")

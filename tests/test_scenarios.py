@@ -95,11 +95,14 @@ def test_mixed_with_eq12_association_and_eq6_centres():
     """The mixed experiment with the estimator the defaults had before issue 17's options
     (Eq. 12 arg-max association, Eq. 6 centres, the paper's wait ranking; the track check at
     the midpoint kept), with the decision rules it was measured with (no blocked escape, no
-    early motion, no evasion hold): it still succeeds and gives Table 1's speeds within 10 %."""
+    early motion, no evasion hold, movers out of view remembered for 2 s): it still succeeds
+    and gives Table 1's speeds within 10 %. (With the 4 s memory of the defaults this
+    estimator's wrong velocities are remembered longer and this run collides with D3:
+    docs/failure_modes.md, Sessions 24-25.)"""
     p = Params(association="argmax", center_fit="polar", reject_static_partner=False,
                assoc_predict=False, reject_present_partner=False, wait_safe=False,
                track_halfway=False, assoc_chain=False, blocked_escape=False, early_speed=0.0,
-               evade_hold_s=0.0)
+               evade_hold_s=0.0, evade_persist_s=2.0)
     s = run_episode(paper_world("mixed", p), p, jax.random.PRNGKey(0))[2]
     assert s["outcome"] == "success", s["outcome"]
     det = {d["obstacle"]: d for d in s["detections"]}
