@@ -32,27 +32,11 @@ def world_to_cell_ref(xy, origin, resolution):
             math.floor((xy[1] - origin[1]) / resolution + 0.5))
 
 
-def _slab(p, d, lo, hi):
-    """Parameter interval in which p + t d lies in [lo, hi] (closed)."""
-    if d == 0.0:
-        return (-math.inf, math.inf) if lo <= p <= hi else (math.inf, -math.inf)
-    t1, t2 = (lo - p) / d, (hi - p) / d
-    return min(t1, t2), max(t1, t2)
-
-
-def _ray_box(px, py, c, s, x0, x1, y0, y1):
-    lx, hx = _slab(px, c, x0, x1)
-    ly, hy = _slab(py, s, y0, y1)
-    lo, hi = max(lx, ly), min(hx, hy)
-    if hi >= max(lo, 0.0):
-        return max(lo, 0.0)
-    return math.inf
-
-
-def _ray_boxes(px, py, c, s, boxes):
-    """`_ray_box` for each of the boxes (``[n, 4]``: x0, x1, y0, y1 per row), at once: the
-    same float64 operations, elementwise."""
+def _ray_box(px, py, c, s, boxes):
+    """Ray parameter at which p + t (c, s), t >= 0, first touches each closed box (``[n, 4]``:
+    x0, x1, y0, y1 per row; +inf where it misses): the slab test, elementwise in float64."""
     def slab(p, d, lo, hi):
+        # parameter interval in which p + t d lies in [lo, hi]
         if d == 0.0:
             inside = (lo <= p) & (p <= hi)
             return np.where(inside, -math.inf, math.inf), np.where(inside, math.inf, -math.inf)
@@ -125,17 +109,18 @@ def scan_ref(world, pose, t, params, beams=None):
         c, s = math.cos(th + a), math.sin(th + a)
         c = 0.0 if abs(c) < DIR_EPS else c
         s = 0.0 if abs(s) < DIR_EPS else s
-        # every square at once (`_ray_boxes`, the slab test of `_ray_box` elementwise)
+        # every square at once (`_ray_box` is elementwise)
         best, best_id = math.inf, -1
         if len(boxes):
-            tt = float(np.min(_ray_boxes((x - ox) / r, (y - oy) / r, c, s, boxes))) * r
+            tt = float(np.min(_ray_box((x - ox) / r, (y - oy) / r, c, s, boxes))) * r
             if tt < best:
                 best, best_id = tt, 0
         for (k, kind, cx, cy, sx, sy) in dyn:
             if kind == 0:
                 tt = _ray_disc(x, y, c, s, cx, cy, sx)
             else:
-                tt = _ray_box(x, y, c, s, cx - sx, cx + sx, cy - sy, cy + sy)
+                tt = float(_ray_box(x, y, c, s, np.array([[cx - sx, cx + sx, cy - sy,
+                                                           cy + sy]]))[0])
             if tt < best:            # ties go to the static cell, as in the JAX scanner
                 best, best_id = tt, k + 1
         if best <= rmax:
