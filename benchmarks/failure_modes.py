@@ -21,6 +21,9 @@ mover (true positions) was out of the scanner's field of view or range in most o
 2 s before contact (`evasion.in_view`): what the robot could not have seen coming; and
 those whose nearest mover lay behind the robot at contact (its rear half, bearing from the
 heading beyond 90 degrees); and those in whose last 2 s the evasion rule took a step.
+Every collision is also counted by the decision of its contact step (``wait``, ``blocked``,
+``continue``, ``morphin``; ``/evasion`` where the evasion rule took the step), with the share
+of WAIT or BLOCKED steps: issue 15's own measure, as `benchmarks/collision_causes.py` counts.
 
 Presets: ``paper`` (`Params.paper()`: only the paper's rules) and ``default`` (`Params()`), or
 any ``NAME:field=value,field=value`` variant of the defaults (``--preset`` repeated). Paired
@@ -215,7 +218,11 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
                              outcome=int(final.outcome[j]), cls=cls,
                              seen=bool(2 * int(tail.sum()) >= len(tail)),
                              behind=bool(behind[j, max(n_run - 1, 0)]),
-                             evaded=bool(evaded[j, max(0, n_run - w_seen):n_run].any())))
+                             evaded=bool(evaded[j, max(0, n_run - w_seen):n_run].any()),
+                             # the decision of the step of contact, as
+                             # benchmarks/collision_causes.py counts it (issue 15's measure)
+                             last_action=ACTION_NAMES[int(action[j, max(n_run - 1, 0)])]
+                             + ("/evasion" if bool(evaded[j, max(n_run - 1, 0)]) else "")))
     wall = time.perf_counter() - t0
     feas = [r for r in rows if r["feasible"]]
     n = len(feas)
@@ -239,6 +246,13 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
     out["collisions_standing_or_turning_unseen"] = sum(not r["seen"] for r in stood)
     out["collisions_standing_or_turning_behind"] = sum(r["behind"] for r in stood)
     out["collisions_standing_or_turning_evading"] = sum(r["evaded"] for r in stood)
+    # issue 15's own measure (benchmarks/collision_causes.py): the contact step's decision;
+    # "standing" there is a WAIT or BLOCKED decision (a BLOCKED step turns in place)
+    collided = [r for r in feas if r["cls"].startswith("collision")]
+    out["collisions_by_last_action"] = dict(sorted(collections.Counter(
+        r["last_action"] for r in collided).items()))
+    k_wb = sum(r["last_action"] in ("wait", "blocked") for r in collided)
+    out["collisions_wait_or_blocked_share"] = k_wb / k_c if k_c else None
     out["per_episode"] = {r["episode"]: r["cls"] for r in feas}
     return out
 
@@ -310,6 +324,13 @@ def markdown(res: dict) -> str:
     lines.append("| collisions while standing or turning, share of collisions | " + " | ".join(
         "-" if p["collisions_standing_or_turning_share"] is None
         else f"{100 * p['collisions_standing_or_turning_share']:.0f} %"
+        for p in res["presets"].values()) + " |")
+    lines.append("| collisions in a WAIT or BLOCKED step (issue 15's measure), share | "
+                 + " | ".join("-" if p.get("collisions_wait_or_blocked_share") is None
+                              else f"{100 * p['collisions_wait_or_blocked_share']:.0f} %"
+                              for p in res["presets"].values()) + " |")
+    lines.append("| collisions by the contact step's decision | " + " | ".join(
+        ", ".join(f"{k} {v}" for k, v in p.get("collisions_by_last_action", {}).items()) or "-"
         for p in res["presets"].values()) + " |")
     for key, what in (("unseen", "the nearest mover out of view in most of the last 2 s"),
                       ("behind", "the nearest mover behind the robot at contact"),
