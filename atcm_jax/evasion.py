@@ -21,7 +21,9 @@ perceived:
   controller would (turn within omega_max, v_max cos of the remaining error) and stopped where
   the safety layer would stop it on the window map. The robot takes the safe candidate
   (clearance >= ``evade_margin``) whose heading is nearest the goal's, else standing if that is
-  safe, else the candidate of largest clearance, and only if it beats the plan.
+  safe, else the candidate of largest clearance, and only if it beats the plan. With
+  ``evade_tail_s`` > 0 a candidate is judged as well standing at its path's end for that long
+  after the horizon (`end_clearance`): fleeing along a faster mover's path is not safe.
 
 Pure JAX, one robot (``vmap`` adds the batch); the NumPy reference is
 `atcm_jax.reference.evasion`.
@@ -41,7 +43,7 @@ from .window import near_hard_guard, near_occupied_xy
 
 __all__ = ["IMPROVE_M", "early_lag", "early_motion", "intrusion", "path_clearance",
            "candidate_paths", "planned_path", "evade", "hold", "escape", "Ghosts", "ghosts_on",
-           "ghosts_init", "in_view", "ghosts_now", "ghosts_store"]
+           "ghosts_init", "in_view", "ghosts_now", "ghosts_store", "end_clearance"]
 
 #: least clearance gain (m) for the evasion rule to take over from the plan
 IMPROVE_M = 1e-3
@@ -96,6 +98,32 @@ def path_clearance(q, t, z, vz, radius, mask, params):
     rs = params.robot_radius + radius + params.margin
     gap = jnp.where(mask[None, :], jnp.sqrt(d2) - rs[None, :], jnp.inf)
     return jnp.min(gap, axis=1)
+
+
+def end_clearance(ends, t0, t1, z, vz, radius, mask, params):
+    """Least clearance of a robot standing at `ends` ``[C, 2]`` from time `t0` to `t1` to the
+    obstacles ``z + vz t`` (``[M, 2]`` each, `mask` ``[M]``): ``min |e - z(t)| - R_s`` per
+    candidate ``[C]`` (+inf without obstacles). Closed form: each obstacle's nearest approach
+    to ``e``, its time clamped to ``[t0, t1]`` (``Params.evade_tail_s``)."""
+    px = ends[:, 0, None] - z[None, :, 0]                                          # [C, M]
+    py = ends[:, 1, None] - z[None, :, 1]
+    vx, vy = vz[None, :, 0], vz[None, :, 1]
+    v2 = vx * vx + vy * vy
+    ts = jnp.where(v2 > 0, (px * vx + py * vy) / jnp.where(v2 > 0, v2, 1.0), t0)
+    ts = jnp.clip(ts, t0, t1)
+    dx, dy = px - vx * ts, py - vy * ts
+    rs = params.robot_radius + radius + params.margin
+    gap = jnp.where(mask[None, :], jnp.sqrt(dx * dx + dy * dy) - rs[None, :], jnp.inf)
+    return jnp.min(gap, axis=1)
+
+
+def _judged(score, ends, t, center, velocity, radius, moving, params):
+    """`score` ``[C]`` (the paths' clearance over the horizon `t`) with the stand at each
+    path's end `ends` ``[C, 2]`` for ``evade_tail_s`` after it (unchanged where that is 0)."""
+    tail_s = jnp.asarray(params.evade_tail_s, jnp.float32)
+    tail = end_clearance(ends, t[-1], t[-1] + tail_s, center, velocity, radius, moving,
+                         params)
+    return jnp.where(tail_s > 0, jnp.minimum(score, tail), score)
 
 
 def candidate_paths(pose, headings, codes, origin, r, params, map_params, n_steps: int,
@@ -193,7 +221,11 @@ def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin,
     stand = jnp.broadcast_to(pose[:2], (N, 1, 2))
     score = path_clearance(jnp.concatenate([q, stand], 1), t, center, velocity, radius,
                            moving, params)                                         # [J + 1]
-    safe = score >= params.evade_margin
+    # which candidate: judged with the stand after the horizon (evade_tail_s); whether the
+    # rule acts: on the horizon's clearance, as the plan's
+    ends = jnp.concatenate([q[-1], pose[None, :2]], 0)                             # [J + 1, 2]
+    judged = _judged(score, ends, t, center, velocity, radius, moving, params)
+    safe = judged >= params.evade_margin
     if params.evade_rank == "turn":
         # the safe heading the robot turns least to reach (it moves sooner), then the goal's
         turn = jnp.abs(wrap_angle(headings - pose[2]))
@@ -204,7 +236,7 @@ def evade(pose, v, omega, goal, center, radius, velocity, moving, codes, origin,
     else:
         pick_safe = jnp.argmin(jnp.where(safe[:J], rank, 4 * J))
     choice = jnp.where(jnp.any(safe[:J]), pick_safe,
-                       jnp.where(safe[J], J, jnp.argmax(score))).astype(jnp.int32)
+                       jnp.where(safe[J], J, jnp.argmax(judged))).astype(jnp.int32)
     # an improvement of at least IMPROVE_M: standing, scored as a candidate, equals a standing
     # plan up to rounding, which must not decide (the record would differ across batches)
     evading = (plan < 0) & (score[choice] > plan + IMPROVE_M)
@@ -290,7 +322,8 @@ def hold(pose, heading, center, radius, velocity, moving, codes, origin, r, para
     t = jnp.arange(1, N + 1, dtype=jnp.float32) * params.dt
     q = candidate_paths(pose, heading[None], codes, origin, r, params, map_params, N,
                         reverse=params.evade_reverse)
-    clear = path_clearance(q, t, center, velocity, radius, moving, params)[0]
+    clear = path_clearance(q, t, center, velocity, radius, moving, params)
+    clear = _judged(clear, q[-1], t, center, velocity, radius, moving, params)[0]
     moves = jnp.sum((q[0, 0] - pose[:2]) ** 2) > 0           # not stopped on the first step
     ctrl = steer_reversible if params.evade_reverse else steer
     v, om = ctrl(pose, heading, params.v_max, params)

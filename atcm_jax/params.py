@@ -337,6 +337,12 @@ class Params:
                                  "intrude")
     evade_margin: float = _num(0.1, "evasion: clearance (m) beyond R_s that makes a candidate "
                                "path safe")
+    evade_tail_s: float = _num(0.0, "evasion: each candidate path (and the hold's) is also "
+                               "judged standing at its end for this long (s) after the "
+                               "evade_steps horizon, the movers going on: a heading that flees "
+                               "along a faster mover's path, or ends in it, is not safe; it "
+                               "changes which candidate is taken, not when the rule acts; "
+                               "0: off")
     tau: float = _num(0.1, "soft-min temperature of the differentiable Morphin")
     inf_penalty: float = _num(1.0e3, "finite stand-in for an infinite arc cost (soft variant)")
 

@@ -545,3 +545,47 @@ def test_turn_ranked_evasion_matches_reference_and_turns_less():
             assert abs(want[2]) <= abs(by_goal[2]) + 1e-6
             less += abs(want[2]) < abs(by_goal[2]) - 1e-6
     assert less >= 2
+
+
+PT = P.replace(evade_tail_s=2.0)
+_evade_tail = jax.jit(lambda *a: evade(*a, PT, PT)[:3])
+_hold_tail = jax.jit(lambda *a: hold(*a, PT, PT))
+
+
+def test_tail_judged_evasion_and_hold_match_reference_on_random_cases():
+    """``evade_tail_s`` (each candidate also judged standing at its end after the horizon),
+    the rule and the hold, JAX against the reference; it changes some choices, and where
+    the tail is 0 nothing differs from the rule without it."""
+    changed = held_ok = 0
+    for case, codes, rng, want in _evade_cases(_evade_tail, PT, n=40, seed=5):
+        pose, v, om, goal, center, radius, vel, moving, grid = case
+        plain = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
+                          np.zeros(2), 0.5, P)
+        changed += want != plain
+        hh = np.float32(rng.uniform(-math.pi, math.pi))
+        got = jax.device_get(_hold_tail(pose, hh, center, radius, vel, moving, codes,
+                                        np.zeros(2, np.float32), np.float32(0.5)))
+        want_h = hold_ref(pose, float(hh), center, radius, vel, moving, grid, np.zeros(2), 0.5,
+                          PT)
+        assert bool(got[0]) == want_h[0]
+        np.testing.assert_allclose([float(got[1]), float(got[2])], want_h[1:], atol=1e-4)
+        held_ok += want_h[0]
+    assert changed >= 2 and held_ok >= 3, (changed, held_ok)
+
+
+def test_a_faster_mover_from_behind_is_stepped_aside_from_with_the_tail():
+    """A disc 2.5 m behind a standing robot (the goal straight ahead), coming along the
+    robot's line at 0.8 m/s, faster than the robot's 0.5: fleeing toward the goal keeps the
+    margin for the 4 s horizon, so the rule alone takes it; judged standing at its end for
+    2 s more (``evade_tail_s``), that path is the mover's, and the rule steps off the line."""
+    pose = np.array([2.0, 5.0, 0.0], np.float32)
+    goal, center, vel, radius, moving = _one_disc((-0.5, 5.0), (0.8, 0.0))
+    codes = neighbourhood_codes(jnp.asarray(np.zeros((20, 20), bool)), P.clear_cells)
+    out = {}
+    for name, p in (("plain", P), ("tail", PT)):
+        out[name] = jax.device_get(jax.jit(lambda *a, p=p: evade(*a, p, p))(
+            pose, np.float32(0.0), np.float32(0.0), goal, center, radius, vel, moving, codes,
+            np.zeros(2, np.float32), np.float32(0.5)))
+        assert bool(out[name][0]), name                     # standing meets it: the rule acts
+    assert abs(float(out["plain"][3])) < 1e-6               # along the line, to the goal
+    assert 10 < abs(math.degrees(float(out["tail"][3]))) < 90   # aside, still forward

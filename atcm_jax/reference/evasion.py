@@ -97,6 +97,31 @@ def _clearance(path, center, radius, velocity, moving, params):
     return out
 
 
+def _end_clearance(end, t0, t1, center, radius, velocity, moving, params):
+    """min over t in [t0, t1] and movers of |end - z(t)| - R_s (a robot standing at `end`)."""
+    out = math.inf
+    for k in range(len(moving)):
+        if moving[k]:
+            px, py = end[0] - center[k][0], end[1] - center[k][1]
+            vx, vy = float(velocity[k][0]), float(velocity[k][1])
+            v2 = vx * vx + vy * vy
+            ts = (px * vx + py * vy) / v2 if v2 > 0 else t0
+            ts = min(max(ts, t0), t1)
+            rs = float(params.robot_radius) + radius[k] + float(params.margin)
+            out = min(out, math.hypot(px - vx * ts, py - vy * ts) - rs)
+    return out
+
+
+def _judged(score, path, center, radius, velocity, moving, params):
+    """`score` with the stand at the path's end for evade_tail_s after the horizon."""
+    tail = float(params.evade_tail_s)
+    if tail <= 0:
+        return score
+    tn = len(path) * float(params.dt)
+    return min(score, _end_clearance(path[-1], tn, tn + tail, center, radius, velocity,
+                                     moving, params))
+
+
 def _safety_stops(grid, origin, r, params):
     """The safety layer's stop of a move ``x -> x1`` on `grid` (outside it occupied), as the
     evasion's paths model it: `x1` within R + margin / 2 of an occupied cell while `x` is
@@ -155,17 +180,22 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
         plan = _drive_ref(pose, plan_heading, N, stops, params)
     c_plan = _clearance(plan, center, radius, velocity, moving, params)
     phi_goal = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
-    scores, headings = [], []
+    scores, headings, paths = [], [], []
     for j in range(J):
         h = phi_goal + 2 * math.pi * j / J
         path = _drive_ref(pose, h, N, stops, params, reverse=bool(params.evade_reverse))
         headings.append(h)
         scores.append(_clearance(path, center, radius, velocity, moving, params))
-    stand = _clearance([np.asarray(pose[:2], float)] * N, center, radius, velocity, moving,
-                       params)
+        paths.append(path)
+    stand_path = [np.asarray(pose[:2], float)] * N
+    stand = _clearance(stand_path, center, radius, velocity, moving, params)
+    # which candidate: judged with the stand after the horizon (evade_tail_s); whether the
+    # rule acts: on the horizon's clearance
+    judged = [_judged(sc, pth, center, radius, velocity, moving, params)
+              for sc, pth in zip(scores + [stand], paths + [stand_path])]
     margin = float(params.evade_margin)
     rank = [2 * min(j, J - j) + (1 if j > J // 2 else 0) for j in range(J)]
-    safe = [j for j in range(J) if scores[j] >= margin]
+    safe = [j for j in range(J) if judged[j] >= margin]
     if safe:
         if getattr(params, "evade_rank", "goal") == "turn":
             def turn(j):
@@ -174,11 +204,10 @@ def evade_ref(pose, v, omega, goal, center, radius, velocity, moving, grid, orig
             choice = min(safe, key=lambda j: (turn(j), rank[j]))
         else:
             choice = min(safe, key=lambda j: rank[j])
-    elif stand >= margin:
+    elif judged[J] >= margin:
         choice = J
     else:
-        allv = scores + [stand]
-        choice = int(np.argmax(allv))
+        choice = int(np.argmax(judged))
     best = stand if choice == J else scores[choice]
     if not (c_plan < 0 and best > c_plan + 1e-3):      # evasion.IMPROVE_M
         return False, v, omega
@@ -196,8 +225,10 @@ def hold_ref(pose, heading, center, radius, velocity, moving, grid, origin, r, p
     stops = _safety_stops(grid, origin, r, params)
 
     path = _drive_ref(pose, heading, N, stops, params, reverse=bool(params.evade_reverse))
-    ok = (_clearance(path, center, radius, velocity, moving, params) >=
-          float(params.evade_margin)) and not np.allclose(path[0], pose[:2], rtol=0, atol=0)
+    clear = _judged(_clearance(path, center, radius, velocity, moving, params), path, center,
+                    radius, velocity, moving, params)
+    ok = clear >= float(params.evade_margin) and not np.allclose(path[0], pose[:2], rtol=0,
+                                                                 atol=0)
     ctrl = steer_reversible_ref if params.evade_reverse else steer_ref
     v, om = ctrl(pose, heading, float(params.v_max), params)
     return ok, v, om
