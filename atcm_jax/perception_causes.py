@@ -28,7 +28,8 @@ import numpy as np
 
 __all__ = ["CAUSES", "SIZE_RATIO", "attribute", "summarize_causes", "cause_table",
            "first_detection_latency", "TRUTH_CLASSES", "label_confusion", "merge_confusion",
-           "confusion_table", "moving_by_past", "fig4_accuracy"]
+           "confusion_table", "moving_by_past", "fig4_accuracy", "BUCKETS", "mover_buckets",
+           "bucket_table"]
 
 CAUSES = ("association: other obstacle", "association: static", "split / occlusion",
           "centre bias (disc)", "centre bias (box)")
@@ -211,6 +212,89 @@ def moving_by_past(rec: dict, world: dict, lag: int) -> dict:
             if 0 <= li < len(_LABELS):
                 out["seen T earlier" if seen else "not seen T earlier"][_LABELS[li]] += 1
     return out
+
+
+#: `mover_buckets`' buckets, in the order they are tested (first match wins)
+BUCKETS = ("fewer than 3 points", "moved < theta_delta since the sighting began",
+           "sighting < chain_min_age", "centre beyond window_radius - 0.4 m",
+           "split (several clusters)", "sighting chain_min_age .. T", "sighting >= T")
+
+
+def mover_buckets(rec: dict, world: dict, centres, params, gap: int = 2) -> dict:
+    """One episode's labels of the clusters on moving obstacles, by why a labeller that must
+    see motion could or could not call them DYNAMIC (issue 17's ceiling): ``{bucket: {label:
+    count}}`` over `BUCKETS`, plus ``"first seen: moved < theta_delta or < 3 points"`` (the
+    clusters that no such labeller can call DYNAMIC, counting motion from the mover's first
+    sighting in the episode). `centres`: the true centres ``[S, D, 2]`` at each step's time. A
+    sighting of a mover begins at a step with a cluster on it after more than `gap` steps with
+    none (`Params.chain_gap`)."""
+    vel = np.asarray(world["dyn_vel"], float)
+    moving = np.asarray(world["dyn_mask"], bool) & (np.hypot(vel[:, 0], vel[:, 1]) > 1e-6)
+    act = np.asarray(rec["active"], bool)
+    mask, truth, label = (np.asarray(rec[k]) for k in ("mask", "truth", "label"))
+    npts, cen, pose = (np.asarray(rec[k]) for k in ("n_points", "center", "pose"))
+    centres = np.asarray(centres, float)
+    dt, td = float(params.dt), float(params.theta_delta)
+    far = float(params.window_radius) - 0.4
+    first_seen = "first seen: moved < theta_delta or < 3 points"
+    out = {b: dict.fromkeys(_LABELS, 0) for b in BUCKETS + (first_seen,)}
+    begun, ever, last = {}, {}, {}
+    for i in np.flatnonzero(act):
+        on = {int(t) for t in truth[i][mask[i]] if t >= 1 and moving[t - 1]}
+        for o in list(begun):
+            if o not in on and i - last[o] > gap:
+                del begun[o]
+        for o in on:
+            begun.setdefault(o, i)
+            ever.setdefault(o, i)
+            last[o] = i
+        for k in np.flatnonzero(mask[i]):
+            o = int(truth[i][k])
+            if o < 1 or not moving[o - 1] or not 0 <= int(label[i][k]) < len(_LABELS):
+                continue
+            lab = _LABELS[int(label[i][k])]
+            z = centres[i, o - 1]
+            moved = float(np.hypot(*(z - centres[begun[o], o - 1])))
+            moved_ever = float(np.hypot(*(z - centres[ever[o], o - 1])))
+            age = (i - begun[o]) * dt
+            if npts[i][k] < 3 or moved_ever < td:
+                out[first_seen][lab] += 1
+            if npts[i][k] < 3:
+                b = BUCKETS[0]
+            elif moved < td:
+                b = BUCKETS[1]
+            elif age < float(params.chain_min_age):
+                b = BUCKETS[2]
+            elif float(np.hypot(*(cen[i][k] - pose[i][:2]))) > far:
+                b = BUCKETS[3]
+            elif int(np.sum(mask[i] & (truth[i] == o))) > 1:
+                b = BUCKETS[4]
+            elif age < float(params.T):
+                b = BUCKETS[5]
+            else:
+                b = BUCKETS[6]
+            out[b][lab] += 1
+    return out
+
+
+def bucket_table(buckets: dict, conf: dict, title: str) -> str:
+    """Markdown table of `mover_buckets` (summed), with the static cells of `conf` and the
+    ceiling of a labeller that must see motion."""
+    lines = [f"### {title}", "", "| bucket | STATIC | NEW | DYNAMIC | clusters |",
+             "|---|---:|---:|---:|---:|"]
+    for b, c in buckets.items():
+        lines.append(f"| {b} | {c['STATIC']} | {c['NEW']} | {c['DYNAMIC']} | "
+                     f"{sum(c.values())} |")
+    st = conf.get("static cells", dict.fromkeys(_LABELS, 0))
+    total = sum(sum(v.values()) for v in conf.values())
+    fs = [v for k, v in buckets.items() if k.startswith("first seen")]
+    if total and fs:
+        never = sum(v for k, v in fs[0].items() if k != "DYNAMIC")
+        ceiling = 1.0 - (never + st["DYNAMIC"]) / total
+        lines += ["", f"{total} clusters; static cells called DYNAMIC {st['DYNAMIC']}; a "
+                  f"labeller that must see motion, right everywhere else: at most "
+                  f"{ceiling:.4f}"]
+    return "\n".join(lines)
 
 
 def fig4_accuracy(conf: dict, past: dict) -> float | None:

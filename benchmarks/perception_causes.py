@@ -49,7 +49,7 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
     `world_opts` of `random_world`): per episode the attribution rows, latencies, and the
     episode's State counters."""
     rows, lat, n_cl, n_ok, n_mo, s_err, h_err = [], [], 0, 0, 0, 0.0, 0.0
-    conf, past = {}, {}
+    conf, past, buckets = {}, {}, {}
     outcomes = {}
     lag, T = int(comparison_lag(p)), float(p.T)
     wo = dict(world_opts or {})
@@ -61,7 +61,10 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
         final, traj = rollout_batch(worlds, p, keys, num_steps=steps, record=True)
         # the worlds as the episodes met them (appearances held back, `motion.hold_spawns`)
         worlds = worlds.delayed(final.dyn_wait)
-        final, traj, worlds, info = jax.device_get((final, traj, worlds, info))
+        # the true centres at each step's time (for the label buckets' motion since sighting)
+        centres = jax.vmap(lambda w, ts: jax.vmap(w.dyn_centers)(ts))(worlds, traj.t)
+        final, traj, worlds, info, centres = jax.device_get((final, traj, worlds, info,
+                                                             centres))
         feas = np.asarray(info["feasible"], bool)
         for b in np.flatnonzero(feas):
             rec = {k: np.asarray(getattr(traj, k)[b]) for k in _REC_KEYS}
@@ -71,6 +74,7 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
             lat += la
             conf = pc.merge_confusion(conf, pc.label_confusion(rec, w))
             past = pc.merge_confusion(past, pc.moving_by_past(rec, w, lag))
+            buckets = pc.merge_confusion(buckets, pc.mover_buckets(rec, w, centres[b], p))
             n_cl += int(final.n_clusters[b])
             n_ok += int(final.n_correct[b])
             n_mo += int(final.motion_count[b])
@@ -80,6 +84,7 @@ def random_runs(p: Params, episodes: int, steps: int, seed: int, chunk: int = 64
         print(f"  episodes {lo}..{lo + len(idx) - 1} done", file=sys.stderr, flush=True)
     return dict(rows=rows, latency_s=lat, outcomes=outcomes, label_confusion=conf,
                 label_accuracy=n_ok / max(n_cl, 1), moving_by_past=past,
+                mover_buckets=buckets,
                 label_accuracy_fig4=pc.fig4_accuracy(conf, past) if conf else None,
                 motion_count=n_mo, mean_speed_error_mps=s_err / max(n_mo, 1),
                 mean_heading_error_deg=math.degrees(h_err / max(n_mo, 1)))
@@ -231,6 +236,8 @@ def main(argv=None):
             hist=np.histogram(np.minimum(lat, LAT_EDGES[-2]), bins=LAT_EDGES)[0].tolist()))
         print(pc.cause_table(summ, f"random worlds, seed {a.seed}, {a.episodes} episodes"))
         print(pc.confusion_table(res["random"]["label_confusion"], "labels by truth"))
+        print(pc.bucket_table(res["random"]["mover_buckets"], res["random"]["label_confusion"],
+                              "labels of the clusters on movers, by bucket"))
         oc = list(res["random"]["outcomes"].values())
         res["random"]["outcome_counts"] = {o: oc.count(o) for o in sorted(set(oc))}
         print(json.dumps({k: v for k, v in res["random"].items() if k not in ("causes",

@@ -329,6 +329,44 @@ def test_fig4_accuracy_hand_made():
     assert pc.fig4_accuracy(conf, past) == pytest.approx(6 / 7)
 
 
+def test_mover_buckets_hand_made():
+    """`mover_buckets` sorts each cluster on a mover into the first bucket that holds, motion
+    counted from the start of the current sighting (a gap of more than `gap` steps starts a
+    new one) and, for the ceiling, from the first sighting in the episode."""
+    from atcm_jax import perception_causes as pc
+    p = Params()                                   # dt 0.2, theta_delta 0.2, T 2 s
+    S, K = 16, 2
+    world = dict(dyn_mask=np.array([True]), dyn_kind=np.zeros(1, int), dyn_pos=np.zeros((1, 2)),
+                 dyn_vel=np.array([[0.5, 0.0]]), dyn_t_on=np.zeros(1))
+    t = np.arange(S) * 0.2
+    centres = np.stack([0.5 * t, np.zeros(S)], -1)[:, None, :] + np.array([2.0, 0.0])
+    seen = np.ones(S, bool)
+    seen[5:9] = False                              # unseen 4 steps: a new sighting at step 9
+    mask = np.zeros((S, K), bool)
+    mask[:, 0] = seen
+    mask[12, 1] = True                             # step 12: split in two
+    truth = np.where(mask, 1, -1)
+    label = np.where(mask, 1, -1)                  # all NEW ...
+    label[4, 0] = 2                                # ... but step 4 DYNAMIC
+    npts = np.full((S, K), 10)
+    npts[0, 0] = 2                                 # step 0: two points
+    rec = dict(active=np.ones(S, bool), mask=mask, truth=truth, label=label, n_points=npts,
+               pose=np.zeros((S, 3)), center=centres.repeat(K, 1))
+    b = pc.mover_buckets(rec, world, centres, p)
+    # steps 0: < 3 points; 1: moved 0.1 m; 2-4: >= 0.2 m from step 0, sighting 0.4-0.8 s;
+    # 9: new sighting, 10: 0.1 m; 11: 0.2 m but 0.4 s old; 12: split (x2); 13-15: 0.8-1.2 s
+    assert b[pc.BUCKETS[0]]["NEW"] == 1
+    assert b[pc.BUCKETS[1]]["NEW"] == 3           # steps 1, 9, 10
+    assert b[pc.BUCKETS[2]]["NEW"] == 2           # steps 2, 11 (0.4 s < chain_min_age)
+    assert b[pc.BUCKETS[4]]["NEW"] == 2
+    assert b[pc.BUCKETS[5]] == {"STATIC": 0, "NEW": 4, "DYNAMIC": 1}   # 3, 4; 13-15
+    assert sum(sum(v.values()) for k, v in b.items() if k in pc.BUCKETS) == int(mask.sum())
+    # from the first sighting: only steps 0 (2 points) and 1 (0.1 m) could not be DYNAMIC
+    assert b["first seen: moved < theta_delta or < 3 points"]["NEW"] == 2
+    conf = pc.label_confusion(rec, world)
+    assert "at most 0.8462" in pc.bucket_table(b, conf, "t")     # 1 - 2 / 13 clusters
+
+
 @pytest.mark.parametrize("young,override", [("new", False), ("paper", False),
                                             ("chain", False), ("own", False), ("own", True),
                                             ("own", "intrusion")])
