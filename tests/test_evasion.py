@@ -547,9 +547,9 @@ def test_turn_ranked_evasion_matches_reference_and_turns_less():
     assert less >= 2
 
 
-PT = P.replace(evade_tail_s=2.0)
-_evade_tail = jax.jit(lambda *a: evade(*a, PT, PT)[:3])
-_hold_tail = jax.jit(lambda *a: hold(*a, PT, PT))
+PTAIL = P.replace(evade_tail_s=2.0)
+_evade_tail = jax.jit(lambda *a: evade(*a, PTAIL, PTAIL)[:3])
+_hold_tail = jax.jit(lambda *a: hold(*a, PTAIL, PTAIL))
 
 
 def test_tail_judged_evasion_and_hold_match_reference_on_random_cases():
@@ -557,7 +557,7 @@ def test_tail_judged_evasion_and_hold_match_reference_on_random_cases():
     the rule and the hold, JAX against the reference; it changes some choices, and where
     the tail is 0 nothing differs from the rule without it."""
     changed = held_ok = 0
-    for case, codes, rng, want in _evade_cases(_evade_tail, PT, n=40, seed=5):
+    for case, codes, rng, want in _evade_cases(_evade_tail, PTAIL, n=40, seed=5):
         pose, v, om, goal, center, radius, vel, moving, grid = case
         plain = evade_ref(pose, float(v), float(om), goal, center, radius, vel, moving, grid,
                           np.zeros(2), 0.5, P)
@@ -566,7 +566,7 @@ def test_tail_judged_evasion_and_hold_match_reference_on_random_cases():
         got = jax.device_get(_hold_tail(pose, hh, center, radius, vel, moving, codes,
                                         np.zeros(2, np.float32), np.float32(0.5)))
         want_h = hold_ref(pose, float(hh), center, radius, vel, moving, grid, np.zeros(2), 0.5,
-                          PT)
+                          PTAIL)
         assert bool(got[0]) == want_h[0]
         np.testing.assert_allclose([float(got[1]), float(got[2])], want_h[1:], atol=1e-4)
         held_ok += want_h[0]
@@ -582,7 +582,7 @@ def test_a_faster_mover_from_behind_is_stepped_aside_from_with_the_tail():
     goal, center, vel, radius, moving = _one_disc((-0.5, 5.0), (0.8, 0.0))
     codes = neighbourhood_codes(jnp.asarray(np.zeros((20, 20), bool)), P.clear_cells)
     out = {}
-    for name, p in (("plain", P), ("tail", PT)):
+    for name, p in (("plain", P), ("tail", PTAIL)):
         out[name] = jax.device_get(jax.jit(lambda *a, p=p: evade(*a, p, p))(
             pose, np.float32(0.0), np.float32(0.0), goal, center, radius, vel, moving, codes,
             np.zeros(2, np.float32), np.float32(0.5)))
