@@ -28,8 +28,8 @@ import numpy as np
 
 __all__ = ["CAUSES", "SIZE_RATIO", "attribute", "summarize_causes", "cause_table",
            "first_detection_latency", "TRUTH_CLASSES", "label_confusion", "merge_confusion",
-           "confusion_table", "moving_by_past", "fig4_accuracy", "BUCKETS", "mover_buckets",
-           "bucket_table"]
+           "confusion_table", "moving_by_past", "fig4_accuracy", "BUCKETS", "FIRST_SEEN",
+           "mover_buckets", "bucket_table"]
 
 CAUSES = ("association: other obstacle", "association: static", "split / occlusion",
           "centre bias (disc)", "centre bias (box)")
@@ -40,6 +40,12 @@ _DYNAMIC = 2
 
 def wrap_angle_np(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _moving(world: dict):
+    """bool ``[D]``: the world's obstacles that are used and move."""
+    vel = np.asarray(world["dyn_vel"], float)
+    return np.asarray(world["dyn_mask"], bool) & (np.hypot(vel[:, 0], vel[:, 1]) > 1e-6)
 
 
 def _range(pose, c):
@@ -55,7 +61,7 @@ def attribute(rec: dict, world: dict, lag: int, T: float) -> list[dict]:
     S, K = rec["mask"].shape
     vel = np.asarray(world["dyn_vel"], float)
     speed = np.hypot(vel[:, 0], vel[:, 1])
-    moving = np.asarray(world["dyn_mask"], bool) & (speed > 1e-6)
+    moving = _moving(world)
     out = []
     for i in range(lag, S):
         if not rec["active"][i]:
@@ -152,8 +158,7 @@ def first_detection_latency(rec: dict, world: dict, dt: float) -> list[float]:
     """Per moving obstacle that was in some cluster and later classified dynamic (as
     `State.first_detect`: any of its clusters): seconds from the first step any cluster's truth was it
     to the first step a DYNAMIC cluster's truth was it."""
-    vel = np.asarray(world["dyn_vel"], float)
-    moving = np.asarray(world["dyn_mask"], bool) & (np.hypot(vel[:, 0], vel[:, 1]) > 1e-6)
+    moving = _moving(world)
     act = np.asarray(rec["active"], bool)
     out = []
     for o in np.flatnonzero(moving):
@@ -175,8 +180,7 @@ def label_confusion(rec: dict, world: dict) -> dict:
     every used slot of every active step): ``{truth class: {label: count}}``. A label is right
     for static cells and still obstacles when STATIC or NEW, for a moving obstacle when
     DYNAMIC."""
-    vel = np.asarray(world["dyn_vel"], float)
-    moving = np.asarray(world["dyn_mask"], bool) & (np.hypot(vel[:, 0], vel[:, 1]) > 1e-6)
+    moving = _moving(world)
     act = np.asarray(rec["active"], bool)[:, None]
     used = act & np.asarray(rec["mask"], bool)
     truth = np.asarray(rec["truth"])
@@ -196,8 +200,7 @@ def moving_by_past(rec: dict, world: dict, lag: int) -> dict:
     the first `lag` steps): ``{"seen T earlier" | "not seen T earlier": {label: count}}``.
     Where it was not, no comparison cluster is its past: Fig. 4 cannot call it DYNAMIC by
     a right pairing, and NEW is the label it can give (SPEC §4)."""
-    vel = np.asarray(world["dyn_vel"], float)
-    moving = np.asarray(world["dyn_mask"], bool) & (np.hypot(vel[:, 0], vel[:, 1]) > 1e-6)
+    moving = _moving(world)
     act = np.asarray(rec["active"], bool)
     mask, truth, label = (np.asarray(rec[k]) for k in ("mask", "truth", "label"))
     out = {"seen T earlier": dict.fromkeys(_LABELS, 0),
@@ -218,26 +221,26 @@ def moving_by_past(rec: dict, world: dict, lag: int) -> dict:
 BUCKETS = ("fewer than 3 points", "moved < theta_delta since the sighting began",
            "sighting < chain_min_age", "centre beyond window_radius - 0.4 m",
            "split (several clusters)", "sighting chain_min_age .. T", "sighting >= T")
+#: `mover_buckets`' extra row: the clusters that no labeller that must see motion can call
+#: DYNAMIC (motion counted from the mover's first sighting in the episode)
+FIRST_SEEN = "first seen: moved < theta_delta or < 3 points"
 
 
 def mover_buckets(rec: dict, world: dict, centres, params, gap: int = 2) -> dict:
     """One episode's labels of the clusters on moving obstacles, by why a labeller that must
     see motion could or could not call them DYNAMIC (issue 17's ceiling): ``{bucket: {label:
-    count}}`` over `BUCKETS`, plus ``"first seen: moved < theta_delta or < 3 points"`` (the
-    clusters that no such labeller can call DYNAMIC, counting motion from the mover's first
-    sighting in the episode). `centres`: the true centres ``[S, D, 2]`` at each step's time. A
+    count}}`` over `BUCKETS`, plus `FIRST_SEEN` (the clusters that no such labeller can call
+    DYNAMIC, counting motion from the mover's first sighting in the episode). `centres`: the true centres ``[S, D, 2]`` at each step's time. A
     sighting of a mover begins at a step with a cluster on it after more than `gap` steps with
     none (`Params.chain_gap`)."""
-    vel = np.asarray(world["dyn_vel"], float)
-    moving = np.asarray(world["dyn_mask"], bool) & (np.hypot(vel[:, 0], vel[:, 1]) > 1e-6)
+    moving = _moving(world)
     act = np.asarray(rec["active"], bool)
     mask, truth, label = (np.asarray(rec[k]) for k in ("mask", "truth", "label"))
     npts, cen, pose = (np.asarray(rec[k]) for k in ("n_points", "center", "pose"))
     centres = np.asarray(centres, float)
     dt, td = float(params.dt), float(params.theta_delta)
     far = float(params.window_radius) - 0.4
-    first_seen = "first seen: moved < theta_delta or < 3 points"
-    out = {b: dict.fromkeys(_LABELS, 0) for b in BUCKETS + (first_seen,)}
+    out = {b: dict.fromkeys(_LABELS, 0) for b in BUCKETS + (FIRST_SEEN,)}
     begun, ever, last = {}, {}, {}
     for i in np.flatnonzero(act):
         on = {int(t) for t in truth[i][mask[i]] if t >= 1 and moving[t - 1]}
@@ -258,7 +261,7 @@ def mover_buckets(rec: dict, world: dict, centres, params, gap: int = 2) -> dict
             moved_ever = float(np.hypot(*(z - centres[ever[o], o - 1])))
             age = (i - begun[o]) * dt
             if npts[i][k] < 3 or moved_ever < td:
-                out[first_seen][lab] += 1
+                out[FIRST_SEEN][lab] += 1
             if npts[i][k] < 3:
                 b = BUCKETS[0]
             elif moved < td:
@@ -287,9 +290,8 @@ def bucket_table(buckets: dict, conf: dict, title: str) -> str:
                      f"{sum(c.values())} |")
     st = conf.get("static cells", dict.fromkeys(_LABELS, 0))
     total = sum(sum(v.values()) for v in conf.values())
-    fs = [v for k, v in buckets.items() if k.startswith("first seen")]
-    if total and fs:
-        never = sum(v for k, v in fs[0].items() if k != "DYNAMIC")
+    if total and FIRST_SEEN in buckets:
+        never = sum(v for k, v in buckets[FIRST_SEEN].items() if k != "DYNAMIC")
         ceiling = 1.0 - (never + st["DYNAMIC"]) / total
         lines += ["", f"{total} clusters; static cells called DYNAMIC {st['DYNAMIC']}; a "
                   f"labeller that must see motion, right everywhere else: at most "

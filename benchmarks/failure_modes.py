@@ -213,16 +213,17 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
             cls = classify(int(final.outcome[j]), float(final.min_clear_dynamic[j]), goal[j],
                            xy[j], action[j], v[j], omega[j], active[j], float(params.dt), **kw)
             n_run = int(active[j].sum())
+            last = max(n_run - 1, 0)                                 # the last step run
             tail = seen[j, max(0, n_run - w_seen):n_run]
             rows.append(dict(episode=int(idx[j]), feasible=bool(feas[j]),
                              outcome=int(final.outcome[j]), cls=cls,
                              seen=bool(2 * int(tail.sum()) >= len(tail)),
-                             behind=bool(behind[j, max(n_run - 1, 0)]),
+                             behind=bool(behind[j, last]),
                              evaded=bool(evaded[j, max(0, n_run - w_seen):n_run].any()),
                              # the decision of the step of contact, as
                              # benchmarks/collision_causes.py counts it (issue 15's measure)
-                             last_action=ACTION_NAMES[int(action[j, max(n_run - 1, 0)])]
-                             + ("/evasion" if bool(evaded[j, max(n_run - 1, 0)]) else "")))
+                             last_action=ACTION_NAMES[int(action[j, last])]
+                             + ("/evasion" if bool(evaded[j, last]) else "")))
     wall = time.perf_counter() - t0
     feas = [r for r in rows if r["feasible"]]
     n = len(feas)

@@ -554,8 +554,8 @@ _hold_tail = jax.jit(lambda *a: hold(*a, PTAIL, PTAIL))
 
 def test_tail_judged_evasion_and_hold_match_reference_on_random_cases():
     """``evade_tail_s`` (each candidate also judged standing at its end after the horizon),
-    the rule and the hold, JAX against the reference; it changes some choices, and where
-    the tail is 0 nothing differs from the rule without it."""
+    the rule and the hold, JAX against the reference; it changes some choices (with the
+    tail 0, the default, the other tests of this file hold the rule to the reference)."""
     changed = held_ok = 0
     for case, codes, rng, want in _evade_cases(_evade_tail, PTAIL, n=40, seed=5):
         pose, v, om, goal, center, radius, vel, moving, grid = case

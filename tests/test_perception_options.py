@@ -362,7 +362,7 @@ def test_mover_buckets_hand_made():
     assert b[pc.BUCKETS[5]] == {"STATIC": 0, "NEW": 4, "DYNAMIC": 1}   # 3, 4; 13-15
     assert sum(sum(v.values()) for k, v in b.items() if k in pc.BUCKETS) == int(mask.sum())
     # from the first sighting: only steps 0 (2 points) and 1 (0.1 m) could not be DYNAMIC
-    assert b["first seen: moved < theta_delta or < 3 points"]["NEW"] == 2
+    assert b[pc.FIRST_SEEN]["NEW"] == 2
     conf = pc.label_confusion(rec, world)
     assert "at most 0.8462" in pc.bucket_table(b, conf, "t")     # 1 - 2 / 13 clusters
 
