@@ -4,12 +4,15 @@ Rolls --episodes default random worlds (`atcm_jax.worldgen`) out with the hard p
 for every collision, records whether it was with a dynamic obstacle or a static cell
 (which clearance reached 0) and the action of the step that ended the episode.
 
-    python benchmarks/collision_causes.py [--episodes 1024] [--steps 400] [--motion-gate M]
+    python benchmarks/collision_causes.py [--episodes 1024] [--steps 400] [--seed S]
+        [--motion-gate M] [--out PATH]
 
 Also reports the perception quality over the same episodes: label accuracy, and the mean
 speed / heading error of the clusters labelled dynamic on moving obstacles (with how many
-there were). Writes ``benchmarks/results/collision_causes.json`` (``..._gate<M>.json`` with a
-non-default ``--motion-gate``).
+there were), and the share of the collisions whose last step was a WAIT or a BLOCKED one
+(issue 15's measure of collisions "while standing"). Writes
+``benchmarks/results/collision_causes.json`` (``..._gate<M>`` with a non-default
+``--motion-gate``, ``..._seed<S>`` with a non-default ``--seed``; ``--out`` names the file).
 """
 from __future__ import annotations
 
@@ -39,6 +42,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--motion-gate", type=float, default=None,
                     help="Params.motion_gate (m; 0: the track check off)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="the JSON file to write (default: benchmarks/results/, named as above)")
     a = ap.parse_args(argv)
     p = Params() if a.motion_gate is None else Params(motion_gate=a.motion_gate)
     worlds, info = random_worlds(jax.random.PRNGKey(a.seed), a.episodes, p)
@@ -60,6 +65,9 @@ def main(argv=None):
            "collisions_dynamic": int(dyn.sum()), "collisions_static": int(col.sum() - dyn.sum()),
            "collisions_by_kind_and_last_action": {f"{k[0]} / {k[1]}": v
                                                   for k, v in by_action.most_common()}}
+    standing = sum(v for k, v in by_action.items() if k[1] in ("wait", "blocked"))
+    res["collisions_wait_or_blocked"] = standing
+    res["collisions_wait_or_blocked_share"] = round(standing / max(int(col.sum()), 1), 4)
     f = jax.tree_util.tree_map(lambda x: np.asarray(x)[feasible], final)
     n_motion = int(f.motion_count.sum())
     res["perception"] = {
@@ -70,9 +78,10 @@ def main(argv=None):
         "mean_heading_error_deg": round(float(np.degrees(f.heading_err_sum.sum()
                                                          / max(n_motion, 1))), 2)}
     res["machine"] = machine_info()
-    name = ("collision_causes.json" if a.motion_gate is None
-            else f"collision_causes_gate{a.motion_gate:g}.json")
-    write_json(Path(__file__).resolve().parent / "results" / name, res)
+    name = ("collision_causes" + ("" if a.motion_gate is None else f"_gate{a.motion_gate:g}")
+            + ("" if a.seed == 0 else f"_seed{a.seed}") + ".json")
+    res["seed"] = a.seed
+    write_json(a.out or Path(__file__).resolve().parent / "results" / name, res)
     print(json.dumps(res, indent=1))
 
 
