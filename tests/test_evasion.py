@@ -455,35 +455,36 @@ def test_intrusion_calls_no_static_cell_and_most_approaching_movers():
     keys = jax.vmap(lambda i: episode_keys(11, i)[0])(jnp.arange(48))
     worlds, _ = jax.vmap(lambda k: random_world(k, p))(keys)
 
+    def at(w, t0):
+        # the robot drives 0.5 m/s toward the goal from its start
+        to = w.goal - w.start[:2]
+        th = jnp.arctan2(to[1], to[0])
+        u = jnp.stack([jnp.cos(th), jnp.sin(th)])
+        pa = jnp.concatenate([w.start[:2] + 0.5 * t0 * 0.2 * u, th[None]])
+        pb = jnp.concatenate([pa[:2] + 0.5 * lag_s * u, th[None]])
+        sa, sb = scan(w, pa, t0, p), scan(w, pb, t0 + lag_s, p)
+        c = cluster_scan(sb.ranges, pb, w.origin, p.ref_cell, p)
+        snap = types.SimpleNamespace(pose=pa, ranges=sa.ranges.astype(jnp.float16))
+        _, intr = intrusion(c, snap, True, p)
+        truth = cluster_truth(c.beam_cluster, sb.hit, p.max_clusters, w.dyn_mask.shape[-1])
+        obs = jnp.clip(truth - 1, 0, w.dyn_mask.shape[-1] - 1)
+        za, zb = w.dyn_centers(t0)[obs], w.dyn_centers(t0 + lag_s)[obs]
+        closer = (jnp.linalg.norm(za - pa[:2], axis=-1)
+                  - jnp.linalg.norm(zb - pb[:2], axis=-1)) >= 0.1
+        moving = jnp.linalg.norm(w.dyn_vel[obs], axis=-1) > 0
+        # only clusters wholly on static cells (a mover merged into a wall's cluster
+        # intrudes with its own points)
+        bc = jnp.where(c.beam_cluster >= 0, c.beam_cluster, p.max_clusters)
+        n_other = jax.ops.segment_sum((sb.hit != 0).astype(jnp.int32), bc,
+                                      num_segments=p.max_clusters + 1)[:-1]
+        static = c.mask & (truth == 0) & (n_other == 0)
+        approach = c.mask & (truth >= 1) & moving & closer & (c.n_points >= 3)
+        return jnp.stack([jnp.sum(static & intr), jnp.sum(static), jnp.sum(approach & intr),
+                          jnp.sum(approach)])
+
     def one(w):
-        out = []
-        for t0 in (1.0, 3.0, 5.0):
-            # the robot drives 0.5 m/s toward the goal from its start
-            to = w.goal - w.start[:2]
-            th = jnp.arctan2(to[1], to[0])
-            u = jnp.stack([jnp.cos(th), jnp.sin(th)])
-            pa = jnp.concatenate([w.start[:2] + 0.5 * t0 * 0.2 * u, th[None]])
-            pb = jnp.concatenate([pa[:2] + 0.5 * lag_s * u, th[None]])
-            sa, sb = scan(w, pa, t0, p), scan(w, pb, t0 + lag_s, p)
-            c = cluster_scan(sb.ranges, pb, w.origin, p.ref_cell, p)
-            snap = types.SimpleNamespace(pose=pa, ranges=sa.ranges.astype(jnp.float16))
-            _, intr = intrusion(c, snap, True, p)
-            truth = cluster_truth(c.beam_cluster, sb.hit, p.max_clusters, w.dyn_mask.shape[-1])
-            obs = jnp.clip(truth - 1, 0, w.dyn_mask.shape[-1] - 1)
-            za, zb = w.dyn_centers(t0)[obs], w.dyn_centers(t0 + lag_s)[obs]
-            closer = (jnp.linalg.norm(za - pa[:2], axis=-1)
-                      - jnp.linalg.norm(zb - pb[:2], axis=-1)) >= 0.1
-            moving = jnp.linalg.norm(w.dyn_vel[obs], axis=-1) > 0
-            # only clusters wholly on static cells (a mover merged into a wall's cluster
-            # intrudes with its own points)
-            bc = jnp.where(c.beam_cluster >= 0, c.beam_cluster, p.max_clusters)
-            n_other = jax.ops.segment_sum((sb.hit != 0).astype(jnp.int32), bc,
-                                          num_segments=p.max_clusters + 1)[:-1]
-            static = c.mask & (truth == 0) & (n_other == 0)
-            approach = c.mask & (truth >= 1) & moving & closer & (c.n_points >= 3)
-            out.append((jnp.sum(static & intr), jnp.sum(static), jnp.sum(approach & intr),
-                        jnp.sum(approach)))
-        return jnp.sum(jnp.asarray(out), axis=0)
+        # the three times at once (one traced body, not three unrolled ones)
+        return jnp.sum(jax.vmap(lambda t0: at(w, t0))(jnp.asarray([1.0, 3.0, 5.0])), axis=0)
 
     false_static, n_static, caught, n_approach = (int(x) for x in jnp.sum(
         jax.jit(jax.vmap(one))(worlds), axis=0))
