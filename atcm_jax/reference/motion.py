@@ -77,12 +77,13 @@ def dynamic_distance_ref(world, a, b, t0, t1, samples=2001):
             continue
         pos, vel = np.asarray(world.dyn_pos[k], float), np.asarray(world.dyn_vel[k], float)
         size = np.asarray(world.dyn_size[k], float)
+        disc = int(world.dyn_kind[k]) == 0      # read once (a device array's element is slow)
         best = math.inf
         for s in np.linspace(0.0, 1.0, samples):
             t = t0 + (t1 - t0) * s
             p = (a[0] + (b[0] - a[0]) * s, a[1] + (b[1] - a[1]) * s)
             c = pos + vel * (t - on)
-            if int(world.dyn_kind[k]) == 0:
+            if disc:
                 d = math.hypot(p[0] - c[0], p[1] - c[1]) - size[0]
             else:
                 d = point_box_distance_ref(p, c - size, c + size)
