@@ -20,7 +20,10 @@ For the collisions while standing or turning with a mover it also counts those w
 mover (true positions) was out of the scanner's field of view or range in most of the last
 2 s before contact (`evasion.in_view`): what the robot could not have seen coming; and
 those whose nearest mover lay behind the robot at contact (its rear half, bearing from the
-heading beyond 90 degrees); and those in whose last 2 s the evasion rule took a step.
+heading beyond 90 degrees); and those in whose last 2 s the evasion rule took a step. Of the
+collisions whose contact step was WAIT or BLOCKED, with a mover: those whose mover (the
+nearest at contact) first formed a cluster (the majority truth of one) `LATE_S` or less
+before contact, or in none of the last 3 s (first seen too late for any answer).
 Every collision is also counted by the decision of its contact step (``wait``, ``blocked``,
 ``continue``, ``morphin``; ``/evasion`` where the evasion rule took the step), with the share
 of WAIT or BLOCKED steps: issue 15's own measure, as `benchmarks/collision_causes.py` counts.
@@ -68,6 +71,9 @@ from atcm_jax import worldgen                      # noqa: E402
 from atcm_jax import families                      # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
+#: a WAIT / BLOCKED collision's mover "seen late": first in a cluster this many seconds or
+#: less before contact (1-3 control steps), or in no cluster of the last 3 s
+LATE_S = 0.6
 
 
 _FAMILY_OPTS = {}     # family name -> its checked default options (concrete; set by run_preset)
@@ -113,16 +119,25 @@ def _slim(worlds, kr, feasible, params, num_steps):
         rel = z[k] - pose[:2]
         behind = rel[0] * jnp.cos(pose[2]) + rel[1] * jnp.sin(pose[2]) < 0
         found = jnp.isfinite(d2[k])
-        return found & in_view(pose, z[k], params), found & behind
+        return (found & in_view(pose, z[k], params), found & behind,
+                jnp.where(found, k, -1).astype(jnp.int8))
+
+    def clustered(mask, truth, n_dyn):
+        # bit d: some cluster of this scan has mover d as its majority truth (id d + 1)
+        d = jnp.arange(n_dyn, dtype=jnp.int32)
+        hit = jnp.any(mask[None, :] & (truth[None, :] == d[:, None] + 1), axis=1)
+        return jnp.sum(hit.astype(jnp.int32) << d)
 
     def body(st, _):
         nst, rec = vstep(worlds, st, params)
         # the worlds as this step met them (appearances held back, `motion.hold_spawns`)
-        seen, behind = jax.vmap(nearest_in_view)(worlds.delayed(nst.dyn_wait), rec.pose,
-                                                 rec.t)
+        seen, behind, near = jax.vmap(nearest_in_view)(worlds.delayed(nst.dyn_wait),
+                                                       rec.pose, rec.t)
         evaded = jnp.zeros_like(rec.active) if rec.evade is None else rec.evade
+        in_cl = jax.vmap(clustered, in_axes=(0, 0, None))(rec.mask, rec.truth,
+                                                          worlds.dyn_mask.shape[-1])
         slim = (rec.new_pose[:, :2], rec.action.astype(jnp.int8), rec.v, rec.omega, rec.active,
-                seen, behind, evaded)
+                seen, behind, evaded, near, in_cl)
         return nst, slim
 
     final, tr = jax.lax.scan(body, state, None, length=num_steps)
@@ -207,19 +222,31 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
                _random_batches(seed, params, episodes, batch, family, wopts))
     for params, idx, run in batches:
         final, feas, goal, tr = jax.device_get(run())
-        xy, action, v, omega, active, seen, behind, evaded = tr
+        xy, action, v, omega, active, seen, behind, evaded, near, in_cl = tr
         w_seen = max(1, int(round(2.0 / float(params.dt))))          # the last 2 s
+        w_late = max(1, int(round(3.0 / float(params.dt))))          # the last 3 s
+        n_late = int(round(LATE_S / float(params.dt)))
         for j in range(len(idx)):
             cls = classify(int(final.outcome[j]), float(final.min_clear_dynamic[j]), goal[j],
                            xy[j], action[j], v[j], omega[j], active[j], float(params.dt), **kw)
             n_run = int(active[j].sum())
             last = max(n_run - 1, 0)                                 # the last step run
             tail = seen[j, max(0, n_run - w_seen):n_run]
+            # the mover nearest at contact: the first of the last 3 s of steps in which it
+            # was some cluster's majority truth, in steps before contact (None: in none)
+            k = int(near[j, last])
+            lead = None
+            if k >= 0:
+                bits = (in_cl[j, max(0, n_run - w_late):n_run] >> k) & 1
+                hits = np.nonzero(bits)[0]
+                lead = None if len(hits) == 0 else int(len(bits) - 1 - hits[0])
             rows.append(dict(episode=int(idx[j]), feasible=bool(feas[j]),
                              outcome=int(final.outcome[j]), cls=cls,
                              seen=bool(2 * int(tail.sum()) >= len(tail)),
                              behind=bool(behind[j, last]),
                              evaded=bool(evaded[j, max(0, n_run - w_seen):n_run].any()),
+                             mover=k >= 0,
+                             late=k >= 0 and (lead is None or lead <= n_late),
                              # the decision of the step of contact, as
                              # benchmarks/collision_causes.py counts it (issue 15's measure)
                              last_action=ACTION_NAMES[int(action[j, last])]
@@ -254,6 +281,12 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
         r["last_action"] for r in collided).items()))
     k_wb = sum(r["last_action"] in ("wait", "blocked") for r in collided)
     out["collisions_wait_or_blocked_share"] = k_wb / k_c if k_c else None
+    # of those WAIT / BLOCKED collisions with a mover: the mover (nearest at contact) first
+    # formed a cluster LATE_S or less before contact, or in none of the last 3 s
+    wb = [r for r in collided if r["last_action"] in ("wait", "blocked")
+          and r["cls"].startswith("collision/dynamic/") and r["mover"]]
+    out["collisions_wait_or_blocked_with_mover"] = len(wb)
+    out["collisions_wait_or_blocked_seen_late"] = sum(r["late"] for r in wb)
     out["per_episode"] = {r["episode"]: r["cls"] for r in feas}
     return out
 
@@ -330,6 +363,12 @@ def markdown(res: dict) -> str:
                  + " | ".join("-" if p.get("collisions_wait_or_blocked_share") is None
                               else f"{100 * p['collisions_wait_or_blocked_share']:.0f} %"
                               for p in res["presets"].values()) + " |")
+    lines.append(f"| of those with a mover, first in a cluster <= {LATE_S:g} s before contact "
+                 "(within the last 3 s) or not at all | " + " | ".join(
+                     "-" if p.get("collisions_wait_or_blocked_with_mover") is None else
+                     f"{p['collisions_wait_or_blocked_seen_late']} of "
+                     f"{p['collisions_wait_or_blocked_with_mover']}"
+                     for p in res["presets"].values()) + " |")
     lines.append("| collisions by the contact step's decision | " + " | ".join(
         ", ".join(f"{k} {v}" for k, v in p.get("collisions_by_last_action", {}).items()) or "-"
         for p in res["presets"].values()) + " |")
