@@ -28,6 +28,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_info, write_json        # noqa: E402
+from failure_modes import WAIT_OR_BLOCKED          # noqa: E402
 
 from atcm_jax import Params                        # noqa: E402
 from atcm_jax.prediction import ACTION_NAMES       # noqa: E402
@@ -65,7 +66,7 @@ def main(argv=None):
            "collisions_dynamic": int(dyn.sum()), "collisions_static": int(col.sum() - dyn.sum()),
            "collisions_by_kind_and_last_action": {f"{k[0]} / {k[1]}": v
                                                   for k, v in by_action.most_common()}}
-    standing = sum(v for k, v in by_action.items() if k[1] in ("wait", "blocked"))
+    standing = sum(v for k, v in by_action.items() if k[1] in WAIT_OR_BLOCKED)
     res["collisions_wait_or_blocked"] = standing
     res["collisions_wait_or_blocked_share"] = round(standing / max(int(col.sum()), 1), 4)
     f = jax.tree_util.tree_map(lambda x: np.asarray(x)[feasible], final)

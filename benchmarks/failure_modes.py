@@ -74,6 +74,8 @@ ROOT = Path(__file__).resolve().parent.parent
 #: a WAIT / BLOCKED collision's mover "seen late": first in a cluster this many seconds or
 #: less before contact (1-3 control steps), or in no cluster of the last 3 s
 LATE_S = 0.6
+#: the contact-step decisions that issue 15 counts as "standing"
+WAIT_OR_BLOCKED = ("wait", "blocked")
 
 
 _FAMILY_OPTS = {}     # family name -> its checked default options (concrete; set by run_preset)
@@ -279,11 +281,11 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
     collided = [r for r in feas if r["cls"].startswith("collision")]
     out["collisions_by_last_action"] = dict(sorted(collections.Counter(
         r["last_action"] for r in collided).items()))
-    k_wb = sum(r["last_action"] in ("wait", "blocked") for r in collided)
+    k_wb = sum(r["last_action"] in WAIT_OR_BLOCKED for r in collided)
     out["collisions_wait_or_blocked_share"] = k_wb / k_c if k_c else None
     # of those WAIT / BLOCKED collisions with a mover: the mover (nearest at contact) first
     # formed a cluster LATE_S or less before contact, or in none of the last 3 s
-    wb = [r for r in collided if r["last_action"] in ("wait", "blocked")
+    wb = [r for r in collided if r["last_action"] in WAIT_OR_BLOCKED
           and r["cls"].startswith("collision/dynamic/") and r["mover"]]
     out["collisions_wait_or_blocked_with_mover"] = len(wb)
     out["collisions_wait_or_blocked_seen_late"] = sum(r["late"] for r in wb)
