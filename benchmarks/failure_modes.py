@@ -249,6 +249,7 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
                              evaded=bool(evaded[j, max(0, n_run - w_seen):n_run].any()),
                              mover=k >= 0,
                              late=k >= 0 and (lead is None or lead <= n_late),
+                             lead=lead,
                              # the decision of the step of contact, as
                              # benchmarks/collision_causes.py counts it (issue 15's measure)
                              last_action=ACTION_NAMES[int(action[j, last])]
@@ -290,6 +291,10 @@ def run_preset(params, seed, episodes, batch, family=None, worlds=None, pairs=No
     out["collisions_wait_or_blocked_with_mover"] = len(wb)
     out["collisions_wait_or_blocked_seen_late"] = sum(r["late"] for r in wb)
     out["per_episode"] = {r["episode"]: r["cls"] for r in feas}
+    # every collision's contact decision and how many steps before contact its mover first
+    # formed a cluster (None: in none of the last 3 s, or no mover): what a trace starts from
+    out["collisions"] = {r["episode"]: dict(last_action=r["last_action"], mover=r["mover"],
+                                            lead_steps=r["lead"]) for r in collided}
     return out
 
 
