@@ -165,6 +165,12 @@ class Params:
         "evasion rule before Eqs. 10-15 or early motion can tell, at the rate it came toward "
         "that scan's pose (its label is unchanged); the ring buffer then keeps each scan's "
         "ranges (float16)")
+    unmap_movers: bool = _static(
+        False, "window map (SPEC §1 marks the points of STATIC and NEW clusters): with the "
+        "evasion on, the points of NEW clusters that it takes for movers (early motion, "
+        "intrusion within intrusion_range) are not marked either, as DYNAMIC ones are not: "
+        "a mover seen before Eqs. 10-15 can call it DYNAMIC is evaded, not mapped as a wall "
+        "that blocks every arc; False: the paper's marking")
     blocked_escape: bool = _static(
         True, "blocked escape (atcm_jax.evasion.escape, issue 15): a blocked step (every "
         "Morphin arc blocked) with no moving threat, once the committed turn has turned "

@@ -380,6 +380,19 @@ def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived
     # seen: they enter the window map as NEW points (only DYNAMIC points stay unmapped)
     beam_label = jnp.where(bc >= 0, perc.label[jnp.clip(bc, 0, K - 1)],
                            jnp.where(clusters.valid, cls.NEW, -1))
+    if params.unmap_movers and params.evade:
+        # the NEW clusters that the evasion takes for movers (as `decide` finds them: early
+        # motion since the scan early_lag back, intrusion within intrusion_range) are
+        # evaded, not mapped: their points stay unmarked, as DYNAMIC ones
+        prev, prev_ok = cls.history_get(history, early_lag(params) + 1)
+        _, moving = early_motion(clusters.center, perc.label, clusters.mask, prev, prev_ok,
+                                 params)
+        if intr is not None and params.intrusion:
+            near = jnp.sum((clusters.center - pose[None, :2]) ** 2, -1) \
+                <= jnp.asarray(params.intrusion_range, jnp.float32) ** 2
+            moving = moving | (intr[1] & near & (perc.label == cls.NEW))
+        beam_label = jnp.where((bc >= 0) & moving[jnp.clip(bc, 0, K - 1)], cls.DYNAMIC,
+                               beam_label)
 
     # window map (§1) and rolling window (§8): planning uses only what was perceived
     # the window map's grid: the world's, or a local square (of its own cell, `pm` and `mr`)

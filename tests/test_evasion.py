@@ -590,3 +590,49 @@ def test_a_faster_mover_from_behind_is_stepped_aside_from_with_the_tail():
         assert bool(out[name][0]), name                     # standing meets it: the rule acts
     assert abs(float(out["plain"][3])) < 1e-6               # along the line, to the goal
     assert 10 < abs(math.degrees(float(out["tail"][3]))) < 90   # aside, still forward
+
+
+def test_unmapped_movers_are_movers_marks_and_nothing_else():
+    """``unmap_movers``: the points of NEW clusters that the evasion takes for movers (early
+    motion, intrusion) stay out of the window map. A robot driving toward the goal through
+    random worlds, perceived from the same ring buffer and map with the option off and on
+    at each step: the map with it is the map without it less some marks, and those marks lie
+    on free cells of the true grid (the movers' places), not on walls."""
+    from atcm_jax.step import init_state, perceive, window_map
+
+    p0 = Params()
+    p1 = p0.replace(unmap_movers=True)
+    keys = jax.vmap(lambda i: episode_keys(23, i)[0])(jnp.arange(24))
+    worlds, _ = jax.vmap(lambda k: random_world(k, p0))(keys)
+
+    def one(w):
+        st = init_state(w, p0, jnp.zeros(2, jnp.uint32))
+        to = w.goal - w.start[:2]
+        th = jnp.arctan2(to[1], to[0])
+        u = jnp.stack([jnp.cos(th), jnp.sin(th)])
+        shape = w.occupancy.shape[-2:]
+
+        def body(c, k):
+            hist, grid, center, target, offset, mem = c
+            t = k.astype(jnp.float32) * p0.dt
+            pose = jnp.concatenate([w.start[:2] + 0.3 * t * u, th[None]])
+            args = (w, pose, t, None, hist, grid, center, target, k == 0)
+            a = perceive(*args, p0, map_offset=offset, memory=mem)
+            b = perceive(*args, p1, map_offset=offset, memory=mem)
+            extra = a.perceived & ~b.perceived          # marked without the option only
+            wrong = jnp.sum(b.perceived & ~a.perceived)
+            on_wall = jnp.sum(extra & w.occupancy)
+            out = jnp.stack([jnp.sum(extra), on_wall, wrong])
+            return (a.history, a.perceived, a.window_center, a.sub_target, a.map_offset,
+                    a.memory), out
+
+        c0 = (st.history, window_map(st, shape, p0), st.window_center, st.sub_target,
+              st.map_offset, st.memory)
+        _, out = jax.lax.scan(body, c0, jnp.arange(30))
+        return jnp.sum(out, axis=0)
+
+    unmarked, on_wall, wrong = (int(x) for x in jnp.sum(jax.jit(jax.vmap(one))(worlds), 0))
+    assert wrong == 0
+    assert unmarked >= 20, unmarked                   # the option changes some maps
+    # (197 marks, 7 on walls: a mover's points against a wall mark its cell)
+    assert on_wall <= 0.1 * unmarked, (on_wall, unmarked)
