@@ -170,7 +170,8 @@ class Params:
         "evasion on, the points of NEW clusters that it takes for movers (early motion, "
         "intrusion within intrusion_range) are not marked either, as DYNAMIC ones are not: "
         "a mover seen before Eqs. 10-15 can call it DYNAMIC is evaded, not mapped as a wall "
-        "that blocks every arc; False: the paper's marking")
+        "that blocks every arc (measured: docs/failure_modes.md, Session 28); False: the "
+        "paper's marking")
     blocked_escape: bool = _static(
         True, "blocked escape (atcm_jax.evasion.escape, issue 15): a blocked step (every "
         "Morphin arc blocked) with no moving threat, once the committed turn has turned "
@@ -671,7 +672,7 @@ PAPER_RULES = dict(subtarget="euclid", kappa_max_factor=2.0, arc_check_frac=1.0,
                    reject_present_partner=False, track_halfway=False, evade=False,
                    blocked_escape=False, early_speed=0.0, evade_hold_s=0.0, escape_hold_s=0.0,
                    assoc_chain=False, arc_fallback=False, intrusion=False,
-                   evade_reverse=False, chain_override=False)
+                   evade_reverse=False, chain_override=False, unmap_movers=False)
 
 TUNED_WEIGHTS = ("eps1", "eps2", "eps3", "eps4")
 
