@@ -317,7 +317,8 @@ class Perceived(NamedTuple):
     without one); `goal_dist`: the memory's path length from the robot to the goal (m),
     which the progress monitor then measures progress by (None without a memory);
     `intrusion`: `classification.intrusion`'s ``(velocity, intruding)`` for this scan (None
-    unless ``Params.keeps_ranges``)."""
+    unless ``Params.keeps_ranges``); `early`: `evasion.early_motion`'s ``(velocity [K, 2],
+    moving [K])`` for this scan (None without ``Params.evade``)."""
     scan: Any
     clusters: Any
     perception: Any
@@ -338,6 +339,7 @@ class Perceived(NamedTuple):
     memory: Any = None
     goal_dist: Any = None
     intrusion: Any = None
+    early: Any = None
 
 
 def perceive(world, pose, t, key, history, perceived, window_center, sub_target, first, params,
@@ -380,17 +382,20 @@ def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived
     # seen: they enter the window map as NEW points (only DYNAMIC points stay unmapped)
     beam_label = jnp.where(bc >= 0, perc.label[jnp.clip(bc, 0, K - 1)],
                            jnp.where(clusters.valid, cls.NEW, -1))
-    if params.unmap_movers and params.evade:
-        # the NEW clusters that the evasion takes for movers (as `decide` finds them: early
-        # motion since the scan early_lag back, intrusion within intrusion_range) are
-        # evaded, not mapped: their points stay unmarked, as DYNAMIC ones
+    early = None
+    if params.evade:
+        # the early motion of the NEW clusters (since the scan early_lag back; the buffer
+        # already holds this step's, hence the + 1), once: `decide` evades them
         prev, prev_ok = cls.history_get(history, early_lag(params) + 1)
-        _, moving = early_motion(clusters.center, perc.label, clusters.mask, prev, prev_ok,
-                                 params)
+        early = early_motion(clusters.center, perc.label, clusters.mask, prev, prev_ok, params)
+    if params.unmap_movers and params.evade:
+        # the NEW clusters that the evasion takes for movers (early motion, intrusion within
+        # intrusion_range, as `decide` takes them) are evaded, not mapped: their points stay
+        # unmarked, as DYNAMIC ones
+        moving = early[1]
         if intr is not None and params.intrusion:
-            near = jnp.sum((clusters.center - pose[None, :2]) ** 2, -1) \
-                <= jnp.asarray(params.intrusion_range, jnp.float32) ** 2
-            moving = moving | (intr[1] & near & (perc.label == cls.NEW))
+            moving = moving | (intr[1] & _within(clusters.center, pose, params.intrusion_range)
+                               & (perc.label == cls.NEW))
         beam_label = jnp.where((bc >= 0) & moving[jnp.clip(bc, 0, K - 1)], cls.DYNAMIC,
                                beam_label)
 
@@ -448,7 +453,12 @@ def perceive_scan(ranges, pose, goal, origin, r, world_shape, history, perceived
                      new_window=new_window, to_target=to_target, dist_target=dist_target,
                      at_goal=at_goal, pred=pred, tracks=tracks, map_offset=offset,
                      map_origin=m_origin, known=known, memory=memory,
-                     goal_dist=goal_dist, intrusion=intr)
+                     goal_dist=goal_dist, intrusion=intr, early=early)
+
+
+def _within(center, pose, dist):
+    """bool ``[K]``: the cluster centres ``[K, 2]`` within `dist` (m) of the robot."""
+    return jnp.sum((center - pose[None, :2]) ** 2, -1) <= jnp.asarray(dist, jnp.float32) ** 2
 
 
 def blocked_sign(turn_sign, last_action, last_omega, turn_dir=None):
@@ -793,8 +803,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
     if params.evade:
         # evasion of movers (atcm_jax.evasion): DYNAMIC clusters at their Eq. 13-15 velocity,
         # NEW ones at their early motion; reported as a Morphin step (it leaves the line)
-        ev_vel, early = early_motion(clusters.center, perc.label, clusters.mask, prev, prev_ok,
-                                     params)
+        ev_vel, early = pc.early
         movers = dynamic | early
         vel = jnp.where(dynamic[:, None], perc.velocity, ev_vel)
         if params.intrusion:
@@ -803,9 +812,7 @@ def decide(pose, goal, step_count, last_omega, pc: Perceived, memory, params, wo
             # above calls them one (farther ones are left to the paper's answers)
             i_vel, intr = (pc.intrusion if pc.intrusion is not None
                            else intrusion(clusters, prev, prev_ok, params))
-            near = jnp.sum((clusters.center - pose[None, :2]) ** 2, -1) \
-                <= jnp.asarray(params.intrusion_range, jnp.float32) ** 2
-            intr = intr & near
+            intr = intr & _within(clusters.center, pose, params.intrusion_range)
             vel = jnp.where((intr & ~movers)[:, None], i_vel, vel)
             movers = movers | intr
         a_center, a_radius = clusters.center, clusters.radius
