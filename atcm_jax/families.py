@@ -59,7 +59,8 @@ from .world import World
 __all__ = ["FAMILIES", "CLUTTER_DEFAULTS", "HEADON_DEFAULTS", "headon_world", "check_family",
            "family_world", "family_worlds",
            "family_world_checked",
-           "clutter_world", "rectangles_world", "ca_step", "office_grid"]
+           "clutter_world", "rectangles_world", "ca_step", "office_grid", "house_grid",
+           "warehouse_grid"]
 
 FAMILIES = ("rectangles", "clutter", "headon")
 
@@ -419,4 +420,104 @@ def office_grid(seed=0, resolution: float = 0.05, size=(15.0, 10.0), corridor=(1
                 if not near_door:
                     v[py:py + dwy, px:px + dwx] = 100
             x = xe + t
+    return v
+
+
+def _building(resolution, size, wall, margin):
+    """A building's outline as a SLAM map shows it: values int8 ``[H, W]`` (row = y), the
+    outer walls `wall` m thick round `size` (width, height) m, inside free, a band of `margin`
+    m round it unknown; and ``cells`` (m -> cells), the inner corner ``(x0, y0)``, ``t``."""
+    r = float(resolution)
+    cells = lambda m: int(round(m / r))  # noqa: E731
+    W, H = cells(size[0] + 2 * margin), cells(size[1] + 2 * margin)
+    v = np.full((H, W), -1, np.int8)
+    m0, t = cells(margin), max(cells(wall), 1)
+    v[m0:m0 + cells(size[1]), m0:m0 + cells(size[0])] = 100
+    v[m0 + t:m0 + cells(size[1]) - t, m0 + t:m0 + cells(size[0]) - t] = 0
+    return v, cells, m0, t
+
+
+def house_grid(seed=0, resolution: float = 0.05, size=(14.0, 10.0), rooms=(3, 2),
+               door=(0.8, 1.0), wall=0.15, margin=0.4, furniture=12, speckle=60, holes=5):
+    """A house as a SLAM run leaves its map (NumPy, for tests and examples; held out from
+    `office_grid`'s corridor plan): map_server values int8 ``[H, W]`` (row = y), 100 occupied,
+    0 free, -1 unknown.
+
+    A `rooms` (columns, rows) grid of rooms inside outer walls of `size` m, each inner wall
+    between two rooms with one door of width uniform in `door` (narrower than an office's:
+    0.8 m leaves 0.2 m each side of a robot of R + margin = 0.3 m); `furniture` boxes of
+    0.3-1.0 m; `speckle` single occupied cells in free space (the scan noise a SLAM map
+    keeps); `holes` unknown 0.6 m patches inside (never seen, e.g. under a bed); an unknown
+    band of `margin` m round the building. Random by `seed`."""
+    rng = np.random.default_rng(seed)
+    v, cells, m0, t = _building(resolution, size, wall, margin)
+    bw, bh = cells(size[0]), cells(size[1])
+    xs = [m0 + cells(size[0] * k / rooms[0]) for k in range(rooms[0] + 1)]
+    ys = [m0 + cells(size[1] * k / rooms[1]) for k in range(rooms[1] + 1)]
+
+    def door_in(lo, hi):
+        w = cells(rng.uniform(*door))
+        d = int(rng.integers(lo + t + cells(0.3), max(hi - w - cells(0.3), lo + t + cells(0.3) + 1)))
+        return d, w
+
+    for x in xs[1:-1]:
+        v[m0:m0 + bh, x:x + t] = 100
+        for y0, y1 in zip(ys[:-1], ys[1:]):
+            d, w = door_in(y0, y1)
+            v[d:d + w, x:x + t] = 0
+    for y in ys[1:-1]:
+        v[y:y + t, m0:m0 + bw] = 100
+        for x0, x1 in zip(xs[:-1], xs[1:]):
+            d, w = door_in(x0, x1)
+            v[y:y + t, d:d + w] = 0
+    doors = np.zeros(v.shape, bool)       # keep furniture out of the doors' approaches
+    for x in xs[1:-1]:
+        doors[:, max(x - cells(0.8), 0):x + t + cells(0.8)] |= (v[:, x:x + t] == 0).any(1)[:, None]
+    for y in ys[1:-1]:
+        doors[max(y - cells(0.8), 0):y + t + cells(0.8), :] |= (v[y:y + t, :] == 0).any(0)[None, :]
+    for _ in range(furniture):
+        w, h = cells(rng.uniform(0.3, 1.0)), cells(rng.uniform(0.3, 1.0))
+        ix = int(rng.integers(m0 + t, m0 + bw - t - w))
+        iy = int(rng.integers(m0 + t, m0 + bh - t - h))
+        if not doors[iy:iy + h, ix:ix + w].any():
+            v[iy:iy + h, ix:ix + w] = 100
+    free = np.argwhere((v == 0) & ~doors)
+    sp = free[rng.choice(len(free), min(int(speckle), len(free)), replace=False)]
+    v[sp[:, 0], sp[:, 1]] = 100
+    for _ in range(holes):
+        n = cells(0.6)
+        ix = int(rng.integers(m0 + t, m0 + bw - t - n))
+        iy = int(rng.integers(m0 + t, m0 + bh - t - n))
+        if not doors[iy:iy + n, ix:ix + n].any():
+            v[iy:iy + n, ix:ix + n] = -1
+    return v
+
+
+def warehouse_grid(seed=0, resolution: float = 0.05, size=(22.0, 14.0), depth=0.9,
+                   aisle=(1.2, 1.8), shelf=(3.0, 6.0), cross=(1.2, 2.0), border=1.5, wall=0.15,
+                   margin=0.4, pallets=6):
+    """A warehouse floor (NumPy, for tests and examples): map_server values int8 ``[H, W]``
+    (row = y). Rows of shelves `depth` m deep along x, aisles of width uniform in `aisle`
+    between the rows, each row cut into shelves of length uniform in `shelf` by cross aisles
+    uniform in `cross`; a free band of `border` m along the walls; up to `pallets` 0.8 x 1.2 m
+    pallets placed where they fit; an unknown band of `margin` m round it. Random by `seed`."""
+    rng = np.random.default_rng(seed)
+    v, cells, m0, t = _building(resolution, size, wall, margin)
+    bw, bh = cells(size[0]), cells(size[1])
+    xe_max = m0 + bw - t - cells(border)
+    y = m0 + t + cells(border)
+    while y + cells(depth) < m0 + bh - t - cells(border):
+        x = m0 + t + cells(border)
+        while x < xe_max:
+            xe = min(x + cells(rng.uniform(*shelf)), xe_max)
+            v[y:y + cells(depth), x:xe] = 100
+            x = xe + cells(rng.uniform(*cross))
+        y += cells(depth) + cells(rng.uniform(*aisle))
+    pw, ph = cells(1.2), cells(0.8)
+    for _ in range(pallets):
+        px = int(rng.integers(m0 + t, m0 + bw - t - pw))
+        py = int(rng.integers(m0 + t, m0 + bh - t - ph))
+        pad = cells(1.0)          # a pallet leaves a robot's way round it
+        if (v[max(py - pad, 0):py + ph + pad, max(px - pad, 0):px + pw + pad] == 0).all():
+            v[py:py + ph, px:px + pw] = 100
     return v

@@ -14,7 +14,7 @@ import pytest
 from atcm_jax import Params, World
 from atcm_jax import evaluate as ev_mod
 from atcm_jax import worldgen as wg
-from atcm_jax.families import office_grid
+from atcm_jax.families import house_grid, office_grid, warehouse_grid
 from atcm_jax.mapio import read_ros_map, write_ros_map
 from atcm_jax.placement import check_start_goal, components, random_pairs
 
@@ -43,6 +43,27 @@ def test_office_map_round_trip_and_unknown(office):
     xy = (origin[0] + free_xy[1] * res, origin[1] + free_xy[0] * res)
     w = World.load(path, start=(*xy, 0.0), goal=xy)
     assert w.occupancy.shape == v.shape
+
+
+@pytest.mark.parametrize("make", [house_grid, warehouse_grid])
+def test_house_and_warehouse_maps_join_every_room(make):
+    # the inflated robot (R + margin = 0.3 m) reaches nearly all of the free floor from any
+    # free cell: every door and aisle is open to it (a 0.8 m door leaves 0.2 m), and what it
+    # cannot reach are pockets behind furniture; at 0.1 m to keep the grids small
+    sizes = set()
+    for seed in range(4):
+        v = make(seed=seed, resolution=0.1)
+        sizes.add(v.shape)
+        assert set(np.unique(v)) == {-1, 0, 100}
+        assert (v[0] == -1).all() and (v[:, -1] == -1).all()     # the unmapped band
+        fine = ~np.asarray(wg.inflate(jnp.asarray(v != 0), 0.1, 0.3, max_cells=4, sub=2))
+        lab = np.asarray(components(jnp.asarray(fine)))
+        sizes_c = np.bincount(lab[lab >= 0])
+        assert sizes_c.max() >= 0.97 * fine.sum(), (make.__name__, seed)
+        assert fine.mean() > 0.3
+    assert len(sizes) == 1                   # one shape a family: one compile in evaluate
+    a, b = make(seed=0, resolution=0.1), make(seed=1, resolution=0.1)
+    assert not np.array_equal(a, b) and np.array_equal(a, make(seed=0, resolution=0.1))
 
 
 def test_components_match_a_bfs():
