@@ -453,7 +453,7 @@ def test_intrusion_calls_no_static_cell_and_most_approaching_movers():
     p = Params(intrusion=True)
     lag_s = int(early_lag(p)) * p.dt
     keys = jax.vmap(lambda i: episode_keys(11, i)[0])(jnp.arange(48))
-    worlds, _ = jax.vmap(lambda k: random_world(k, p))(keys)
+    worlds, _ = jax.jit(jax.vmap(lambda k: random_world(k, p)))(keys)   # one compile
 
     def at(w, t0):
         # the robot drives 0.5 m/s toward the goal from its start
@@ -603,7 +603,7 @@ def test_unmapped_movers_are_movers_marks_and_nothing_else():
     p0 = Params()
     p1 = p0.replace(unmap_movers=True)
     keys = jax.vmap(lambda i: episode_keys(23, i)[0])(jnp.arange(24))
-    worlds, _ = jax.vmap(lambda k: random_world(k, p0))(keys)
+    worlds, _ = jax.jit(jax.vmap(lambda k: random_world(k, p0)))(keys)   # one compile
 
     def one(w):
         st = init_state(w, p0, jnp.zeros(2, jnp.uint32))
