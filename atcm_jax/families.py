@@ -366,6 +366,21 @@ def _headon(key, params, o):
     return world, info
 
 
+def _building(resolution, size, wall, margin):
+    """A building's outline as a SLAM map shows it: ``(v, cells, m0, t)``, the values int8
+    ``[H, W]`` (row = y) of outer walls `wall` m thick round `size` (width, height) m, free
+    inside, with a band of `margin` m round them unknown; ``cells`` (m -> cells), ``m0`` the
+    outer walls' first cell on both axes, ``t`` their thickness in cells."""
+    r = float(resolution)
+    cells = lambda m: int(round(m / r))  # noqa: E731
+    W, H = cells(size[0] + 2 * margin), cells(size[1] + 2 * margin)
+    v = np.full((H, W), -1, np.int8)
+    m0, t = cells(margin), max(cells(wall), 1)
+    v[m0:m0 + cells(size[1]), m0:m0 + cells(size[0])] = 100
+    v[m0 + t:m0 + cells(size[1]) - t, m0 + t:m0 + cells(size[0]) - t] = 0
+    return v, cells, m0, t
+
+
 # ----------------------------------------------------------------------------- office ------
 def office_grid(seed=0, resolution: float = 0.05, size=(15.0, 10.0), corridor=(1.6, 2.2),
                 room=(3.0, 5.0), door=(0.9, 1.1), wall=0.15, margin=0.5, desks=(0, 3)):
@@ -378,16 +393,9 @@ def office_grid(seed=0, resolution: float = 0.05, size=(15.0, 10.0), corridor=(1
     desks (0.6 x 1.2 m boxes, their number uniform in `desks`) kept clear of the door; around
     the building a band of `margin` m that nobody has mapped (unknown). Random by `seed`."""
     rng = np.random.default_rng(seed)
-    r = float(resolution)
     bw, bh = float(size[0]), float(size[1])
-    W = int(round((bw + 2 * margin) / r))
-    H = int(round((bh + 2 * margin) / r))
-    v = np.full((H, W), -1, np.int8)
-    cells = lambda m: int(round(m / r))  # noqa: E731
-    m0, t = cells(margin), max(cells(wall), 1)
+    v, cells, m0, t = _building(resolution, size, wall, margin)
     x0, x1, y0, y1 = m0, m0 + cells(bw), m0, m0 + cells(bh)
-    v[y0:y1, x0:x1] = 100
-    v[y0 + t:y1 - t, x0 + t:x1 - t] = 0
     cw = rng.uniform(*corridor)
     cy0 = y0 + cells((bh - cw) / 2)
     cy1 = cy0 + cells(cw)
@@ -423,20 +431,6 @@ def office_grid(seed=0, resolution: float = 0.05, size=(15.0, 10.0), corridor=(1
     return v
 
 
-def _building(resolution, size, wall, margin):
-    """A building's outline as a SLAM map shows it: values int8 ``[H, W]`` (row = y), the
-    outer walls `wall` m thick round `size` (width, height) m, inside free, a band of `margin`
-    m round it unknown; and ``cells`` (m -> cells), the inner corner ``(x0, y0)``, ``t``."""
-    r = float(resolution)
-    cells = lambda m: int(round(m / r))  # noqa: E731
-    W, H = cells(size[0] + 2 * margin), cells(size[1] + 2 * margin)
-    v = np.full((H, W), -1, np.int8)
-    m0, t = cells(margin), max(cells(wall), 1)
-    v[m0:m0 + cells(size[1]), m0:m0 + cells(size[0])] = 100
-    v[m0 + t:m0 + cells(size[1]) - t, m0 + t:m0 + cells(size[0]) - t] = 0
-    return v, cells, m0, t
-
-
 def house_grid(seed=0, resolution: float = 0.05, size=(14.0, 10.0), rooms=(3, 2),
                door=(0.8, 1.0), wall=0.15, margin=0.4, furniture=12, speckle=60, holes=5):
     """A house as a SLAM run leaves its map (NumPy, for tests and examples; held out from
@@ -457,24 +451,24 @@ def house_grid(seed=0, resolution: float = 0.05, size=(14.0, 10.0), rooms=(3, 2)
 
     def door_in(lo, hi):
         w = cells(rng.uniform(*door))
-        d = int(rng.integers(lo + t + cells(0.3), max(hi - w - cells(0.3), lo + t + cells(0.3) + 1)))
+        first = lo + t + cells(0.3)                 # 0.3 m clear of the room's corners
+        d = int(rng.integers(first, max(hi - w - cells(0.3), first + 1)))
         return d, w
 
+    doors = np.zeros(v.shape, bool)       # the doors' approaches, kept free of furniture
+    a = cells(0.8)
     for x in xs[1:-1]:
         v[m0:m0 + bh, x:x + t] = 100
         for y0, y1 in zip(ys[:-1], ys[1:]):
             d, w = door_in(y0, y1)
             v[d:d + w, x:x + t] = 0
+            doors[d:d + w, max(x - a, 0):x + t + a] = True
     for y in ys[1:-1]:
         v[y:y + t, m0:m0 + bw] = 100
         for x0, x1 in zip(xs[:-1], xs[1:]):
             d, w = door_in(x0, x1)
             v[y:y + t, d:d + w] = 0
-    doors = np.zeros(v.shape, bool)       # keep furniture out of the doors' approaches
-    for x in xs[1:-1]:
-        doors[:, max(x - cells(0.8), 0):x + t + cells(0.8)] |= (v[:, x:x + t] == 0).any(1)[:, None]
-    for y in ys[1:-1]:
-        doors[max(y - cells(0.8), 0):y + t + cells(0.8), :] |= (v[y:y + t, :] == 0).any(0)[None, :]
+            doors[max(y - a, 0):y + t + a, d:d + w] = True
     for _ in range(furniture):
         w, h = cells(rng.uniform(0.3, 1.0)), cells(rng.uniform(0.3, 1.0))
         ix = int(rng.integers(m0 + t, m0 + bw - t - w))
