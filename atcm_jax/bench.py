@@ -70,11 +70,12 @@ def bench_worlds(params, batch: int, unique: int = 256, seed: int = 0):
     return worlds, keys
 
 
-def warm_states(worlds, keys, params, steps: int = 12):
-    """States a few steps into their episodes (history filled, window map non-empty)."""
+def warm_states(worlds, keys, params, steps: int = 12, step_fn=None):
+    """States a few steps into their episodes (history filled, window map non-empty).
+    `step_fn`: the vmapped step ``(worlds, states) -> states`` to use (default: jitted here)."""
     from .step import init_state, step
     st = jax.vmap(lambda w, k: init_state(w, params, k))(worlds, keys)
-    f = jax.jit(jax.vmap(lambda w, s: step(w, s, params)[0]))
+    f = step_fn or jax.jit(jax.vmap(lambda w, s: step(w, s, params)[0]))
     for _ in range(steps):
         st = f(worlds, st)
     return st
@@ -118,10 +119,13 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
     from .perception_quality import perception_quality
     from .prediction import predict
     from .scan import scan
-    from .step import step, window_map
+    from .step import init_state, step, window_map
     from .window import map_origin, neighbourhood_codes, update_perceived, update_window
     worlds, keys = bench_worlds(params, batch)
-    st = warm_states(worlds, keys, params)
+    # the full step, compiled once: for the warm-up and for its own time at the end
+    st0 = jax.vmap(lambda w, k: init_state(w, params, k))(worlds, keys)
+    full = jax.jit(jax.vmap(lambda w, x: step(w, x, params)[0])).lower(worlds, st0).compile()
+    st = warm_states(worlds, keys, params, step_fn=full)
     K = params.max_clusters
     out = {}
 
@@ -183,7 +187,7 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
     run("motion", motion, worlds, st)
     run("metrics", lambda w, x, c, p, sc: perception_quality(c, p, sc.hit, w, x.t),
         worlds, st, cl, pc, s)
-    run("full_step", lambda w, x: step(w, x, params)[0], worlds, st)
+    out["full_step"] = timed(full, worlds, st, repeats=repeats)["median_s"]
     stages = {k: v for k, v in out.items() if k != "full_step"}
     total = sum(stages.values())
     return {"batch": batch, "seconds": out,

@@ -231,7 +231,8 @@ def test_safety_feedback_leaves_no_frozen_step():
     keys = jax.random.split(jax.random.PRNGKey(3), 16)
     frozen = {}
     for fb in (True, False):
-        _, tr = rollout_batch(worlds, Params(safety_feedback=fb), keys, num_steps=150,
+        # (60 steps: without the rule the first frozen steps come at step 16 of world 5)
+        _, tr = rollout_batch(worlds, Params(safety_feedback=fb), keys, num_steps=60,
                               record=True)
         tr = jax.device_get(tr)
         go = (np.asarray(tr.action) == CONTINUE) | (np.asarray(tr.action) == MORPHIN)
