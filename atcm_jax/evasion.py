@@ -300,8 +300,15 @@ def ghosts_now(ghosts: Ghosts, pose, params, center=None, mask=None):
 def ghosts_store(center, velocity, radius, moving, ghosts: Ghosts, now, params) -> Ghosts:
     """The next step's `Ghosts`: this step's movers (``[K]``, `evade_persist_s` to live) and
     the valid ghosts `now` (`ghosts_now` of `ghosts`; their time left, one step less), the
-    longest-lived first (the lower index on a tie), ``ghost_slots`` of them."""
+    longest-lived first (the lower index on a tie), ``ghost_slots`` of them. With
+    ``params.ghost_dedupe`` a ghost within ``ghost_gate`` of one of this step's movers is
+    dropped: the new sighting supersedes it."""
     gc, gv, gr, gvalid = now
+    if params.ghost_dedupe:
+        dx = gc[:, 0, None] - center[None, :, 0]                                    # [G, K]
+        dy = gc[:, 1, None] - center[None, :, 1]
+        seen = jnp.any(moving[None, :] & (dx * dx + dy * dy <= params.ghost_gate ** 2), axis=1)
+        gvalid = gvalid & ~seen
     n = jnp.round(params.evade_persist_s / params.dt).astype(jnp.int32)
     left = jnp.concatenate([jnp.where(moving, n, 0),
                             jnp.where(gvalid, ghosts.left - 1, 0)])

@@ -194,6 +194,11 @@ class Params:
         "'near' (kept while a cluster of this scan, of any label, lies within ghost_gate of "
         "it: a mover that the scan shows but no longer calls a mover, STATIC or NEW without "
         "early motion, is still evaded)")
+    ghost_dedupe: bool = _static(
+        False, "evasion: a remembered mover within ghost_gate of a mover this step stores is "
+        "dropped (the new sighting supersedes it; without this every step's copy of a mover "
+        "in view takes a slot, and ghost_slots fill with copies of the movers in view while "
+        "those out of view are forgotten early)")
     ghost_from: str = _static("movers_busy", "evasion: which movers persist out of view: 'movers' "
                               "(DYNAMIC clusters and NEW ones with early motion), 'dynamic', "
                               "or 'movers_busy' ('movers' while a cluster of the last "
@@ -805,7 +810,7 @@ def _validate(p: Params) -> None:
     for name in ("clearing", "smooth_motion", "safety_feedback", "reject_static_partner",
                  "assoc_predict", "assoc_decisive", "wait_safe", "reject_present_partner",
                  "track_halfway", "evade", "blocked_escape", "assoc_chain", "chain_override",
-                 "intrusion", "evade_reverse"):
+                 "intrusion", "evade_reverse", "ghost_dedupe"):
         if not isinstance(getattr(p, name), (bool, np.bool_)):
             err(name, "must be a boolean")
     if not isinstance(p.scan_tables, (bool, np.bool_)):

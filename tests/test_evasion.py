@@ -365,6 +365,57 @@ def test_ghosts_near_a_cluster_in_view_are_kept():
     assert kept_near >= 10 and dropped >= 10        # both branches in view are exercised
 
 
+PGD = PGN.replace(ghost_dedupe=True)
+
+
+@jax.jit
+def _ghosts_dedupe(g, pose, center, vel, radius, moving, mask):
+    now = ghosts_now(g, pose, PGD, center, mask)
+    return now, ghosts_store(center, vel, radius, moving, g, now, PGD)
+
+
+def test_ghosts_superseded_by_a_new_sighting_are_dropped():
+    """``ghost_dedupe``: a remembered mover within ghost_gate of a mover this step stores is
+    not stored again (the new sighting takes its place), so no two stored ghosts are an old
+    and a new copy of one mover, and the slots freed keep other movers; JAX against the
+    reference, and without the rule such copies are stored."""
+    rng = np.random.default_rng(17)
+    G = PGD.ghost_slots
+    superseded = copies_without = 0
+    for _ in range(40):
+        pose, _, _, _, center, radius, vel, moving, _ = _case(rng)
+        mask = moving | (rng.random(K) < 0.5)
+        gv = rng.uniform(-1, 1, (G, 2)).astype(np.float32)
+        # half the ghosts are last step's copies of a cluster of this scan
+        near = rng.random(G) < 0.5
+        pick = rng.integers(0, K, G)
+        gc = np.where(near[:, None], center[pick] - gv * PGD.dt + rng.uniform(-0.3, 0.3, (G, 2)),
+                      pose[:2] + rng.uniform(-4, 4, (G, 2))).astype(np.float32)
+        g = Ghosts(center=gc, velocity=gv, radius=rng.uniform(0.1, 0.4, G).astype(np.float32),
+                   left=rng.integers(0, 6, G).astype(np.int32))
+        now, stored = jax.device_get(_ghosts_dedupe(g, pose, center, vel, radius, moving, mask))
+        want_now, want_stored = ghosts_ref(tuple(g), pose, center, vel, radius, moving, PGD,
+                                           mask=mask)
+        np.testing.assert_array_equal(now[3], want_now[3])
+        np.testing.assert_array_equal(stored.left, want_stored[3])
+        live = want_stored[3] > 0
+        np.testing.assert_allclose(stored.center[live], want_stored[0][live], atol=1e-5)
+        # the property: no stored old ghost lies within the gate of a mover stored fresh
+        n = round(PGD.evade_persist_s / PGD.dt)
+        old, fresh = stored.left < n, stored.left == n
+        d = np.hypot(*(stored.center[:, None] - stored.center[None]).transpose(2, 0, 1))
+        assert not np.any((old & (stored.left > 0))[:, None] & fresh[None] &
+                          (d <= PGD.ghost_gate - 1e-4))
+        seen = np.array([moving.any() and bool(np.any(moving & (np.hypot(
+            *(center - c).T) <= PGD.ghost_gate))) for c in want_now[0]])
+        superseded += int(np.sum(want_now[3] & seen))
+        _, plain = ghosts_ref(tuple(g), pose, center, vel, radius, moving, PGN, mask=mask)
+        # old ghosts stored without the rule, less those stored with it
+        copies_without += int(np.sum((plain[3] > 0) & (plain[3] < n))
+                              - np.sum(live & (want_stored[3] < n)))
+    assert superseded >= 10 and copies_without >= 10   # the rule acts, and changes the store
+
+
 def test_ghost_sources_follow_ghost_from():
     """`step.ghost_sources`: 'movers_busy' remembers every mover only while a cluster of the
     ring buffer's filled scans was DYNAMIC (`step.busy`, the gate of fallback_rule

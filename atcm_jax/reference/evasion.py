@@ -248,7 +248,8 @@ def ghosts_ref(ghosts, pose, center, velocity, radius, moving, params, mask=None
     stored last step; returns ``(now, stored)``: ``now`` = ``(center, velocity, radius,
     valid)`` extrapolated by dt, valid while left > 0 and out of view from `pose`; ``stored``
     = the ghost_slots longest-lived of this step's movers (evade_persist_s / dt steps to live)
-    and the valid ones now (one step less), the lower index first on a tie."""
+    and the valid ones now (one step less; with ghost_dedupe not those within ghost_gate of
+    one of this step's movers), the lower index first on a tie."""
     gc, gv, gr, gl = (np.asarray(a) for a in ghosts)
     dt = float(params.dt)
     now_c = [gc[g] + gv[g] * dt for g in range(len(gl))]
@@ -264,8 +265,14 @@ def ghosts_ref(ghosts, pose, center, velocity, radius, moving, params, mask=None
     n = int(round(float(params.evade_persist_s) / dt))
     cands = [(n if moving[k] else 0, center[k], velocity[k], radius[k])
              for k in range(len(moving))]
-    cands += [(max(int(gl[g]) - 1, 0) if valid[g] else 0, now_c[g], gv[g], gr[g])
-              for g in range(len(gl))]
+
+    def superseded(c):
+        # ghost_dedupe: one of this step's movers lies within ghost_gate of it
+        return bool(params.ghost_dedupe) and any(
+            moving[k] and math.hypot(c[0] - center[k][0], c[1] - center[k][1]) <= gate
+            for k in range(len(moving)))
+    cands += [(max(int(gl[g]) - 1, 0) if valid[g] and not superseded(now_c[g]) else 0,
+               now_c[g], gv[g], gr[g]) for g in range(len(gl))]
     cands = [(max(c[0], 0),) + c[1:] for c in cands]
     order = sorted(range(len(cands)), key=lambda i: -cands[i][0])[:int(params.ghost_slots)]
     stored = (np.array([cands[i][1] for i in order]), np.array([cands[i][2] for i in order]),
