@@ -334,31 +334,44 @@ def _ghosts_near(g, pose, center, vel, radius, moving, mask):
     return now, ghosts_store(center, vel, radius, moving, g, now, PGN)
 
 
+def _ghosts_beside(rng, pose, center, G):
+    """G random ghosts within 4 m of `pose`, half of them lying (after one step) beside a
+    cluster centre of `center`: last step's copies of a cluster of this scan."""
+    gc = (pose[:2] + rng.uniform(-4, 4, (G, 2))).astype(np.float32)
+    gv = rng.uniform(-1, 1, (G, 2)).astype(np.float32)
+    near = rng.random(G) < 0.5
+    pick = rng.integers(0, K, G)
+    gc = np.where(near[:, None], center[pick] - gv * PGN.dt + rng.uniform(-0.3, 0.3, (G, 2)),
+                  gc).astype(np.float32)
+    return Ghosts(center=gc, velocity=gv, radius=rng.uniform(0.1, 0.4, G).astype(np.float32),
+                  left=rng.integers(0, 6, G).astype(np.int32))
+
+
+def _ghost_cases(rng, fn, params, mask_of, n=40):
+    """`n` random cases of `_ghosts_beside` ghosts stored by the jitted `fn` and by the
+    reference under `params`, their validity and time left asserted equal; yields ``(pose,
+    (center, radius, vel, moving), mask, ghosts, stored, want_now, want_stored)``."""
+    for _ in range(n):
+        pose, _, _, _, center, radius, vel, moving, _ = _case(rng)
+        mask = mask_of(moving)
+        g = _ghosts_beside(rng, pose, center, params.ghost_slots)
+        now, stored = jax.device_get(fn(g, pose, center, vel, radius, moving, mask))
+        want_now, want_stored = ghosts_ref(tuple(g), pose, center, vel, radius, moving, params,
+                                           mask=mask)
+        np.testing.assert_array_equal(now[3], want_now[3])
+        np.testing.assert_array_equal(stored.left, want_stored[3])
+        yield pose, (center, radius, vel, moving), mask, g, stored, want_now, want_stored
+
+
 def test_ghosts_near_a_cluster_in_view_are_kept():
     """``ghost_view = "near"``: a remembered mover the field of view covers is kept while a
     cluster of this scan (any label) lies within ghost_gate of its extrapolated centre, and
     dropped otherwise; JAX against the reference."""
     from atcm_jax.reference.evasion import in_view_ref
     rng = np.random.default_rng(13)
-    G = PGN.ghost_slots
     kept_near = dropped = 0
-    for _ in range(40):
-        pose, _, _, _, center, radius, vel, moving, _ = _case(rng)
-        mask = rng.random(K) < 0.8
-        gc = (pose[:2] + rng.uniform(-4, 4, (G, 2))).astype(np.float32)
-        gv = rng.uniform(-1, 1, (G, 2)).astype(np.float32)
-        # half the ghosts lie (after one step) beside a cluster of the scan
-        near = rng.random(G) < 0.5
-        pick = rng.integers(0, K, G)
-        gc = np.where(near[:, None], center[pick] - gv * PGN.dt + rng.uniform(-0.3, 0.3, (G, 2)),
-                      gc).astype(np.float32)
-        g = Ghosts(center=gc, velocity=gv, radius=rng.uniform(0.1, 0.4, G).astype(np.float32),
-                   left=rng.integers(0, 6, G).astype(np.int32))
-        now, stored = jax.device_get(_ghosts_near(g, pose, center, vel, radius, moving, mask))
-        want_now, want_stored = ghosts_ref(tuple(g), pose, center, vel, radius, moving, PGN,
-                                           mask=mask)
-        np.testing.assert_array_equal(now[3], want_now[3])
-        np.testing.assert_array_equal(stored.left, want_stored[3])
+    for pose, _, _, g, _, want_now, _ in _ghost_cases(
+            rng, _ghosts_near, PGN, lambda moving: rng.random(K) < 0.8):
         seen = np.array([in_view_ref(pose, c, PGN) for c in want_now[0]])
         kept_near += int(np.sum(want_now[3] & seen))
         dropped += int(np.sum((g.left > 0) & seen & ~want_now[3]))
@@ -380,24 +393,10 @@ def test_ghosts_superseded_by_a_new_sighting_are_dropped():
     and a new copy of one mover, and the slots freed keep other movers; JAX against the
     reference, and without the rule such copies are stored."""
     rng = np.random.default_rng(17)
-    G = PGD.ghost_slots
     superseded = copies_without = 0
-    for _ in range(40):
-        pose, _, _, _, center, radius, vel, moving, _ = _case(rng)
-        mask = moving | (rng.random(K) < 0.5)
-        gv = rng.uniform(-1, 1, (G, 2)).astype(np.float32)
-        # half the ghosts are last step's copies of a cluster of this scan
-        near = rng.random(G) < 0.5
-        pick = rng.integers(0, K, G)
-        gc = np.where(near[:, None], center[pick] - gv * PGD.dt + rng.uniform(-0.3, 0.3, (G, 2)),
-                      pose[:2] + rng.uniform(-4, 4, (G, 2))).astype(np.float32)
-        g = Ghosts(center=gc, velocity=gv, radius=rng.uniform(0.1, 0.4, G).astype(np.float32),
-                   left=rng.integers(0, 6, G).astype(np.int32))
-        now, stored = jax.device_get(_ghosts_dedupe(g, pose, center, vel, radius, moving, mask))
-        want_now, want_stored = ghosts_ref(tuple(g), pose, center, vel, radius, moving, PGD,
-                                           mask=mask)
-        np.testing.assert_array_equal(now[3], want_now[3])
-        np.testing.assert_array_equal(stored.left, want_stored[3])
+    for pose, case, mask, g, stored, want_now, want_stored in _ghost_cases(
+            rng, _ghosts_dedupe, PGD, lambda moving: moving | (rng.random(K) < 0.5)):
+        center, radius, vel, moving = case
         live = want_stored[3] > 0
         np.testing.assert_allclose(stored.center[live], want_stored[0][live], atol=1e-5)
         # the property: no stored old ghost lies within the gate of a mover stored fresh
