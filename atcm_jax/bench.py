@@ -119,12 +119,11 @@ def stage_times(params, batch: int = 4096, repeats: int = 5) -> dict:
     from .perception_quality import perception_quality
     from .prediction import predict
     from .scan import scan
-    from .step import init_state, step, window_map
+    from .step import step, window_map
     from .window import map_origin, neighbourhood_codes, update_perceived, update_window
     worlds, keys = bench_worlds(params, batch)
-    # the full step, compiled once: for the warm-up and for its own time at the end
-    st0 = jax.vmap(lambda w, k: init_state(w, params, k))(worlds, keys)
-    full = jax.jit(jax.vmap(lambda w, x: step(w, x, params)[0])).lower(worlds, st0).compile()
+    # the full step, compiled once (on its first call): for the warm-up and its own time
+    full = jax.jit(jax.vmap(lambda w, x: step(w, x, params)[0]))
     st = warm_states(worlds, keys, params, step_fn=full)
     K = params.max_clusters
     out = {}

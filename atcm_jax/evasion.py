@@ -280,6 +280,14 @@ def in_view(pose, z, params):
     return (a <= span) & (jnp.sum(d * d, -1) <= params.range_m ** 2)
 
 
+def _near_any(points, center, mask, gate):
+    """Whether each of `points` ``[G, 2]`` lies within `gate` of a centre ``[K, 2]`` where
+    `mask` ``[K]``: bool ``[G]``."""
+    dx = points[:, 0, None] - center[None, :, 0]                                   # [G, K]
+    dy = points[:, 1, None] - center[None, :, 1]
+    return jnp.any(mask[None, :] & (dx * dx + dy * dy <= gate ** 2), axis=1)
+
+
 def ghosts_now(ghosts: Ghosts, pose, params, center=None, mask=None):
     """The stored movers extrapolated one step on, those still persisting and out of the
     field of view from `pose` (one in view would be in the scan if it were there), or, with
@@ -289,10 +297,7 @@ def ghosts_now(ghosts: Ghosts, pose, params, center=None, mask=None):
     c = ghosts.center + ghosts.velocity * params.dt
     keep = ~in_view(pose, c, params)
     if params.ghost_view == "near" and center is not None:
-        dx = c[:, 0, None] - center[None, :, 0]                                    # [G, K]
-        dy = c[:, 1, None] - center[None, :, 1]
-        near = jnp.any(mask[None, :] & (dx * dx + dy * dy <= params.ghost_gate ** 2), axis=1)
-        keep = keep | near
+        keep = keep | _near_any(c, center, mask, params.ghost_gate)
     valid = (ghosts.left > 0) & keep
     return c, ghosts.velocity, ghosts.radius, valid
 
@@ -305,10 +310,7 @@ def ghosts_store(center, velocity, radius, moving, ghosts: Ghosts, now, params) 
     dropped: the new sighting supersedes it."""
     gc, gv, gr, gvalid = now
     if params.ghost_dedupe:
-        dx = gc[:, 0, None] - center[None, :, 0]                                    # [G, K]
-        dy = gc[:, 1, None] - center[None, :, 1]
-        seen = jnp.any(moving[None, :] & (dx * dx + dy * dy <= params.ghost_gate ** 2), axis=1)
-        gvalid = gvalid & ~seen
+        gvalid = gvalid & ~_near_any(gc, center, moving, params.ghost_gate)
     n = jnp.round(params.evade_persist_s / params.dt).astype(jnp.int32)
     left = jnp.concatenate([jnp.where(moving, n, 0),
                             jnp.where(gvalid, ghosts.left - 1, 0)])

@@ -405,8 +405,8 @@ def test_ghosts_superseded_by_a_new_sighting_are_dropped():
         d = np.hypot(*(stored.center[:, None] - stored.center[None]).transpose(2, 0, 1))
         assert not np.any((old & (stored.left > 0))[:, None] & fresh[None] &
                           (d <= PGD.ghost_gate - 1e-4))
-        seen = np.array([moving.any() and bool(np.any(moving & (np.hypot(
-            *(center - c).T) <= PGD.ghost_gate))) for c in want_now[0]])
+        seen = np.array([np.any(moving & (np.hypot(*(center - c).T) <= PGD.ghost_gate))
+                         for c in want_now[0]])
         superseded += int(np.sum(want_now[3] & seen))
         _, plain = ghosts_ref(tuple(g), pose, center, vel, radius, moving, PGN, mask=mask)
         # old ghosts stored without the rule, less those stored with it

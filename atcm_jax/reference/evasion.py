@@ -255,23 +255,22 @@ def ghosts_ref(ghosts, pose, center, velocity, radius, moving, params, mask=None
     now_c = [gc[g] + gv[g] * dt for g in range(len(gl))]
     gate = float(params.ghost_gate)
 
-    def near(c):
-        # ghost_view "near": a cluster of this scan (`mask`) within ghost_gate of it
-        return params.ghost_view == "near" and mask is not None and any(
-            mask[k] and math.hypot(c[0] - center[k][0], c[1] - center[k][1]) <= gate
-            for k in range(len(mask)))
-    valid = [bool(gl[g] > 0) and (not in_view_ref(pose, now_c[g], params) or near(now_c[g]))
+    def near(c, flags):
+        # whether a centre of this scan that `flags` marks lies within ghost_gate of `c`
+        return any(flags[k] and math.hypot(c[0] - center[k][0], c[1] - center[k][1]) <= gate
+                   for k in range(len(flags)))
+
+    # ghost_view "near": kept in view beside a cluster of this scan (`mask`)
+    near_view = params.ghost_view == "near" and mask is not None
+    valid = [bool(gl[g] > 0) and (not in_view_ref(pose, now_c[g], params)
+                                  or (near_view and near(now_c[g], mask)))
              for g in range(len(gl))]
     n = int(round(float(params.evade_persist_s) / dt))
     cands = [(n if moving[k] else 0, center[k], velocity[k], radius[k])
              for k in range(len(moving))]
-
-    def superseded(c):
-        # ghost_dedupe: one of this step's movers lies within ghost_gate of it
-        return bool(params.ghost_dedupe) and any(
-            moving[k] and math.hypot(c[0] - center[k][0], c[1] - center[k][1]) <= gate
-            for k in range(len(moving)))
-    cands += [(max(int(gl[g]) - 1, 0) if valid[g] and not superseded(now_c[g]) else 0,
+    # ghost_dedupe: superseded where one of this step's movers lies within ghost_gate of it
+    superseded = [bool(params.ghost_dedupe) and near(c, moving) for c in now_c]
+    cands += [(max(int(gl[g]) - 1, 0) if valid[g] and not superseded[g] else 0,
                now_c[g], gv[g], gr[g]) for g in range(len(gl))]
     cands = [(max(c[0], 0),) + c[1:] for c in cands]
     order = sorted(range(len(cands)), key=lambda i: -cands[i][0])[:int(params.ghost_slots)]
