@@ -39,10 +39,11 @@ at any map resolution; the infinities and W read the window map at its own resol
 * else ``y_j = eps1 P + eps2 M + eps3 dL + eps4 W`` with ``P = s_end / c``, ``M = |kappa| s_end``
   (radians), ``dL`` = mean over samples of the distance (reference cells) from the sample's
   reference cell centre (Eq. 2 with c) to the sub-target, and ``W`` = number of free ->
-  occupied steps (window map, cells of r) in the sequence of
+  occupied steps (window map, cells of r; with ``entries_grid = 'reference'`` its blocks of
+  ``k = entries_pool`` cells a side, about ``c``, `entries_grid`) in the sequence of
   cells that the straight segment from the arc's end to the sub-target passes through (exact
   traversal, `segment_entries`; cells outside the map are occupied; only the
-  ``ceil(2.5 rw) + 3`` grid lines per axis from the segment's lower end are tested, which
+  ``ceil(2.5 rw / k) + 3`` grid lines per axis from the segment's lower end are tested, which
   covers every segment the rolling window allows: sub-target within ``1.5 rho`` of the
   robot, arc end within ``rho``; rw = the window radius in map cells).
 
@@ -65,7 +66,8 @@ import numpy as np
 from .window import near_occupied_xy, neighbourhood_codes, table_dot
 
 __all__ = ["Morphin", "morphin", "morphin_soft", "soft_select", "hard_select", "unit_arcs",
-           "arc_samples", "arc_terms", "arc_frame", "wrap_offset", "segment_entries"]
+           "arc_samples", "arc_terms", "arc_frame", "wrap_offset", "segment_entries",
+           "entries_grid"]
 
 
 @chex.dataclass(frozen=True)
@@ -244,6 +246,22 @@ def segment_entries(x0, y0, end, grid, origin, r, *, max_lines: int | None = Non
     return count
 
 
+def entries_grid(grid, origin, r, k: int):
+    """The grid W is counted on (``Params.entries_grid``): ``(grid, origin, r)`` unchanged
+    for ``k = 1``, else blocks of ``k x k`` cells of `grid` (bool ``[H, W]``) from its cell
+    (0, 0), each occupied where any of its cells is: bool ``[ceil(H / k), ceil(W / k)]``,
+    the centre of its cell (0, 0) and its cell ``k r``. Blocks at the far edges are filled
+    out with free cells (beyond them, as beyond any map, all is occupied)."""
+    if k == 1:
+        return grid, origin, r
+    g = jnp.asarray(grid, bool)
+    h, w = g.shape
+    hc, wc = -(-h // k), -(-w // k)
+    g = jnp.pad(g, ((0, hc * k - h), (0, wc * k - w)))
+    g = jnp.any(g.reshape(hc, k, wc, k), axis=(1, 3))
+    return g, jnp.asarray(origin, jnp.float32) + 0.5 * (k - 1) * r, k * r
+
+
 def arc_terms(pose, obstacle_center, sub_target, perceived, origin, r, obs_center, obs_radius,
               obs_velocity, obs_dynamic, params, *, codes=None, reach: int | None = None,
               max_dynamic: int | None = None, check_dist=None):
@@ -271,8 +289,11 @@ def arc_terms(pose, obstacle_center, sub_target, perceived, origin, r, obs_cente
     dcy = jnp.floor((sy - origin[1]) / c + 0.5) + (origin[1] - goal[1]) / c
     dist = jnp.mean(jnp.sqrt(dcx * dcx + dcy * dcy), 0)
     # W: the rolling window keeps the sub-target within 1.5 rho of the robot
-    entries = segment_entries(sx[-1], sy[-1], goal, perceived, origin, r,
-                              max_lines=int(np.ceil(2.5 * params.rw)) + 3)
+    # (on blocks of `entries_pool` cells, `entries_grid`: a segment of 2.5 rho crosses at
+    # most 2.5 rw / k + 1 of their lines per axis)
+    k = params.entries_pool
+    entries = segment_entries(sx[-1], sy[-1], goal, *entries_grid(perceived, origin, r, k),
+                              max_lines=int(np.ceil(2.5 * params.rw / k)) + 3)
 
     # Eq. 16 infinities: perceived cells within R + margin ...
     hit = near_occupied_xy(sx, sy, codes, origin, r, params.robot_radius + params.margin,

@@ -85,6 +85,12 @@ class Params:
     arc_axis: str = _static("heading", "Morphin fan axis: 'heading' (the robot's heading, which "
                             "is the centre line when the robot faces the obstacle, as the paper "
                             "assumes) or 'obstacle' (SPEC §7's literal centre line)")
+    entries_grid: str = _static(
+        "map", "grid of Morphin's W (Eq. 16: free -> occupied steps from an arc's end to the "
+        "sub-target): 'map', the window map's own cells; 'reference', blocks of "
+        "`entries_pool` x `entries_pool` window-map cells (about ref_cell a side), occupied "
+        "where any of their cells is: W counted as on the paper's grid at any resolution "
+        "(the same on a grid of ref_cell), and entries_pool^2 times fewer grid lines crossed")
     window_map: str = _static(
         "auto", "the window map's grid (SPEC §1): 'full', the world's shape; 'local', a "
         "fixed square around the rolling window's centre (`local_map_cells` a side, memory "
@@ -513,6 +519,14 @@ class Params:
         return cells_for(self.window_radius, self.ref_cell)
 
     @property
+    def entries_pool(self) -> int:
+        """Window-map cells a side of one cell of W's grid (``entries_grid``; static): 1 on
+        'map', else `pool_cells` of ``ref_cell`` on the map grid (10 at 0.05 m, 3 at 0.15 m,
+        1 at 0.5 m and coarser)."""
+        return pool_cells(self.ref_cell, self.resolution) if self.entries_grid == "reference" \
+            else 1
+
+    @property
     def clear_cells(self) -> int:
         """Cells each side that the window-map clearance test examines (``clearance_reach``)."""
         return cells_for(self.clearance_reach, self.resolution)
@@ -625,6 +639,13 @@ def cells_for(length: float, cell: float) -> int:
     the float32 rounding of a map's resolution (4 m at 0.05 m is 80 cells, not 81)."""
     x = float(length) / float(cell)
     return max(1, math.ceil(x - 1e-6 * max(1.0, x)))
+
+
+def pool_cells(length: float, cell: float) -> int:
+    """Whole cells of size `cell` nearest to `length` (both metres; halves round up), at
+    least 1: the side, in cells, of a block of about `length` (float32 resolutions are
+    tolerated: 0.5 m on 0.05 m cells is 10)."""
+    return max(1, math.floor(float(length) / float(cell) + 0.5 + 1e-6))
 
 
 def same_resolution(a, b) -> bool:
@@ -789,6 +810,7 @@ def _validate(p: Params) -> None:
     # the static options' choices; the message lists them as 'a', 'b' or 'c'
     for name, choices in (
             ("arc_axis", ("heading", "obstacle")),
+            ("entries_grid", ("map", "reference")),
             ("association", ("argmax", "gated", "gated_one_to_one")),
             ("center_fit", ("polar", "circle")),
             ("window_map", ("auto", "full", "local")),

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from atcm_jax import Params
-from atcm_jax.morphin import arc_samples, morphin, morphin_soft, segment_entries, unit_arcs
-from atcm_jax.reference.decision import morphin_ref, segment_entries_ref
+from atcm_jax.morphin import (arc_samples, entries_grid, morphin, morphin_soft, segment_entries,
+                              unit_arcs)
+from atcm_jax.reference.decision import entries_grid_ref, morphin_ref, segment_entries_ref
 
 # SPEC §7's literal geometry: the fan about the centre line to the obstacle
 P = Params(arc_axis="obstacle")
@@ -438,6 +439,54 @@ def test_segment_entries_line_window_on_a_larger_map():
     assert full.max() >= 3
     short = np.asarray(f(x0, y0, ends, 4))      # too few lines: entries are missed
     assert np.all(short <= full) and np.any(short < full)
+
+
+@pytest.mark.parametrize("r,k", [(0.05, 10), (0.15, 3)])
+def test_w_on_blocks_of_the_reference_grid_matches_the_reference(r, k):
+    # entries_grid = 'reference': W counted on k x k blocks of a fine map, as the reference
+    # pools and counts them (random fine grids whose sides are not multiples of k)
+    rng = np.random.default_rng(int(r * 100))
+    p = Params(entries_grid="reference").for_resolution(r)
+    assert p.entries_pool == k and Params().for_resolution(r).entries_pool == 1
+    h, w = 7 * k + 3, 6 * k + k - 1
+    origin = np.array([-0.7, 1.1], np.float32)
+    f32 = np.float32
+    grid = rng.random((h, w)) < 0.3 / k ** 2       # about 3 blocks in 10 occupied
+    pooled = jax.jit(lambda g: entries_grid(g, jnp.asarray(origin), f32(r), k))(grid)
+    ref = entries_grid_ref(grid, origin, f32(r), k)
+    np.testing.assert_array_equal(np.asarray(pooled[0]), ref[0])
+    np.testing.assert_allclose(np.asarray(pooled[1]), ref[1], rtol=0, atol=1e-6)
+    assert float(pooled[2]) == pytest.approx(ref[2], rel=1e-7) and ref[0].any()
+    n = 200
+    x0 = rng.uniform(origin[0], origin[0] + w * r, n).astype(f32)
+    y0 = rng.uniform(origin[1], origin[1] + h * r, n).astype(f32)
+    jc, ic = np.argwhere(~ref[0])[len(np.argwhere(~ref[0])) // 2]     # in a free block
+    end = (np.asarray(ref[1]) + ref[2] * np.array([ic + 0.3, jc + 0.6])).astype(f32)
+    got = np.asarray(jax.jit(segment_entries)(x0, y0, end, *pooled))
+    for i in range(n):
+        assert got[i] == segment_entries_ref((float(x0[i]), float(y0[i])),
+                                             (float(end[0]), float(end[1])), *ref)
+    assert got.max() >= 2
+
+
+def test_w_on_the_reference_grid_does_not_depend_on_where_marks_fall_in_its_cells():
+    # a 0.5 m grid drawn at 0.05 m as a perceived map draws it, a few marked cells in each
+    # occupied 0.5 m cell: W on blocks of the reference grid counts the 0.5 m grid's entries
+    # arc by arc, where on the fine cells a segment steps in and out between the marks
+    rng = np.random.default_rng(11)
+    case = _random_cases(rng, 8)
+    pose, obst, target, grids, origin, r, oc, orad, ovel, odyn = case
+    fine = np.repeat(np.repeat(grids, 10, 1), 10, 2) & (rng.random((8, 300, 300)) < 0.2)
+    b, jc, ic = np.nonzero(grids)                 # one mark at least in each occupied cell
+    fine[b, 10 * jc + rng.integers(0, 10, len(b)), 10 * ic + rng.integers(0, 10, len(b))] = True
+    f_origin = (origin - 0.25 + 0.025).astype(np.float32)      # the same cell faces
+    coarse = np.asarray(_morphin_batch(*case, PH).entries)
+    w = {g: np.asarray(_morphin_batch(pose, obst, target, fine, f_origin, np.float32(0.05), oc,
+                                      orad, ovel, odyn,
+                                      PH.replace(entries_grid=g).for_resolution(0.05)).entries)
+         for g in ("map", "reference")}
+    assert (w["reference"] == coarse).mean() > 0.97 and coarse.max() >= 1
+    assert (w["map"] != coarse).mean() > 0.1
 
 
 def test_no_retrace_across_parameter_values():

@@ -220,6 +220,23 @@ def segment_entries_ref(start, end, grid, origin, r):
     return sum(1 for a, b in zip(occ, occ[1:]) if not a and b)
 
 
+def entries_grid_ref(grid, origin, r, k):
+    """(grid, origin, r) of W's grid (Params.entries_grid): blocks of k x k cells from cell
+    (0, 0), occupied where any of its cells is; blocks past the map's edge hold only the
+    map's cells there."""
+    if k == 1:
+        return grid, origin, r
+    h, w = grid.shape
+    hc, wc = -(-h // k), -(-w // k)
+    out = np.zeros((hc, wc), bool)
+    for jc in range(hc):
+        for ic in range(wc):
+            out[jc, ic] = bool(np.any(grid[jc * k:(jc + 1) * k, ic * k:(ic + 1) * k]))
+    f32 = np.float32
+    org = tuple(float(f32(f32(origin[i]) + f32(f32(0.5 * (k - 1)) * f32(r)))) for i in range(2))
+    return out, org, float(f32(f32(k) * f32(r)))
+
+
 # ------------------------------------------------------------------------- SPEC §7 --------
 def arc_ref(pose, obstacle_center, r, params):
     """phi0, kappas, s_end, samples [A][S] (x, y), s_i [A][S] via the centre of rotation."""
@@ -298,6 +315,7 @@ def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_cen
     occupied = [(ix, iy) for iy in range(grid.shape[0]) for ix in range(grid.shape[1])
                 if grid[iy, ix]]
     res["free"] = []
+    w_grid = entries_grid_ref(grid, org, r, params.entries_pool)     # W's grid
     for a, kap in enumerate(kappas):
         pts, ss = samples[a], svals[a]
         blocked = False
@@ -330,7 +348,7 @@ def morphin_ref(pose, obstacle_center, sub_target, perceived, origin, r, obs_cen
             iy = math.floor((py - org[1]) / c + 0.5)
             dsum += math.hypot(org[0] + ix * c - gx, org[1] + iy * c - gy) / c
         dL = dsum / len(pts)
-        W = segment_entries_ref(pts[-1], (gx, gy), grid, org, r)
+        W = segment_entries_ref(pts[-1], (gx, gy), *w_grid)
         cost = math.inf if blocked else eps[0] * P + eps[1] * M + eps[2] * dL + eps[3] * W
         first = pts[0]
         heading = math.atan2(first[1] - y, first[0] - x)
