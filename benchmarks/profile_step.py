@@ -121,10 +121,11 @@ def profile(batch: int, steps: int, top: int, resolution=None, window_cell=None,
         busy[min(running, 2)] += ts - last
         running, last = running + d, ts
     span = edges[-1][0] - edges[0][0]
-    per_kernel = collections.Counter()
+    per_kernel, calls = collections.Counter(), collections.Counter()
     for e in events:
         if e.get("ph") == "X" and e["name"] in info:
             per_kernel[e["name"]] += e["dur"] * 1e-3 / steps          # ms per lockstep step
+            calls[e["name"]] += 1 / steps          # > 1: inside a loop of the step
     per_stage, per_line = collections.Counter(), collections.Counter()
     for name, ms in per_kernel.items():
         _, f, ln = info[name]
@@ -141,7 +142,8 @@ def profile(batch: int, steps: int, top: int, resolution=None, window_cell=None,
                    for s, ms in per_stage.most_common()],
         "lines": [{"line": s, "ms": ms} for s, ms in per_line.most_common(top)],
         "kernels": [{"kernel": k, "shape": info[k][0], "line": f"{info[k][1]}:{info[k][2]}",
-                     "ms": ms} for k, ms in per_kernel.most_common(top)],
+                     "ms": ms, "calls_per_step": calls[k]}
+                    for k, ms in per_kernel.most_common(top)],
     }
 
 
@@ -164,6 +166,10 @@ def markdown(res: dict) -> str:
               for s in res["stages"]]
     lines += ["", "| source line (kernel root) | ms / step |", "|---|---:|"]
     lines += [f"| {s['line']} | {s['ms']:.2f} |" for s in res["lines"]]
+    lines += ["", "| kernel | shape | source line | ms / step | runs / step |",
+              "|---|---|---|---:|---:|"]
+    lines += [f"| {k['kernel']} | `{k['shape']}` | {k['line']} | {k['ms']:.2f} | "
+              f"{k.get('calls_per_step', float('nan')):.0f} |" for k in res["kernels"]]
     return "\n".join(lines) + "\n"
 
 
