@@ -17,7 +17,9 @@ cells are derived, static, from a length and a grid (`docs/resolution.md`):
 * on the **map grid** (``resolution``, the map's own r): ``rw`` = window radius in cells,
   ``scan_cells`` = sensor range in cells (the scanner's crossings, the window map's cleared
   square), ``clear_cells`` (the clearance test's reach), ``patch_cells`` (the contact test's
-  patch), Morphin's ``W`` (free -> occupied steps of the window map);
+  patch), Morphin's ``W`` (free -> occupied steps of the window map; with
+  ``entries_grid = 'reference'`` of its blocks of ``entries_pool`` cells a side, about
+  ``ref_cell``);
 * on the **reference grid** (``ref_cell``, default 0.5 m, the paper's grid, origin at the
   map's origin) whatever the map's resolution: what SPEC counts "in grids" for perception and
   for the arc costs, so that the paper's thresholds and weights keep their meaning: the point

@@ -471,12 +471,9 @@ def _cleared_square(pose, ranges, origin, r, params, clear_tol, corner=None):
     fi = (fast_atan2(my * cm - mx * sm, mx * cm + my * sm) + half) / step   # beam index
     i = jnp.round(fi)
     delta = jnp.abs(i - fi) * step + 2e-5               # + the polynomial atan2's error
+    idx = jnp.clip(i.astype(jnp.int32), 0, n - 1)
     aimed = (i >= 0) & (i <= n - 1) & (dist * delta < 0.5)
-    # a cell no beam aims at reads an extra beam n of free length -1 (clears nothing): one
-    # gather of the index, where `aimed & free[idx] > dist` fused it with the rest (the
-    # same cells, 1.3x faster on 1024 robots at 0.05 m)
-    idx = jnp.where(aimed, jnp.clip(i.astype(jnp.int32), 0, n - 1), n)
-    hit = jnp.concatenate([free, jnp.full((1,), -1.0, f32)])[idx] > dist
+    hit = aimed & (free[idx] > dist)
     own = (mx > -0.5) & (mx <= 0.5) & (my > -0.5) & (my <= 0.5)
     return jnp.where(own, jnp.any(ok), hit), ic, jc
 
