@@ -88,7 +88,7 @@ class Params:
                             "is the centre line when the robot faces the obstacle, as the paper "
                             "assumes) or 'obstacle' (SPEC §7's literal centre line)")
     entries_grid: str = _static(
-        "map", "grid of Morphin's W (Eq. 16: free -> occupied steps from an arc's end to the "
+        "reference", "grid of Morphin's W (Eq. 16: free -> occupied steps from an arc's end to the "
         "sub-target): 'map', the window map's own cells; 'reference', blocks of "
         "`entries_pool` x `entries_pool` window-map cells (about ref_cell a side), occupied "
         "where any of their cells is: W counted as on the paper's grid at any resolution "
