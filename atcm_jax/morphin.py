@@ -25,7 +25,8 @@ recompute the table's trigonometry for every robot).
 
 Eq. 16. P and dL are counted in cells of the reference grid (``c = params.ref_cell``, the
 paper's 0.5 m grid, origin at the map's origin), so that the weights eps keep their meaning
-at any map resolution; the infinities and W read the window map at its own resolution ``r``:
+at any map resolution, and so is W by default (`entries_grid`: blocks of the window map of
+about ``c``); the infinities read the window map at its own resolution ``r``:
 
 * ``y_j = +inf`` if a sample is within ``R + margin`` of an occupied cell of the perceived grid
   (exact point-to-closed-square distance, `window.near_occupied`; outside the map is

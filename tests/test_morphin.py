@@ -449,7 +449,7 @@ def test_w_on_blocks_of_the_reference_grid_matches_the_reference(r, k):
     p = Params(entries_grid="reference").for_resolution(r)
     assert p.entries_pool == k and Params(entries_grid="map").for_resolution(r).entries_pool == 1
     assert Params().for_resolution(0.5).entries_pool == 1       # the paper's grid: unchanged
-    h, w = 7 * k + 3, 6 * k + k - 1
+    h, w = 7 * k + 3, 7 * k - 1
     origin = np.array([-0.7, 1.1], np.float32)
     f32 = np.float32
     grid = rng.random((h, w)) < 0.3 / k ** 2       # about 3 blocks in 10 occupied
